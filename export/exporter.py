@@ -1,0 +1,338 @@
+"""Offline exporter (dev machine, needs torch + open_clip + onnx): open_clip model -> model folder.
+
+The folder holds the image tower as ONNX (fp32, optionally int8), the text tower as ONNX, one .npy of
+L2-normalised text embeddings per prompt set, and manifest.json with everything the torch-free
+runtime needs to reproduce open_clip's preprocessing and scores exactly.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import sys
+import tempfile
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from cookstate.runtime.errors import CookstateError
+from cookstate.runtime.manifest import FORMAT, RANDOM_WEIGHTS_WARNING, sha256_file, write_manifest
+from cookstate.runtime.preprocess import Preprocessor, Region
+from cookstate.runtime.prompts import ROLES, default_prompt_file, load_prompt_file
+
+OPSET = 17
+PARITY_TOLERANCE = 1e-4  # max |ONNX - torch| of an L2-normalised embedding
+IMAGE_FP32 = "image_encoder.onnx"
+IMAGE_INT8 = "image_encoder.int8.onnx"
+TEXT_FP32 = "text_encoder.onnx"
+
+
+def _torch():
+    try:
+        import open_clip
+        import torch
+    except ImportError as exc:
+        raise CookstateError(
+            f"exporting needs torch and open_clip ({exc}); on the dev machine run: "
+            "pip install torch==2.14.1 torchvision==0.29.1 && pip install 'cookstate[export]'"
+        ) from None
+    return torch, open_clip
+
+
+def build_open_clip_model(model_name: str, pretrained: str | None = None, checkpoint: str | Path | None = None):
+    """The open_clip model exactly as open_clip.create_model_and_transforms builds it, and its weights' identity."""
+    torch, open_clip = _torch()
+    if pretrained is not None and checkpoint is not None:
+        raise CookstateError("give either --pretrained TAG or --checkpoint FILE, not both")
+    if model_name not in open_clip.list_models():
+        raise CookstateError(f"--model {model_name!r} is not an open_clip architecture; see open_clip.list_models()")
+    if checkpoint is not None:
+        checkpoint = Path(checkpoint)
+        if not checkpoint.is_file():
+            raise CookstateError(f"--checkpoint {checkpoint} does not exist")
+        weights = {"source": "checkpoint", "checkpoint": checkpoint.name, "checkpoint_sha256": sha256_file(checkpoint)}
+        source = str(checkpoint)
+    elif pretrained is not None:
+        tags = open_clip.list_pretrained_tags_by_model(model_name)
+        if pretrained not in tags:
+            raise CookstateError(
+                f"--pretrained {pretrained!r} is not a tag open_clip knows for {model_name} "
+                f"(known: {', '.join(tags) or 'none'}); to use weights you have as a file, pass "
+                f"--checkpoint FILE, or --pretrained none for random weights"
+            )
+        weights = {"source": "pretrained", "pretrained": pretrained}
+        source = pretrained
+        # Fail in seconds, not minutes, where there is no route to the model hub.
+        os.environ.setdefault("HF_HUB_ETAG_TIMEOUT", "5")
+        os.environ.setdefault("HF_HUB_DOWNLOAD_TIMEOUT", "10")
+    else:
+        weights = {"source": "random"}
+        source = None
+    try:
+        model, _, preprocess = open_clip.create_model_and_transforms(model_name, pretrained=source)
+    except RuntimeError as exc:
+        if checkpoint is not None:
+            raise CookstateError(f"--checkpoint {checkpoint} does not load into {model_name}: {exc}") from None
+        if pretrained is not None:
+            raise CookstateError(
+                f"could not download the {model_name}/{pretrained} weights ({str(exc)[:300]}). On a machine "
+                f"without a route to the model hub, download the checkpoint elsewhere and pass "
+                f"--checkpoint FILE (an open_clip state dict: .pt, .bin or .safetensors)"
+            ) from None
+        raise
+    model.eval()
+    return model, preprocess, weights
+
+
+def _weights_fingerprint(model) -> str:
+    """sha256 over every tensor of the state dict: the identity that ties text embeddings to this encoder."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(model.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().contiguous().cpu().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def preprocess_facts(model) -> dict:
+    cfg = dict(model.visual.preprocess_cfg)
+    size = cfg["size"]
+    size = [int(size), int(size)] if isinstance(size, int) else [int(s) for s in size]
+    return {
+        "size": size,
+        "resize_mode": cfg.get("resize_mode", "shortest"),
+        "interpolation": cfg.get("interpolation", "bicubic"),
+        "crop": "center",
+        "mean": [float(m) for m in cfg["mean"]],
+        "std": [float(s) for s in cfg["std"]],
+        "color": "RGB",
+        "scale": "1/255",
+    }
+
+
+def check_images(count: int = 4, seed: int = 0) -> list[np.ndarray]:
+    """Deterministic photo-like BGR frames (gradients, discs, texture) for the ONNX-vs-torch check."""
+    rng = np.random.default_rng(seed)
+    frames = []
+    yy, xx = np.mgrid[0:480, 0:640].astype(np.float32)
+    for _ in range(count):
+        base = np.stack([xx / 640 * rng.uniform(80, 255), yy / 480 * rng.uniform(80, 255),
+                         np.full_like(xx, rng.uniform(0, 255))], axis=-1)
+        for _disc in range(6):
+            cx, cy, radius = rng.uniform(0, 640), rng.uniform(0, 480), rng.uniform(20, 160)
+            mask = (xx - cx) ** 2 + (yy - cy) ** 2 < radius ** 2
+            base[mask] = rng.uniform(0, 255, size=3)
+        base += rng.normal(0, 12, size=base.shape)
+        frames.append(np.clip(base, 0, 255).astype(np.uint8))
+    return frames
+
+
+def _towers(model):
+    """torch modules whose outputs are the L2-normalised embeddings the runtime uses."""
+    torch, _ = _torch()
+
+    class ImageTower(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.model = model
+
+        def forward(self, image):
+            return torch.nn.functional.normalize(self.model.encode_image(image), dim=-1)
+
+    class TextTower(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.model = model
+
+        def forward(self, tokens):
+            return torch.nn.functional.normalize(self.model.encode_text(tokens), dim=-1)
+
+    return ImageTower().eval(), TextTower().eval()
+
+
+def _export_onnx(module, example, path: Path, input_name: str) -> None:
+    torch, _ = _torch()
+    # The legacy exporter writes one self-contained file; it needs the MHA fast path off.
+    torch.backends.mha.set_fastpath_enabled(False)
+    with torch.no_grad():
+        torch.onnx.export(
+            module, (example,), str(path), dynamo=False, opset_version=OPSET, do_constant_folding=True,
+            input_names=[input_name], output_names=["embedding"],
+            dynamic_axes={input_name: {0: "batch"}, "embedding": {0: "batch"}},
+        )
+
+
+def _onnx_run(path: Path, array: np.ndarray) -> np.ndarray:
+    from cookstate.runtime.session import make_session
+
+    session = make_session(path, threads=2)
+    return session.run(None, {session.get_inputs()[0].name: array})[0]
+
+
+def _check_parity(what: str, path: Path, torch_fn, inputs: np.ndarray) -> float:
+    """Fails loudly unless ONNX matches torch at batch 1, 2 and 3 (a fixed batch axis is a known trap)."""
+    torch, _ = _torch()
+    worst = 0.0
+    for batch in (1, 2, 3):
+        chunk = np.ascontiguousarray(inputs[:batch])
+        with torch.no_grad():
+            expected = torch_fn(torch.from_numpy(chunk)).numpy()
+        got = _onnx_run(path, chunk)
+        if got.shape != expected.shape:
+            raise CookstateError(f"{what}: ONNX gives shape {got.shape} at batch {batch}, torch {expected.shape}")
+        worst = max(worst, float(np.max(np.abs(got - expected))))
+    if worst > PARITY_TOLERANCE:
+        raise CookstateError(
+            f"{what}: ONNX differs from torch by {worst:.2e} (max abs) > {PARITY_TOLERANCE:g}; export refused"
+        )
+    return worst
+
+
+def quantize_int8(fp32_path: Path, int8_path: Path) -> None:
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    # MatMul/Gemm only, signed weights: int8 convolutions and unsigned weights are slower on CPUs here.
+    quantize_dynamic(str(fp32_path), str(int8_path), op_types_to_quantize=["MatMul", "Gemm"],
+                     weight_type=QuantType.QInt8)
+
+
+def _text_tower_facts(model, tokenizer) -> dict | None:
+    """What the runtime's tokenizer must match; None where the model does not use CLIP's BPE."""
+    from open_clip.tokenizer import SimpleTokenizer
+
+    from cookstate.runtime.tokenizer import vocab_sha256
+
+    if type(tokenizer) is not SimpleTokenizer or getattr(tokenizer, "reduction_fn", None) is not None:
+        return None
+    if tokenizer.clean_fn.__name__ != "_clean_lower" or len(tokenizer.encoder) != 49408:
+        return None
+    return {
+        "file": TEXT_FP32,
+        "input": "tokens",
+        "context_length": int(tokenizer.context_length),
+        "tokenizer": "clip-bpe",
+        "vocab_sha256": vocab_sha256(),
+        "sot_token_id": int(tokenizer.sot_token_id),
+        "eot_token_id": int(tokenizer.eot_token_id),
+        "pad_token_id": 0,
+        "clean": "lower",
+        "pooling": getattr(model, "text_pool_type", "argmax"),
+        "attention_mask": "causal" if getattr(model, "attn_mask", None) is not None else "none",
+    }
+
+
+def export_model(
+    model_name: str,
+    out_dir: str | Path,
+    pretrained: str | None = None,
+    checkpoint: str | Path | None = None,
+    prompts_file: str | Path | None = None,
+    quantize: str | None = None,
+    text_encoder: bool = True,
+    overwrite: bool = False,
+    log=print,
+) -> Path:
+    """Export a model folder; returns its path. Nothing is left at out_dir unless every check passed."""
+    torch, open_clip = _torch()
+    out_dir = Path(out_dir)
+    if quantize not in (None, "int8"):
+        raise CookstateError(f"--quantize {quantize!r}: only int8 is supported")
+    if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
+        raise CookstateError(f"--out {out_dir} exists and is not empty; pass --overwrite to replace it")
+    prompt_sets = load_prompt_file(prompts_file or default_prompt_file())
+
+    model, _preprocess, weights = build_open_clip_model(model_name, pretrained, checkpoint)
+    semantic = weights["source"] != "random"
+    if not semantic:
+        log(f"cookstate: WARNING: {model_name} with {RANDOM_WEIGHTS_WARNING}")
+    facts = preprocess_facts(model)
+    preprocessor = Preprocessor(facts)
+    model_id = _weights_fingerprint(model)
+    tokenizer = open_clip.get_tokenizer(model_name)
+    text_facts = _text_tower_facts(model, tokenizer) if text_encoder else None
+    if text_encoder and text_facts is None:
+        log(f"cookstate: note: {model_name} does not use CLIP's BPE tokenizer; no text tower exported, "
+            "so new prompts need the exporter")
+
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        image_tower, text_tower = _towers(model)
+        frames = check_images()
+        regions = [Region(f"r{i}", 0, 0, frame.shape[1], frame.shape[0]) for i, frame in enumerate(frames)]
+        inputs = np.concatenate([preprocessor(frame, [region]).copy() for frame, region in zip(frames, regions)])
+
+        log(f"exporting the {model_name} image tower to ONNX (opset {OPSET}) ...")
+        _export_onnx(image_tower, torch.from_numpy(inputs[:2]), work / IMAGE_FP32, "image")
+        image_diff = _check_parity("image encoder", work / IMAGE_FP32, image_tower, inputs)
+        log(f"  ONNX vs torch image embeddings: max abs diff {image_diff:.2e}")
+        image_encoders = {"fp32": {"file": IMAGE_FP32, "input": "image", "max_abs_diff_vs_torch": image_diff}}
+
+        if quantize == "int8":
+            log("quantising the image tower to int8 (dynamic, signed, MatMul/Gemm weights) ...")
+            quantize_int8(work / IMAGE_FP32, work / IMAGE_INT8)
+            fp32 = _onnx_run(work / IMAGE_FP32, inputs)
+            int8 = _onnx_run(work / IMAGE_INT8, inputs)
+            cosine = float(np.min(np.sum(fp32 * int8, axis=1) / np.linalg.norm(int8, axis=1)))
+            log(f"  int8 vs fp32 embedding cosine (min over check images): {cosine:.5f}")
+            image_encoders["int8"] = {"file": IMAGE_INT8, "input": "image", "min_cosine_vs_fp32": cosine}
+
+        sentences = [getattr(pair, role) for styles in prompt_sets.values() for pair in styles.values() for role in ROLES]
+        tokens = tokenizer(sentences).numpy().astype(np.int64)
+        with torch.no_grad():
+            text_embeddings = text_tower(torch.from_numpy(tokens)).numpy().astype(np.float32)
+
+        if text_facts is not None:
+            log("exporting the text tower to ONNX ...")
+            _export_onnx(text_tower, torch.from_numpy(tokens[:2]), work / TEXT_FP32, "tokens")
+            text_facts["max_abs_diff_vs_torch"] = _check_parity("text encoder", work / TEXT_FP32, text_tower, tokens)
+            log(f"  ONNX vs torch text embeddings: max abs diff {text_facts['max_abs_diff_vs_torch']:.2e}")
+
+        (work / "prompts").mkdir()
+        manifest_sets = {}
+        row = 0
+        for change, styles in prompt_sets.items():
+            rows = [[pair.name.split(":")[1], role, getattr(pair, role)] for pair in styles.values() for role in ROLES]
+            name = f"prompts/{change}.npy"
+            np.save(work / name, text_embeddings[row:row + len(rows)])
+            row += len(rows)
+            manifest_sets[change] = {"file": name, "model_id": model_id, "rows": rows}
+
+        import onnx
+        import onnxruntime
+
+        from cookstate.runtime import __version__
+
+        manifest = {
+            "format": FORMAT,
+            "model": model_name,
+            "weights": weights,
+            "semantic": semantic,
+            "model_id": model_id,
+            "embed_dim": int(text_embeddings.shape[1]),
+            "logit_scale": float(model.logit_scale.exp().item()),
+            "preprocess": facts,
+            "image_encoder": image_encoders,
+            "text_encoder": text_facts,
+            "prompt_sets": manifest_sets,
+            "opset": OPSET,
+            "tools": {"torch": torch.__version__, "open_clip": open_clip.__version__, "onnx": onnx.__version__,
+                      "onnxruntime": onnxruntime.__version__, "cookstate": __version__,
+                      "python": sys.version.split()[0]},
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        }
+        if not semantic:
+            manifest["warning"] = RANDOM_WEIGHTS_WARNING
+        manifest["files"] = {
+            str(path.relative_to(work)): sha256_file(path) for path in sorted(work.rglob("*")) if path.is_file()
+        }
+        write_manifest(work, manifest)
+        work.chmod(0o755)  # mkdtemp makes the folder private
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        os.replace(work, out_dir)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    log(f"wrote {out_dir}")
+    return out_dir

@@ -1,0 +1,356 @@
+"""`cookstate` command line: each command is a few lines over a function a robot program can call."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .errors import CookstateError
+from .preprocess import Region
+from .session import DEFAULT_THREADS
+from .series import DEFAULT_WINDOW
+from .sources import DEFAULT_RATE_HZ
+
+
+def _model(args):
+    from .model import Model
+
+    return Model(args.model_dir, precision="int8" if args.int8 else "fp32", threads=args.threads)
+
+
+def _prompts(args, model) -> list:
+    prompts = list(args.prompt or [])
+    positives, negatives = args.positive or [], args.negative or []
+    if len(positives) != len(negatives):
+        raise CookstateError("give --positive and --negative in pairs (one --negative per --positive)")
+    prompts += [model.adhoc_pair(p, n) for p, n in zip(positives, negatives)]
+    return prompts
+
+
+def _add_model_args(p, prompts: bool = True) -> None:
+    p.add_argument("--int8", action="store_true", help="use the int8 image encoder (export with --quantize int8)")
+    p.add_argument("--threads", type=int, default=DEFAULT_THREADS, help="onnxruntime threads (default 2)")
+    if prompts:
+        p.add_argument("--prompt", action="append", metavar="CHANGE:STYLE", help="prompt set entry, e.g. vaporization:b")
+        p.add_argument("--positive", action="append", metavar="TEXT", help="ad-hoc positive sentence")
+        p.add_argument("--negative", action="append", metavar="TEXT", help="ad-hoc negative sentence")
+
+
+def _print_json(obj) -> None:
+    print(json.dumps(obj), flush=True)
+
+
+# -- commands -------------------------------------------------------------------------------------
+def cmd_export(args) -> int:
+    try:
+        from cookstate.export.exporter import export_model
+    except ImportError as exc:
+        raise CookstateError(f"export needs the exporter's extras ({exc}): pip install 'cookstate[export]'") from None
+    pretrained = None if args.pretrained in (None, "none") else args.pretrained
+    if args.pretrained is None and args.checkpoint is None:
+        pretrained = "openai"
+    export_model(args.model, args.out, pretrained=pretrained, checkpoint=args.checkpoint, prompts_file=args.prompts,
+                 quantize=args.quantize, text_encoder=args.text_encoder, overwrite=args.overwrite,
+                 log=lambda m: print(m, file=sys.stderr))
+    return 0
+
+
+def cmd_score(args) -> int:
+    from .run import score_images
+
+    model = _model(args)
+    prompts = _prompts(args, model)
+    regions = [Region.parse(r) for r in args.region] if args.region else None
+    failures = 0
+    for path, scores, error in score_images(model, args.images, regions, prompts):
+        if error is not None:
+            failures += 1
+            print(f"cookstate: error: {error}", file=sys.stderr)
+            continue
+        for record in scores.records():
+            record = {"image": str(path), **record, "semantic": model.semantic}
+            if args.json:
+                _print_json(record)
+            else:
+                print(f"{record['image']}  {record['region']:<10} {record['prompt']:<18} p_pos={record['p_pos']:.4f}  "
+                      f"cos_pos={record['cos_pos']:+.4f} cos_neg={record['cos_neg']:+.4f}")
+    return 1 if failures else 0
+
+
+def cmd_embed(args) -> int:
+    from .embed import embed_prompt_file
+
+    for change in embed_prompt_file(args.model_dir, args.prompts, threads=args.threads):
+        print(f"embedded {change} into {args.model_dir}", file=sys.stderr)
+    return 0
+
+
+def _source(args):
+    from .sources import VideoSource
+
+    return VideoSource(args.video, rate_hz=args.rate, live=args.live)
+
+
+def _print_event(event) -> None:
+    print(f"event: {event.prompt} in {event.region} changed at t={event.t:.2f} s "
+          f"(value {event.value:.4f} >= threshold {event.threshold:.4f})", flush=True)
+
+
+def cmd_run(args) -> int:
+    from .recognizer import Recognizer
+    from .run import record_series
+
+    model = _model(args)
+    prompts = _prompts(args, model)
+    recognizers = [Recognizer.load(r) for r in args.recognizer or []]
+    if not prompts and not recognizers:
+        raise CookstateError("run needs --prompt CHANGE:STYLE (or --positive/--negative, or --recognizer)")
+    regions = [Region.parse(r) for r in args.region or []]
+    with _source(args) as source:
+        result = record_series(model, source, regions, prompts, args.out, window=args.window,
+                               recognizers=recognizers, on_event=_print_event, timeout_s=args.timeout,
+                               progress=not args.live and sys.stderr.isatty())
+    print(f"wrote {result.series_path}: {result.samples} frames ({result.status})", file=sys.stderr)
+    if result.error:
+        print(f"cookstate: error: {result.error}", file=sys.stderr)
+        return 1
+    return 130 if result.status == "interrupted" else 0
+
+
+def _table(path):
+    from .seriesfile import read_series
+
+    return read_series(path)
+
+
+def cmd_select(args) -> int:
+    from .experiment import rank_prompts
+
+    if args.video is not None:  # MODEL_DIR VIDEO: score first
+        if args.out is None:
+            raise CookstateError("select MODEL_DIR VIDEO needs --out DIR for the series it records")
+        from .run import record_series
+
+        args.model_dir = args.series
+        model = _model(args)
+        prompts = _prompts(args, model) or model.prompt_names
+        with _source(args) as source:
+            result = record_series(model, source, [Region.parse(r) for r in args.region or []], prompts, args.out,
+                                   progress=sys.stderr.isatty())
+        if result.error:
+            raise CookstateError(result.error)
+        args.series = args.out
+    table = _table(args.series)
+    rows = rank_prompts(table)
+    if args.json:
+        _print_json([{"region": r["region"], "prompt": r["prompt"], "slope": r["slope"]} for r in rows])
+    else:
+        if table.meta.get("semantic") is False:
+            print("# random weights: slopes prove the machinery, not which prompt recognises the change")
+        print(f"{'region':<12} {'prompt':<22} {'LA slope':>12}")
+        for r in rows:
+            print(f"{r['region']:<12} {r['prompt']:<22} {r['slope']:>12.6f}{'  <- best' if r['best'] else ''}")
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    from .experiment import recognizer_from_table
+
+    recognizer = recognizer_from_table(_table(args.series), args.at, args.region, args.prompt, args.window, args.discrete)
+    recognizer.ignore_first = args.ignore_first
+    recognizer.save(args.out)
+    print(f"wrote {args.out}: {recognizer.prompt} on {recognizer.region}, threshold {recognizer.threshold:.6f}",
+          file=sys.stderr)
+    return 0
+
+
+def cmd_detect(args) -> int:
+    from .recognizer import Recognizer
+    from .run import record_series
+
+    recognizer = Recognizer.load(args.recognizer)
+    if args.ignore_first is not None:
+        recognizer.ignore_first = args.ignore_first
+    if args.region:
+        region = Region.parse(args.region)
+        recognizer.region, recognizer.box = region.name, [region.x, region.y, region.w, region.h]
+    source_path = Path(str(args.input))
+    if not args.live and (source_path.suffix.lower() == ".csv" or source_path.is_dir()):
+        series = _table(source_path).get(recognizer.region, recognizer.prompt)
+        detected = recognizer.detect(series.t, series.p_pos)
+        status = "complete"
+    else:
+        args.model_dir = args.model or recognizer.model_dir
+        if args.model_dir is None:
+            raise CookstateError("detect on a video needs --model MODEL_DIR (the recognizer names none)")
+        args.video = args.input
+        import tempfile
+
+        out = args.out or tempfile.mkdtemp(prefix="cookstate-detect-")
+        with _source(args) as source:
+            result = record_series(_model(args), source, [], [], out, window=recognizer.window,
+                                   recognizers=[recognizer], on_event=None if args.json else _print_event,
+                                   stop_when_detected=True, timeout_s=args.timeout)
+        if result.error:
+            print(f"cookstate: error: {result.error}", file=sys.stderr)
+        detected, status = recognizer.detected_at, result.status
+    if args.json:
+        _print_json({"detected": detected is not None, "t": detected, "semantic": recognizer.semantic is not False})
+    elif detected is None:
+        print(f"not detected ({status})")
+    elif args.live is False and status != "stopped":
+        print(f"detected at t={detected:.2f} s")
+    return 0 if detected is not None else (3 if status == "timeout" else 2)
+
+
+def cmd_evaluate(args) -> int:
+    from .experiment import EvaluationPlan, evaluate, format_results_table
+    from .model import Model
+
+    plan = EvaluationPlan.load(args.plan)
+    model_dir = args.model or plan.model_dir
+    if model_dir is None:
+        raise CookstateError(f"{args.plan} names no model; pass --model MODEL_DIR")
+    model = Model(model_dir, precision="int8" if args.int8 else "fp32", threads=args.threads)
+    rows = evaluate(plan, model, args.out, progress=sys.stderr.isatty(), log=lambda m: print(m, file=sys.stderr))
+    if args.json:
+        _print_json(rows)
+    else:
+        if not model.semantic:
+            print("# random weights: these Diff values prove the machinery, not recognition")
+        print(format_results_table(rows, [v.name for v in plan.unknown]))
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from .plot import plot_series
+
+    plot_series(args.series, args.out, recognizer=args.recognizer, annotated=args.annotated, video=args.video)
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    run_demo(args.out, threads=args.threads)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="cookstate", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("export", help="open_clip model -> ONNX model folder (dev machine, needs torch)")
+    p.add_argument("--model", default="ViT-B-32")
+    weights = p.add_mutually_exclusive_group()
+    weights.add_argument("--pretrained", metavar="TAG", help="open_clip tag (default openai), or 'none' for random weights")
+    weights.add_argument("--checkpoint", metavar="FILE", help="local open_clip state dict (.pt, .bin, .safetensors)")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--prompts", metavar="FILE", help="TOML prompt sets (default: the paper's)")
+    p.add_argument("--quantize", choices=["int8"])
+    p.add_argument("--text-encoder", action=argparse.BooleanOptionalAction, default=True,
+                   help="also export the text tower, so the robot can embed new sentences (default on)")
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("score", help="P(positive) of images")
+    p.add_argument("model_dir")
+    p.add_argument("images", nargs="+")
+    p.add_argument("--region", action="append", metavar="NAME=x,y,w,h")
+    p.add_argument("--json", action="store_true", help="one JSON object per line")
+    _add_model_args(p)
+    p.set_defaults(func=cmd_score)
+
+    p = sub.add_parser("embed", help="add prompt sets to a model folder, torch-free")
+    p.add_argument("model_dir")
+    p.add_argument("--prompts", required=True, metavar="FILE")
+    p.add_argument("--threads", type=int, default=DEFAULT_THREADS)
+    p.set_defaults(func=cmd_embed)
+
+    def video_args(p, out_required: bool):
+        p.add_argument("--region", action="append", metavar="NAME=x,y,w,h")
+        p.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, help="samples per second (default 10)")
+        p.add_argument("--live", action="store_true", help="VIDEO is a camera index or stream URL")
+        p.add_argument("--out", required=out_required, metavar="DIR")
+        p.add_argument("--timeout", type=float, metavar="SECONDS", help="stop after this long")
+
+    p = sub.add_parser("run", help="score a video into DIR/series.csv")
+    p.add_argument("model_dir")
+    p.add_argument("video")
+    p.add_argument("--window", type=int, default=DEFAULT_WINDOW)
+    p.add_argument("--recognizer", action="append", metavar="FILE", help="also watch for this change")
+    video_args(p, True)
+    _add_model_args(p)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("select", help="rank prompts by LA slope (SERIES_CSV, or MODEL_DIR VIDEO)")
+    p.add_argument("series", metavar="SERIES_CSV|MODEL_DIR")
+    p.add_argument("video", nargs="?")
+    p.add_argument("--json", action="store_true")
+    video_args(p, False)
+    _add_model_args(p)
+    p.set_defaults(func=cmd_select)
+
+    p = sub.add_parser("calibrate", help="threshold = SMA at the annotated time -> recognizer.json")
+    p.add_argument("series", metavar="SERIES_CSV")
+    p.add_argument("--at", type=float, required=True, metavar="SECONDS", help="annotated change time")
+    p.add_argument("--region", required=True)
+    p.add_argument("--prompt", help="default: the best by LA slope for that region")
+    p.add_argument("--window", type=int, default=DEFAULT_WINDOW)
+    p.add_argument("--discrete", action="store_true", help="snapshot data: no SMA")
+    p.add_argument("--ignore-first", type=float, default=0.0, metavar="SECONDS")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("detect", help="first time the SMA reaches the threshold")
+    p.add_argument("recognizer")
+    p.add_argument("input", metavar="VIDEO|SERIES_CSV")
+    p.add_argument("--model", metavar="MODEL_DIR", help="default: the folder the recognizer was calibrated with")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--ignore-first", type=float, metavar="SECONDS")
+    p.add_argument("--region", metavar="NAME=x,y,w,h", help="where the recognizer's region is in this video")
+    p.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ)
+    p.add_argument("--live", action="store_true")
+    p.add_argument("--out", metavar="DIR", help="keep the series scored on the way")
+    p.add_argument("--timeout", type=float, metavar="SECONDS")
+    _add_model_args(p, prompts=False)
+    p.set_defaults(func=cmd_detect)
+
+    p = sub.add_parser("evaluate", help="the paper's result table from an evaluation file")
+    p.add_argument("plan", metavar="PLAN_TOML")
+    p.add_argument("--model", metavar="MODEL_DIR")
+    p.add_argument("--out", required=True, metavar="DIR", help="series of every video go here (reused when valid)")
+    p.add_argument("--json", action="store_true")
+    _add_model_args(p, prompts=False)
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("plot", help="the paper's figure: P(positive), SMA, threshold, annotated/detected frames")
+    p.add_argument("series", metavar="SERIES_CSV")
+    p.add_argument("--recognizer")
+    p.add_argument("--annotated", type=float, metavar="SECONDS")
+    p.add_argument("--video", help="video to take the frames from (default: the one run.json names)")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser("demo", help="export (random weights if none can be had), make a sample, score it")
+    p.add_argument("--out", default="cookstate-demo")
+    p.add_argument("--threads", type=int, default=DEFAULT_THREADS)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except CookstateError as exc:
+        print(f"cookstate: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

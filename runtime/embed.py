@@ -1,0 +1,48 @@
+"""`cookstate embed`: add prompt sets to a model folder on the robot, with the ONNX text tower."""
+from __future__ import annotations
+
+import hashlib
+import io
+from pathlib import Path
+
+import numpy as np
+
+from .errors import CookstateError
+from .manifest import atomic_write_bytes, read_manifest, sha256_file, verify_files, write_manifest
+from .prompts import ROLES, load_prompt_file
+from .text import TextEncoder
+
+
+def embed_prompt_file(folder: str | Path, prompts_file: str | Path, threads: int = 2) -> list[str]:
+    """Writes a new prompts/CHANGE.<hash>.npy per set, then replaces the manifest atomically, then
+    removes the files it superseded: a crash at any point leaves a manifest naming only complete files.
+    """
+    folder = Path(folder)
+    manifest = read_manifest(folder)
+    verify_files(folder, manifest)
+    sets = load_prompt_file(prompts_file)
+    encoder = TextEncoder(folder, manifest, threads)
+    (folder / "prompts").mkdir(exist_ok=True)
+    written, superseded = [], []
+    for change, styles in sets.items():
+        rows = [[pair.name.split(":")[1], role, getattr(pair, role)] for pair in styles.values() for role in ROLES]
+        embeddings = encoder([text for _, _, text in rows])
+        buffer = io.BytesIO()
+        np.save(buffer, embeddings)
+        data = buffer.getvalue()
+        name = f"prompts/{change}.{hashlib.sha256(data).hexdigest()[:12]}.npy"
+        atomic_write_bytes(folder / name, data)
+        old = manifest["prompt_sets"].get(change, {}).get("file")
+        if old is not None and old != name:
+            superseded.append(old)
+            manifest["files"].pop(old, None)
+        manifest["prompt_sets"][change] = {"file": name, "model_id": manifest["model_id"], "rows": rows,
+                                           "embedded_by": "cookstate embed (ONNX text tower)"}
+        manifest["files"][name] = sha256_file(folder / name)
+        written.append(change)
+    if not written:
+        raise CookstateError(f"{prompts_file} defines no prompt sets")
+    write_manifest(folder, manifest)
+    for old in superseded:
+        (folder / old).unlink(missing_ok=True)
+    return written

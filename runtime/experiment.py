@@ -1,0 +1,177 @@
+"""The paper's experiment: rank prompts by LA slope, calibrate on a reference, detect on unknown videos."""
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from .errors import CookstateError
+from .preprocess import Region
+from .recognizer import Recognizer, calibrate
+from .series import DEFAULT_WINDOW, la_slope
+from .seriesfile import SeriesTable
+
+
+def rank_prompts(table: SeriesTable) -> list[dict]:
+    """LA slope of every (region, prompt), best first; `best` marks the steepest prompt per region."""
+    rows = [{"region": s.region, "prompt": s.prompt, "slope": la_slope(s.t, s.p_pos)} for s in table.series.values()]
+    rows.sort(key=lambda row: (-row["slope"], row["region"], row["prompt"]))
+    seen = set()
+    for row in rows:
+        row["best"] = row["region"] not in seen
+        seen.add(row["region"])
+    return rows
+
+
+def best_prompt(table: SeriesTable, region: str) -> str:
+    for row in rank_prompts(table):
+        if row["region"] == region:
+            return row["prompt"]
+    raise CookstateError(f"{table.path} has no series for region {region!r}")
+
+
+def recognizer_from_table(table: SeriesTable, annotated: float, region: str, prompt: str | None = None,
+                          window: int = DEFAULT_WINDOW, discrete: bool = False) -> Recognizer:
+    """calibrate() with what the run recorded beside the series: model, region box, sentences."""
+    prompt = prompt or best_prompt(table, region)
+    series = table.get(region, prompt)
+    meta = table.meta
+    sentences = meta.get("prompts", {}).get(prompt, {})
+    adhoc = prompt.startswith("adhoc:")
+    return calibrate(
+        series, annotated, window=window, discrete=discrete,
+        model=meta.get("model"), model_dir=meta.get("model_dir"), semantic=meta.get("semantic"),
+        box=meta.get("regions", {}).get(region),
+        positive=sentences.get("positive") if adhoc else None, negative=sentences.get("negative") if adhoc else None,
+    )
+
+
+@dataclass
+class Video:
+    name: str
+    path: Path
+    annotated: float
+
+
+@dataclass
+class EvaluationPlan:
+    """An evaluation file (TOML): regions, prompts, one reference and the unknown videos, all annotated."""
+
+    path: Path
+    regions: list[Region]
+    prompts: list[str]
+    reference: Video
+    unknown: list[Video]
+    rate_hz: float = 10.0
+    window: int = DEFAULT_WINDOW
+    discrete: bool = False
+    model_dir: Path | None = None
+    ignore_first: float = 0.0
+    results: list[dict] = field(default_factory=list)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "EvaluationPlan":
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise CookstateError(f"evaluation file {path} does not exist") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise CookstateError(f"evaluation file {path} is not valid TOML: {exc}") from None
+        base = path.parent
+
+        def video(entry: dict, what: str) -> Video:
+            try:
+                return Video(str(entry.get("name", Path(entry["video"]).stem)), base / entry["video"], float(entry["annotated"]))
+            except (KeyError, TypeError, ValueError):
+                raise CookstateError(f"{path}: {what} needs video = \"FILE\" and annotated = SECONDS") from None
+
+        try:
+            regions = [Region(name, *[int(v) for v in box]) for name, box in data["regions"].items()]
+            prompts = [str(p) for p in data["prompts"]]
+            reference = video(data["reference"], "[reference]")
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CookstateError(
+                f"{path}: needs [regions] NAME = [x, y, w, h], prompts = [\"CHANGE:STYLE\", ...] and [reference] ({exc})"
+            ) from None
+        unknown = [video(entry, f"[[unknown]] #{i + 1}") for i, entry in enumerate(data.get("unknown", []))]
+        if not unknown:
+            raise CookstateError(f"{path}: list the unknown videos as [[unknown]] tables")
+        return cls(
+            path=path, regions=regions, prompts=prompts, reference=reference, unknown=unknown,
+            rate_hz=float(data.get("rate", 10.0)), window=int(data.get("window", DEFAULT_WINDOW)),
+            discrete=bool(data.get("discrete", False)), ignore_first=float(data.get("ignore_first", 0.0)),
+            model_dir=base / data["model"] if "model" in data else None,
+        )
+
+
+def format_results_table(rows: list[dict], videos: list[str]) -> str:
+    """The paper's result table: Diff (s) = |detected - annotated| per condition and video, NA if none."""
+    header = ["condition", *[f"{v} Diff (s)" for v in videos]]
+    lines = []
+    for condition in dict.fromkeys(row["condition"] for row in rows):
+        cells = [condition]
+        for v in videos:
+            row = next(r for r in rows if r["condition"] == condition and r["video"] == v)
+            cells.append("NA" if row["diff"] is None else f"{row['diff']:.1f}")
+        lines.append(cells)
+    widths = [max(len(str(c)) for c in column) for column in zip(header, *lines)]
+    render = lambda cells: "  ".join(str(c).ljust(w) for c, w in zip(cells, widths))  # noqa: E731
+    return "\n".join([render(header), render(["-" * w for w in widths]), *map(render, lines)])
+
+
+def _reusable(folder: Path, model, video: Path, plan: EvaluationPlan) -> bool:
+    from .seriesfile import read_run_meta
+
+    meta = read_run_meta(folder / "series.csv")
+    return (
+        meta.get("status") == "complete" and meta.get("model") == model.model_id
+        and meta.get("video") == str(video) and meta.get("rate_hz") == plan.rate_hz
+        and meta.get("regions") == {r.name: [r.x, r.y, r.w, r.h] for r in plan.regions}
+        and list(meta.get("prompts", {})) == plan.prompts
+    )
+
+
+def evaluate(plan: EvaluationPlan, model, out_dir: str | Path, progress: bool = False, log=print) -> list[dict]:
+    """Select the best prompt per region on the reference, calibrate, detect on every unknown video."""
+    from .run import record_series
+    from .seriesfile import read_series
+    from .sources import VideoSource
+
+    out_dir = Path(out_dir)
+
+    def series_of(video: Video, folder: Path) -> SeriesTable:
+        if not _reusable(folder, model, video.path, plan):
+            log(f"scoring {video.path} ...")
+            with VideoSource(video.path, plan.rate_hz) as source:
+                result = record_series(model, source, plan.regions, plan.prompts, folder, plan.window, progress=progress)
+            if result.status != "complete":
+                raise CookstateError(result.error or f"scoring {video.path} stopped: {result.status}")
+        return read_series(folder)
+
+    reference = series_of(plan.reference, out_dir / "reference")
+    ranking = rank_prompts(reference)
+    recognizers = [
+        recognizer_from_table(reference, plan.reference.annotated, region.name, None, plan.window, plan.discrete)
+        for region in plan.regions
+    ]
+    rows = []
+    for number, video in enumerate(plan.unknown, start=1):
+        table = series_of(video, out_dir / f"unknown-{number}")
+        for recognizer in recognizers:
+            recognizer.ignore_first = plan.ignore_first
+            series = table.get(recognizer.region, recognizer.prompt)
+            detected = recognizer.detect(series.t, series.p_pos)
+            rows.append({
+                "condition": f"{recognizer.prompt}@{recognizer.region}", "region": recognizer.region,
+                "prompt": recognizer.prompt, "video": video.name, "annotated": video.annotated,
+                "detected": detected, "diff": None if detected is None else abs(detected - video.annotated),
+                "threshold": recognizer.threshold,
+                "slope": next(r["slope"] for r in ranking if r["region"] == recognizer.region and r["prompt"] == recognizer.prompt),
+            })
+    return rows

@@ -1,0 +1,196 @@
+"""The frame path: crop -> open_clip preprocessing -> one batched ONNX encode -> cosine -> softmax.
+
+    model = Model("models/vit-b-32", precision="int8", threads=2)
+    scores = model.score(frame_bgr, regions=[Region("entire", 80, 40, 400, 360)], prompts=["vaporization:b"])
+    scores.p_pos[region_index, prompt_index]
+"""
+from __future__ import annotations
+
+import hashlib
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from .errors import CookstateError
+from .manifest import RANDOM_WEIGHTS_WARNING, read_manifest, verify_files
+from .preprocess import Preprocessor, Region, full_region
+from .prompts import PromptPair, prompt_label, split_name
+from .session import DEFAULT_THREADS, make_session
+
+PRECISIONS = ("fp32", "int8")
+_warned_random: set[str] = set()
+
+
+def degree_of_change(cos_pos: np.ndarray, cos_neg: np.ndarray, logit_scale: float) -> np.ndarray:
+    """P(positive) = softmax over (positive, negative) of logit_scale * cosine."""
+    return 1.0 / (1.0 + np.exp(-logit_scale * (cos_pos - cos_neg)))
+
+
+@dataclass
+class FrameScores:
+    """Scores of one frame; arrays are indexed [region, prompt]."""
+
+    regions: tuple[str, ...]
+    prompts: tuple[str, ...]
+    cos_pos: np.ndarray
+    cos_neg: np.ndarray
+    p_pos: np.ndarray
+
+    def records(self) -> Iterator[dict]:
+        for r, region in enumerate(self.regions):
+            for p, prompt in enumerate(self.prompts):
+                yield {
+                    "region": region,
+                    "prompt": prompt,
+                    "cos_pos": float(self.cos_pos[r, p]),
+                    "cos_neg": float(self.cos_neg[r, p]),
+                    "p_pos": float(self.p_pos[r, p]),
+                }
+
+
+class Model:
+    """An exported model folder, verified and ready to score frames; load once, call per frame."""
+
+    def __init__(self, folder: str | Path, precision: str = "fp32", threads: int = DEFAULT_THREADS):
+        self.folder = Path(folder)
+        self.manifest = read_manifest(self.folder)
+        if precision not in PRECISIONS:
+            raise CookstateError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        encoders = self.manifest["image_encoder"]
+        if precision not in encoders:
+            raise CookstateError(
+                f"{self.folder} has no {precision} image encoder; export with --quantize int8 to add one"
+            )
+        self.precision = precision
+        self.threads = threads
+        self.model_id = self.manifest["model_id"]
+        self.logit_scale = float(self.manifest["logit_scale"])
+        self.semantic = bool(self.manifest["semantic"])
+        encoder_file = encoders[precision]["file"]
+        prompt_files = [entry["file"] for entry in self.manifest["prompt_sets"].values()]
+        verify_files(self.folder, self.manifest, [encoder_file, *prompt_files])
+        self._prompt_rows = self._load_prompt_sets()
+        self.preprocess = Preprocessor(self.manifest["preprocess"])
+        self._session = make_session(self.folder / encoder_file, threads)
+        self._input_name = self._session.get_inputs()[0].name
+        self._text = None  # built on first ad-hoc sentence (torch-free text tower)
+        self._adhoc: dict[str, np.ndarray] = {}
+        self._pairs: dict[tuple[str, ...], np.ndarray] = {}
+        if not self.semantic and str(self.folder) not in _warned_random:
+            _warned_random.add(str(self.folder))
+            print(f"cookstate: WARNING: {self.folder}: {RANDOM_WEIGHTS_WARNING}", file=sys.stderr)
+
+    def _load_prompt_sets(self) -> dict[str, np.ndarray]:
+        dim = int(self.manifest["embed_dim"])
+        rows: dict[str, np.ndarray] = {}
+        for change, entry in self.manifest["prompt_sets"].items():
+            path = self.folder / entry["file"]
+            if entry.get("model_id") != self.model_id:
+                raise CookstateError(
+                    f"{path} holds text embeddings of another model ({entry.get('model_id', '?')[:12]}…) "
+                    f"than this image encoder ({self.model_id[:12]}…); re-embed it with `cookstate embed`"
+                )
+            try:
+                table = np.load(path, allow_pickle=False)
+            except ValueError as exc:
+                raise CookstateError(f"{path} is not a readable .npy file: {exc}") from None
+            if table.shape != (len(entry["rows"]), dim):
+                raise CookstateError(f"{path} has shape {table.shape}, the manifest says ({len(entry['rows'])}, {dim})")
+            for (style, role, _text), vector in zip(entry["rows"], table.astype(np.float32)):
+                rows[f"{change}:{style}:{role}"] = vector
+        return rows
+
+    # -- prompts ---------------------------------------------------------------------------------
+    @property
+    def prompt_names(self) -> list[str]:
+        return sorted({key.rsplit(":", 1)[0] for key in self._prompt_rows})
+
+    def prompt_sentences(self, name: str) -> PromptPair:
+        change, style = split_name(name)
+        entry = self.manifest["prompt_sets"].get(change, {"rows": []})
+        found = {role: text for s, role, text in entry["rows"] if s == style}
+        if set(found) != {"positive", "negative"}:
+            raise CookstateError(self._unknown_prompt_message(name))
+        return PromptPair(name, found["positive"], found["negative"])
+
+    def _unknown_prompt_message(self, name: str) -> str:
+        return (
+            f"prompt {name!r} is not in {self.folder}; it has {', '.join(self.prompt_names)} "
+            f"(add sets with `cookstate embed`, or pass --positive/--negative sentences)"
+        )
+
+    def adhoc_pair(self, positive: str, negative: str) -> PromptPair:
+        """A prompt made of sentences given at run time, embedded by the ONNX text tower."""
+        digest = hashlib.sha256(f"{positive}\0{negative}".encode("utf-8")).hexdigest()[:8]
+        pair = PromptPair(f"adhoc:{digest}", positive, negative)
+        self.embed_sentences([positive, negative])
+        return pair
+
+    def embed_sentences(self, sentences: Sequence[str]) -> np.ndarray:
+        """L2-normalised text embeddings (N, D), cached by sentence."""
+        missing = [s for s in dict.fromkeys(sentences) if s not in self._adhoc]
+        if missing:
+            if self._text is None:
+                from .text import TextEncoder
+
+                self._text = TextEncoder(self.folder, self.manifest, self.threads)
+            for sentence, vector in zip(missing, self._text(missing)):
+                self._adhoc[sentence] = vector
+        return np.stack([self._adhoc[s] for s in sentences])
+
+    def _pair_matrix(self, prompts: Sequence[str | PromptPair]) -> np.ndarray:
+        """(D, 2P) matrix: columns pos_0, neg_0, pos_1, neg_1, ..."""
+        key = tuple(p if isinstance(p, str) else f"{p.name}\0{p.positive}\0{p.negative}" for p in prompts)
+        cached = self._pairs.get(key)
+        if cached is not None:
+            return cached
+        columns = []
+        for prompt in prompts:
+            if isinstance(prompt, PromptPair) and prompt.name.startswith("adhoc:"):
+                columns.extend(self.embed_sentences([prompt.positive, prompt.negative]))
+                continue
+            name = prompt if isinstance(prompt, str) else prompt.name
+            split_name(name)
+            try:
+                columns += [self._prompt_rows[f"{name}:positive"], self._prompt_rows[f"{name}:negative"]]
+            except KeyError:
+                raise CookstateError(self._unknown_prompt_message(name)) from None
+        matrix = np.ascontiguousarray(np.stack(columns, axis=1), dtype=np.float32)
+        self._pairs[key] = matrix
+        return matrix
+
+    # -- the frame path --------------------------------------------------------------------------
+    def encode(self, frame_bgr: np.ndarray, regions: Sequence[Region]) -> np.ndarray:
+        """L2-normalised image embeddings (N_regions, D), one batched ONNX call."""
+        batch = self.preprocess(frame_bgr, list(regions))
+        (embeddings,) = self._session.run(None, {self._input_name: batch})
+        return embeddings
+
+    def score(
+        self,
+        frame_bgr: np.ndarray,
+        regions: Sequence[Region] | None = None,
+        prompts: Sequence[str | PromptPair] = (),
+    ) -> FrameScores:
+        if not prompts:
+            raise CookstateError("score needs at least one prompt (CHANGE:STYLE or a positive/negative pair)")
+        if regions is None:
+            regions = [full_region(frame_bgr)]
+        embeddings = self.encode(frame_bgr, regions)
+        return self.score_embeddings(embeddings, [r.name for r in regions], prompts)
+
+    def score_embeddings(
+        self, embeddings: np.ndarray, region_names: Sequence[str], prompts: Sequence[str | PromptPair]
+    ) -> FrameScores:
+        cosines = embeddings @ self._pair_matrix(prompts)  # (R, 2P)
+        cos_pos, cos_neg = cosines[:, 0::2], cosines[:, 1::2]
+        return FrameScores(
+            regions=tuple(region_names),
+            prompts=tuple(prompt_label(p) for p in prompts),
+            cos_pos=cos_pos,
+            cos_neg=cos_neg,
+            p_pos=degree_of_change(cos_pos, cos_neg, self.logit_scale),
+        )

@@ -1,0 +1,91 @@
+"""`cookstate plot`: the paper's figures. Needs matplotlib (pip install 'cookstate[plot]'); the rest of
+the runtime never imports it."""
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import CookstateError
+from .manifest import RANDOM_WEIGHTS_WARNING
+from .recognizer import Recognizer
+from .series import smoothed
+from .seriesfile import read_series
+
+
+def _pyplot():
+    try:
+        matplotlib = importlib.import_module("matplotlib")
+    except ImportError:
+        raise CookstateError("plot needs matplotlib: pip install 'cookstate[plot]'") from None
+    matplotlib.use("Agg")
+    return importlib.import_module("matplotlib.pyplot")
+
+
+def frame_at(video: str | Path, t: float) -> np.ndarray | None:
+    """The RGB frame shown at time t (seconds) of a video file, or None where it cannot be read."""
+    capture = cv2.VideoCapture(str(video))
+    try:
+        capture.set(cv2.CAP_PROP_POS_MSEC, max(0.0, t) * 1000.0)
+        ok, image = capture.read()
+    finally:
+        capture.release()
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB) if ok else None
+
+
+def plot_series(series_path, out, recognizer: str | Path | None = None, annotated: float | None = None,
+                video: str | Path | None = None) -> Path:
+    plt = _pyplot()
+    table = read_series(series_path)
+    meta = table.meta
+    rec = Recognizer.load(recognizer) if recognizer else None
+    if annotated is None and rec is not None:
+        annotated = rec.annotated
+    detected = None
+    if rec is not None:
+        series = table.get(rec.region, rec.prompt)
+        detected = rec.detect(series.t, series.p_pos)
+    video = video or (meta.get("video") if not meta.get("live") else None)
+    marks = [(label, t) for label, t in (("annotated", annotated), ("detected", detected)) if t is not None]
+    frames = [(label, t, frame_at(video, t)) for label, t in marks] if video and Path(video).is_file() else []
+
+    figure = plt.figure(figsize=(12 if frames else 9, 5))
+    grid = figure.add_gridspec(len(frames) or 1, 3 if frames else 1)
+    axis = figure.add_subplot(grid[:, :2] if frames else grid[:, 0])
+    for (region, prompt), s in table.series.items():
+        window = rec.window if rec is not None else int(meta.get("window", 10))
+        discrete = rec.discrete if rec is not None else False
+        line, = axis.plot(s.t, s.p_pos, lw=0.8, alpha=0.45, marker="o" if discrete else None, ms=3)
+        if not discrete:
+            axis.plot(s.t, smoothed(s.p_pos, window), lw=2, color=line.get_color(), label=f"{prompt} @ {region} (SMA {window})")
+        else:
+            line.set_label(f"{prompt} @ {region} (raw)")
+    if rec is not None:
+        axis.axhline(rec.threshold, color="k", ls="--", lw=1, label=f"threshold {rec.threshold:.4f}")
+    for label, t in marks:
+        axis.axvline(t, color="tab:green" if label == "annotated" else "tab:red", lw=1.5, label=f"{label} {t:.1f} s")
+    axis.set_xlabel("time (s)")
+    axis.set_ylabel("P(positive) — degree of state change")
+    axis.legend(fontsize=7, loc="best")
+    title = f"{Path(table.path).parent.name}: {meta.get('model_name', '')}"
+    if meta.get("semantic") is False:
+        title += "\n" + RANDOM_WEIGHTS_WARNING.split(":")[0].upper() + ": not a semantic result"
+    axis.set_title(title, fontsize=9, color="tab:red" if meta.get("semantic") is False else "black")
+    box = meta.get("regions", {}).get(rec.region) if rec is not None else None
+    for row, (label, t, image) in enumerate(frames):
+        ax = figure.add_subplot(grid[row, 2])
+        ax.set_axis_off()
+        ax.set_title(f"{label}: {t:.1f} s", fontsize=9)
+        if image is not None:
+            if box:
+                x, y, w, h = box
+                cv2.rectangle(image, (x, y), (x + w, y + h), (255, 0, 0), 2)
+            ax.imshow(image)
+    figure.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(out, dpi=110)
+    plt.close(figure)
+    return out

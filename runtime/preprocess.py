@@ -1,0 +1,122 @@
+"""Crop a gaze region and reproduce open_clip's eval transform exactly, without torch.
+
+open_clip (shortest-edge mode) is torchvision Resize(size) on a PIL image, CenterCrop(size), RGB,
+ToTensor (/255) and Normalize(mean, std). The resampling is PIL's: cv2's bicubic uses another kernel
+and no antialiasing, which moves pixels by tens of grey levels, so PIL does the resize here.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from PIL import Image
+
+from .errors import CookstateError
+
+_PIL_FILTERS = {"bicubic": Image.Resampling.BICUBIC, "bilinear": Image.Resampling.BILINEAR}
+RESIZE_MODES = ("shortest", "squash")
+
+
+@dataclass(frozen=True)
+class Region:
+    name: str
+    x: int
+    y: int
+    w: int
+    h: int
+
+    @classmethod
+    def parse(cls, text: str) -> "Region":
+        """`NAME=x,y,w,h` in pixels."""
+        name, sep, box = text.partition("=")
+        try:
+            if not sep or not name:
+                raise ValueError
+            x, y, w, h = (int(v) for v in box.split(","))
+        except ValueError:
+            raise CookstateError(f"--region {text!r} is not NAME=x,y,w,h with whole pixel numbers") from None
+        return cls(name, x, y, w, h)
+
+    def check_inside(self, frame_width: int, frame_height: int, where: str = "the frame") -> None:
+        if self.w <= 0 or self.h <= 0:
+            raise CookstateError(f"region {self.name!r} ({self.x},{self.y},{self.w},{self.h}) is empty")
+        if self.x < 0 or self.y < 0 or self.x + self.w > frame_width or self.y + self.h > frame_height:
+            raise CookstateError(
+                f"region {self.name!r} ({self.x},{self.y},{self.w},{self.h}) lies outside {where}, "
+                f"which is {frame_width}x{frame_height} (width x height)"
+            )
+
+
+def full_region(frame: np.ndarray) -> Region:
+    return Region("full", 0, 0, frame.shape[1], frame.shape[0])
+
+
+def resized_size(width: int, height: int, size: int) -> tuple[int, int]:
+    """torchvision Resize(int): the short side becomes `size`, the long side is truncated, not rounded."""
+    if width <= height:
+        return size, int(size * height / width)
+    return int(size * width / height), size
+
+
+def center_crop_offsets(width: int, height: int, size: int) -> tuple[int, int]:
+    """torchvision CenterCrop: offsets rounded half to even, as Python's round does."""
+    return int(round((width - size) / 2.0)), int(round((height - size) / 2.0))
+
+
+class Preprocessor:
+    """BGR frame + regions -> a reusable float32 batch (N, 3, S, S), as open_clip's transform makes it."""
+
+    def __init__(self, preprocess: dict):
+        size = preprocess["size"]
+        if isinstance(size, (list, tuple)):
+            if len(size) != 2 or size[0] != size[1]:
+                raise CookstateError(f"image size {size} is not square; cookstate supports square inputs only")
+            size = size[0]
+        if preprocess["resize_mode"] not in RESIZE_MODES:
+            raise CookstateError(f"resize mode {preprocess['resize_mode']!r} is not supported (only {RESIZE_MODES})")
+        if preprocess["interpolation"] not in _PIL_FILTERS:
+            raise CookstateError(f"interpolation {preprocess['interpolation']!r} is not supported")
+        self.size = int(size)
+        self.resize_mode = preprocess["resize_mode"]
+        self.resample = _PIL_FILTERS[preprocess["interpolation"]]
+        mean = np.asarray(preprocess["mean"], dtype=np.float32)
+        std = np.asarray(preprocess["std"], dtype=np.float32)
+        # Same float32 operations as ToTensor + Normalize, tabulated once per grey level and channel.
+        levels = np.arange(256, dtype=np.float32) / np.float32(255)
+        self._lut = ((levels[None, :] - mean[:, None]) / std[:, None]).astype(np.float32)  # (3, 256)
+        self._batch = np.empty((0, 3, self.size, self.size), dtype=np.float32)
+
+    def _resize_rgb(self, rgb: np.ndarray) -> np.ndarray:
+        height, width = rgb.shape[:2]
+        if self.resize_mode == "squash":
+            target = (self.size, self.size)
+        else:
+            target = resized_size(width, height, self.size)
+        image = Image.fromarray(rgb)
+        if image.size != target:
+            image = image.resize(target, self.resample)
+        resized = np.asarray(image)
+        if self.resize_mode == "shortest":
+            left, top = center_crop_offsets(target[0], target[1], self.size)
+            resized = resized[top:top + self.size, left:left + self.size]
+        return resized
+
+    def __call__(self, frame_bgr: np.ndarray, regions: list[Region]) -> np.ndarray:
+        """Returns a view of an internal buffer that the next call overwrites."""
+        if frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3 or frame_bgr.dtype != np.uint8:
+            raise CookstateError(
+                f"a frame must be a BGR uint8 array of shape (H, W, 3), got {frame_bgr.dtype} {frame_bgr.shape}"
+            )
+        height, width = frame_bgr.shape[:2]
+        for region in regions:
+            region.check_inside(width, height)
+        if self._batch.shape[0] < len(regions):
+            self._batch = np.empty((len(regions), 3, self.size, self.size), dtype=np.float32)
+        batch = self._batch[: len(regions)]
+        for index, region in enumerate(regions):
+            crop = frame_bgr[region.y:region.y + region.h, region.x:region.x + region.w]
+            rgb = self._resize_rgb(cv2.cvtColor(crop, cv2.COLOR_BGR2RGB))
+            for channel in range(3):
+                np.take(self._lut[channel], rgb[:, :, channel], out=batch[index, channel])
+        return batch

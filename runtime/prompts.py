@@ -1,0 +1,72 @@
+"""Prompt sets: a positive and a negative sentence per state change and style, named CHANGE:STYLE."""
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised only on Python 3.10
+    import tomli as tomllib
+
+from .errors import CookstateError
+
+ROLES = ("positive", "negative")
+
+
+@dataclass(frozen=True)
+class PromptPair:
+    name: str  # "CHANGE:STYLE", or "adhoc:<hash>" for sentences given directly
+    positive: str
+    negative: str
+
+
+def prompt_label(prompt: "str | PromptPair") -> str:
+    return prompt if isinstance(prompt, str) else prompt.name
+
+
+def split_name(name: str) -> tuple[str, str]:
+    change, sep, style = name.partition(":")
+    if not sep or not change or not style:
+        raise CookstateError(f"prompt {name!r} is not of the form CHANGE:STYLE, e.g. vaporization:b")
+    return change, style
+
+
+def load_prompt_file(path: str | Path) -> dict[str, dict[str, PromptPair]]:
+    """Read a TOML prompt file: {change: {style: PromptPair}}, in file order."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise CookstateError(f"prompt file {path} does not exist") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise CookstateError(f"prompt file {path} is not valid TOML: {exc}") from None
+    sets: dict[str, dict[str, PromptPair]] = {}
+    for change, table in data.items():
+        if not isinstance(table, dict) or ":" in change:
+            raise CookstateError(f"prompt file {path}: [{change}] must be a table of styles without ':' in its name")
+        styles = {}
+        for style, pair in table.items():
+            if style == "description":
+                continue
+            if not isinstance(pair, dict) or set(pair) != set(ROLES):
+                raise CookstateError(
+                    f"prompt file {path}: {change}.{style} needs exactly 'positive' and 'negative' sentences"
+                )
+            for role in ROLES:
+                if not isinstance(pair[role], str) or not pair[role].strip():
+                    raise CookstateError(f"prompt file {path}: {change}.{style}.{role} must be a non-empty string")
+            styles[style] = PromptPair(f"{change}:{style}", pair["positive"], pair["negative"])
+        if not styles:
+            raise CookstateError(f"prompt file {path}: [{change}] has no styles")
+        sets[change] = styles
+    if not sets:
+        raise CookstateError(f"prompt file {path} defines no prompt sets")
+    return sets
+
+
+def default_prompt_file() -> Path:
+    from cookstate.embeddings import PAPER_PROMPTS
+
+    return PAPER_PROMPTS

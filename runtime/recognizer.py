@@ -1,0 +1,164 @@
+"""Online recognisers: fed one score (or one frame) at a time, they report the state change once.
+
+    recognizer = Recognizer.load("boil.json")
+    watcher = Watcher(model, [recognizer])          # several recognisers share one encode per region
+    for t, frame in camera:
+        for event in watcher.feed(t, frame):
+            print(event.prompt, "changed at", event.t)
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .errors import CookstateError
+from .manifest import atomic_write_bytes
+from .preprocess import Region
+from .prompts import PromptPair, prompt_label
+from .series import DEFAULT_WINDOW, RollingMean, check_window, first_crossing, smoothed, threshold_at
+from .seriesfile import Series
+
+RECOGNIZER_KEYS = ("model", "region", "prompt", "window", "threshold", "discrete")
+
+
+@dataclass
+class Event:
+    t: float
+    region: str
+    prompt: str
+    value: float  # the SMA (raw value in discrete mode) that reached the threshold
+    threshold: float
+
+
+@dataclass
+class Recognizer:
+    """A calibrated threshold on the SMA of one (region, prompt) series."""
+
+    threshold: float
+    region: str = "full"
+    prompt: str = ""
+    window: int = DEFAULT_WINDOW
+    discrete: bool = False
+    model: str | None = None  # model_id of the model folder it was calibrated with
+    ignore_first: float = 0.0
+    box: list[int] | None = None  # x, y, w, h of the region, where known
+    positive: str | None = None  # sentences of an ad-hoc prompt
+    negative: str | None = None
+    model_dir: str | None = None
+    semantic: bool | None = None
+    annotated: float | None = None
+    _mean: RollingMean = field(init=False, repr=False)
+    detected_at: float | None = field(default=None, init=False)
+
+    def __post_init__(self) -> None:
+        self.window = check_window(self.window)
+        self.threshold = float(self.threshold)
+        self._mean = RollingMean(1 if self.discrete else self.window)
+
+    # -- online ------------------------------------------------------------------------------------
+    def update(self, t: float, p_pos: float) -> tuple[float, Event | None]:
+        """Add one sample; returns the current SMA and the event the first time it reaches the threshold."""
+        value = self._mean.add(p_pos)
+        if self.detected_at is None and t >= self.ignore_first and value >= self.threshold:
+            self.detected_at = float(t)
+            return value, Event(float(t), self.region, self.prompt, value, self.threshold)
+        return value, None
+
+    def reset(self) -> None:
+        self._mean.clear()
+        self.detected_at = None
+
+    # -- offline -----------------------------------------------------------------------------------
+    def detect(self, t: Sequence[float], p_pos: Sequence[float]) -> float | None:
+        return first_crossing(t, smoothed(p_pos, self.window, self.discrete), self.threshold, self.ignore_first)
+
+    @property
+    def prompt_pair(self) -> str | PromptPair:
+        if self.positive is not None and self.negative is not None:
+            return PromptPair(self.prompt, self.positive, self.negative)
+        return self.prompt
+
+    @property
+    def region_box(self) -> Region:
+        if self.box is None:
+            raise CookstateError(
+                f"the recognizer does not know where region {self.region!r} is; pass --region {self.region}=x,y,w,h"
+            )
+        return Region(self.region, *self.box)
+
+    def to_json(self) -> dict:
+        data = {k: v for k, v in asdict(self).items() if not k.startswith("_") and k != "detected_at"}
+        return {k: data[k] for k in RECOGNIZER_KEYS} | {k: v for k, v in data.items() if k not in RECOGNIZER_KEYS and v is not None}
+
+    def save(self, path: str | Path) -> None:
+        atomic_write_bytes(Path(path), (json.dumps(self.to_json(), indent=2) + "\n").encode("utf-8"))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Recognizer":
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise CookstateError(f"recognizer {path} does not exist (make one with `cookstate calibrate`)") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise CookstateError(f"recognizer {path} is not valid JSON: {exc}") from None
+        missing = [k for k in RECOGNIZER_KEYS if k not in data]
+        if missing:
+            raise CookstateError(f"recognizer {path} lacks {', '.join(missing)}")
+        known = {f for f in cls.__dataclass_fields__ if not f.startswith("_") and f != "detected_at"}
+        return cls(**{k: v for k, v in data.items() if k in known})
+
+
+def calibrate(
+    series: Series,
+    annotated: float,
+    window: int = DEFAULT_WINDOW,
+    discrete: bool = False,
+    **recognizer_fields,
+) -> Recognizer:
+    """Threshold = the SMA (raw value if discrete) at the last sample at or before the annotated time."""
+    threshold = threshold_at(series.t, smoothed(series.p_pos, window, discrete), annotated)
+    return Recognizer(threshold=threshold, region=series.region, prompt=series.prompt, window=window,
+                      discrete=discrete, annotated=float(annotated), **recognizer_fields)
+
+
+class Watcher:
+    """Feeds frames to several recognisers with one image encode per region per frame."""
+
+    def __init__(self, model, recognizers: Sequence[Recognizer], regions: Sequence[Region] | None = None):
+        if not recognizers:
+            raise CookstateError("a watcher needs at least one recognizer")
+        self.model = model
+        self.recognizers = list(recognizers)
+        boxes = {r.name: r for r in regions or []}
+        for recognizer in self.recognizers:
+            if recognizer.model is not None and recognizer.model != model.model_id:
+                raise CookstateError(
+                    f"recognizer for {recognizer.prompt!r} was calibrated with another model "
+                    f"({recognizer.model[:12]}…) than {model.folder} ({model.model_id[:12]}…); calibrate it again"
+                )
+            if recognizer.region not in boxes:
+                boxes[recognizer.region] = recognizer.region_box
+        self.regions = list(boxes.values())
+        self.prompts = list(dict.fromkeys(r.prompt_pair for r in self.recognizers))
+        names = [prompt_label(p) for p in self.prompts]
+        self._index = [([b.name for b in self.regions].index(r.region), names.index(r.prompt)) for r in self.recognizers]
+        self.last_scores = None
+
+    def feed(self, t: float, frame_bgr: np.ndarray) -> list[Event]:
+        scores = self.model.score(frame_bgr, self.regions, self.prompts)
+        self.last_scores = scores
+        events = []
+        for recognizer, (r, p) in zip(self.recognizers, self._index):
+            _, event = recognizer.update(t, float(scores.p_pos[r, p]))
+            if event is not None:
+                events.append(event)
+        return events
+
+    @property
+    def done(self) -> bool:
+        return all(r.detected_at is not None for r in self.recognizers)

@@ -1,0 +1,144 @@
+"""Score a video (file or live) frame by frame into series.csv, watching recognisers as it goes."""
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+from .errors import CookstateError
+from .manifest import RANDOM_WEIGHTS_WARNING
+from .model import Model
+from .preprocess import Region
+from .prompts import PromptPair, prompt_label
+from .recognizer import Event, Recognizer, Watcher
+from .series import DEFAULT_WINDOW, RollingMean
+from .seriesfile import RUN_META, SERIES, SeriesWriter, write_run_meta
+from .sources import VideoSource
+
+
+@dataclass
+class RunResult:
+    series_path: Path
+    samples: int  # frames scored
+    status: str  # "complete", "interrupted", "stopped" (all recognisers fired), "timeout" or "error"
+    events: list[Event] = field(default_factory=list)
+    error: str | None = None
+
+
+def _progress(done: int, total: int | None) -> None:
+    if total:
+        filled = int(30 * min(done, total) / total)
+        sys.stderr.write(f"\r[{'#' * filled}{'.' * (30 - filled)}] {done}/{total} frames")
+    else:
+        sys.stderr.write(f"\r{done} frames")
+    sys.stderr.flush()
+
+
+def record_series(
+    model: Model,
+    source: VideoSource,
+    regions: Sequence[Region],
+    prompts: Sequence[str | PromptPair],
+    out_dir: str | Path,
+    window: int = DEFAULT_WINDOW,
+    recognizers: Sequence[Recognizer] = (),
+    on_event: Callable[[Event], None] | None = None,
+    stop_when_detected: bool = False,
+    timeout_s: float | None = None,
+    progress: bool = False,
+) -> RunResult:
+    """Writes out_dir/series.csv row by row; Ctrl-C, a broken stream or a bad frame leave a valid file."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    regions = list(regions)
+    if not regions:
+        regions = [Region("full", 0, 0, source.width, source.height)]
+    for region in regions:
+        region.check_inside(source.width, source.height, where=f"the video {source.source}")
+    names = [r.name for r in regions]
+    if len(set(names)) != len(names):
+        raise CookstateError(f"region names must be unique, got {names}")
+    prompts = list(dict.fromkeys([*prompts, *(r.prompt_pair for r in recognizers)]))
+    labels = [prompt_label(p) for p in prompts]
+    watch = Watcher(model, recognizers, regions) if recognizers else None
+    if watch is not None:
+        regions = watch.regions
+    means = {(r.name, label): RollingMean(window) for r in regions for label in labels}
+    meta = {
+        "video": str(source.source), "live": source.live, "rate_hz": source.rate_hz, "window": window,
+        "model_dir": str(model.folder), "model": model.model_id, "model_name": model.manifest["model"],
+        "precision": model.precision, "semantic": model.semantic,
+        "regions": {r.name: [r.x, r.y, r.w, r.h] for r in regions},
+        "prompts": {prompt_label(p): {"positive": p.positive, "negative": p.negative}
+                    if isinstance(p, PromptPair) else model.prompt_sentences(p).__dict__ for p in prompts},
+        "started": datetime.now(timezone.utc).isoformat(timespec="seconds"), "status": "running", "samples": 0,
+    }
+    if not model.semantic:
+        meta["warning"] = RANDOM_WEIGHTS_WARNING
+    write_run_meta(out_dir, meta)
+    result = RunResult(series_path=out_dir / SERIES, samples=0, status="running")
+    total = source.expected_samples()
+    started = time.monotonic()
+    with SeriesWriter(out_dir / SERIES) as writer:
+        try:
+            for sample in source:
+                if watch is not None:
+                    events = watch.feed(sample.t, sample.image)
+                    scores = watch.last_scores
+                else:
+                    events = []
+                    scores = model.score(sample.image, regions, prompts)
+                for r, region in enumerate(scores.regions):
+                    for p, label in enumerate(scores.prompts):
+                        value = float(scores.p_pos[r, p])
+                        writer.write(sample.t, region, label, value, means[(region, label)].add(value))
+                result.samples += 1
+                for event in events:
+                    result.events.append(event)
+                    if on_event is not None:
+                        on_event(event)
+                if progress:
+                    _progress(result.samples, total)
+                if stop_when_detected and watch is not None and watch.done:
+                    result.status = "stopped"
+                    break
+                if timeout_s is not None and time.monotonic() - started > timeout_s:
+                    result.status = "timeout"
+                    break
+            else:
+                result.status = "complete"
+            if source.ended_early:
+                result.status = "error"
+                result.error = (
+                    f"video {source.source} ended after {source.frames_read} of its {source.frame_count} frames: "
+                    f"the file is truncated or damaged; {out_dir / SERIES} holds the {result.samples} samples read"
+                )
+        except KeyboardInterrupt:
+            result.status = "interrupted"
+        except CookstateError as exc:
+            result.status, result.error = "error", str(exc)
+        finally:
+            writer.close()
+            meta.update(status=result.status, samples=result.samples, error=result.error,
+                        finished=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                        events=[e.__dict__ for e in result.events])
+            write_run_meta(out_dir, meta)
+            if progress:
+                sys.stderr.write("\n")
+    return result
+
+
+def score_images(model: Model, paths: Iterable[str | Path], regions: Sequence[Region] | None,
+                 prompts: Sequence[str | PromptPair]):
+    """Yields (path, FrameScores or None, error message or None) per image; a bad image does not stop the rest."""
+    from .sources import read_image
+
+    for path in paths:
+        try:
+            image = read_image(path)
+            yield path, model.score(image, regions, prompts), None
+        except CookstateError as exc:
+            yield path, None, f"{path}: {exc}" if str(path) not in str(exc) else str(exc)

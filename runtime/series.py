@@ -1,0 +1,90 @@
+"""The paper's time-series method on plain arrays: SMA, LA slope, threshold, first crossing.
+
+Definitions (the README states the same):
+- SMA: trailing mean of the last `window` samples; before `window` samples exist, of those so far.
+- LA slope: least-squares slope of P(positive) against time in seconds, over the whole series.
+- Threshold: the smoothed value at the last sample whose time is <= the annotated change time.
+- Detection: the time of the first sample (at or after `ignore_first` seconds) whose smoothed value
+  is >= the threshold; None when there is none.
+- Discrete mode (snapshot data): no smoothing, raw values are compared with the threshold.
+Window means use math.fsum, which is exactly rounded, so a batch computation, the online recognizer
+and an independent check agree to the last bit and ties at the threshold are decided the same way.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import Sequence
+
+import numpy as np
+
+from .errors import CookstateError
+
+DEFAULT_WINDOW = 10
+
+
+def check_window(window: int) -> int:
+    if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1:
+        raise CookstateError(f"window must be a whole number of samples ≥ 1, got {window!r}")
+    return int(window)
+
+
+def window_mean(values: Sequence[float]) -> float:
+    return math.fsum(values) / len(values)
+
+
+class RollingMean:
+    """The online form of `sma`: one sample in, the current trailing mean out (bit-identical to sma)."""
+
+    def __init__(self, window: int = DEFAULT_WINDOW):
+        self._recent: deque[float] = deque(maxlen=check_window(window))
+
+    def add(self, value: float) -> float:
+        self._recent.append(float(value))
+        return window_mean(self._recent)
+
+    def clear(self) -> None:
+        self._recent.clear()
+
+
+def sma(values: Sequence[float], window: int = DEFAULT_WINDOW) -> np.ndarray:
+    window = check_window(window)
+    values = [float(v) for v in values]
+    return np.array([window_mean(values[max(0, i - window + 1):i + 1]) for i in range(len(values))])
+
+
+def smoothed(values: Sequence[float], window: int = DEFAULT_WINDOW, discrete: bool = False) -> np.ndarray:
+    """What the threshold is compared with: the SMA, or the raw values in discrete mode."""
+    return np.asarray(values, dtype=np.float64) if discrete else sma(values, window)
+
+
+def la_slope(t: Sequence[float], values: Sequence[float]) -> float:
+    t = np.asarray(t, dtype=np.float64)
+    values = np.asarray(values, dtype=np.float64)
+    if t.shape != values.shape or t.ndim != 1:
+        raise CookstateError("LA slope needs one time per value")
+    if t.size < 2 or np.ptp(t) == 0:
+        raise CookstateError("LA slope needs at least two samples at different times")
+    dt = t - t.mean()
+    return float(np.dot(dt, values - values.mean()) / np.dot(dt, dt))
+
+
+def threshold_at(t: Sequence[float], smoothed_values: Sequence[float], annotated: float) -> float:
+    t = np.asarray(t, dtype=np.float64)
+    if t.size == 0:
+        raise CookstateError("cannot calibrate on an empty series")
+    index = int(np.searchsorted(t, annotated, side="right")) - 1
+    if index < 0:
+        raise CookstateError(
+            f"annotated time {annotated} s lies before the first sample of the reference ({t[0]} s)"
+        )
+    return float(smoothed_values[index])
+
+
+def first_crossing(
+    t: Sequence[float], smoothed_values: Sequence[float], threshold: float, ignore_first: float = 0.0
+) -> float | None:
+    for time_s, value in zip(t, smoothed_values):
+        if time_s >= ignore_first and value >= threshold:
+            return float(time_s)
+    return None
