@@ -40,6 +40,16 @@ def _torch():
     return torch, open_clip
 
 
+def register_model_config(path: str | Path) -> str:
+    """Make an architecture described by an open_clip model-config JSON known to open_clip; returns its name."""
+    _, open_clip = _torch()
+    path = Path(path)
+    if not path.is_file() or path.suffix != ".json":
+        raise CookstateError(f"--model-config {path} is not an open_clip model config .json file")
+    open_clip.add_model_config(path)
+    return path.stem
+
+
 def build_open_clip_model(model_name: str, pretrained: str | None = None, checkpoint: str | Path | None = None):
     """The open_clip model exactly as open_clip.create_model_and_transforms builds it, and its weights' identity."""
     torch, open_clip = _torch()
@@ -230,6 +240,7 @@ def export_model(
     quantize: str | None = None,
     text_encoder: bool = True,
     overwrite: bool = False,
+    model_config: str | Path | None = None,
     log=print,
 ) -> Path:
     """Export a model folder; returns its path. Nothing is left at out_dir unless every check passed."""
@@ -240,6 +251,8 @@ def export_model(
     if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
         raise CookstateError(f"--out {out_dir} exists and is not empty; pass --overwrite to replace it")
     prompt_sets = load_prompt_file(prompts_file or default_prompt_file())
+    if model_config is not None:
+        model_name = register_model_config(model_config)
 
     model, _preprocess, weights = build_open_clip_model(model_name, pretrained, checkpoint)
     semantic = weights["source"] != "random"
@@ -306,6 +319,7 @@ def export_model(
         manifest = {
             "format": FORMAT,
             "model": model_name,
+            "model_config": open_clip.get_model_config(model_name),
             "weights": weights,
             "semantic": semantic,
             "model_id": model_id,

@@ -52,6 +52,7 @@ def cmd_export(args) -> int:
         pretrained = "openai"
     export_model(args.model, args.out, pretrained=pretrained, checkpoint=args.checkpoint, prompts_file=args.prompts,
                  quantize=args.quantize, text_encoder=args.text_encoder, overwrite=args.overwrite,
+                 model_config=args.model_config,
                  log=lambda m: print(m, file=sys.stderr))
     return 0
 
@@ -243,7 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("export", help="open_clip model -> ONNX model folder (dev machine, needs torch)")
-    p.add_argument("--model", default="ViT-B-32")
+    p.add_argument("--model", default="ViT-B-32", help="open_clip architecture (default ViT-B-32)")
+    p.add_argument("--model-config", metavar="JSON", help="open_clip config of an architecture open_clip lacks; "
+                   "the model is named after the file")
     weights = p.add_mutually_exclusive_group()
     weights.add_argument("--pretrained", metavar="TAG", help="open_clip tag (default openai), or 'none' for random weights")
     weights.add_argument("--checkpoint", metavar="FILE", help="local open_clip state dict (.pt, .bin, .safetensors)")

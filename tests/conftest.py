@@ -1,0 +1,146 @@
+"""Shared fixtures: models exported once per test session from checkpoint files the tests write.
+
+No pretrained CLIP weights can be had here, so weights are random (architecture-faithful ViT-B-32, and
+a tiny config); they prove machinery and numerics, never recognition.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+TINY_CONFIG = {
+    "embed_dim": 64,
+    "vision_cfg": {"image_size": 64, "layers": 2, "width": 64, "head_width": 32, "patch_size": 16},
+    "text_cfg": {"context_length": 77, "vocab_size": 49408, "width": 64, "heads": 2, "layers": 2},
+}
+
+# Blocks torch and open_clip the way a robot PC without them behaves: importing them raises.
+BLOCK_TORCH = """
+import sys
+class _Block:
+    def find_spec(self, name, path=None, target=None):
+        if name.split('.')[0] in ('torch', 'open_clip', 'torchvision', 'matplotlib'):
+            raise ImportError(f'{name} is not installed on this robot PC (blocked by the test)')
+        return None
+sys.meta_path.insert(0, _Block())
+"""
+
+
+def run_torch_free(code: str, cwd: Path | None = None, timeout: int = 300) -> subprocess.CompletedProcess:
+    """Runs Python code in a fresh process in which `import torch` / `import open_clip` raise."""
+    script = BLOCK_TORCH + "\n" + code
+    return subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=cwd, timeout=timeout)
+
+
+def cli(*args: str, torch_free: bool = False, timeout: int = 600) -> subprocess.CompletedProcess:
+    """Runs `cookstate ARGS` in a fresh process (optionally one where torch cannot be imported)."""
+    code = f"import sys\nfrom cookstate.runtime.cli import main\nsys.exit(main({list(map(str, args))!r}))"
+    if torch_free:
+        return run_torch_free(code, timeout=timeout)
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="session")
+def photos(tmp_path_factory) -> list[Path]:
+    """Real photographs shipped with scikit-image, saved losslessly as PNG."""
+    from skimage import data
+
+    folder = tmp_path_factory.mktemp("photos")
+    paths = []
+    for name in ("astronaut", "coffee", "chelsea", "rocket"):
+        rgb = getattr(data, name)()
+        path = folder / f"{name}.png"
+        cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        paths.append(path)
+    return paths
+
+
+def _write_checkpoint(model_name: str, path: Path, seed: int) -> Path:
+    import open_clip
+    import torch
+
+    torch.manual_seed(seed)
+    model = open_clip.create_model(model_name, pretrained=None)
+    if path.suffix == ".safetensors":
+        from safetensors.torch import save_file
+
+        save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(path))
+    else:
+        torch.save(model.state_dict(), path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_config(tmp_path_factory) -> Path:
+    import open_clip
+
+    path = tmp_path_factory.mktemp("configs") / "cookstate-tiny.json"
+    path.write_text(json.dumps(TINY_CONFIG))
+    open_clip.add_model_config(path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def vitb32_checkpoint(tmp_path_factory) -> Path:
+    return _write_checkpoint("ViT-B-32", tmp_path_factory.mktemp("ckpt") / "vitb32-random.pt", seed=1)
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory, tiny_config) -> Path:
+    return _write_checkpoint("cookstate-tiny", tmp_path_factory.mktemp("ckpt") / "tiny.safetensors", seed=2)
+
+
+@pytest.fixture(scope="session")
+def vitb32_folder(tmp_path_factory, vitb32_checkpoint) -> Path:
+    """ViT-B-32 (random weights from a checkpoint file) exported through the CLI, with int8 and text tower."""
+    out = tmp_path_factory.mktemp("models") / "vitb32"
+    result = cli("export", "--model", "ViT-B-32", "--checkpoint", vitb32_checkpoint, "--out", out, "--quantize", "int8")
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_folder(tmp_path_factory, tiny_config, tiny_checkpoint) -> Path:
+    out = tmp_path_factory.mktemp("models") / "tiny"
+    result = cli("export", "--model-config", tiny_config, "--checkpoint", tiny_checkpoint, "--out", out, "--quantize", "int8")
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+@pytest.fixture
+def copy_folder(tmp_path):
+    """A private copy of a model folder that a test may damage."""
+    import shutil
+
+    def make(folder: Path) -> Path:
+        target = tmp_path / folder.name
+        shutil.copytree(folder, target)
+        return target
+
+    return make
+
+
+def make_video(path: Path, seconds: float = 3.0, fps: float = 30.0, size=(320, 240), fourcc: str = "MJPG",
+               seed: int = 0) -> Path:
+    """A real encoded video (OpenCV writer) whose brightness ramps, so scores change over time."""
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, size)
+    assert writer.isOpened()
+    rng = np.random.default_rng(seed)
+    frames = int(round(seconds * fps))
+    for index in range(frames):
+        level = int(40 + 180 * index / max(1, frames - 1))
+        frame = np.full((size[1], size[0], 3), level, np.uint8)
+        cv2.circle(frame, (size[0] // 2, size[1] // 2), size[1] // 3, (30, 60, 200 - level // 2), -1)
+        frame = np.clip(frame + rng.normal(0, 4, frame.shape), 0, 255).astype(np.uint8)
+        writer.write(frame)
+    writer.release()
+    return path
+
+
