@@ -81,9 +81,11 @@ def build_open_clip_model(model_name: str, pretrained: str | None = None, checkp
         source = None
     try:
         model, _, preprocess = open_clip.create_model_and_transforms(model_name, pretrained=source)
-    except RuntimeError as exc:
+    except Exception as exc:  # torch.load and open_clip raise many types for a bad file or no network
         if checkpoint is not None:
-            raise CookstateError(f"--checkpoint {checkpoint} does not load into {model_name}: {exc}") from None
+            raise CookstateError(
+                f"--checkpoint {checkpoint} does not load into {model_name}: {str(exc).splitlines()[0][:300]}"
+            ) from None
         if pretrained is not None:
             raise CookstateError(
                 f"could not download the {model_name}/{pretrained} weights ({str(exc)[:300]}). On a machine "

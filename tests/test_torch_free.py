@@ -1,0 +1,50 @@
+"""The runtime on a robot PC: it imports and scores where torch and open_clip cannot be imported."""
+from __future__ import annotations
+
+import json
+
+from conftest import cli, run_torch_free
+
+
+def test_blocker_really_blocks_torch():
+    result = run_torch_free("import torch")
+    assert result.returncode != 0 and "blocked by the test" in result.stderr
+
+
+def test_python_api_scores_without_torch(vitb32_folder, photos):
+    code = f"""
+import sys, numpy as np
+from cookstate.runtime.model import Model
+from cookstate.runtime.preprocess import Region
+from cookstate.runtime.recognizer import Recognizer, Watcher
+from cookstate.runtime.sources import read_image
+model = Model({str(vitb32_folder)!r}, precision="int8")
+frame = read_image({str(photos[0])!r})
+scores = model.score(frame, [Region("entire", 0, 0, 400, 400), Region("contents", 100, 100, 200, 200)],
+                     ["vaporization:b", "melting:b"])
+assert scores.p_pos.shape == (2, 2) and np.all((scores.p_pos > 0) & (scores.p_pos < 1))
+watch = Watcher(model, [Recognizer(threshold=2.0, region="entire", prompt="vaporization:b", box=[0, 0, 400, 400])])
+watch.feed(0.0, frame)
+heavy = [m for m in sys.modules if m.split('.')[0] in ('torch', 'open_clip', 'torchvision', 'matplotlib')]
+assert not heavy, heavy
+print("ok", float(scores.p_pos[0, 0]))
+"""
+    result = run_torch_free(code)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith("ok")
+
+
+def test_cli_score_without_torch_matches_with_torch(vitb32_folder, photos):
+    args = ("score", vitb32_folder, photos[0], "--prompt", "vaporization:b", "--region", "pot=50,60,300,280", "--json")
+    without = cli(*args, torch_free=True)
+    assert without.returncode == 0, without.stderr
+    with_torch = cli(*args)
+    assert [json.loads(line) for line in without.stdout.splitlines()] == [
+        json.loads(line) for line in with_torch.stdout.splitlines()
+    ]
+
+
+def test_export_without_torch_says_how_to_install(tmp_path):
+    result = cli("export", "--pretrained", "none", "--out", tmp_path / "m", torch_free=True)
+    assert result.returncode == 2
+    assert "pip install" in result.stderr and "export" in result.stderr
