@@ -15,7 +15,7 @@ from .preprocess import Region
 from .prompts import PromptPair, prompt_label
 from .recognizer import Event, Recognizer, Watcher
 from .series import DEFAULT_WINDOW, RollingMean
-from .seriesfile import RUN_META, SERIES, SeriesWriter, write_run_meta
+from .seriesfile import SERIES, SeriesWriter, write_run_meta
 from .sources import VideoSource
 
 
@@ -52,32 +52,30 @@ def record_series(
 ) -> RunResult:
     """Writes out_dir/series.csv row by row; Ctrl-C, a broken stream or a bad frame leave a valid file."""
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    regions = list(regions)
-    if not regions:
-        regions = [Region("full", 0, 0, source.width, source.height)]
-    for region in regions:
+    regions = list(regions) or ([] if recognizers else [Region("full", 0, 0, source.width, source.height)])
+    watch = Watcher(model, recognizers, regions) if recognizers else None
+    if watch is not None:
+        regions = watch.regions
+    for region in regions:  # before any work, so a wrong box costs nothing
         region.check_inside(source.width, source.height, where=f"the video {source.source}")
     names = [r.name for r in regions]
     if len(set(names)) != len(names):
         raise CookstateError(f"region names must be unique, got {names}")
     prompts = list(dict.fromkeys([*prompts, *(r.prompt_pair for r in recognizers)]))
     labels = [prompt_label(p) for p in prompts]
-    watch = Watcher(model, recognizers, regions) if recognizers else None
-    if watch is not None:
-        regions = watch.regions
     means = {(r.name, label): RollingMean(window) for r in regions for label in labels}
     meta = {
         "video": str(source.source), "live": source.live, "rate_hz": source.rate_hz, "window": window,
         "model_dir": str(model.folder), "model": model.model_id, "model_name": model.manifest["model"],
         "precision": model.precision, "semantic": model.semantic,
         "regions": {r.name: [r.x, r.y, r.w, r.h] for r in regions},
-        "prompts": {prompt_label(p): {"positive": p.positive, "negative": p.negative}
-                    if isinstance(p, PromptPair) else model.prompt_sentences(p).__dict__ for p in prompts},
+        "prompts": {pair.name: {"positive": pair.positive, "negative": pair.negative}
+                    for pair in (p if isinstance(p, PromptPair) else model.prompt_sentences(p) for p in prompts)},
         "started": datetime.now(timezone.utc).isoformat(timespec="seconds"), "status": "running", "samples": 0,
     }
     if not model.semantic:
         meta["warning"] = RANDOM_WEIGHTS_WARNING
+    out_dir.mkdir(parents=True, exist_ok=True)  # only now: bad regions or prompts (above) cost nothing
     write_run_meta(out_dir, meta)
     result = RunResult(series_path=out_dir / SERIES, samples=0, status="running")
     total = source.expected_samples()

@@ -1,0 +1,115 @@
+"""SMA, LA slope, threshold and first crossing against independent computations."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cookstate.runtime.errors import CookstateError
+from cookstate.runtime.recognizer import Recognizer, calibrate
+from cookstate.runtime.series import first_crossing, la_slope, sma, smoothed, threshold_at
+from cookstate.runtime.seriesfile import Series
+
+
+def loop_sma(values, window):
+    out = []
+    for i in range(len(values)):
+        chunk = values[max(0, i - window + 1): i + 1]
+        total = 0.0
+        for v in chunk:
+            total += v
+        out.append(total / len(chunk))
+    return out
+
+
+@pytest.mark.parametrize("window", [1, 3, 10, 50])
+def test_sma_matches_a_plain_loop(window):
+    values = np.random.default_rng(window).uniform(0, 1, 137)
+    assert np.allclose(sma(values, window), loop_sma(list(values), window), rtol=0, atol=1e-12)
+
+
+def test_sma_before_the_window_is_full_averages_what_there_is():
+    assert list(sma([1.0, 3.0, 5.0, 7.0], 3)) == [1.0, 2.0, 3.0, 5.0]
+
+
+def test_la_slope_equals_polyfit_on_uneven_times():
+    rng = np.random.default_rng(4)
+    t = np.cumsum(rng.uniform(0.05, 0.2, 300))
+    values = 0.3 + 0.002 * t + rng.normal(0, 0.05, t.size)
+    assert la_slope(t, values) == pytest.approx(np.polyfit(t, values, 1)[0], rel=1e-9)
+    assert la_slope([0.0, 1.0, 2.0], [0.5, 0.5, 0.5]) == 0.0
+    with pytest.raises(CookstateError):
+        la_slope([1.0, 1.0], [0.2, 0.3])
+
+
+def test_threshold_is_the_sma_at_the_last_sample_not_after_the_annotation():
+    t = [0.0, 0.1, 0.2, 0.3, 0.4]
+    values = [0.1, 0.2, 0.3, 0.4, 0.5]
+    smoothed_values = sma(values, 2)  # 0.1, 0.15, 0.25, 0.35, 0.45
+    assert threshold_at(t, smoothed_values, 0.25) == pytest.approx(0.25)  # sample at 0.2
+    assert threshold_at(t, smoothed_values, 0.3) == pytest.approx(0.35)  # exactly at a sample
+    assert threshold_at(t, smoothed_values, 9.0) == pytest.approx(0.45)
+    with pytest.raises(CookstateError, match="before the first sample"):
+        threshold_at(t, smoothed_values, -0.1)
+
+
+def test_first_crossing_ties_never_reached_first_sample_and_ignore_first():
+    t = [0.0, 1.0, 2.0, 3.0]
+    assert first_crossing(t, [0.2, 0.5, 0.5, 0.9], 0.5) == 1.0  # equality counts (>=)
+    assert first_crossing(t, [0.2, 0.3, 0.4, 0.45], 0.5) is None
+    assert first_crossing(t, [0.7, 0.1, 0.1, 0.1], 0.5) == 0.0  # change at the first sample
+    assert first_crossing(t, [0.7, 0.1, 0.6, 0.1], 0.5, ignore_first=1.5) == 2.0
+
+
+def test_calibrating_and_detecting_on_the_reference_gives_back_the_annotation_or_earlier():
+    rng = np.random.default_rng(9)
+    t = np.arange(0, 30, 0.1)
+    values = np.clip(0.3 + 0.02 * t + rng.normal(0, 0.02, t.size), 0, 1)
+    series = Series("entire", "vaporization:b", t, values, sma(values, 10))
+    recognizer = calibrate(series, annotated=20.0)
+    index = int(np.searchsorted(t, 20.0, side="right")) - 1
+    assert recognizer.threshold == sma(values, 10)[index]
+    detected = recognizer.detect(t, values)
+    # plain recomputation: first sample whose loop SMA is >= threshold
+    plain = next(tt for tt, s in zip(t, loop_sma(list(values), 10)) if s >= recognizer.threshold)
+    assert detected == pytest.approx(plain) and detected <= t[index]
+
+
+def test_discrete_mode_uses_raw_values():
+    t = [0.0, 170.0, 339.0, 510.0, 681.0, 852.0]
+    values = [0.2, 0.3, 0.9, 0.35, 0.5, 0.8]
+    series = Series("entire", "maillard:b", np.array(t), np.array(values), np.zeros(6))
+    recognizer = calibrate(series, annotated=852.0, discrete=True)
+    assert recognizer.threshold == 0.8
+    assert recognizer.detect(t, values) == 339.0  # the raw spike, which an SMA would smooth away
+    assert list(smoothed(values, discrete=True)) == values
+
+
+def test_online_recognizer_equals_the_batch_computation_bit_for_bit():
+    rng = np.random.default_rng(3)
+    t = np.arange(0, 20, 0.1)
+    values = rng.uniform(0, 1, t.size)
+    recognizer = Recognizer(threshold=0.58, window=10)
+    online, events = [], []
+    for tt, v in zip(t, values):
+        value, event = recognizer.update(tt, v)
+        online.append(value)
+        if event:
+            events.append(event)
+    assert online == list(sma(values, 10))
+    assert len(events) <= 1
+    assert (events[0].t if events else None) == recognizer.detect(t, values)
+
+
+def test_recognizer_json_round_trip(tmp_path):
+    recognizer = Recognizer(threshold=0.61, region="entire", prompt="melting:b", window=7, discrete=False,
+                            model="abc", box=[1, 2, 3, 4])
+    recognizer.save(tmp_path / "r.json")
+    import json
+
+    data = json.loads((tmp_path / "r.json").read_text())
+    assert {"model", "region", "prompt", "window", "threshold", "discrete"} <= set(data)
+    loaded = Recognizer.load(tmp_path / "r.json")
+    assert (loaded.threshold, loaded.region, loaded.prompt, loaded.window, loaded.box) == (0.61, "entire", "melting:b", 7, [1, 2, 3, 4])
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(CookstateError, match="lacks"):
+        Recognizer.load(tmp_path / "bad.json")

@@ -1,0 +1,234 @@
+"""The paper's experiment as commands, on videos the tests encode with OpenCV."""
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import cli, make_video
+from cookstate.runtime.seriesfile import read_series
+
+REGIONS = ["--region", "entire=20,10,280,220", "--region", "contents=100,70,120,100"]
+PROMPTS = ["--prompt", "vaporization:a", "--prompt", "vaporization:b", "--prompt", "melting:b"]
+
+
+def read_rows(path):
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+@pytest.fixture(scope="module")
+def videos(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("videos")
+    return {
+        "ref": make_video(folder / "ref.avi", seconds=4.0, fps=30, seed=1),
+        "mp4": make_video(folder / "ref.mp4", seconds=2.0, fps=30, fourcc="mp4v", seed=2),
+        "same": make_video(folder / "same.avi", seconds=3.0, fps=30, seed=3),
+        "other": make_video(folder / "other.avi", seconds=5.0, fps=25, seed=4),
+        "long": make_video(folder / "long.avi", seconds=60.0, fps=30, seed=5),
+    }
+
+
+@pytest.fixture(scope="module")
+def ref_run(tiny_folder, videos, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "ref"
+    result = cli("run", tiny_folder, videos["ref"], *REGIONS, *PROMPTS, "--out", out)
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+@pytest.mark.parametrize("video", ["ref", "mp4"])
+def test_run_samples_a_30fps_video_at_10hz(tiny_folder, videos, tmp_path, video, ref_run):
+    out = ref_run if video == "ref" else tmp_path / "run"
+    if video != "ref":
+        assert cli("run", tiny_folder, videos[video], *REGIONS, *PROMPTS, "--out", out).returncode == 0
+    seconds = 4.0 if video == "ref" else 2.0
+    rows = read_rows(out / "series.csv")
+    assert list(rows[0]) == ["t", "region", "prompt", "p_pos", "sma"]
+    assert len(rows) == int(seconds * 10) * 2 * 3
+    times = sorted({float(r["t"]) for r in rows})
+    assert np.allclose(times, np.arange(int(seconds * 10)) / 10, atol=1e-6)
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["status"] == "complete" and meta["samples"] == int(seconds * 10)
+    assert meta["regions"] == {"entire": [20, 10, 280, 220], "contents": [100, 70, 120, 100]}
+
+
+def test_run_twice_gives_the_same_csv(tiny_folder, videos, ref_run, tmp_path):
+    assert cli("run", tiny_folder, videos["ref"], *REGIONS, *PROMPTS, "--out", tmp_path / "again").returncode == 0
+    assert (tmp_path / "again" / "series.csv").read_bytes() == (ref_run / "series.csv").read_bytes()
+
+
+def test_rate_follows_timestamps_not_frame_counts(tiny_folder, videos, tmp_path):
+    result = cli("run", tiny_folder, videos["other"], "--prompt", "melting:b", "--rate", "4", "--out", tmp_path / "r")
+    assert result.returncode == 0, result.stderr
+    times = [float(r["t"]) for r in read_rows(tmp_path / "r" / "series.csv")]
+    # 25 fps, 5 s, 4 Hz: for each tick k/4 s, the first frame whose timestamp is at or after it
+    frame_times = np.arange(125) / 25
+    expected = [frame_times[np.argmax(frame_times >= k / 4 - 1e-9)] for k in range(20)]
+    assert np.allclose(times, expected, atol=1e-6)
+    assert times[:3] == pytest.approx([0.0, 0.28, 0.52])
+
+
+def test_sma_column_is_the_trailing_mean_of_p_pos(ref_run):
+    table = read_series(ref_run / "series.csv")
+    for series in table.series.values():
+        expected = [np.mean(series.p_pos[max(0, i - 9): i + 1]) for i in range(len(series.p_pos))]
+        assert np.allclose(series.sma, expected, atol=1e-12)
+
+
+def test_truncated_video_gives_a_clear_error_and_the_csv_of_what_was_read(tiny_folder, videos, tmp_path):
+    data = videos["ref"].read_bytes()
+    truncated = tmp_path / "truncated.avi"
+    truncated.write_bytes(data[: len(data) // 2])
+    result = cli("run", tiny_folder, truncated, *PROMPTS, "--out", tmp_path / "t")
+    assert result.returncode == 1
+    assert "truncated.avi" in result.stderr and "truncated or damaged" in result.stderr
+    table = read_series(tmp_path / "t" / "series.csv")
+    samples = len(next(iter(table.series.values())).t)
+    assert 5 <= samples < 40
+    assert json.loads((tmp_path / "t" / "run.json").read_text())["status"] == "error"
+
+
+def test_unreadable_video_and_bad_region_fail_before_any_work(tiny_folder, videos, tmp_path):
+    garbage = tmp_path / "garbage.mp4"
+    garbage.write_bytes(b"\x00" * 5000)
+    result = cli("run", tiny_folder, garbage, *PROMPTS, "--out", tmp_path / "g")
+    assert result.returncode == 2 and "garbage.mp4" in result.stderr
+    result = cli("run", tiny_folder, videos["ref"], "--region", "pot=200,100,300,300", *PROMPTS, "--out", tmp_path / "b")
+    assert result.returncode == 2 and "region 'pot'" in result.stderr and "320x240" in result.stderr
+    assert not (tmp_path / "b").exists()
+    result = cli("run", tiny_folder, videos["ref"], "--prompt", "nope:x", "--out", tmp_path / "p")
+    assert result.returncode == 2 and "nope:x" in result.stderr and not (tmp_path / "p").exists()
+
+
+def test_ctrl_c_leaves_a_valid_csv(tiny_folder, videos, tmp_path):
+    out = tmp_path / "interrupted"
+    code = ("import sys\nfrom cookstate.runtime.cli import main\n"
+            f"sys.exit(main(['run', {str(tiny_folder)!r}, {str(videos['long'])!r}, '--prompt', 'melting:b', '--out', {str(out)!r}]))")
+    process = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if (out / "series.csv").exists() and len((out / "series.csv").read_text().splitlines()) > 20:
+            break
+        time.sleep(0.05)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130, stderr
+    rows = read_rows(out / "series.csv")
+    assert 20 <= len(rows) < 600
+    assert (out / "series.csv").read_text().endswith("\n")
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["status"] == "interrupted" and meta["samples"] == len(rows)
+
+
+def test_select_ranks_by_least_squares_slope(ref_run):
+    result = cli("select", ref_run / "series.csv", "--json")
+    assert result.returncode == 0, result.stderr
+    ranking = json.loads(result.stdout)
+    table = read_series(ref_run / "series.csv")
+    expected = {(s.region, s.prompt): np.polyfit(s.t, s.p_pos, 1)[0] for s in table.series.values()}
+    assert {(r["region"], r["prompt"]) for r in ranking} == set(expected)
+    for row in ranking:
+        assert row["slope"] == pytest.approx(expected[(row["region"], row["prompt"])], rel=1e-7, abs=1e-12)
+    assert [r["slope"] for r in ranking] == sorted((r["slope"] for r in ranking), reverse=True)
+    text = cli("select", ref_run / "series.csv").stdout
+    assert text.count("<- best") == 2 and "random weights" not in text  # checkpoint weights: semantic
+
+
+def test_calibrate_detect_agree_with_the_definitions(ref_run, videos, tiny_folder, tmp_path):
+    recognizer_path = tmp_path / "r.json"
+    result = cli("calibrate", ref_run / "series.csv", "--at", "2.25", "--region", "entire",
+                 "--prompt", "vaporization:b", "--out", recognizer_path)
+    assert result.returncode == 0, result.stderr
+    recognizer = json.loads(recognizer_path.read_text())
+    rows = [r for r in read_rows(ref_run / "series.csv") if r["region"] == "entire" and r["prompt"] == "vaporization:b"]
+    t = [float(r["t"]) for r in rows]
+    p = [float(r["p_pos"]) for r in rows]
+    loop_sma = [sum(p[max(0, i - 9): i + 1]) / len(p[max(0, i - 9): i + 1]) for i in range(len(p))]
+    at = max(i for i, tt in enumerate(t) if tt <= 2.25)
+    assert recognizer["threshold"] == pytest.approx(loop_sma[at], abs=1e-12)
+    assert (recognizer["region"], recognizer["prompt"], recognizer["window"], recognizer["discrete"]) == (
+        "entire", "vaporization:b", 10, False)
+    expected = next((tt for tt, s in zip(t, loop_sma) if s >= recognizer["threshold"] - 1e-15), None)
+
+    from_csv = cli("detect", recognizer_path, ref_run / "series.csv", "--json")
+    assert from_csv.returncode == 0, from_csv.stderr
+    answer = json.loads(from_csv.stdout)
+    assert answer["detected"] is True and answer["t"] == pytest.approx(expected)
+
+    from_video = cli("detect", recognizer_path, videos["ref"], "--json")  # model folder from the recognizer
+    assert from_video.returncode == 0, from_video.stderr
+    assert json.loads(from_video.stdout)["t"] == pytest.approx(expected)
+
+    never = dict(recognizer, threshold=2.0)
+    (tmp_path / "never.json").write_text(json.dumps(never))
+    result = cli("detect", tmp_path / "never.json", ref_run / "series.csv", "--json")
+    assert result.returncode != 0 and json.loads(result.stdout) == {"detected": False, "t": None, "semantic": True}
+
+
+def test_calibrate_defaults_to_the_best_prompt_and_supports_discrete(ref_run, tmp_path):
+    assert cli("calibrate", ref_run, "--at", "1.0", "--region", "contents", "--out", tmp_path / "b.json").returncode == 0
+    best = [r for r in json.loads(cli("select", ref_run, "--json").stdout) if r["region"] == "contents"][0]
+    assert json.loads((tmp_path / "b.json").read_text())["prompt"] == best["prompt"]
+    assert cli("calibrate", ref_run, "--at", "1.0", "--region", "contents", "--prompt", "melting:b", "--discrete",
+               "--out", tmp_path / "d.json").returncode == 0
+    rows = [r for r in read_rows(ref_run / "series.csv") if r["region"] == "contents" and r["prompt"] == "melting:b"]
+    raw_at = [float(r["p_pos"]) for r in rows if float(r["t"]) <= 1.0][-1]
+    assert json.loads((tmp_path / "d.json").read_text())["threshold"] == raw_at
+
+
+def test_evaluate_prints_the_papers_table(tiny_folder, videos, tmp_path):
+    plan = tmp_path / "plan.toml"
+    plan.write_text(f"""
+model = "{tiny_folder}"
+prompts = ["vaporization:a", "vaporization:b"]
+[regions]
+entire = [20, 10, 280, 220]
+contents = [100, 70, 120, 100]
+[reference]
+video = "{videos['ref']}"
+annotated = 2.0
+[[unknown]]
+name = "same power"
+video = "{videos['same']}"
+annotated = 1.5
+[[unknown]]
+name = "different power"
+video = "{videos['other']}"
+annotated = 3.0
+""")
+    result = cli("evaluate", plan, "--out", tmp_path / "eval", "--json")
+    assert result.returncode == 0, result.stderr
+    rows = json.loads(result.stdout)
+    assert len(rows) == 4  # 2 regions x 2 unknown videos
+    reference = read_series(tmp_path / "eval" / "reference" / "series.csv")
+    for row in rows:
+        ref = reference.get(row["region"], row["prompt"])
+        slopes = {s.prompt: np.polyfit(s.t, s.p_pos, 1)[0] for s in reference.series.values() if s.region == row["region"]}
+        assert row["prompt"] == max(slopes, key=slopes.get)
+        index = max(i for i, tt in enumerate(ref.t) if tt <= 2.0)
+        assert row["threshold"] == pytest.approx(np.mean(ref.p_pos[max(0, index - 9): index + 1]), abs=1e-12)
+        folder = "unknown-1" if row["video"] == "same power" else "unknown-2"
+        unknown = read_series(tmp_path / "eval" / folder / "series.csv").get(row["region"], row["prompt"])
+        sma = [np.mean(unknown.p_pos[max(0, i - 9): i + 1]) for i in range(len(unknown.p_pos))]
+        detected = next((tt for tt, s in zip(unknown.t, sma) if s >= row["threshold"] - 1e-15), None)
+        assert row["detected"] == pytest.approx(detected) if detected is not None else row["detected"] is None
+        if detected is not None:
+            assert row["diff"] == pytest.approx(abs(detected - row["annotated"]))
+    table = cli("evaluate", plan, "--out", tmp_path / "eval")  # second time reuses the series
+    assert table.returncode == 0 and "scoring" not in table.stderr
+    assert "same power Diff (s)" in table.stdout and "different power Diff (s)" in table.stdout
+
+
+def test_plot_writes_the_figure(ref_run, tmp_path):
+    assert cli("calibrate", ref_run, "--at", "2.0", "--region", "entire", "--out", tmp_path / "r.json").returncode == 0
+    result = cli("plot", ref_run / "series.csv", "--recognizer", tmp_path / "r.json", "--out", tmp_path / "plot.png")
+    assert result.returncode == 0, result.stderr
+    data = (tmp_path / "plot.png").read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20000
