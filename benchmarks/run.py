@@ -1,0 +1,65 @@
+"""One command for the whole benchmark: pytest-benchmark run + JSON summary + markdown table.
+
+    python -m benchmarks.run                 # full: 200 frames per configuration, 3 cold starts each
+    python -m benchmarks.run --ci            # CI: 30 frames, 1 cold start; fails under 10 fps (int8, 2t)
+    python -m benchmarks.run --frames 100 --out /tmp/bench.json [-- -k int8]
+
+Run from the repository root. Writes SUMMARY.json, SUMMARY.md and the raw pytest-benchmark JSON
+(SUMMARY.raw.json); prints the markdown to stdout. Exit status: 1 when the gate fails, else pytest's.
+The random-weight ViT-B-32 model folder is cached in $COOKSTATE_BENCH_CACHE (default
+~/.cache/cookstate-bench). Weights are random: speed is real, recognition is not measured.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from . import summarize
+
+HERE = Path(__file__).resolve().parent
+DEFAULT_OUT = HERE / "results" / "summary.json"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--ci", action="store_true", help="short form: 30 frames, 1 cold start, 10 breakdown frames")
+    parser.add_argument("--frames", type=int, help="timed frames per configuration (default 200; --ci 30)")
+    parser.add_argument("--cold-runs", type=int, help="fresh processes per cold-start configuration (default 3; --ci 1)")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"summary JSON (default {DEFAULT_OUT})")
+    parser.add_argument("pytest_args", nargs=argparse.REMAINDER, help="after --: extra pytest arguments")
+    args = parser.parse_args(argv)
+
+    frames = args.frames or (30 if args.ci else 200)
+    cold_runs = args.cold_runs or (1 if args.ci else 3)
+    breakdown = 10 if args.ci else 30
+    raw = args.out.with_suffix(".raw.json")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    if raw.exists():
+        raw.unlink()
+    extra = [a for a in args.pytest_args if a != "--"]
+
+    import pytest
+
+    rc = pytest.main([
+        str(HERE), "-p", "no:cacheprovider", f"--benchmark-json={raw}",
+        f"--bench-frames={frames}", f"--bench-cold-runs={cold_runs}", f"--bench-breakdown-frames={breakdown}",
+        "--benchmark-columns=min,median,mean,max,rounds", "--benchmark-sort=fullname", *extra,
+    ])
+    if not raw.exists():
+        print(f"benchmarks: pytest wrote no {raw} (exit {rc})", file=sys.stderr)
+        return int(rc) or 1
+    summary = summarize.summarize(json.loads(raw.read_text(encoding="utf-8")))
+    summarize.write(summary, args.out)
+    print()
+    print(summarize.markdown(summary))
+    print(f"summary: {args.out} ({args.out.with_suffix('.md').name}); raw pytest-benchmark JSON: {raw}")
+    if summary["gate"]["passed"] is False:
+        return 1
+    return int(rc)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,161 @@
+"""New prompts on the robot: the ONNX text tower and tokenizer against open_clip, and the ad-hoc path."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import cli, run_torch_free
+from cookstate.runtime.model import Model
+from cookstate.runtime.text import TextEncoder
+
+SENTENCES = [
+    "Boiling and bubbling water", "Not boiling liquid water", "Melted liquid butter", "Unmelted solid butter",
+    "Cooked and whitened egg", "Uncooked and raw egg", "Sauteed and candied onions", "Still raw and white onions",
+    "A pot of pasta water at a rolling boil, with steam rising from the surface and big bubbles everywhere "
+    "breaking at the top, next to a wooden spoon and a box of salt on the counter by the stove",
+    "crème brûlée at 100°C", "日本語のテキスト", "it's 3.5 kg &amp; done",
+]
+
+
+def open_clip_text(model_name, checkpoint, sentences):
+    import open_clip
+    import torch
+
+    model = open_clip.create_model(model_name, pretrained=str(checkpoint)).eval()
+    tokenizer = open_clip.get_tokenizer(model_name)
+    with torch.no_grad():
+        embeddings = model.encode_text(tokenizer(sentences))
+        return (embeddings / embeddings.norm(dim=-1, keepdim=True)).numpy()
+
+
+@pytest.mark.parametrize("which", ["vitb32", "tiny"])
+def test_onnx_text_tower_matches_encode_text(which, request):
+    folder = request.getfixturevalue(f"{which}_folder")
+    checkpoint = request.getfixturevalue(f"{which}_checkpoint")
+    manifest = json.loads((folder / "manifest.json").read_text())
+    facts = manifest["text_encoder"]
+    assert (facts["context_length"], facts["tokenizer"], facts["attention_mask"], facts["pooling"]) == (
+        77, "clip-bpe", "causal", "argmax")
+    assert facts["eot_token_id"] == 49407 and facts["sot_token_id"] == 49406
+    ours = TextEncoder(folder, manifest, threads=2)(SENTENCES)
+    reference = open_clip_text(manifest["model"], checkpoint, SENTENCES)
+    cosines = np.sum(ours * reference, axis=1)
+    assert np.all(cosines >= 0.9999), cosines
+
+
+def test_one_word_apart_gives_different_embeddings(vitb32_folder):
+    """Guards the causal mask: without it, every token sees the end and pairs collapse together."""
+    manifest = json.loads((vitb32_folder / "manifest.json").read_text())
+    encoder = TextEncoder(vitb32_folder, manifest, threads=2)
+    positive, negative = encoder(["Melted liquid butter", "Unmelted liquid butter"])
+    assert float(positive @ negative) < 0.999
+    # and it is the mask that keeps them apart: a prefix must embed as itself, not as its continuation
+    prefix, longer = encoder(["Melted", "Melted liquid butter on a hot pan"])
+    assert float(prefix @ longer) < 0.999
+
+
+def test_adhoc_sentences_equal_exported_prompt_sets(vitb32_folder, photos):
+    """The Done-when of the issue: --positive/--negative gives the numbers of the exported set."""
+    exported = cli("score", vitb32_folder, photos[1], "--prompt", "melting:b", "--json", torch_free=True)
+    adhoc = cli("score", vitb32_folder, photos[1], "--positive", "Melted liquid butter",
+                "--negative", "Unmelted solid butter", "--json", torch_free=True)
+    assert exported.returncode == 0 and adhoc.returncode == 0, adhoc.stderr
+    a, b = json.loads(exported.stdout), json.loads(adhoc.stdout)
+    assert b["prompt"].startswith("adhoc:")
+    for key in ("cos_pos", "cos_neg", "p_pos"):
+        assert b[key] == pytest.approx(a[key], abs=2e-5), key
+
+
+def test_adhoc_embeddings_are_cached_by_text(tiny_folder):
+    model = Model(tiny_folder)
+    first = model.adhoc_pair("Boiling water", "Still water")
+    assert model.adhoc_pair("Boiling water", "Still water") == first
+    calls = []
+    session_run = model._text._session.run
+    model._text._session.run = lambda *a, **k: calls.append(1) or session_run(*a, **k)
+    model.embed_sentences(["Boiling water", "Still water"])
+    assert calls == []
+    model.embed_sentences(["Something new", "Boiling water"])
+    assert calls == [1]
+    with pytest.raises(Exception, match="non-empty"):
+        model.adhoc_pair("", "Still water")
+
+
+def test_embed_adds_prompt_sets_atomically(tiny_folder, copy_folder, tmp_path):
+    folder = copy_folder(tiny_folder)
+    prompts = tmp_path / "mine.toml"
+    prompts.write_text('[pasta]\nb = { positive = "Al dente pasta", negative = "Raw dry pasta" }\n'
+                       '[melting]\nb = { positive = "Melted liquid butter", negative = "Unmelted solid butter" }\n')
+    before = json.loads((folder / "manifest.json").read_text())
+    result = cli("embed", folder, "--prompts", prompts, torch_free=True)
+    assert result.returncode == 0, result.stderr
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["prompt_sets"]["pasta"]["rows"] == [["b", "positive", "Al dente pasta"], ["b", "negative", "Raw dry pasta"]]
+    # re-embedding melting:b with the ONNX text tower gives the exporter's (torch) embeddings
+    old = np.load(tiny_folder / before["prompt_sets"]["melting"]["file"])[2:4]
+    new = np.load(folder / manifest["prompt_sets"]["melting"]["file"])
+    assert np.all(np.sum(old * new, axis=1) >= 0.9999)
+    assert not (folder / before["prompt_sets"]["melting"]["file"]).exists()  # superseded file removed
+    for name in manifest["files"]:
+        assert (folder / name).is_file()
+    model = Model(folder)
+    assert "pasta:b" in model.prompt_names
+    assert not [p for p in (folder / "prompts").iterdir() if p.name.startswith(".")]  # no temp files left
+
+
+def test_embed_crash_leaves_a_manifest_naming_only_complete_files(tiny_folder, copy_folder, tmp_path, monkeypatch):
+    from cookstate.runtime import embed
+
+    folder = copy_folder(tiny_folder)
+    prompts = tmp_path / "mine.toml"
+    prompts.write_text('[melting]\nb = { positive = "Melted", negative = "Solid" }\n'
+                       '[pasta]\nb = { positive = "Al dente pasta", negative = "Raw dry pasta" }\n')
+    calls = []
+
+    def crash_on_second(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return original(*args, **kwargs)
+
+    original = embed.atomic_write_bytes
+    monkeypatch.setattr(embed, "atomic_write_bytes", crash_on_second)
+    with pytest.raises(KeyboardInterrupt):
+        embed.embed_prompt_file(folder, prompts)
+    Model(folder)  # every file the manifest names is present and matches its sha256
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert "pasta" not in manifest["prompt_sets"]
+
+
+def test_adhoc_run_and_detect_without_torch(vitb32_folder, tmp_path):
+    from conftest import make_video
+
+    video = make_video(tmp_path / "v.avi", seconds=1.5)
+    code = f"""
+import json, sys
+from cookstate.runtime.cli import main
+rc = main(['run', {str(vitb32_folder)!r}, {str(video)!r}, '--positive', 'Boiling and bubbling water',
+           '--negative', 'Not boiling liquid water', '--int8', '--out', {str(tmp_path / 'run')!r}])
+assert rc == 0, rc
+rc = main(['calibrate', {str(tmp_path / 'run')!r}, '--at', '0.5', '--region', 'full', '--out', {str(tmp_path / 'r.json')!r}])
+assert rc == 0, rc
+heavy = [m for m in sys.modules if m.split('.')[0] in ('torch', 'open_clip')]
+assert not heavy, heavy
+"""
+    result = run_torch_free(code)
+    assert result.returncode == 0, result.stderr
+    recognizer = json.loads((tmp_path / "r.json").read_text())
+    assert recognizer["positive"] == "Boiling and bubbling water" and recognizer["prompt"].startswith("adhoc:")
+    detect = cli("detect", tmp_path / "r.json", video, "--int8", "--json", torch_free=True)
+    assert detect.returncode == 0, detect.stderr
+    assert json.loads(detect.stdout)["detected"] is True
+
+
+def test_model_without_text_tower_explains(tiny_config, tmp_path):
+    out = tmp_path / "m"
+    assert cli("export", "--model-config", tiny_config, "--pretrained", "none", "--out", out,
+               "--no-text-encoder").returncode == 0
+    result = cli("score", out, "x.png", "--positive", "a", "--negative", "b")
+    assert result.returncode == 2 and "no text encoder" in result.stderr
