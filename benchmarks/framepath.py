@@ -236,6 +236,23 @@ class ReferencePath:
         self.capture.release()
 
 
+def _vm_hwm_mb() -> float | None:
+    """Peak RSS of this process's own address space (VmHWM), in MiB.
+
+    ru_maxrss would be the natural reading, but Linux carries the parent's high-water mark over
+    fork/vfork + exec into the child's ru_maxrss, so a child of the benchmark process (which holds
+    torch, ~2 GB) reads ~2 GB whatever it does. VmHWM belongs to the child's fresh address space and
+    equals ru_maxrss of the same program started from a small parent (a shell)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as handle:
+            for line in handle:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
 def _child(argv: list[str]) -> int:
     """Cold-start child: process start -> first score, then `--frames` frames in all; prints JSON."""
     import argparse
@@ -277,7 +294,8 @@ def _child(argv: list[str]) -> int:
         "threads": args.threads,
         "frames": path.frames,
         "stamps": stamps,
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,  # Linux: KiB
+        "peak_rss_mb": _vm_hwm_mb(),
+        "ru_maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,  # Linux: KiB
         "torch_modules_imported": sorted(m for m in TORCH_MODULES if m in sys.modules),
     }
     if args.engine == "runtime":

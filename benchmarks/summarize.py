@@ -184,12 +184,16 @@ def markdown(summary: dict) -> str:
         "| configuration | median ms/frame | p90 ms | frames/s | × torch | peak RSS MB | cold start s |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
+    notes = ["", "× torch: speed-up over the torch reference in this run (its median / this median). Peak RSS: "
+             "VmHWM (MiB) of a fresh process after its RSS frames (= its ru_maxrss when started from a shell). "
+             "Cold start: process spawn to first score, median."]
     for name, row in summary["configurations"].items():
         lines.append(
             f"| {row.get('label', name)} | {_cell(row.get('median_ms'), 1)} | {_cell(row.get('p90_ms'), 1)} | "
             f"{_cell(row.get('fps'), 1)} | {_cell(row.get('speedup_vs_torch'), 2)} | "
             f"{_cell(row.get('peak_rss_mb'), 0)} | {_cell(row.get('cold_start_s'), 2)} |"
         )
+    lines += notes
     cold_parts = [(n, r["cold_start_parts_s"]) for n, r in summary["configurations"].items() if r.get("cold_start_parts_s")]
     if cold_parts:
         lines += ["", "Cold start, median parts (s): interpreter start | imports | model load | first frame",

@@ -1,5 +1,9 @@
 """Cold start (process start to first score) and peak RSS (ru_maxrss), each in a fresh subprocess.
 
+Peak RSS is the child's VmHWM (its own address space's high-water mark, in MiB): Linux carries the
+parent's high-water mark into a forked child's ru_maxrss, and this parent holds torch (~2 GB), so
+ru_maxrss is recorded but not used; VmHWM equals ru_maxrss of the child started from a shell.
+
 The child is benchmarks/framepath.py run as a script: it imports what its engine needs, loads the
 model, scores the first frame of the video, scores `--bench-rss-frames` frames in all, and reports
 its time stamps, ru_maxrss and which of torch / torchvision / open_clip it imported. The torch-free
@@ -42,7 +46,8 @@ def spawn(engine: str, precision: str, threads: int, folder, video, frames: int)
         "load_s": stamps["loaded"] - stamps["imported"],
         "first_frame_s": stamps["first_score"] - stamps["loaded"],
         "spawn_to_exit_s": ended - start,
-        "peak_rss_mb": report["peak_rss_mb"],
+        "peak_rss_mb": report["peak_rss_mb"],  # VmHWM: see framepath._vm_hwm_mb
+        "ru_maxrss_mb": report["ru_maxrss_mb"],  # inflated by this (torch-holding) parent; not used
         "frames": report["frames"],
         "torch_modules_imported": report["torch_modules_imported"],
     }

@@ -108,6 +108,10 @@ def record_series(
                     break
             else:
                 result.status = "complete"
+                if source.live:  # a camera or stream does not end by itself
+                    result.status = "error"
+                    result.error = (f"live source {source.source} stopped delivering frames after "
+                                    f"{result.samples} samples; {out_dir / SERIES} holds them")
             if source.ended_early:
                 result.status = "error"
                 result.error = (

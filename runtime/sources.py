@@ -76,12 +76,15 @@ class VideoSource:
             seconds = index / self.fps  # backends without timestamps
         return seconds
 
+    def _read(self) -> tuple[bool, np.ndarray | None]:
+        return self._capture.read()
+
     def __iter__(self) -> Iterator[SampledFrame]:
         start = time.monotonic()
         next_tick = 0
         index = -1
         while True:
-            ok, image = self._capture.read()
+            ok, image = self._read()
             if not ok or image is None:
                 break
             index += 1

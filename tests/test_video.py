@@ -232,3 +232,48 @@ def test_plot_writes_the_figure(ref_run, tmp_path):
     assert result.returncode == 0, result.stderr
     data = (tmp_path / "plot.png").read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20000
+
+
+@pytest.fixture
+def camera_speed(monkeypatch):
+    """A video file opened with --live, delivered at 30 frames/s like a camera (timestamps are wall-clock)."""
+    from cookstate.runtime.sources import VideoSource
+
+    read = VideoSource._read
+
+    def paced(self):
+        time.sleep(1 / 30)
+        return read(self)
+
+    monkeypatch.setattr(VideoSource, "_read", paced)
+
+
+def test_detect_live_prints_the_event_and_exits(ref_run, videos, tmp_path, camera_speed, capsys):
+    from cookstate.runtime.cli import main
+
+    low = tmp_path / "low.json"
+    assert main(["calibrate", str(ref_run), "--at", "0.0", "--region", "entire", "--prompt", "vaporization:b",
+                 "--out", str(low)]) == 0
+    low.write_text(json.dumps(dict(json.loads(low.read_text()), threshold=0.0)))  # reached at once
+    capsys.readouterr()
+    assert main(["detect", str(low), str(videos["long"]), "--live", "--timeout", "60"]) == 0
+    assert capsys.readouterr().out.startswith("event: vaporization:b in entire changed at t=")
+
+
+def test_detect_live_times_out_with_a_nonzero_exit(ref_run, videos, tmp_path, camera_speed, capsys):
+    from cookstate.runtime.cli import main
+
+    never = tmp_path / "never.json"
+    assert main(["calibrate", str(ref_run), "--at", "0.0", "--region", "entire", "--out", str(never)]) == 0
+    never.write_text(json.dumps(dict(json.loads(never.read_text()), threshold=2.0)))  # never reached
+    capsys.readouterr()
+    started = time.monotonic()
+    assert main(["detect", str(never), str(videos["long"]), "--live", "--timeout", "1.5", "--json"]) == 3
+    assert json.loads(capsys.readouterr().out)["detected"] is False
+    assert 1.5 <= time.monotonic() - started < 20
+
+
+def test_a_live_stream_that_stops_is_an_error_with_the_csv_kept(tiny_folder, videos, tmp_path):
+    result = cli("run", tiny_folder, videos["ref"], "--live", "--prompt", "melting:b", "--out", tmp_path / "s")
+    assert result.returncode == 1 and "stopped delivering frames" in result.stderr
+    assert read_series(tmp_path / "s" / "series.csv")
