@@ -1,4 +1,5 @@
 """Prompt sets shipped with cookstate (data only; the loader is cookstate.runtime.prompts)."""
+
 from pathlib import Path
 
 PAPER_PROMPTS = Path(__file__).with_name("paper.toml")

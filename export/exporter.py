@@ -4,6 +4,7 @@ The folder holds the image tower as ONNX (fp32, optionally int8), the text tower
 L2-normalised text embeddings per prompt set, and manifest.json with everything the torch-free
 runtime needs to reproduce open_clip's preprocessing and scores exactly.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -15,9 +16,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
-
 from cookstate.runtime.errors import CookstateError
-from cookstate.runtime.manifest import FORMAT, RANDOM_WEIGHTS_WARNING, sha256_file, write_manifest
+from cookstate.runtime.files import sha256_file
+from cookstate.runtime.manifest import FORMAT, RANDOM_WEIGHTS_WARNING, write_manifest
 from cookstate.runtime.preprocess import Preprocessor, Region
 from cookstate.runtime.prompts import ROLES, default_prompt_file, load_prompt_file
 
@@ -128,11 +129,13 @@ def check_images(count: int = 4, seed: int = 0) -> list[np.ndarray]:
     frames = []
     yy, xx = np.mgrid[0:480, 0:640].astype(np.float32)
     for _ in range(count):
-        base = np.stack([xx / 640 * rng.uniform(80, 255), yy / 480 * rng.uniform(80, 255),
-                         np.full_like(xx, rng.uniform(0, 255))], axis=-1)
+        base = np.stack(
+            [xx / 640 * rng.uniform(80, 255), yy / 480 * rng.uniform(80, 255), np.full_like(xx, rng.uniform(0, 255))],
+            axis=-1,
+        )
         for _disc in range(6):
             cx, cy, radius = rng.uniform(0, 640), rng.uniform(0, 480), rng.uniform(20, 160)
-            mask = (xx - cx) ** 2 + (yy - cy) ** 2 < radius ** 2
+            mask = (xx - cx) ** 2 + (yy - cy) ** 2 < radius**2
             base[mask] = rng.uniform(0, 255, size=3)
         base += rng.normal(0, 12, size=base.shape)
         frames.append(np.clip(base, 0, 255).astype(np.uint8))
@@ -168,8 +171,14 @@ def _export_onnx(module, example, path: Path, input_name: str) -> None:
     torch.backends.mha.set_fastpath_enabled(False)
     with torch.no_grad():
         torch.onnx.export(
-            module, (example,), str(path), dynamo=False, opset_version=OPSET, do_constant_folding=True,
-            input_names=[input_name], output_names=["embedding"],
+            module,
+            (example,),
+            str(path),
+            dynamo=False,
+            opset_version=OPSET,
+            do_constant_folding=True,
+            input_names=[input_name],
+            output_names=["embedding"],
             dynamic_axes={input_name: {0: "batch"}, "embedding": {0: "batch"}},
         )
 
@@ -204,15 +213,15 @@ def quantize_int8(fp32_path: Path, int8_path: Path) -> None:
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     # MatMul/Gemm only, signed weights: int8 convolutions and unsigned weights are slower on CPUs here.
-    quantize_dynamic(str(fp32_path), str(int8_path), op_types_to_quantize=["MatMul", "Gemm"],
-                     weight_type=QuantType.QInt8)
+    quantize_dynamic(
+        str(fp32_path), str(int8_path), op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8
+    )
 
 
 def _text_tower_facts(model, tokenizer) -> dict | None:
     """What the runtime's tokenizer must match; None where the model does not use CLIP's BPE."""
-    from open_clip.tokenizer import SimpleTokenizer
-
     from cookstate.runtime.tokenizer import vocab_sha256
+    from open_clip.tokenizer import SimpleTokenizer
 
     if type(tokenizer) is not SimpleTokenizer or getattr(tokenizer, "reduction_fn", None) is not None:
         return None
@@ -266,8 +275,10 @@ def export_model(
     tokenizer = open_clip.get_tokenizer(model_name)
     text_facts = _text_tower_facts(model, tokenizer) if text_encoder else None
     if text_encoder and text_facts is None:
-        log(f"cookstate: note: {model_name} does not use CLIP's BPE tokenizer; no text tower exported, "
-            "so new prompts need the exporter")
+        log(
+            f"cookstate: note: {model_name} does not use CLIP's BPE tokenizer; no text tower exported, "
+            "so new prompts need the exporter"
+        )
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
@@ -292,7 +303,9 @@ def export_model(
             log(f"  int8 vs fp32 embedding cosine (min over check images): {cosine:.5f}")
             image_encoders["int8"] = {"file": IMAGE_INT8, "input": "image", "min_cosine_vs_fp32": cosine}
 
-        sentences = [getattr(pair, role) for styles in prompt_sets.values() for pair in styles.values() for role in ROLES]
+        sentences = [
+            getattr(pair, role) for styles in prompt_sets.values() for pair in styles.values() for role in ROLES
+        ]
         tokens = tokenizer(sentences).numpy().astype(np.int64)
         with torch.no_grad():
             text_embeddings = text_tower(torch.from_numpy(tokens)).numpy().astype(np.float32)
@@ -309,13 +322,12 @@ def export_model(
         for change, styles in prompt_sets.items():
             rows = [[pair.name.split(":")[1], role, getattr(pair, role)] for pair in styles.values() for role in ROLES]
             name = f"prompts/{change}.npy"
-            np.save(work / name, text_embeddings[row:row + len(rows)])
+            np.save(work / name, text_embeddings[row : row + len(rows)])
             row += len(rows)
             manifest_sets[change] = {"file": name, "model_id": model_id, "rows": rows}
 
         import onnx
         import onnxruntime
-
         from cookstate.runtime import __version__
 
         manifest = {
@@ -332,9 +344,14 @@ def export_model(
             "text_encoder": text_facts,
             "prompt_sets": manifest_sets,
             "opset": OPSET,
-            "tools": {"torch": torch.__version__, "open_clip": open_clip.__version__, "onnx": onnx.__version__,
-                      "onnxruntime": onnxruntime.__version__, "cookstate": __version__,
-                      "python": sys.version.split()[0]},
+            "tools": {
+                "torch": torch.__version__,
+                "open_clip": open_clip.__version__,
+                "onnx": onnx.__version__,
+                "onnxruntime": onnxruntime.__version__,
+                "cookstate": __version__,
+                "python": sys.version.split()[0],
+            },
             "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         }
         if not semantic:

@@ -1,4 +1,5 @@
 """`cookstate` command line: each command is a few lines over a function a robot program can call."""
+
 from __future__ import annotations
 
 import argparse
@@ -8,8 +9,8 @@ from pathlib import Path
 
 from .errors import CookstateError
 from .preprocess import Region
-from .session import DEFAULT_THREADS
 from .series import DEFAULT_WINDOW
+from .session import DEFAULT_THREADS
 from .sources import DEFAULT_RATE_HZ
 
 
@@ -32,7 +33,9 @@ def _add_model_args(p, prompts: bool = True) -> None:
     p.add_argument("--int8", action="store_true", help="use the int8 image encoder (export with --quantize int8)")
     p.add_argument("--threads", type=int, default=DEFAULT_THREADS, help="onnxruntime threads (default 2)")
     if prompts:
-        p.add_argument("--prompt", action="append", metavar="CHANGE:STYLE", help="prompt set entry, e.g. vaporization:b")
+        p.add_argument(
+            "--prompt", action="append", metavar="CHANGE:STYLE", help="prompt set entry, e.g. vaporization:b"
+        )
         p.add_argument("--positive", action="append", metavar="TEXT", help="ad-hoc positive sentence")
         p.add_argument("--negative", action="append", metavar="TEXT", help="ad-hoc negative sentence")
 
@@ -50,10 +53,18 @@ def cmd_export(args) -> int:
     pretrained = None if args.pretrained in (None, "none") else args.pretrained
     if args.pretrained is None and args.checkpoint is None:
         pretrained = "openai"
-    export_model(args.model, args.out, pretrained=pretrained, checkpoint=args.checkpoint, prompts_file=args.prompts,
-                 quantize=args.quantize, text_encoder=args.text_encoder, overwrite=args.overwrite,
-                 model_config=args.model_config,
-                 log=lambda m: print(m, file=sys.stderr))
+    export_model(
+        args.model,
+        args.out,
+        pretrained=pretrained,
+        checkpoint=args.checkpoint,
+        prompts_file=args.prompts,
+        quantize=args.quantize,
+        text_encoder=args.text_encoder,
+        overwrite=args.overwrite,
+        model_config=args.model_config,
+        log=lambda m: print(m, file=sys.stderr),
+    )
     return 0
 
 
@@ -74,8 +85,10 @@ def cmd_score(args) -> int:
             if args.json:
                 _print_json(record)
             else:
-                print(f"{record['image']}  {record['region']:<10} {record['prompt']:<18} p_pos={record['p_pos']:.4f}  "
-                      f"cos_pos={record['cos_pos']:+.4f} cos_neg={record['cos_neg']:+.4f}")
+                print(
+                    f"{record['image']}  {record['region']:<10} {record['prompt']:<18} p_pos={record['p_pos']:.4f}  "
+                    f"cos_pos={record['cos_pos']:+.4f} cos_neg={record['cos_neg']:+.4f}"
+                )
     return 1 if failures else 0
 
 
@@ -94,8 +107,11 @@ def _source(args):
 
 
 def _print_event(event) -> None:
-    print(f"event: {event.prompt} in {event.region} changed at t={event.t:.2f} s "
-          f"(value {event.value:.4f} >= threshold {event.threshold:.4f})", flush=True)
+    print(
+        f"event: {event.prompt} in {event.region} changed at t={event.t:.2f} s "
+        f"(value {event.value:.4f} >= threshold {event.threshold:.4f})",
+        flush=True,
+    )
 
 
 def cmd_run(args) -> int:
@@ -109,9 +125,18 @@ def cmd_run(args) -> int:
         raise CookstateError("run needs --prompt CHANGE:STYLE (or --positive/--negative, or --recognizer)")
     regions = [Region.parse(r) for r in args.region or []]
     with _source(args) as source:
-        result = record_series(model, source, regions, prompts, args.out, window=args.window,
-                               recognizers=recognizers, on_event=_print_event, timeout_s=args.timeout,
-                               progress=not args.live and sys.stderr.isatty())
+        result = record_series(
+            model,
+            source,
+            regions,
+            prompts,
+            args.out,
+            window=args.window,
+            recognizers=recognizers,
+            on_event=_print_event,
+            timeout_s=args.timeout,
+            progress=not args.live and sys.stderr.isatty(),
+        )
     print(f"wrote {result.series_path}: {result.samples} frames ({result.status})", file=sys.stderr)
     if result.error:
         print(f"cookstate: error: {result.error}", file=sys.stderr)
@@ -137,8 +162,14 @@ def cmd_select(args) -> int:
         model = _model(args)
         prompts = _prompts(args, model) or model.prompt_names
         with _source(args) as source:
-            result = record_series(model, source, [Region.parse(r) for r in args.region or []], prompts, args.out,
-                                   progress=sys.stderr.isatty())
+            result = record_series(
+                model,
+                source,
+                [Region.parse(r) for r in args.region or []],
+                prompts,
+                args.out,
+                progress=sys.stderr.isatty(),
+            )
         if result.error:
             raise CookstateError(result.error)
         args.series = args.out
@@ -158,11 +189,15 @@ def cmd_select(args) -> int:
 def cmd_calibrate(args) -> int:
     from .experiment import recognizer_from_table
 
-    recognizer = recognizer_from_table(_table(args.series), args.at, args.region, args.prompt, args.window, args.discrete)
+    recognizer = recognizer_from_table(
+        _table(args.series), args.at, args.region, args.prompt, args.window, args.discrete
+    )
     recognizer.ignore_first = args.ignore_first
     recognizer.save(args.out)
-    print(f"wrote {args.out}: {recognizer.prompt} on {recognizer.region}, threshold {recognizer.threshold:.6f}",
-          file=sys.stderr)
+    print(
+        f"wrote {args.out}: {recognizer.prompt} on {recognizer.region}, threshold {recognizer.threshold:.6f}",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -190,9 +225,18 @@ def cmd_detect(args) -> int:
 
         out = args.out or tempfile.mkdtemp(prefix="cookstate-detect-")
         with _source(args) as source:
-            result = record_series(_model(args), source, [], [], out, window=recognizer.window,
-                                   recognizers=[recognizer], on_event=None if args.json else _print_event,
-                                   stop_when_detected=True, timeout_s=args.timeout)
+            result = record_series(
+                _model(args),
+                source,
+                [],
+                [],
+                out,
+                window=recognizer.window,
+                recognizers=[recognizer],
+                on_event=None if args.json else _print_event,
+                stop_when_detected=True,
+                timeout_s=args.timeout,
+            )
         if result.error:
             print(f"cookstate: error: {result.error}", file=sys.stderr)
         detected, status = recognizer.detected_at, result.status
@@ -245,16 +289,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("export", help="open_clip model -> ONNX model folder (dev machine, needs torch)")
     p.add_argument("--model", default="ViT-B-32", help="open_clip architecture (default ViT-B-32)")
-    p.add_argument("--model-config", metavar="JSON", help="open_clip config of an architecture open_clip lacks; "
-                   "the model is named after the file")
+    p.add_argument(
+        "--model-config",
+        metavar="JSON",
+        help="open_clip config of an architecture open_clip lacks; the model is named after the file",
+    )
     weights = p.add_mutually_exclusive_group()
-    weights.add_argument("--pretrained", metavar="TAG", help="open_clip tag (default openai), or 'none' for random weights")
+    weights.add_argument(
+        "--pretrained", metavar="TAG", help="open_clip tag (default openai), or 'none' for random weights"
+    )
     weights.add_argument("--checkpoint", metavar="FILE", help="local open_clip state dict (.pt, .bin, .safetensors)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--prompts", metavar="FILE", help="TOML prompt sets (default: the paper's)")
     p.add_argument("--quantize", choices=["int8"])
-    p.add_argument("--text-encoder", action=argparse.BooleanOptionalAction, default=True,
-                   help="also export the text tower, so the robot can embed new sentences (default on)")
+    p.add_argument(
+        "--text-encoder",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also export the text tower, so the robot can embed new sentences (default on)",
+    )
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=cmd_export)
 

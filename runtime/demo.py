@@ -3,6 +3,7 @@
 Export (pretrained weights where they can be had, else random weights with a loud warning), draw a
 video of a pot coming to the boil, score a photo, run the video, select, calibrate, detect, plot.
 """
+
 from __future__ import annotations
 
 import sys
@@ -35,8 +36,13 @@ def draw_pot_frame(t: float, rng: np.random.Generator, boil_at: float = SAMPLE_B
     return np.clip(frame + noise, 0, 255).astype(np.uint8)
 
 
-def make_sample_video(path: str | Path, seconds: float = SAMPLE_SECONDS, fps: int = SAMPLE_FPS,
-                      boil_at: float = SAMPLE_BOIL_AT, seed: int = 0) -> Path:
+def make_sample_video(
+    path: str | Path,
+    seconds: float = SAMPLE_SECONDS,
+    fps: int = SAMPLE_FPS,
+    boil_at: float = SAMPLE_BOIL_AT,
+    seed: int = 0,
+) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (640, 480))
@@ -60,8 +66,10 @@ def _export(folder: Path, log) -> None:
     try:
         export_model("ViT-B-32", folder, pretrained="openai", quantize="int8", overwrite=True, log=log)
     except CookstateError as exc:
-        log(f"\n{'!' * 78}\n! no pretrained weights could be had ({str(exc)[:160]}...)\n"
-            f"! FALLING BACK TO RANDOM WEIGHTS: every number below proves the machinery, NOT recognition.\n{'!' * 78}\n")
+        log(
+            f"\n{'!' * 78}\n! no pretrained weights could be had ({str(exc)[:160]}...)\n"
+            f"! FALLING BACK TO RANDOM WEIGHTS: every number below proves the machinery, NOT recognition.\n{'!' * 78}\n"
+        )
         export_model("ViT-B-32", folder, pretrained=None, quantize="int8", overwrite=True, log=log)
 
 

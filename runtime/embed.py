@@ -1,4 +1,5 @@
 """`cookstate embed`: add prompt sets to a model folder on the robot, with the ONNX text tower."""
+
 from __future__ import annotations
 
 import hashlib
@@ -8,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CookstateError
-from .manifest import atomic_write_bytes, read_manifest, sha256_file, verify_files, write_manifest
+from .files import atomic_write_bytes, sha256_file
+from .manifest import read_manifest, verify_files, write_manifest
 from .prompts import ROLES, load_prompt_file
 from .text import TextEncoder
 
@@ -36,8 +38,12 @@ def embed_prompt_file(folder: str | Path, prompts_file: str | Path, threads: int
         if old is not None and old != name:
             superseded.append(old)
             manifest["files"].pop(old, None)
-        manifest["prompt_sets"][change] = {"file": name, "model_id": manifest["model_id"], "rows": rows,
-                                           "embedded_by": "cookstate embed (ONNX text tower)"}
+        manifest["prompt_sets"][change] = {
+            "file": name,
+            "model_id": manifest["model_id"],
+            "rows": rows,
+            "embedded_by": "cookstate embed (ONNX text tower)",
+        }
         manifest["files"][name] = sha256_file(folder / name)
         written.append(change)
     if not written:

@@ -1,16 +1,12 @@
 """The paper's experiment: rank prompts by LA slope, calibrate on a reference, detect on unknown videos."""
+
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
 from .errors import CookstateError
+from .files import read_toml
 from .preprocess import Region
 from .recognizer import Recognizer, calibrate
 from .series import DEFAULT_WINDOW, la_slope
@@ -35,8 +31,14 @@ def best_prompt(table: SeriesTable, region: str) -> str:
     raise CookstateError(f"{table.path} has no series for region {region!r}")
 
 
-def recognizer_from_table(table: SeriesTable, annotated: float, region: str, prompt: str | None = None,
-                          window: int = DEFAULT_WINDOW, discrete: bool = False) -> Recognizer:
+def recognizer_from_table(
+    table: SeriesTable,
+    annotated: float,
+    region: str,
+    prompt: str | None = None,
+    window: int = DEFAULT_WINDOW,
+    discrete: bool = False,
+) -> Recognizer:
     """calibrate() with what the run recorded beside the series: model, region box, sentences."""
     prompt = prompt or best_prompt(table, region)
     series = table.get(region, prompt)
@@ -44,10 +46,16 @@ def recognizer_from_table(table: SeriesTable, annotated: float, region: str, pro
     sentences = meta.get("prompts", {}).get(prompt, {})
     adhoc = prompt.startswith("adhoc:")
     return calibrate(
-        series, annotated, window=window, discrete=discrete,
-        model=meta.get("model"), model_dir=meta.get("model_dir"), semantic=meta.get("semantic"),
+        series,
+        annotated,
+        window=window,
+        discrete=discrete,
+        model=meta.get("model"),
+        model_dir=meta.get("model_dir"),
+        semantic=meta.get("semantic"),
         box=meta.get("regions", {}).get(region),
-        positive=sentences.get("positive") if adhoc else None, negative=sentences.get("negative") if adhoc else None,
+        positive=sentences.get("positive") if adhoc else None,
+        negative=sentences.get("negative") if adhoc else None,
     )
 
 
@@ -77,19 +85,16 @@ class EvaluationPlan:
     @classmethod
     def load(cls, path: str | Path) -> "EvaluationPlan":
         path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise CookstateError(f"evaluation file {path} does not exist") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise CookstateError(f"evaluation file {path} is not valid TOML: {exc}") from None
+        data = read_toml(path, "evaluation file")
         base = path.parent
 
         def video(entry: dict, what: str) -> Video:
             try:
-                return Video(str(entry.get("name", Path(entry["video"]).stem)), base / entry["video"], float(entry["annotated"]))
+                return Video(
+                    str(entry.get("name", Path(entry["video"]).stem)), base / entry["video"], float(entry["annotated"])
+                )
             except (KeyError, TypeError, ValueError):
-                raise CookstateError(f"{path}: {what} needs video = \"FILE\" and annotated = SECONDS") from None
+                raise CookstateError(f'{path}: {what} needs video = "FILE" and annotated = SECONDS') from None
 
         try:
             regions = [Region(name, *[int(v) for v in box]) for name, box in data["regions"].items()]
@@ -97,15 +102,21 @@ class EvaluationPlan:
             reference = video(data["reference"], "[reference]")
         except (KeyError, TypeError, ValueError) as exc:
             raise CookstateError(
-                f"{path}: needs [regions] NAME = [x, y, w, h], prompts = [\"CHANGE:STYLE\", ...] and [reference] ({exc})"
+                f'{path}: needs [regions] NAME = [x, y, w, h], prompts = ["CHANGE:STYLE", ...] and [reference] ({exc})'
             ) from None
         unknown = [video(entry, f"[[unknown]] #{i + 1}") for i, entry in enumerate(data.get("unknown", []))]
         if not unknown:
             raise CookstateError(f"{path}: list the unknown videos as [[unknown]] tables")
         return cls(
-            path=path, regions=regions, prompts=prompts, reference=reference, unknown=unknown,
-            rate_hz=float(data.get("rate", 10.0)), window=int(data.get("window", DEFAULT_WINDOW)),
-            discrete=bool(data.get("discrete", False)), ignore_first=float(data.get("ignore_first", 0.0)),
+            path=path,
+            regions=regions,
+            prompts=prompts,
+            reference=reference,
+            unknown=unknown,
+            rate_hz=float(data.get("rate", 10.0)),
+            window=int(data.get("window", DEFAULT_WINDOW)),
+            discrete=bool(data.get("discrete", False)),
+            ignore_first=float(data.get("ignore_first", 0.0)),
             model_dir=base / data["model"] if "model" in data else None,
         )
 
@@ -130,8 +141,10 @@ def _reusable(folder: Path, model, video: Path, plan: EvaluationPlan) -> bool:
 
     meta = read_run_meta(folder / "series.csv")
     return (
-        meta.get("status") == "complete" and meta.get("model") == model.model_id
-        and meta.get("video") == str(video) and meta.get("rate_hz") == plan.rate_hz
+        meta.get("status") == "complete"
+        and meta.get("model") == model.model_id
+        and meta.get("video") == str(video)
+        and meta.get("rate_hz") == plan.rate_hz
         and meta.get("regions") == {r.name: [r.x, r.y, r.w, r.h] for r in plan.regions}
         and list(meta.get("prompts", {})) == plan.prompts
     )
@@ -149,7 +162,9 @@ def evaluate(plan: EvaluationPlan, model, out_dir: str | Path, progress: bool = 
         if not _reusable(folder, model, video.path, plan):
             log(f"scoring {video.path} ...")
             with VideoSource(video.path, plan.rate_hz) as source:
-                result = record_series(model, source, plan.regions, plan.prompts, folder, plan.window, progress=progress)
+                result = record_series(
+                    model, source, plan.regions, plan.prompts, folder, plan.window, progress=progress
+                )
             if result.status != "complete":
                 raise CookstateError(result.error or f"scoring {video.path} stopped: {result.status}")
         return read_series(folder)
@@ -167,11 +182,21 @@ def evaluate(plan: EvaluationPlan, model, out_dir: str | Path, progress: bool = 
             recognizer.ignore_first = plan.ignore_first
             series = table.get(recognizer.region, recognizer.prompt)
             detected = recognizer.detect(series.t, series.p_pos)
-            rows.append({
-                "condition": f"{recognizer.prompt}@{recognizer.region}", "region": recognizer.region,
-                "prompt": recognizer.prompt, "video": video.name, "annotated": video.annotated,
-                "detected": detected, "diff": None if detected is None else abs(detected - video.annotated),
-                "threshold": recognizer.threshold,
-                "slope": next(r["slope"] for r in ranking if r["region"] == recognizer.region and r["prompt"] == recognizer.prompt),
-            })
+            rows.append(
+                {
+                    "condition": f"{recognizer.prompt}@{recognizer.region}",
+                    "region": recognizer.region,
+                    "prompt": recognizer.prompt,
+                    "video": video.name,
+                    "annotated": video.annotated,
+                    "detected": detected,
+                    "diff": None if detected is None else abs(detected - video.annotated),
+                    "threshold": recognizer.threshold,
+                    "slope": next(
+                        r["slope"]
+                        for r in ranking
+                        if r["region"] == recognizer.region and r["prompt"] == recognizer.prompt
+                    ),
+                }
+            )
     return rows

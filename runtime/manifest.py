@@ -2,16 +2,14 @@
 
 The exporter writes it, `cookstate embed` extends it, the runtime verifies every file against it.
 """
+
 from __future__ import annotations
 
-import hashlib
-import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 from .errors import CookstateError
+from .files import read_json, sha256_file, write_json
 
 MANIFEST = "manifest.json"
 FORMAT = "cookstate-model/1"
@@ -21,33 +19,8 @@ RANDOM_WEIGHTS_WARNING = (
 )
 
 
-def sha256_file(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write via a temporary file in the same folder and rename, so a crash never leaves half a file."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes files private; model folders are shared with other users
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_manifest(folder: str | Path, manifest: dict[str, Any]) -> None:
-    atomic_write_bytes(Path(folder) / MANIFEST, (json.dumps(manifest, indent=2) + "\n").encode("utf-8"))
+    write_json(Path(folder) / MANIFEST, manifest)
 
 
 def read_manifest(folder: str | Path) -> dict[str, Any]:
@@ -55,12 +28,7 @@ def read_manifest(folder: str | Path) -> dict[str, Any]:
     path = folder / MANIFEST
     if not folder.is_dir():
         raise CookstateError(f"model folder {folder} does not exist (make one with `cookstate export`)")
-    try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CookstateError(f"{path} is missing: {folder} is not a cookstate model folder") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CookstateError(f"{path} is not valid JSON: {exc}") from None
+    manifest = read_json(path, "manifest", missing=f"is missing: {folder} is not a cookstate model folder")
     if manifest.get("format") != FORMAT:
         raise CookstateError(f"{path}: format {manifest.get('format')!r} is not {FORMAT!r}")
     return manifest

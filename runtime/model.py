@@ -1,9 +1,10 @@
 """The frame path: crop -> open_clip preprocessing -> one batched ONNX encode -> cosine -> softmax.
 
-    model = Model("models/vit-b-32", precision="int8", threads=2)
-    scores = model.score(frame_bgr, regions=[Region("entire", 80, 40, 400, 360)], prompts=["vaporization:b"])
-    scores.p_pos[region_index, prompt_index]
+model = Model("models/vit-b-32", precision="int8", threads=2)
+scores = model.score(frame_bgr, regions=[Region("entire", 80, 40, 400, 360)], prompts=["vaporization:b"])
+scores.p_pos[region_index, prompt_index]
 """
+
 from __future__ import annotations
 
 import hashlib

@@ -1,5 +1,6 @@
 """`cookstate plot`: the paper's figures. Needs matplotlib (pip install 'cookstate[plot]'); the rest of
 the runtime never imports it."""
+
 from __future__ import annotations
 
 import importlib
@@ -35,8 +36,13 @@ def frame_at(video: str | Path, t: float) -> np.ndarray | None:
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB) if ok else None
 
 
-def plot_series(series_path, out, recognizer: str | Path | None = None, annotated: float | None = None,
-                video: str | Path | None = None) -> Path:
+def plot_series(
+    series_path,
+    out,
+    recognizer: str | Path | None = None,
+    annotated: float | None = None,
+    video: str | Path | None = None,
+) -> Path:
     plt = _pyplot()
     table = read_series(series_path)
     meta = table.meta
@@ -57,9 +63,15 @@ def plot_series(series_path, out, recognizer: str | Path | None = None, annotate
     for (region, prompt), s in table.series.items():
         window = rec.window if rec is not None else int(meta.get("window", 10))
         discrete = rec.discrete if rec is not None else False
-        line, = axis.plot(s.t, s.p_pos, lw=0.8, alpha=0.45, marker="o" if discrete else None, ms=3)
+        (line,) = axis.plot(s.t, s.p_pos, lw=0.8, alpha=0.45, marker="o" if discrete else None, ms=3)
         if not discrete:
-            axis.plot(s.t, smoothed(s.p_pos, window), lw=2, color=line.get_color(), label=f"{prompt} @ {region} (SMA {window})")
+            axis.plot(
+                s.t,
+                smoothed(s.p_pos, window),
+                lw=2,
+                color=line.get_color(),
+                label=f"{prompt} @ {region} (SMA {window})",
+            )
         else:
             line.set_label(f"{prompt} @ {region} (raw)")
     if rec is not None:

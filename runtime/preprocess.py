@@ -4,6 +4,7 @@ open_clip (shortest-edge mode) is torchvision Resize(size) on a PIL image, Cente
 ToTensor (/255) and Normalize(mean, std). The resampling is PIL's: cv2's bicubic uses another kernel
 and no antialiasing, which moves pixels by tens of grey levels, so PIL does the resize here.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -99,7 +100,7 @@ class Preprocessor:
         resized = np.asarray(image)
         if self.resize_mode == "shortest":
             left, top = center_crop_offsets(target[0], target[1], self.size)
-            resized = resized[top:top + self.size, left:left + self.size]
+            resized = resized[top : top + self.size, left : left + self.size]
         return resized
 
     def __call__(self, frame_bgr: np.ndarray, regions: list[Region]) -> np.ndarray:
@@ -115,7 +116,7 @@ class Preprocessor:
             self._batch = np.empty((len(regions), 3, self.size, self.size), dtype=np.float32)
         batch = self._batch[: len(regions)]
         for index, region in enumerate(regions):
-            crop = frame_bgr[region.y:region.y + region.h, region.x:region.x + region.w]
+            crop = frame_bgr[region.y : region.y + region.h, region.x : region.x + region.w]
             rgb = self._resize_rgb(cv2.cvtColor(crop, cv2.COLOR_BGR2RGB))
             for channel in range(3):
                 np.take(self._lut[channel], rgb[:, :, channel], out=batch[index, channel])

@@ -1,16 +1,12 @@
 """Prompt sets: a positive and a negative sentence per state change and style, named CHANGE:STYLE."""
+
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - exercised only on Python 3.10
-    import tomli as tomllib
-
 from .errors import CookstateError
+from .files import read_toml
 
 ROLES = ("positive", "negative")
 
@@ -36,12 +32,7 @@ def split_name(name: str) -> tuple[str, str]:
 def load_prompt_file(path: str | Path) -> dict[str, dict[str, PromptPair]]:
     """Read a TOML prompt file: {change: {style: PromptPair}}, in file order."""
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CookstateError(f"prompt file {path} does not exist") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise CookstateError(f"prompt file {path} is not valid TOML: {exc}") from None
+    data = read_toml(path, "prompt file")
     sets: dict[str, dict[str, PromptPair]] = {}
     for change, table in data.items():
         if not isinstance(table, dict) or ":" in change:

@@ -1,14 +1,14 @@
 """Online recognisers: fed one score (or one frame) at a time, they report the state change once.
 
-    recognizer = Recognizer.load("boil.json")
-    watcher = Watcher(model, [recognizer])          # several recognisers share one encode per region
-    for t, frame in camera:
-        for event in watcher.feed(t, frame):
-            print(event.prompt, "changed at", event.t)
+recognizer = Recognizer.load("boil.json")
+watcher = Watcher(model, [recognizer])          # several recognisers share one encode per region
+for t, frame in camera:
+    for event in watcher.feed(t, frame):
+        print(event.prompt, "changed at", event.t)
 """
+
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -16,7 +16,7 @@ from typing import Sequence
 import numpy as np
 
 from .errors import CookstateError
-from .manifest import atomic_write_bytes
+from .files import read_json, write_json
 from .preprocess import Region
 from .prompts import PromptPair, prompt_label
 from .series import DEFAULT_WINDOW, RollingMean, check_window, first_crossing, smoothed, threshold_at
@@ -92,20 +92,18 @@ class Recognizer:
 
     def to_json(self) -> dict:
         data = {k: v for k, v in asdict(self).items() if not k.startswith("_") and k != "detected_at"}
-        return {k: data[k] for k in RECOGNIZER_KEYS} | {k: v for k, v in data.items() if k not in RECOGNIZER_KEYS and v is not None}
+        return {k: data[k] for k in RECOGNIZER_KEYS} | {
+            k: v for k, v in data.items() if k not in RECOGNIZER_KEYS and v is not None
+        }
 
     def save(self, path: str | Path) -> None:
-        atomic_write_bytes(Path(path), (json.dumps(self.to_json(), indent=2) + "\n").encode("utf-8"))
+        write_json(path, self.to_json())
 
     @classmethod
     def load(cls, path: str | Path) -> "Recognizer":
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise CookstateError(f"recognizer {path} does not exist (make one with `cookstate calibrate`)") from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise CookstateError(f"recognizer {path} is not valid JSON: {exc}") from None
+        data = read_json(path, "recognizer", missing="does not exist (make one with `cookstate calibrate`)")
+        if not isinstance(data, dict):
+            raise CookstateError(f"recognizer {path} is not a JSON object")
         missing = [k for k in RECOGNIZER_KEYS if k not in data]
         if missing:
             raise CookstateError(f"recognizer {path} lacks {', '.join(missing)}")
@@ -122,8 +120,15 @@ def calibrate(
 ) -> Recognizer:
     """Threshold = the SMA (raw value if discrete) at the last sample at or before the annotated time."""
     threshold = threshold_at(series.t, smoothed(series.p_pos, window, discrete), annotated)
-    return Recognizer(threshold=threshold, region=series.region, prompt=series.prompt, window=window,
-                      discrete=discrete, annotated=float(annotated), **recognizer_fields)
+    return Recognizer(
+        threshold=threshold,
+        region=series.region,
+        prompt=series.prompt,
+        window=window,
+        discrete=discrete,
+        annotated=float(annotated),
+        **recognizer_fields,
+    )
 
 
 class Watcher:
@@ -146,7 +151,9 @@ class Watcher:
         self.regions = list(boxes.values())
         self.prompts = list(dict.fromkeys(r.prompt_pair for r in self.recognizers))
         names = [prompt_label(p) for p in self.prompts]
-        self._index = [([b.name for b in self.regions].index(r.region), names.index(r.prompt)) for r in self.recognizers]
+        self._index = [
+            ([b.name for b in self.regions].index(r.region), names.index(r.prompt)) for r in self.recognizers
+        ]
         self.last_scores = None
 
     def feed(self, t: float, frame_bgr: np.ndarray) -> list[Event]:

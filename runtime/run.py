@@ -1,4 +1,5 @@
 """Score a video (file or live) frame by frame into series.csv, watching recognisers as it goes."""
+
 from __future__ import annotations
 
 import sys
@@ -65,13 +66,23 @@ def record_series(
     labels = [prompt_label(p) for p in prompts]
     means = {(r.name, label): RollingMean(window) for r in regions for label in labels}
     meta = {
-        "video": str(source.source), "live": source.live, "rate_hz": source.rate_hz, "window": window,
-        "model_dir": str(model.folder), "model": model.model_id, "model_name": model.manifest["model"],
-        "precision": model.precision, "semantic": model.semantic,
+        "video": str(source.source),
+        "live": source.live,
+        "rate_hz": source.rate_hz,
+        "window": window,
+        "model_dir": str(model.folder),
+        "model": model.model_id,
+        "model_name": model.manifest["model"],
+        "precision": model.precision,
+        "semantic": model.semantic,
         "regions": {r.name: [r.x, r.y, r.w, r.h] for r in regions},
-        "prompts": {pair.name: {"positive": pair.positive, "negative": pair.negative}
-                    for pair in (p if isinstance(p, PromptPair) else model.prompt_sentences(p) for p in prompts)},
-        "started": datetime.now(timezone.utc).isoformat(timespec="seconds"), "status": "running", "samples": 0,
+        "prompts": {
+            pair.name: {"positive": pair.positive, "negative": pair.negative}
+            for pair in (p if isinstance(p, PromptPair) else model.prompt_sentences(p) for p in prompts)
+        },
+        "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "status": "running",
+        "samples": 0,
     }
     if not model.semantic:
         meta["warning"] = RANDOM_WEIGHTS_WARNING
@@ -110,8 +121,10 @@ def record_series(
                 result.status = "complete"
                 if source.live:  # a camera or stream does not end by itself
                     result.status = "error"
-                    result.error = (f"live source {source.source} stopped delivering frames after "
-                                    f"{result.samples} samples; {out_dir / SERIES} holds them")
+                    result.error = (
+                        f"live source {source.source} stopped delivering frames after "
+                        f"{result.samples} samples; {out_dir / SERIES} holds them"
+                    )
             if source.ended_early:
                 result.status = "error"
                 result.error = (
@@ -124,17 +137,22 @@ def record_series(
             result.status, result.error = "error", str(exc)
         finally:
             writer.close()
-            meta.update(status=result.status, samples=result.samples, error=result.error,
-                        finished=datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                        events=[e.__dict__ for e in result.events])
+            meta.update(
+                status=result.status,
+                samples=result.samples,
+                error=result.error,
+                finished=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                events=[e.__dict__ for e in result.events],
+            )
             write_run_meta(out_dir, meta)
             if progress:
                 sys.stderr.write("\n")
     return result
 
 
-def score_images(model: Model, paths: Iterable[str | Path], regions: Sequence[Region] | None,
-                 prompts: Sequence[str | PromptPair]):
+def score_images(
+    model: Model, paths: Iterable[str | Path], regions: Sequence[Region] | None, prompts: Sequence[str | PromptPair]
+):
     """Yields (path, FrameScores or None, error message or None) per image; a bad image does not stop the rest."""
     from .sources import read_image
 

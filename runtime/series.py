@@ -10,6 +10,7 @@ Definitions (the README states the same):
 Window means use math.fsum, which is exactly rounded, so a batch computation, the online recognizer
 and an independent check agree to the last bit and ties at the threshold are decided the same way.
 """
+
 from __future__ import annotations
 
 import math
@@ -50,7 +51,7 @@ class RollingMean:
 def sma(values: Sequence[float], window: int = DEFAULT_WINDOW) -> np.ndarray:
     window = check_window(window)
     values = [float(v) for v in values]
-    return np.array([window_mean(values[max(0, i - window + 1):i + 1]) for i in range(len(values))])
+    return np.array([window_mean(values[max(0, i - window + 1) : i + 1]) for i in range(len(values))])
 
 
 def smoothed(values: Sequence[float], window: int = DEFAULT_WINDOW, discrete: bool = False) -> np.ndarray:
@@ -75,9 +76,7 @@ def threshold_at(t: Sequence[float], smoothed_values: Sequence[float], annotated
         raise CookstateError("cannot calibrate on an empty series")
     index = int(np.searchsorted(t, annotated, side="right")) - 1
     if index < 0:
-        raise CookstateError(
-            f"annotated time {annotated} s lies before the first sample of the reference ({t[0]} s)"
-        )
+        raise CookstateError(f"annotated time {annotated} s lies before the first sample of the reference ({t[0]} s)")
     return float(smoothed_values[index])
 
 

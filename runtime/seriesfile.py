@@ -3,6 +3,7 @@
 Every row is one complete line, flushed as it is written; run.json is replaced atomically and says
 whether the run completed, was interrupted, or failed, and why.
 """
+
 from __future__ import annotations
 
 import csv
@@ -15,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CookstateError
-from .manifest import atomic_write_bytes
+from .files import write_json
 
 COLUMNS = ("t", "region", "prompt", "p_pos", "sma")
 SERIES = "series.csv"
@@ -34,7 +35,9 @@ class SeriesWriter:
     def write(self, t: float, region: str, prompt: str, p_pos: float, sma: float) -> None:
         line = io.StringIO()
         # repr of a float round-trips exactly, so numbers recomputed from the file match the run's.
-        csv.writer(line, lineterminator="\n").writerow([repr(float(t)), region, prompt, repr(float(p_pos)), repr(float(sma))])
+        csv.writer(line, lineterminator="\n").writerow(
+            [repr(float(t)), region, prompt, repr(float(p_pos)), repr(float(sma))]
+        )
         self._handle.write(line.getvalue())
         self._handle.flush()
         self.rows += 1
@@ -51,7 +54,7 @@ class SeriesWriter:
 
 
 def write_run_meta(folder: str | Path, meta: dict) -> None:
-    atomic_write_bytes(Path(folder) / RUN_META, (json.dumps(meta, indent=2) + "\n").encode("utf-8"))
+    write_json(Path(folder) / RUN_META, meta)
 
 
 def read_run_meta(series_path: str | Path) -> dict:
@@ -86,7 +89,9 @@ class SeriesTable:
             return self.series[(region, prompt)]
         except KeyError:
             have = ", ".join(f"{r}/{p}" for r, p in self.series) or "nothing"
-            raise CookstateError(f"{self.path} has no series for region {region!r} and prompt {prompt!r}; it has {have}") from None
+            raise CookstateError(
+                f"{self.path} has no series for region {region!r} and prompt {prompt!r}; it has {have}"
+            ) from None
 
 
 def read_series(path: str | Path) -> SeriesTable:

@@ -1,4 +1,5 @@
 """The one place that builds onnxruntime sessions, with options that suit a small robot PC."""
+
 from __future__ import annotations
 
 from pathlib import Path

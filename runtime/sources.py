@@ -1,4 +1,5 @@
 """Where frames come from: image files, video files sampled by timestamp, live cameras and streams."""
+
 from __future__ import annotations
 
 import time

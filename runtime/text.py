@@ -1,4 +1,5 @@
 """The torch-free text tower: CLIP's BPE tokenizer + the exported ONNX text encoder."""
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -125,6 +125,7 @@ def vocab_sha256(path: str | os.PathLike | None = None) -> str:
 # Stage 1: ftfy.fix_text (default configuration), fix_encoding excepted
 # --------------------------------------------------------------------------------------
 
+
 def _html_entity_table() -> dict[str, str]:
     """ftfy's entity table: every HTML5 name ending in ';', plus an all-caps spelling of
     each all-lowercase name (decoded to the upper-cased character) where that spelling
@@ -178,14 +179,28 @@ def _c1_table() -> dict[int, str]:
 _C1 = _c1_table()
 
 _LIGATURES = {
-    0x0132: "IJ", 0x0133: "ij",            # Dutch
-    0x0149: "\u02bcn",                      # Afrikaans 'n
-    0x01F1: "DZ", 0x01F2: "Dz", 0x01F3: "dz",
-    0x01C4: "D\u017d", 0x01C5: "D\u017e", 0x01C6: "d\u017e",
-    0x01C7: "LJ", 0x01C8: "Lj", 0x01C9: "lj",
-    0x01CA: "NJ", 0x01CB: "Nj", 0x01CC: "nj",
-    0xFB00: "ff", 0xFB01: "fi", 0xFB02: "fl", 0xFB03: "ffi", 0xFB04: "ffl",
-    0xFB05: "\u017ft", 0xFB06: "st",
+    0x0132: "IJ",
+    0x0133: "ij",  # Dutch
+    0x0149: "\u02bcn",  # Afrikaans 'n
+    0x01F1: "DZ",
+    0x01F2: "Dz",
+    0x01F3: "dz",
+    0x01C4: "D\u017d",
+    0x01C5: "D\u017e",
+    0x01C6: "d\u017e",
+    0x01C7: "LJ",
+    0x01C8: "Lj",
+    0x01C9: "lj",
+    0x01CA: "NJ",
+    0x01CB: "Nj",
+    0x01CC: "nj",
+    0xFB00: "ff",
+    0xFB01: "fi",
+    0xFB02: "fl",
+    0xFB03: "ffi",
+    0xFB04: "ffl",
+    0xFB05: "\u017ft",
+    0xFB06: "st",
 }
 
 
@@ -200,12 +215,20 @@ def _width_table() -> dict[int, str]:
 
 _WIDTH = _width_table()
 
-_QUOTES = {0x02BC: "'", 0x2018: "'", 0x2019: "'", 0x201A: "'", 0x201B: "'",
-           0x201C: '"', 0x201D: '"', 0x201E: '"', 0x201F: '"'}
+_QUOTES = {
+    0x02BC: "'",
+    0x2018: "'",
+    0x2019: "'",
+    0x201A: "'",
+    0x201B: "'",
+    0x201C: '"',
+    0x201D: '"',
+    0x201E: '"',
+    0x201F: '"',
+}
 
 _CONTROL_CHARS = dict.fromkeys(
-    [*range(0x00, 0x09), 0x0B, *range(0x0E, 0x20), 0x7F, *range(0x206A, 0x2070), 0xFEFF,
-     *range(0xFFF9, 0xFFFD)]
+    [*range(0x00, 0x09), 0x0B, *range(0x0E, 0x20), 0x7F, *range(0x206A, 0x2070), 0xFEFF, *range(0xFFF9, 0xFFFD)]
 )
 _ANSI_ESCAPE_RE = re.compile("\x1b\\[[\\d;]*[a-zA-Z]")
 _SURROGATE_RE = re.compile("[\ud800-\udfff]")
@@ -279,31 +302,99 @@ def clean_text(text: str) -> str:
 # Letters / numbers known to the `regex` module (Unicode 17.0, regex 2026.x) that
 # Python 3.11's unicodedata (Unicode 14.0) reports as unassigned.  Inclusive ranges.
 _EXTRA_LETTER_RANGES = (
-    (0x00558, 0x00558), (0x0058B, 0x0058C), (0x0088F, 0x0088F), (0x00C5C, 0x00C5C),
-    (0x00CDC, 0x00CDC), (0x01C89, 0x01C8A), (0x0208F, 0x0208F), (0x0209D, 0x0209F),
-    (0x0A7CB, 0x0A7CF), (0x0A7D2, 0x0A7D2), (0x0A7D4, 0x0A7D4), (0x0A7DA, 0x0A7DD),
-    (0x0A7E2, 0x0A7E2), (0x0A7F1, 0x0A7F1), (0x0AB6C, 0x0AB6D), (0x105C0, 0x105F3),
-    (0x107BB, 0x107BF), (0x10940, 0x10959), (0x10D4A, 0x10D65), (0x10D6F, 0x10D85),
-    (0x10EC2, 0x10EC7), (0x10ED9, 0x10EEE), (0x1123F, 0x11240), (0x11380, 0x11389),
-    (0x1138B, 0x1138B), (0x1138E, 0x1138E), (0x11390, 0x113B5), (0x113B7, 0x113B7),
-    (0x113D1, 0x113D1), (0x113D3, 0x113D3), (0x11B0A, 0x11B0A), (0x11BC0, 0x11BE0),
-    (0x11DB0, 0x11DDB), (0x11DF1, 0x11DF1), (0x11F02, 0x11F02), (0x11F04, 0x11F10),
-    (0x11F12, 0x11F33), (0x1342F, 0x1342F), (0x13441, 0x13446), (0x13460, 0x143FA),
-    (0x16100, 0x1611D), (0x16D40, 0x16D6C), (0x16EA0, 0x16EB8), (0x16EBB, 0x16ED3),
-    (0x16FF2, 0x16FF3), (0x187F8, 0x187FF), (0x18CD6, 0x18CDA), (0x18CFF, 0x18CFF),
-    (0x18D09, 0x18D20), (0x18D80, 0x18DF2), (0x18E00, 0x19191), (0x191A0, 0x191D2),
-    (0x1B123, 0x1B128), (0x1B132, 0x1B132), (0x1B155, 0x1B155), (0x1B168, 0x1B168),
-    (0x1D6A6, 0x1D6A6), (0x1DF1F, 0x1DF81), (0x1DF90, 0x1DF96), (0x1DFCD, 0x1DFFF),
-    (0x1E030, 0x1E06D), (0x1E4D0, 0x1E4EB), (0x1E5D0, 0x1E5ED), (0x1E5F0, 0x1E5F0),
-    (0x1E6C0, 0x1E6DE), (0x1E6E0, 0x1E6E2), (0x1E6E4, 0x1E6E5), (0x1E6E7, 0x1E6ED),
-    (0x1E6F0, 0x1E6F4), (0x1E6FE, 0x1E6FF), (0x2B739, 0x2B73F), (0x2B81E, 0x2B81E),
-    (0x2CEA2, 0x2CEAD), (0x2EBF0, 0x2EE5D), (0x31350, 0x33479), (0x3D000, 0x3FC3F),
+    (0x00558, 0x00558),
+    (0x0058B, 0x0058C),
+    (0x0088F, 0x0088F),
+    (0x00C5C, 0x00C5C),
+    (0x00CDC, 0x00CDC),
+    (0x01C89, 0x01C8A),
+    (0x0208F, 0x0208F),
+    (0x0209D, 0x0209F),
+    (0x0A7CB, 0x0A7CF),
+    (0x0A7D2, 0x0A7D2),
+    (0x0A7D4, 0x0A7D4),
+    (0x0A7DA, 0x0A7DD),
+    (0x0A7E2, 0x0A7E2),
+    (0x0A7F1, 0x0A7F1),
+    (0x0AB6C, 0x0AB6D),
+    (0x105C0, 0x105F3),
+    (0x107BB, 0x107BF),
+    (0x10940, 0x10959),
+    (0x10D4A, 0x10D65),
+    (0x10D6F, 0x10D85),
+    (0x10EC2, 0x10EC7),
+    (0x10ED9, 0x10EEE),
+    (0x1123F, 0x11240),
+    (0x11380, 0x11389),
+    (0x1138B, 0x1138B),
+    (0x1138E, 0x1138E),
+    (0x11390, 0x113B5),
+    (0x113B7, 0x113B7),
+    (0x113D1, 0x113D1),
+    (0x113D3, 0x113D3),
+    (0x11B0A, 0x11B0A),
+    (0x11BC0, 0x11BE0),
+    (0x11DB0, 0x11DDB),
+    (0x11DF1, 0x11DF1),
+    (0x11F02, 0x11F02),
+    (0x11F04, 0x11F10),
+    (0x11F12, 0x11F33),
+    (0x1342F, 0x1342F),
+    (0x13441, 0x13446),
+    (0x13460, 0x143FA),
+    (0x16100, 0x1611D),
+    (0x16D40, 0x16D6C),
+    (0x16EA0, 0x16EB8),
+    (0x16EBB, 0x16ED3),
+    (0x16FF2, 0x16FF3),
+    (0x187F8, 0x187FF),
+    (0x18CD6, 0x18CDA),
+    (0x18CFF, 0x18CFF),
+    (0x18D09, 0x18D20),
+    (0x18D80, 0x18DF2),
+    (0x18E00, 0x19191),
+    (0x191A0, 0x191D2),
+    (0x1B123, 0x1B128),
+    (0x1B132, 0x1B132),
+    (0x1B155, 0x1B155),
+    (0x1B168, 0x1B168),
+    (0x1D6A6, 0x1D6A6),
+    (0x1DF1F, 0x1DF81),
+    (0x1DF90, 0x1DF96),
+    (0x1DFCD, 0x1DFFF),
+    (0x1E030, 0x1E06D),
+    (0x1E4D0, 0x1E4EB),
+    (0x1E5D0, 0x1E5ED),
+    (0x1E5F0, 0x1E5F0),
+    (0x1E6C0, 0x1E6DE),
+    (0x1E6E0, 0x1E6E2),
+    (0x1E6E4, 0x1E6E5),
+    (0x1E6E7, 0x1E6ED),
+    (0x1E6F0, 0x1E6F4),
+    (0x1E6FE, 0x1E6FF),
+    (0x2B739, 0x2B73F),
+    (0x2B81E, 0x2B81E),
+    (0x2CEA2, 0x2CEAD),
+    (0x2EBF0, 0x2EE5D),
+    (0x31350, 0x33479),
+    (0x3D000, 0x3FC3F),
 )
 _EXTRA_NUMBER_RANGES = (
-    (0x10D40, 0x10D49), (0x116D0, 0x116E3), (0x11BF0, 0x11BF9), (0x11DE0, 0x11DE9),
-    (0x11F50, 0x11F59), (0x1246F, 0x1246F), (0x12475, 0x1247F), (0x12550, 0x12686),
-    (0x16130, 0x16139), (0x16D70, 0x16D79), (0x16FF4, 0x16FF6), (0x1CCF0, 0x1CCF9),
-    (0x1D2C0, 0x1D2D3), (0x1E4F0, 0x1E4F9), (0x1E5F1, 0x1E5FA),
+    (0x10D40, 0x10D49),
+    (0x116D0, 0x116E3),
+    (0x11BF0, 0x11BF9),
+    (0x11DE0, 0x11DE9),
+    (0x11F50, 0x11F59),
+    (0x1246F, 0x1246F),
+    (0x12475, 0x1247F),
+    (0x12550, 0x12686),
+    (0x16130, 0x16139),
+    (0x16D70, 0x16D79),
+    (0x16FF4, 0x16FF6),
+    (0x1CCF0, 0x1CCF9),
+    (0x1D2C0, 0x1D2D3),
+    (0x1E4F0, 0x1E4F9),
+    (0x1E5F1, 0x1E5FA),
 )
 _EXTRA_LETTER_STARTS = [a for a, _ in _EXTRA_LETTER_RANGES]
 _EXTRA_NUMBER_STARTS = [a for a, _ in _EXTRA_NUMBER_RANGES]
@@ -318,8 +409,10 @@ def _in_ranges(cp: int, starts: list[int], ranges: tuple) -> bool:
 _SKIP, _LETTER, _NUMBER, _OTHER = 0, 1, 2, 3
 
 # `regex`'s \s for str patterns (Unicode White_Space)
-_REGEX_SPACE = frozenset("\t\n\x0b\x0c\r \x85\xa0\u1680\u2000\u2001\u2002\u2003\u2004\u2005"
-                         "\u2006\u2007\u2008\u2009\u200a\u2028\u2029\u202f\u205f\u3000")
+_REGEX_SPACE = frozenset(
+    "\t\n\x0b\x0c\r \x85\xa0\u1680\u2000\u2001\u2002\u2003\u2004\u2005"
+    "\u2006\u2007\u2008\u2009\u200a\u2028\u2029\u202f\u205f\u3000"
+)
 # matched by no alternative under IGNORECASE (folds to the letter iota): dropped
 _UNMATCHABLE = frozenset("\u0345")
 
@@ -385,7 +478,7 @@ def _pretokenize(text: str) -> list[str]:
             matched = False
             for folded, _tok in _SPECIALS:
                 if _match_literal(text, i, folded):
-                    out.append(text[i:i + len(folded)])
+                    out.append(text[i : i + len(folded)])
                     i += len(folded)
                     matched = True
                     break
@@ -429,6 +522,7 @@ def _pretokenize(text: str) -> list[str]:
 # Stage 4: byte-level BPE
 # --------------------------------------------------------------------------------------
 
+
 def _byte_alphabet() -> list[tuple[int, str]]:
     """GPT-2/CLIP's reversible byte -> printable character map, in vocabulary order.
 
@@ -455,16 +549,16 @@ class ClipTokenizer:
     last kept token replaced by ``eot``, and padded with 0.
     """
 
-    def __init__(self, vocab_path: str | os.PathLike | None = None,
-                 context_length: int = DEFAULT_CONTEXT_LENGTH):
+    def __init__(self, vocab_path: str | os.PathLike | None = None, context_length: int = DEFAULT_CONTEXT_LENGTH):
         self.context_length = _check_context_length(context_length)
         self.vocab_path = default_vocab_path() if vocab_path is None else Path(vocab_path)
         with gzip.open(self.vocab_path, "rb") as fh:
             lines = fh.read().decode("utf-8").split("\n")
-        merges = [tuple(line.split()) for line in lines[1:_N_MERGES + 1]]
+        merges = [tuple(line.split()) for line in lines[1 : _N_MERGES + 1]]
         if len(merges) != _N_MERGES or any(len(m) != 2 for m in merges):
-            raise ValueError(f"{self.vocab_path}: not a CLIP BPE merges file "
-                             f"(expected {_N_MERGES} merge lines after the header)")
+            raise ValueError(
+                f"{self.vocab_path}: not a CLIP BPE merges file (expected {_N_MERGES} merge lines after the header)"
+            )
 
         alphabet = _byte_alphabet()
         self._byte_chars = [""] * 256
@@ -552,12 +646,14 @@ class ClipTokenizer:
             if len(tokens) > length:
                 tokens = tokens[:length]
                 tokens[-1] = self.eot_token_id
-            result[row, :len(tokens)] = tokens
+            result[row, : len(tokens)] = tokens
         return result
 
     def __repr__(self) -> str:
-        return (f"ClipTokenizer(vocab_path={str(self.vocab_path)!r}, "
-                f"context_length={self.context_length}, vocab_size={self.vocab_size})")
+        return (
+            f"ClipTokenizer(vocab_path={str(self.vocab_path)!r}, "
+            f"context_length={self.context_length}, vocab_size={self.vocab_size})"
+        )
 
 
 def _check_context_length(value) -> int:

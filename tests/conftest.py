@@ -3,10 +3,10 @@
 No pretrained CLIP weights can be had here, so weights are random (architecture-faithful ViT-B-32, and
 a tiny config); they prove machinery and numerics, never recognition.
 """
+
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -109,7 +109,9 @@ def vitb32_folder(tmp_path_factory, vitb32_checkpoint) -> Path:
 @pytest.fixture(scope="session")
 def tiny_folder(tmp_path_factory, tiny_config, tiny_checkpoint) -> Path:
     out = tmp_path_factory.mktemp("models") / "tiny"
-    result = cli("export", "--model-config", tiny_config, "--checkpoint", tiny_checkpoint, "--out", out, "--quantize", "int8")
+    result = cli(
+        "export", "--model-config", tiny_config, "--checkpoint", tiny_checkpoint, "--out", out, "--quantize", "int8"
+    )
     assert result.returncode == 0, result.stderr
     return out
 
@@ -127,8 +129,9 @@ def copy_folder(tmp_path):
     return make
 
 
-def make_video(path: Path, seconds: float = 3.0, fps: float = 30.0, size=(320, 240), fourcc: str = "MJPG",
-               seed: int = 0) -> Path:
+def make_video(
+    path: Path, seconds: float = 3.0, fps: float = 30.0, size=(320, 240), fourcc: str = "MJPG", seed: int = 0
+) -> Path:
     """A real encoded video (OpenCV writer) whose brightness ramps, so scores change over time."""
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, size)
     assert writer.isOpened()
@@ -142,5 +145,3 @@ def make_video(path: Path, seconds: float = 3.0, fps: float = 30.0, size=(320, 2
         writer.write(frame)
     writer.release()
     return path
-
-

@@ -1,4 +1,5 @@
 """The exporter's choices of weights, and its failures, as a user meets them on the command line."""
+
 from __future__ import annotations
 
 import json

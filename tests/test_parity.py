@@ -1,15 +1,15 @@
 """cookstate against open_clip itself, on real photographs: preprocessing, embeddings, p_pos."""
+
 from __future__ import annotations
 
 import json
 
 import numpy as np
 import pytest
-from PIL import Image
-
 from cookstate.runtime.model import Model
 from cookstate.runtime.preprocess import Preprocessor, Region
 from cookstate.runtime.sources import read_image
+from PIL import Image
 
 PROMPTS = ["vaporization:b", "melting:b", "denaturation:a", "maillard:d"]
 CROP = Region("contents", 60, 40, 200, 150)  # inside every test photo (smallest is 451x300)
@@ -73,8 +73,9 @@ def test_cv2_bicubic_is_not_open_clips_resize(photos):
     import cv2
 
     frame = read_image(photos[0])  # 512x512
-    exact = Preprocessor({"size": 224, "resize_mode": "shortest", "interpolation": "bicubic",
-                          "mean": [0, 0, 0], "std": [1 / 255] * 3})(frame, [Region("full", 0, 0, 512, 512)])[0]
+    exact = Preprocessor(
+        {"size": 224, "resize_mode": "shortest", "interpolation": "bicubic", "mean": [0, 0, 0], "std": [1 / 255] * 3}
+    )(frame, [Region("full", 0, 0, 512, 512)])[0]
     rgb = cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
     with_cv2 = cv2.resize(rgb, (224, 224), interpolation=cv2.INTER_CUBIC).transpose(2, 0, 1).astype(np.float32)
     assert np.max(np.abs(with_cv2 - exact)) > 20  # grey levels
@@ -89,10 +90,16 @@ def test_manifest_records_what_the_runtime_needs(vitb32_folder, vitb32_checkpoin
     assert manifest["weights"]["checkpoint_sha256"] == hashlib.sha256(vitb32_checkpoint.read_bytes()).hexdigest()
     assert manifest["semantic"] is True
     assert manifest["embed_dim"] == 512
-    assert manifest["preprocess"] == {"size": [224, 224], "resize_mode": "shortest", "interpolation": "bicubic",
-                                      "crop": "center", "mean": pytest.approx([0.48145466, 0.4578275, 0.40821073]),
-                                      "std": pytest.approx([0.26862954, 0.26130258, 0.27577711]),
-                                      "color": "RGB", "scale": "1/255"}
+    assert manifest["preprocess"] == {
+        "size": [224, 224],
+        "resize_mode": "shortest",
+        "interpolation": "bicubic",
+        "crop": "center",
+        "mean": pytest.approx([0.48145466, 0.4578275, 0.40821073]),
+        "std": pytest.approx([0.26862954, 0.26130258, 0.27577711]),
+        "color": "RGB",
+        "scale": "1/255",
+    }
     assert manifest["logit_scale"] == pytest.approx(1 / 0.07, rel=1e-5)  # open_clip's init: exp(log(1/0.07))
     assert manifest["image_encoder"]["fp32"]["max_abs_diff_vs_torch"] <= 1e-4
     assert manifest["image_encoder"]["int8"]["min_cosine_vs_fp32"] >= 0.999

@@ -1,11 +1,11 @@
 """Bad input fails with a message that names the file, region or argument, and loses nothing."""
+
 from __future__ import annotations
 
 import json
 
 import numpy as np
 import pytest
-
 from conftest import cli
 from cookstate.runtime.errors import CookstateError
 from cookstate.runtime.model import Model
@@ -48,7 +48,9 @@ def test_missing_file_and_not_a_model_folder(tiny_folder, copy_folder, tmp_path)
 def test_region_outside_or_empty(tiny_folder, photos):
     model = Model(tiny_folder)
     frame = read_image(photos[2])  # 451 x 300
-    with pytest.raises(CookstateError, match=r"region 'pot' \(400,10,100,100\) lies outside the frame, which is 451x300"):
+    with pytest.raises(
+        CookstateError, match=r"region 'pot' \(400,10,100,100\) lies outside the frame, which is 451x300"
+    ):
         model.score(frame, [Region("pot", 400, 10, 100, 100)], ["melting:b"])
     with pytest.raises(CookstateError, match="is empty"):
         model.score(frame, [Region("pot", 10, 10, 0, 100)], ["melting:b"])

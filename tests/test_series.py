@@ -1,9 +1,9 @@
 """SMA, LA slope, threshold and first crossing against independent computations."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from cookstate.runtime.errors import CookstateError
 from cookstate.runtime.recognizer import Recognizer, calibrate
 from cookstate.runtime.series import first_crossing, la_slope, sma, smoothed, threshold_at
@@ -13,7 +13,7 @@ from cookstate.runtime.seriesfile import Series
 def loop_sma(values, window):
     out = []
     for i in range(len(values)):
-        chunk = values[max(0, i - window + 1): i + 1]
+        chunk = values[max(0, i - window + 1) : i + 1]
         total = 0.0
         for v in chunk:
             total += v
@@ -101,15 +101,22 @@ def test_online_recognizer_equals_the_batch_computation_bit_for_bit():
 
 
 def test_recognizer_json_round_trip(tmp_path):
-    recognizer = Recognizer(threshold=0.61, region="entire", prompt="melting:b", window=7, discrete=False,
-                            model="abc", box=[1, 2, 3, 4])
+    recognizer = Recognizer(
+        threshold=0.61, region="entire", prompt="melting:b", window=7, discrete=False, model="abc", box=[1, 2, 3, 4]
+    )
     recognizer.save(tmp_path / "r.json")
     import json
 
     data = json.loads((tmp_path / "r.json").read_text())
     assert {"model", "region", "prompt", "window", "threshold", "discrete"} <= set(data)
     loaded = Recognizer.load(tmp_path / "r.json")
-    assert (loaded.threshold, loaded.region, loaded.prompt, loaded.window, loaded.box) == (0.61, "entire", "melting:b", 7, [1, 2, 3, 4])
+    assert (loaded.threshold, loaded.region, loaded.prompt, loaded.window, loaded.box) == (
+        0.61,
+        "entire",
+        "melting:b",
+        7,
+        [1, 2, 3, 4],
+    )
     (tmp_path / "bad.json").write_text("{}")
     with pytest.raises(CookstateError, match="lacks"):
         Recognizer.load(tmp_path / "bad.json")

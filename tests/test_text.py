@@ -1,21 +1,29 @@
 """New prompts on the robot: the ONNX text tower and tokenizer against open_clip, and the ad-hoc path."""
+
 from __future__ import annotations
 
 import json
 
 import numpy as np
 import pytest
-
 from conftest import cli, run_torch_free
 from cookstate.runtime.model import Model
 from cookstate.runtime.text import TextEncoder
 
 SENTENCES = [
-    "Boiling and bubbling water", "Not boiling liquid water", "Melted liquid butter", "Unmelted solid butter",
-    "Cooked and whitened egg", "Uncooked and raw egg", "Sauteed and candied onions", "Still raw and white onions",
+    "Boiling and bubbling water",
+    "Not boiling liquid water",
+    "Melted liquid butter",
+    "Unmelted solid butter",
+    "Cooked and whitened egg",
+    "Uncooked and raw egg",
+    "Sauteed and candied onions",
+    "Still raw and white onions",
     "A pot of pasta water at a rolling boil, with steam rising from the surface and big bubbles everywhere "
     "breaking at the top, next to a wooden spoon and a box of salt on the counter by the stove",
-    "crème brûlée at 100°C", "日本語のテキスト", "it's 3.5 kg &amp; done",
+    "crème brûlée at 100°C",
+    "日本語のテキスト",
+    "it's 3.5 kg &amp; done",
 ]
 
 
@@ -37,7 +45,11 @@ def test_onnx_text_tower_matches_encode_text(which, request):
     manifest = json.loads((folder / "manifest.json").read_text())
     facts = manifest["text_encoder"]
     assert (facts["context_length"], facts["tokenizer"], facts["attention_mask"], facts["pooling"]) == (
-        77, "clip-bpe", "causal", "argmax")
+        77,
+        "clip-bpe",
+        "causal",
+        "argmax",
+    )
     assert facts["eot_token_id"] == 49407 and facts["sot_token_id"] == 49406
     ours = TextEncoder(folder, manifest, threads=2)(SENTENCES)
     reference = open_clip_text(manifest["model"], checkpoint, SENTENCES)
@@ -59,8 +71,17 @@ def test_one_word_apart_gives_different_embeddings(vitb32_folder):
 def test_adhoc_sentences_equal_exported_prompt_sets(vitb32_folder, photos):
     """The Done-when of the issue: --positive/--negative gives the numbers of the exported set."""
     exported = cli("score", vitb32_folder, photos[1], "--prompt", "melting:b", "--json", torch_free=True)
-    adhoc = cli("score", vitb32_folder, photos[1], "--positive", "Melted liquid butter",
-                "--negative", "Unmelted solid butter", "--json", torch_free=True)
+    adhoc = cli(
+        "score",
+        vitb32_folder,
+        photos[1],
+        "--positive",
+        "Melted liquid butter",
+        "--negative",
+        "Unmelted solid butter",
+        "--json",
+        torch_free=True,
+    )
     assert exported.returncode == 0 and adhoc.returncode == 0, adhoc.stderr
     a, b = json.loads(exported.stdout), json.loads(adhoc.stdout)
     assert b["prompt"].startswith("adhoc:")
@@ -86,13 +107,18 @@ def test_adhoc_embeddings_are_cached_by_text(tiny_folder):
 def test_embed_adds_prompt_sets_atomically(tiny_folder, copy_folder, tmp_path):
     folder = copy_folder(tiny_folder)
     prompts = tmp_path / "mine.toml"
-    prompts.write_text('[pasta]\nb = { positive = "Al dente pasta", negative = "Raw dry pasta" }\n'
-                       '[melting]\nb = { positive = "Melted liquid butter", negative = "Unmelted solid butter" }\n')
+    prompts.write_text(
+        '[pasta]\nb = { positive = "Al dente pasta", negative = "Raw dry pasta" }\n'
+        '[melting]\nb = { positive = "Melted liquid butter", negative = "Unmelted solid butter" }\n'
+    )
     before = json.loads((folder / "manifest.json").read_text())
     result = cli("embed", folder, "--prompts", prompts, torch_free=True)
     assert result.returncode == 0, result.stderr
     manifest = json.loads((folder / "manifest.json").read_text())
-    assert manifest["prompt_sets"]["pasta"]["rows"] == [["b", "positive", "Al dente pasta"], ["b", "negative", "Raw dry pasta"]]
+    assert manifest["prompt_sets"]["pasta"]["rows"] == [
+        ["b", "positive", "Al dente pasta"],
+        ["b", "negative", "Raw dry pasta"],
+    ]
     # re-embedding melting:b with the ONNX text tower gives the exporter's (torch) embeddings
     old = np.load(tiny_folder / before["prompt_sets"]["melting"]["file"])[2:4]
     new = np.load(folder / manifest["prompt_sets"]["melting"]["file"])
@@ -110,8 +136,10 @@ def test_embed_crash_leaves_a_manifest_naming_only_complete_files(tiny_folder, c
 
     folder = copy_folder(tiny_folder)
     prompts = tmp_path / "mine.toml"
-    prompts.write_text('[melting]\nb = { positive = "Melted", negative = "Solid" }\n'
-                       '[pasta]\nb = { positive = "Al dente pasta", negative = "Raw dry pasta" }\n')
+    prompts.write_text(
+        '[melting]\nb = { positive = "Melted", negative = "Solid" }\n'
+        '[pasta]\nb = { positive = "Al dente pasta", negative = "Raw dry pasta" }\n'
+    )
     calls = []
 
     def crash_on_second(*args, **kwargs):
@@ -137,9 +165,9 @@ def test_adhoc_run_and_detect_without_torch(vitb32_folder, tmp_path):
 import json, sys
 from cookstate.runtime.cli import main
 rc = main(['run', {str(vitb32_folder)!r}, {str(video)!r}, '--positive', 'Boiling and bubbling water',
-           '--negative', 'Not boiling liquid water', '--int8', '--out', {str(tmp_path / 'run')!r}])
+           '--negative', 'Not boiling liquid water', '--int8', '--out', {str(tmp_path / "run")!r}])
 assert rc == 0, rc
-rc = main(['calibrate', {str(tmp_path / 'run')!r}, '--at', '0.5', '--region', 'full', '--out', {str(tmp_path / 'r.json')!r}])
+rc = main(['calibrate', {str(tmp_path / "run")!r}, '--at', '0.5', '--region', 'full', '--out', {str(tmp_path / "r.json")!r}])
 assert rc == 0, rc
 heavy = [m for m in sys.modules if m.split('.')[0] in ('torch', 'open_clip')]
 assert not heavy, heavy
@@ -155,7 +183,11 @@ assert not heavy, heavy
 
 def test_model_without_text_tower_explains(tiny_config, tmp_path):
     out = tmp_path / "m"
-    assert cli("export", "--model-config", tiny_config, "--pretrained", "none", "--out", out,
-               "--no-text-encoder").returncode == 0
+    assert (
+        cli(
+            "export", "--model-config", tiny_config, "--pretrained", "none", "--out", out, "--no-text-encoder"
+        ).returncode
+        == 0
+    )
     result = cli("score", out, "x.png", "--positive", "a", "--negative", "b")
     assert result.returncode == 2 and "no text encoder" in result.stderr

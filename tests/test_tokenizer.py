@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from cookstate.runtime import tokenizer as tk
 from cookstate.runtime.tokenizer import ClipTokenizer, clean_text, vocab_sha256
 
@@ -26,22 +25,38 @@ from cookstate.runtime.tokenizer import ClipTokenizer, clean_text, vocab_sha256
 CLIP_VOCAB_SHA256 = "924691ac288e54409236115652ad4aa250f48203de50a9e4722a6ecd48d6804a"
 
 COOKING_PROMPTS = [
-    "Boiling water", "Not boiling water",
-    "Boiling and bubbling water", "Not boiling liquid water",
-    "Water that is boiling", "Water that is not boiling",
-    "Water that is boiling and bubbling", "Water that is not boiling and liquid",
-    "Melted butter", "Unmelted butter",
-    "Melted liquid butter", "Unmelted solid butter",
-    "Butter that has melted", "Butter that has not melted",
-    "Butter that has melted and turned to liquid", "Butter that has not melted and remains solid",
-    "Cooked egg", "Uncooked egg",
-    "Cooked and whitened egg", "Uncooked and raw egg",
-    "Egg that has been cooked", "Egg that has not been cooked",
-    "Egg that has been cooked and turned white", "Egg that has not been cooked and is raw",
-    "Sauteed onions", "Unsauteed onions",
-    "Sauteed and candied onions", "Still raw and white onions",
-    "Onions that have been sauteed", "Onions that have not been sauteed",
-    "Onions that have been sauteed and candied", "Onions that have not been sauteed and are still raw",
+    "Boiling water",
+    "Not boiling water",
+    "Boiling and bubbling water",
+    "Not boiling liquid water",
+    "Water that is boiling",
+    "Water that is not boiling",
+    "Water that is boiling and bubbling",
+    "Water that is not boiling and liquid",
+    "Melted butter",
+    "Unmelted butter",
+    "Melted liquid butter",
+    "Unmelted solid butter",
+    "Butter that has melted",
+    "Butter that has not melted",
+    "Butter that has melted and turned to liquid",
+    "Butter that has not melted and remains solid",
+    "Cooked egg",
+    "Uncooked egg",
+    "Cooked and whitened egg",
+    "Uncooked and raw egg",
+    "Egg that has been cooked",
+    "Egg that has not been cooked",
+    "Egg that has been cooked and turned white",
+    "Egg that has not been cooked and is raw",
+    "Sauteed onions",
+    "Unsauteed onions",
+    "Sauteed and candied onions",
+    "Still raw and white onions",
+    "Onions that have been sauteed",
+    "Onions that have not been sauteed",
+    "Onions that have been sauteed and candied",
+    "Onions that have not been sauteed and are still raw",
 ]
 
 LONG_SENTENCES = [
@@ -53,60 +68,286 @@ LONG_SENTENCES = [
     "supercalifragilisticexpialidocious " * 20,
     "日本語のテキストはとても長くなることがあります。" * 5,
     # exactly at the boundary: 75 body tokens (+ sot/eot = 77), 76 and 77 body tokens
-    "a " * 75, "a " * 76, "a " * 77,
+    "a " * 75,
+    "a " * 76,
+    "a " * 77,
 ]
 
 HAND_WRITTEN = [
     # punctuation
-    "Hello, world!", "Wait... what?!", "(boiling) [water] {pot}", "a-b_c/d\\e|f", "#1 @home ~50% ^_^",
-    "“boiling”", "‘simmering’", "„Wasser“", "«eau»", "— en–dash — em—dash", "it’s done", "…", "!!!???",
-    "<b>bold</b>", "a < b > c", "x<y", "e-mail: chef@example.com", "https://example.com/recipe?id=3&x=4",
+    "Hello, world!",
+    "Wait... what?!",
+    "(boiling) [water] {pot}",
+    "a-b_c/d\\e|f",
+    "#1 @home ~50% ^_^",
+    "“boiling”",
+    "‘simmering’",
+    "„Wasser“",
+    "«eau»",
+    "— en–dash — em—dash",
+    "it’s done",
+    "…",
+    "!!!???",
+    "<b>bold</b>",
+    "a < b > c",
+    "x<y",
+    "e-mail: chef@example.com",
+    "https://example.com/recipe?id=3&x=4",
     # digits and numbers
-    "100°C", "212 °F", "3.5kg", "½ cup", "¼ tsp", "²", "x²+y³", "Ⅻ", "ⅻ o'clock", "一二三", "〇", "٣٤٥",
-    "१२३", "①②③", "1,000,000", "2024-05-01", "10:30am", "$4.99", "€5", "£3", "¥100", "50%", "10³",
+    "100°C",
+    "212 °F",
+    "3.5kg",
+    "½ cup",
+    "¼ tsp",
+    "²",
+    "x²+y³",
+    "Ⅻ",
+    "ⅻ o'clock",
+    "一二三",
+    "〇",
+    "٣٤٥",
+    "१२३",
+    "①②③",
+    "1,000,000",
+    "2024-05-01",
+    "10:30am",
+    "$4.99",
+    "€5",
+    "£3",
+    "¥100",
+    "50%",
+    "10³",
     # accents, NFC/NFD
-    "café", "crème brûlée", "Ångström", "cafe\u0301", "Cafe\u0301 Cre\u0300me", "A\u030angstro\u0308m",
-    "naïve façade", "jalapeño", "smørrebrød", "İstanbul", "straße", "ẞ", "hors d'œuvre", "bœuf",
-    "Æble", "ŉ", "Ĳssel", "ǅemal", "ǉubljana",
+    "café",
+    "crème brûlée",
+    "Ångström",
+    "cafe\u0301",
+    "Cafe\u0301 Cre\u0300me",
+    "A\u030angstro\u0308m",
+    "naïve façade",
+    "jalapeño",
+    "smørrebrød",
+    "İstanbul",
+    "straße",
+    "ẞ",
+    "hors d'œuvre",
+    "bœuf",
+    "Æble",
+    "ŉ",
+    "Ĳssel",
+    "ǅemal",
+    "ǉubljana",
     # emoji
-    "🍳 frying an egg", "👩‍🍳 chef", "👨‍👩‍👧‍👦", "👍🏽 👍🏿", "🇯🇵🇫🇷", "❤️", "🏴\U000e0067\U000e0062\U000e0077\U000e006c\U000e0073\U000e007f",
-    "🔥🔥🔥 hot", "🫕🥘🍲", "😀😃😄", "☕️", "©®™",
+    "🍳 frying an egg",
+    "👩‍🍳 chef",
+    "👨‍👩‍👧‍👦",
+    "👍🏽 👍🏿",
+    "🇯🇵🇫🇷",
+    "❤️",
+    "🏴\U000e0067\U000e0062\U000e0077\U000e006c\U000e0073\U000e007f",
+    "🔥🔥🔥 hot",
+    "🫕🥘🍲",
+    "😀😃😄",
+    "☕️",
+    "©®™",
     # other scripts
-    "日本語", "中文", "한국어", "русский", "العربية", "हिन्दी", "ไทย", "Ελληνικά", "עברית", "Tiếng Việt",
-    "ｶﾀｶﾅ", "ﾃﾞｰﾀ", "お湯が沸騰している", "沸腾的水", "끓는 물", "кипящая вода", "ماء مغلي", "उबलता पानी",
-    "น้ำเดือด", "βραστό νερό", "ᾳ ῼ", "ΣΊΣΥΦΟΣ",
+    "日本語",
+    "中文",
+    "한국어",
+    "русский",
+    "العربية",
+    "हिन्दी",
+    "ไทย",
+    "Ελληνικά",
+    "עברית",
+    "Tiếng Việt",
+    "ｶﾀｶﾅ",
+    "ﾃﾞｰﾀ",
+    "お湯が沸騰している",
+    "沸腾的水",
+    "끓는 물",
+    "кипящая вода",
+    "ماء مغلي",
+    "उबलता पानी",
+    "น้ำเดือด",
+    "βραστό νερό",
+    "ᾳ ῼ",
+    "ΣΊΣΥΦΟΣ",
     # HTML entities
-    "&amp;", "&lt;b&gt;", "&#39;", "&amp;amp;", "fish &amp; chips", "&quot;hot&quot;", "&ldquo;x&rdquo;",
-    "&#8220;boiling&#8221;", "&#x27;s", "&EACUTE;cole", "&eacute;", "&nbsp;hot&nbsp;", "&copy; 2024",
-    "&lt;start_of_text&gt;", "a &lt; b", "5 &gt; 3 < 4", "&ldquo;x&rdquo;\n<b>&ldquo;y&rdquo;</b>\n&ldquo;z&rdquo;",
-    "&notanentity;", "&#59;", "&#xD800;", "AT&T", "&&&", "&amp",
+    "&amp;",
+    "&lt;b&gt;",
+    "&#39;",
+    "&amp;amp;",
+    "fish &amp; chips",
+    "&quot;hot&quot;",
+    "&ldquo;x&rdquo;",
+    "&#8220;boiling&#8221;",
+    "&#x27;s",
+    "&EACUTE;cole",
+    "&eacute;",
+    "&nbsp;hot&nbsp;",
+    "&copy; 2024",
+    "&lt;start_of_text&gt;",
+    "a &lt; b",
+    "5 &gt; 3 < 4",
+    "&ldquo;x&rdquo;\n<b>&ldquo;y&rdquo;</b>\n&ldquo;z&rdquo;",
+    "&notanentity;",
+    "&#59;",
+    "&#xD800;",
+    "AT&T",
+    "&&&",
+    "&amp",
     # curly quotes, ligatures, widths
-    "ﬁsh", "ﬂour", "ﬀ ﬃ ﬄ ﬅ ﬆ", "ＢＯＩＬＩＮＧ", "ｂｏｉｌｉｎｇ　ｗａｔｅｒ", "１００℃", "Ｈｅｌｌｏ！",
-    "ʼokina", "‛reversed‟",
+    "ﬁsh",
+    "ﬂour",
+    "ﬀ ﬃ ﬄ ﬅ ﬆ",
+    "ＢＯＩＬＩＮＧ",
+    "ｂｏｉｌｉｎｇ　ｗａｔｅｒ",
+    "１００℃",
+    "Ｈｅｌｌｏ！",
+    "ʼokina",
+    "‛reversed‟",
     # whitespace
-    "  extra   spaces  ", "tabs\tand\ttabs", "new\nlines\n", "crlf\r\nline", "cr\ronly", "\u2028sep\u2029",
-    "non\u00a0breaking\u00a0space", "narrow\u202fnbsp", "zero\u200bwidth\u200bspace", "zwj\u200dzwnj\u200c",
-    "\ufeffbom", "ideographic\u3000space", "", " ", "\t\n", "\u00a0", "\u200b",
+    "  extra   spaces  ",
+    "tabs\tand\ttabs",
+    "new\nlines\n",
+    "crlf\r\nline",
+    "cr\ronly",
+    "\u2028sep\u2029",
+    "non\u00a0breaking\u00a0space",
+    "narrow\u202fnbsp",
+    "zero\u200bwidth\u200bspace",
+    "zwj\u200dzwnj\u200c",
+    "\ufeffbom",
+    "ideographic\u3000space",
+    "",
+    " ",
+    "\t\n",
+    "\u00a0",
+    "\u200b",
     # contractions and apostrophes
-    "it's", "don't", "WE'LL", "I'M", "you're", "they've", "she'd", "'sand", "'s", "''s", "x'", "'", "rock'n'roll",
-    "it'ſ", "ſtraße", "Don'T", "it' s", "o'clock's",
+    "it's",
+    "don't",
+    "WE'LL",
+    "I'M",
+    "you're",
+    "they've",
+    "she'd",
+    "'sand",
+    "'s",
+    "''s",
+    "x'",
+    "'",
+    "rock'n'roll",
+    "it'ſ",
+    "ſtraße",
+    "Don'T",
+    "it' s",
+    "o'clock's",
     # special tokens written in the text
-    "<start_of_text>", "<end_of_text>", "a<start_of_text>b", "<<start_of_text>", "<ſtart_of_text>",
-    "<START_OF_TEXT>", "<end_of_text><end_of_text>",
+    "<start_of_text>",
+    "<end_of_text>",
+    "a<start_of_text>b",
+    "<<start_of_text>",
+    "<ſtart_of_text>",
+    "<START_OF_TEXT>",
+    "<end_of_text><end_of_text>",
     # control characters
-    "bell\x07char", "null\x00byte", "del\x7fchar", "esc\x1b[31mred\x1b[0m", "vt\x0bff\x0c", "\x1c\x1d\x1e\x1f",
-    "next\x85line", "c1 \x93quoted\x94", "c1 \x80 euro", "c1 \x81 unassigned", "lrm\u200emark", "rlo\u202etext",
-    "\u206adeprecated", "obj\ufffcrepl", "\ufffd", "\u0345",
+    "bell\x07char",
+    "null\x00byte",
+    "del\x7fchar",
+    "esc\x1b[31mred\x1b[0m",
+    "vt\x0bff\x0c",
+    "\x1c\x1d\x1e\x1f",
+    "next\x85line",
+    "c1 \x93quoted\x94",
+    "c1 \x80 euro",
+    "c1 \x81 unassigned",
+    "lrm\u200emark",
+    "rlo\u202etext",
+    "\u206adeprecated",
+    "obj\ufffcrepl",
+    "\ufffd",
+    "\u0345",
 ]
 
 FRAGMENTS = [
-    "boiling", "water", "Melted", "butter", "egg", "raw", "onions", "candied", "sauteed", "that has",
-    "not", "been", "cooked", "!", "?", ",", ".", "...", "'s", "'ll", "don't", "100°C", "3.5kg", "½",
-    "²", "Ⅻ", "一二三", "café", "cafe\u0301", "crème brûlée", "Ångström", "🍳", "👩‍🍳", "👍🏽", "🔥",
-    "日本語", "中文", "한국어", "русский", "العربية", "हिन्दी", "ไทย", "Ελληνικά", "&amp;", "&lt;b&gt;",
-    "&#39;", "&amp;amp;", "“quoted”", "ﬁsh", "ﬂour", "ＢＯＩＬＩＮＧ", "\u00a0", "\u200b", "\t", "\n",
-    "\r\n", "  ", "<start_of_text>", "'sand", "WE'LL", "x²", "$4.99", "(", ")", "-", "_", "/", "\x07",
-    "12", "0", "Tiếng", "ｶﾀｶﾅ", "&ldquo;", "<", ">", "#",
+    "boiling",
+    "water",
+    "Melted",
+    "butter",
+    "egg",
+    "raw",
+    "onions",
+    "candied",
+    "sauteed",
+    "that has",
+    "not",
+    "been",
+    "cooked",
+    "!",
+    "?",
+    ",",
+    ".",
+    "...",
+    "'s",
+    "'ll",
+    "don't",
+    "100°C",
+    "3.5kg",
+    "½",
+    "²",
+    "Ⅻ",
+    "一二三",
+    "café",
+    "cafe\u0301",
+    "crème brûlée",
+    "Ångström",
+    "🍳",
+    "👩‍🍳",
+    "👍🏽",
+    "🔥",
+    "日本語",
+    "中文",
+    "한국어",
+    "русский",
+    "العربية",
+    "हिन्दी",
+    "ไทย",
+    "Ελληνικά",
+    "&amp;",
+    "&lt;b&gt;",
+    "&#39;",
+    "&amp;amp;",
+    "“quoted”",
+    "ﬁsh",
+    "ﬂour",
+    "ＢＯＩＬＩＮＧ",
+    "\u00a0",
+    "\u200b",
+    "\t",
+    "\n",
+    "\r\n",
+    "  ",
+    "<start_of_text>",
+    "'sand",
+    "WE'LL",
+    "x²",
+    "$4.99",
+    "(",
+    ")",
+    "-",
+    "_",
+    "/",
+    "\x07",
+    "12",
+    "0",
+    "Tiếng",
+    "ｶﾀｶﾅ",
+    "&ldquo;",
+    "<",
+    ">",
+    "#",
 ]
 SEPARATORS = [" ", " ", " ", "", "\t", "\n", ", ", "  "]
 
@@ -152,13 +393,17 @@ def _ref_array(ref, texts, context_length=77) -> np.ndarray:
 def _show_mismatches(ours, ref, texts, context_length=77) -> list[str]:
     a = ours(texts, context_length=context_length)
     b = _ref_array(ref, texts, context_length)
-    return [f"{t!r}: ours={a[i][:12].tolist()} ref={b[i][:12].tolist()}"
-            for i, t in enumerate(texts) if not np.array_equal(a[i], b[i])]
+    return [
+        f"{t!r}: ours={a[i][:12].tolist()} ref={b[i][:12].tolist()}"
+        for i, t in enumerate(texts)
+        if not np.array_equal(a[i], b[i])
+    ]
 
 
 # --------------------------------------------------------------------------------------
 # Token ids equal open_clip's
 # --------------------------------------------------------------------------------------
+
 
 def test_corpus_is_a_few_hundred_sentences():
     assert len(CORPUS) >= 400
@@ -234,9 +479,32 @@ def test_random_unicode_matches_open_clip_except_mojibake_repair(ours, ref):
 
     rng = random.Random(7)
     tricky = list("<>'sStTrRvVeEmMlLdDſ&#;_\n\r\t \x85\xa0\u3000\u2028\u0345\u200b\ufeff\x1b[01m") + [
-        "<start_of_text>", "<end_of_text>", "'s", "'ll", "&amp;", "&lt;", "&#39;", "&#x27;", "&EACUTE;",
-        "&ldquo;", "&#8220;", "\x1b[31m", "\ud83d\ude00", "\ud800", "e\u0301", "ﬁ", "Ａ", "ｶﾞ", "\x93",
-        "\x81", "İ", "ẞ", "ῼ", "ᾳ", "α\u0345"]
+        "<start_of_text>",
+        "<end_of_text>",
+        "'s",
+        "'ll",
+        "&amp;",
+        "&lt;",
+        "&#39;",
+        "&#x27;",
+        "&EACUTE;",
+        "&ldquo;",
+        "&#8220;",
+        "\x1b[31m",
+        "\ud83d\ude00",
+        "\ud800",
+        "e\u0301",
+        "ﬁ",
+        "Ａ",
+        "ｶﾞ",
+        "\x93",
+        "\x81",
+        "İ",
+        "ẞ",
+        "ῼ",
+        "ᾳ",
+        "α\u0345",
+    ]
 
     def char():
         r = rng.random()
@@ -264,13 +532,33 @@ def test_pretokenizer_matches_regex_pattern_on_every_code_point(ref):
     """Each code point c is probed as 'a' + c + '!' + ' ', whose split under open_clip's
     pattern tells letter / number / other / dropped apart."""
     import regex  # comes with open_clip
+
     chars = [chr(cp) for cp in range(0x110000) if not 0xD800 <= cp <= 0xDFFF]
     probe = "".join("a" + c + "! " for c in chars)
     assert tk._pretokenize(probe) == regex.findall(ref.pat, probe)
     # and the pattern's alternatives in context, lower- and upper-case
-    samples = ["it's", "IT'S", "'sand", "''s", "x.'s", "a'ſ", "<start_of_text>x", "<START_OF_TEXT>",
-               "<<start_of_text>", "<ſtart_of_text>", "a\u0345b", "!\u0345!", "12ab", "ab12", "Ⅻ一二",
-               "a\x1cb", "a\u200bb", "_'_", "'ll'LL'Ll", "we'd've"]
+    samples = [
+        "it's",
+        "IT'S",
+        "'sand",
+        "''s",
+        "x.'s",
+        "a'ſ",
+        "<start_of_text>x",
+        "<START_OF_TEXT>",
+        "<<start_of_text>",
+        "<ſtart_of_text>",
+        "a\u0345b",
+        "!\u0345!",
+        "12ab",
+        "ab12",
+        "Ⅻ一二",
+        "a\x1cb",
+        "a\u200bb",
+        "_'_",
+        "'ll'LL'Ll",
+        "we'd've",
+    ]
     for s in samples:
         assert tk._pretokenize(s) == regex.findall(ref.pat, s), s
 
@@ -278,6 +566,7 @@ def test_pretokenizer_matches_regex_pattern_on_every_code_point(ref):
 # --------------------------------------------------------------------------------------
 # Documented limitation: no mojibake repair
 # --------------------------------------------------------------------------------------
+
 
 def test_mojibake_is_not_repaired_and_that_is_documented(ours, ref):
     doc = tk.__doc__
@@ -302,6 +591,7 @@ def test_mojibake_is_not_repaired_and_that_is_documented(ours, ref):
 # --------------------------------------------------------------------------------------
 # Vocabulary file and licence
 # --------------------------------------------------------------------------------------
+
 
 def test_shipped_vocab_is_clips(open_clip):
     shipped = tk.default_vocab_path()
@@ -328,6 +618,7 @@ def test_explicit_vocab_path(ours):
 
 def test_bad_vocab_file_is_rejected(tmp_path):
     import gzip
+
     bad = tmp_path / "vocab.txt.gz"
     with gzip.open(bad, "wt", encoding="utf-8") as fh:
         fh.write("#version: 0.2\ni n\n")
@@ -338,6 +629,7 @@ def test_bad_vocab_file_is_rejected(tmp_path):
 # --------------------------------------------------------------------------------------
 # Input checking
 # --------------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("bad", [None, 5, 3.5, b"bytes", bytearray(b"x"), object()])
 def test_non_string_input_raises_type_error(ours, bad):
@@ -372,6 +664,7 @@ def test_non_integer_context_length_raises_type_error(ours, bad):
 # Runtime constraints: stdlib + numpy only; speed
 # --------------------------------------------------------------------------------------
 
+
 def test_module_imports_only_stdlib_and_numpy():
     tree = ast.parse(Path(tk.__file__).read_text(encoding="utf-8"))
     roots = set()
@@ -384,8 +677,10 @@ def test_module_imports_only_stdlib_and_numpy():
 
 
 def test_importing_tokenizer_pulls_in_no_torch_regex_or_ftfy():
-    code = ("import sys, cookstate.runtime.tokenizer as t; t.ClipTokenizer()('Boiling water'); "
-            "print(sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'regex', 'ftfy', 'open_clip'}))")
+    code = (
+        "import sys, cookstate.runtime.tokenizer as t; t.ClipTokenizer()('Boiling water'); "
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'regex', 'ftfy', 'open_clip'}))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 

@@ -1,4 +1,5 @@
 """The runtime on a robot PC: it imports and scores where torch and open_clip cannot be imported."""
+
 from __future__ import annotations
 
 import json

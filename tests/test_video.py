@@ -1,4 +1,5 @@
 """The paper's experiment as commands, on videos the tests encode with OpenCV."""
+
 from __future__ import annotations
 
 import csv
@@ -10,7 +11,6 @@ import time
 
 import numpy as np
 import pytest
-
 from conftest import cli, make_video
 from cookstate.runtime.seriesfile import read_series
 
@@ -78,7 +78,7 @@ def test_rate_follows_timestamps_not_frame_counts(tiny_folder, videos, tmp_path)
 def test_sma_column_is_the_trailing_mean_of_p_pos(ref_run):
     table = read_series(ref_run / "series.csv")
     for series in table.series.values():
-        expected = [np.mean(series.p_pos[max(0, i - 9): i + 1]) for i in range(len(series.p_pos))]
+        expected = [np.mean(series.p_pos[max(0, i - 9) : i + 1]) for i in range(len(series.p_pos))]
         assert np.allclose(series.sma, expected, atol=1e-12)
 
 
@@ -100,7 +100,9 @@ def test_unreadable_video_and_bad_region_fail_before_any_work(tiny_folder, video
     garbage.write_bytes(b"\x00" * 5000)
     result = cli("run", tiny_folder, garbage, *PROMPTS, "--out", tmp_path / "g")
     assert result.returncode == 2 and "garbage.mp4" in result.stderr
-    result = cli("run", tiny_folder, videos["ref"], "--region", "pot=200,100,300,300", *PROMPTS, "--out", tmp_path / "b")
+    result = cli(
+        "run", tiny_folder, videos["ref"], "--region", "pot=200,100,300,300", *PROMPTS, "--out", tmp_path / "b"
+    )
     assert result.returncode == 2 and "region 'pot'" in result.stderr and "320x240" in result.stderr
     assert not (tmp_path / "b").exists()
     result = cli("run", tiny_folder, videos["ref"], "--prompt", "nope:x", "--out", tmp_path / "p")
@@ -109,8 +111,10 @@ def test_unreadable_video_and_bad_region_fail_before_any_work(tiny_folder, video
 
 def test_ctrl_c_leaves_a_valid_csv(tiny_folder, videos, tmp_path):
     out = tmp_path / "interrupted"
-    code = ("import sys\nfrom cookstate.runtime.cli import main\n"
-            f"sys.exit(main(['run', {str(tiny_folder)!r}, {str(videos['long'])!r}, '--prompt', 'melting:b', '--out', {str(out)!r}]))")
+    code = (
+        "import sys\nfrom cookstate.runtime.cli import main\n"
+        f"sys.exit(main(['run', {str(tiny_folder)!r}, {str(videos['long'])!r}, '--prompt', 'melting:b', '--out', {str(out)!r}]))"
+    )
     process = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
@@ -143,18 +147,32 @@ def test_select_ranks_by_least_squares_slope(ref_run):
 
 def test_calibrate_detect_agree_with_the_definitions(ref_run, videos, tiny_folder, tmp_path):
     recognizer_path = tmp_path / "r.json"
-    result = cli("calibrate", ref_run / "series.csv", "--at", "2.25", "--region", "entire",
-                 "--prompt", "vaporization:b", "--out", recognizer_path)
+    result = cli(
+        "calibrate",
+        ref_run / "series.csv",
+        "--at",
+        "2.25",
+        "--region",
+        "entire",
+        "--prompt",
+        "vaporization:b",
+        "--out",
+        recognizer_path,
+    )
     assert result.returncode == 0, result.stderr
     recognizer = json.loads(recognizer_path.read_text())
     rows = [r for r in read_rows(ref_run / "series.csv") if r["region"] == "entire" and r["prompt"] == "vaporization:b"]
     t = [float(r["t"]) for r in rows]
     p = [float(r["p_pos"]) for r in rows]
-    loop_sma = [sum(p[max(0, i - 9): i + 1]) / len(p[max(0, i - 9): i + 1]) for i in range(len(p))]
+    loop_sma = [sum(p[max(0, i - 9) : i + 1]) / len(p[max(0, i - 9) : i + 1]) for i in range(len(p))]
     at = max(i for i, tt in enumerate(t) if tt <= 2.25)
     assert recognizer["threshold"] == pytest.approx(loop_sma[at], abs=1e-12)
     assert (recognizer["region"], recognizer["prompt"], recognizer["window"], recognizer["discrete"]) == (
-        "entire", "vaporization:b", 10, False)
+        "entire",
+        "vaporization:b",
+        10,
+        False,
+    )
     expected = next((tt for tt, s in zip(t, loop_sma) if s >= recognizer["threshold"] - 1e-15), None)
 
     from_csv = cli("detect", recognizer_path, ref_run / "series.csv", "--json")
@@ -173,11 +191,27 @@ def test_calibrate_detect_agree_with_the_definitions(ref_run, videos, tiny_folde
 
 
 def test_calibrate_defaults_to_the_best_prompt_and_supports_discrete(ref_run, tmp_path):
-    assert cli("calibrate", ref_run, "--at", "1.0", "--region", "contents", "--out", tmp_path / "b.json").returncode == 0
+    assert (
+        cli("calibrate", ref_run, "--at", "1.0", "--region", "contents", "--out", tmp_path / "b.json").returncode == 0
+    )
     best = [r for r in json.loads(cli("select", ref_run, "--json").stdout) if r["region"] == "contents"][0]
     assert json.loads((tmp_path / "b.json").read_text())["prompt"] == best["prompt"]
-    assert cli("calibrate", ref_run, "--at", "1.0", "--region", "contents", "--prompt", "melting:b", "--discrete",
-               "--out", tmp_path / "d.json").returncode == 0
+    assert (
+        cli(
+            "calibrate",
+            ref_run,
+            "--at",
+            "1.0",
+            "--region",
+            "contents",
+            "--prompt",
+            "melting:b",
+            "--discrete",
+            "--out",
+            tmp_path / "d.json",
+        ).returncode
+        == 0
+    )
     rows = [r for r in read_rows(ref_run / "series.csv") if r["region"] == "contents" and r["prompt"] == "melting:b"]
     raw_at = [float(r["p_pos"]) for r in rows if float(r["t"]) <= 1.0][-1]
     assert json.loads((tmp_path / "d.json").read_text())["threshold"] == raw_at
@@ -192,15 +226,15 @@ prompts = ["vaporization:a", "vaporization:b"]
 entire = [20, 10, 280, 220]
 contents = [100, 70, 120, 100]
 [reference]
-video = "{videos['ref']}"
+video = "{videos["ref"]}"
 annotated = 2.0
 [[unknown]]
 name = "same power"
-video = "{videos['same']}"
+video = "{videos["same"]}"
 annotated = 1.5
 [[unknown]]
 name = "different power"
-video = "{videos['other']}"
+video = "{videos["other"]}"
 annotated = 3.0
 """)
     result = cli("evaluate", plan, "--out", tmp_path / "eval", "--json")
@@ -210,13 +244,15 @@ annotated = 3.0
     reference = read_series(tmp_path / "eval" / "reference" / "series.csv")
     for row in rows:
         ref = reference.get(row["region"], row["prompt"])
-        slopes = {s.prompt: np.polyfit(s.t, s.p_pos, 1)[0] for s in reference.series.values() if s.region == row["region"]}
+        slopes = {
+            s.prompt: np.polyfit(s.t, s.p_pos, 1)[0] for s in reference.series.values() if s.region == row["region"]
+        }
         assert row["prompt"] == max(slopes, key=slopes.get)
         index = max(i for i, tt in enumerate(ref.t) if tt <= 2.0)
-        assert row["threshold"] == pytest.approx(np.mean(ref.p_pos[max(0, index - 9): index + 1]), abs=1e-12)
+        assert row["threshold"] == pytest.approx(np.mean(ref.p_pos[max(0, index - 9) : index + 1]), abs=1e-12)
         folder = "unknown-1" if row["video"] == "same power" else "unknown-2"
         unknown = read_series(tmp_path / "eval" / folder / "series.csv").get(row["region"], row["prompt"])
-        sma = [np.mean(unknown.p_pos[max(0, i - 9): i + 1]) for i in range(len(unknown.p_pos))]
+        sma = [np.mean(unknown.p_pos[max(0, i - 9) : i + 1]) for i in range(len(unknown.p_pos))]
         detected = next((tt for tt, s in zip(unknown.t, sma) if s >= row["threshold"] - 1e-15), None)
         assert row["detected"] == pytest.approx(detected) if detected is not None else row["detected"] is None
         if detected is not None:
@@ -252,8 +288,23 @@ def test_detect_live_prints_the_event_and_exits(ref_run, videos, tmp_path, camer
     from cookstate.runtime.cli import main
 
     low = tmp_path / "low.json"
-    assert main(["calibrate", str(ref_run), "--at", "0.0", "--region", "entire", "--prompt", "vaporization:b",
-                 "--out", str(low)]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                str(ref_run),
+                "--at",
+                "0.0",
+                "--region",
+                "entire",
+                "--prompt",
+                "vaporization:b",
+                "--out",
+                str(low),
+            ]
+        )
+        == 0
+    )
     low.write_text(json.dumps(dict(json.loads(low.read_text()), threshold=0.0)))  # reached at once
     capsys.readouterr()
     assert main(["detect", str(low), str(videos["long"]), "--live", "--timeout", "60"]) == 0
