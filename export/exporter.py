@@ -8,10 +8,12 @@ runtime needs to reproduce open_clip's preprocessing and scores exactly.
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import shutil
 import sys
 import tempfile
+import warnings
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -169,7 +171,9 @@ def _export_onnx(module, example, path: Path, input_name: str) -> None:
     torch, _ = _torch()
     # The legacy exporter writes one self-contained file; it needs the MHA fast path off.
     torch.backends.mha.set_fastpath_enabled(False)
-    with torch.no_grad():
+    # The legacy exporter warns about its own deprecation and internals; the parity check is what counts.
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
         torch.onnx.export(
             module,
             (example,),
@@ -213,9 +217,15 @@ def quantize_int8(fp32_path: Path, int8_path: Path) -> None:
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     # MatMul/Gemm only, signed weights: int8 convolutions and unsigned weights are slower on CPUs here.
-    quantize_dynamic(
-        str(fp32_path), str(int8_path), op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8
-    )
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)  # it advises pre-processing on the root logger; measured unnecessary here
+    try:
+        quantize_dynamic(
+            str(fp32_path), str(int8_path), op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8
+        )
+    finally:
+        root.setLevel(level)
 
 
 def _text_tower_facts(model, tokenizer) -> dict | None:
