@@ -8,6 +8,7 @@ runtime needs to reproduce open_clip's preprocessing and scores exactly.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import logging
 import os
 import shutil
@@ -16,6 +17,7 @@ import tempfile
 import warnings
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 from cookstate.runtime.errors import CookstateError
@@ -23,6 +25,7 @@ from cookstate.runtime.files import sha256_file
 from cookstate.runtime.manifest import FORMAT, RANDOM_WEIGHTS_WARNING, write_manifest
 from cookstate.runtime.preprocess import Preprocessor, Region
 from cookstate.runtime.prompts import ROLES, default_prompt_file, load_prompt_file
+from cookstate.runtime.sources import read_image
 
 OPSET = 17
 PARITY_TOLERANCE = 1e-4  # max |ONNX - torch| of an L2-normalised embedding
@@ -125,7 +128,7 @@ def preprocess_facts(model) -> dict:
     }
 
 
-def check_images(count: int = 4, seed: int = 0) -> list[np.ndarray]:
+def synthetic_check_images(count: int = 4, seed: int = 0) -> list[np.ndarray]:
     """Deterministic photo-like BGR frames (gradients, discs, texture) for the ONNX-vs-torch check."""
     rng = np.random.default_rng(seed)
     frames = []
@@ -195,16 +198,22 @@ def _onnx_run(path: Path, array: np.ndarray) -> np.ndarray:
 
 
 def _check_parity(what: str, path: Path, torch_fn, inputs: np.ndarray) -> float:
-    """Fails loudly unless ONNX matches torch at batch 1, 2 and 3 (a fixed batch axis is a known trap)."""
+    """Fails loudly unless ONNX matches torch on every input, fed in batches of 1, 2 and 3
+    (an export can silently fix the batch axis at the example's size)."""
     torch, _ = _torch()
-    worst = 0.0
-    for batch in (1, 2, 3):
-        chunk = np.ascontiguousarray(inputs[:batch])
+    from cookstate.runtime.session import make_session
+
+    session = make_session(path, threads=2)
+    name = session.get_inputs()[0].name
+    worst, start, sizes = 0.0, 0, itertools.cycle((1, 2, 3))
+    while start < len(inputs):
+        chunk = np.ascontiguousarray(inputs[start : start + next(sizes)])
+        start += len(chunk)
         with torch.no_grad():
             expected = torch_fn(torch.from_numpy(chunk)).numpy()
-        got = _onnx_run(path, chunk)
+        got = session.run(None, {name: chunk})[0]
         if got.shape != expected.shape:
-            raise CookstateError(f"{what}: ONNX gives shape {got.shape} at batch {batch}, torch {expected.shape}")
+            raise CookstateError(f"{what}: ONNX gives shape {got.shape} at batch {len(chunk)}, torch {expected.shape}")
         worst = max(worst, float(np.max(np.abs(got - expected))))
     if worst > PARITY_TOLERANCE:
         raise CookstateError(
@@ -262,6 +271,7 @@ def export_model(
     text_encoder: bool = True,
     overwrite: bool = False,
     model_config: str | Path | None = None,
+    check_images: Sequence[str | Path] = (),
     log=print,
 ) -> Path:
     """Export a model folder; returns its path. Nothing is left at out_dir unless every check passed."""
@@ -294,7 +304,8 @@ def export_model(
     work = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     try:
         image_tower, text_tower = _towers(model)
-        frames = check_images()
+        # your own photographs (--check-image), then synthetic ones, through the runtime's preprocessing
+        frames = [read_image(path) for path in check_images] + synthetic_check_images()
         regions = [Region(f"r{i}", 0, 0, frame.shape[1], frame.shape[0]) for i, frame in enumerate(frames)]
         inputs = np.concatenate([preprocessor(frame, [region]).copy() for frame, region in zip(frames, regions)])
 
@@ -302,7 +313,14 @@ def export_model(
         _export_onnx(image_tower, torch.from_numpy(inputs[:2]), work / IMAGE_FP32, "image")
         image_diff = _check_parity("image encoder", work / IMAGE_FP32, image_tower, inputs)
         log(f"  ONNX vs torch image embeddings: max abs diff {image_diff:.2e}")
-        image_encoders = {"fp32": {"file": IMAGE_FP32, "input": "image", "max_abs_diff_vs_torch": image_diff}}
+        image_encoders = {
+            "fp32": {
+                "file": IMAGE_FP32,
+                "input": "image",
+                "max_abs_diff_vs_torch": image_diff,
+                "checked_on": [Path(p).name for p in check_images] + [f"{len(frames) - len(check_images)} synthetic"],
+            }
+        }
 
         if quantize == "int8":
             log("quantising the image tower to int8 (dynamic, signed, MatMul/Gemm weights) ...")

@@ -63,6 +63,7 @@ def cmd_export(args) -> int:
         text_encoder=args.text_encoder,
         overwrite=args.overwrite,
         model_config=args.model_config,
+        check_images=args.check_image or (),
         log=lambda m: print(m, file=sys.stderr),
     )
     return 0
@@ -206,6 +207,14 @@ def cmd_detect(args) -> int:
     from .run import record_series
 
     recognizer = Recognizer.load(args.recognizer)
+    if args.positive or args.negative:
+        if not (args.positive and args.negative):
+            raise CookstateError("give --positive and --negative together")
+        print(
+            f"cookstate: note: scoring with your sentences; the threshold was calibrated for {recognizer.prompt}",
+            file=sys.stderr,
+        )
+        recognizer = Recognizer(**{**recognizer.to_json(), "positive": args.positive, "negative": args.negative})
     if args.ignore_first is not None:
         recognizer.ignore_first = args.ignore_first
     if args.region:
@@ -308,6 +317,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=True,
         help="also export the text tower, so the robot can embed new sentences (default on)",
     )
+    p.add_argument(
+        "--check-image", action="append", metavar="FILE", help="photograph for the ONNX-vs-torch check (repeatable)"
+    )
     p.add_argument("--overwrite", action="store_true")
     p.set_defaults(func=cmd_export)
 
@@ -371,6 +383,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--live", action="store_true")
     p.add_argument("--out", metavar="DIR", help="keep the series scored on the way")
     p.add_argument("--timeout", type=float, metavar="SECONDS")
+    p.add_argument("--positive", metavar="TEXT", help="score these sentences instead of the recognizer's prompt")
+    p.add_argument("--negative", metavar="TEXT")
     _add_model_args(p, prompts=False)
     p.set_defaults(func=cmd_detect)
 

@@ -8,6 +8,7 @@ from pathlib import Path
 from .errors import CookstateError
 from .files import read_toml
 from .preprocess import Region
+from .prompts import ADHOC
 from .recognizer import Recognizer, calibrate
 from .series import DEFAULT_WINDOW, la_slope
 from .seriesfile import SeriesTable
@@ -44,7 +45,7 @@ def recognizer_from_table(
     series = table.get(region, prompt)
     meta = table.meta
     sentences = meta.get("prompts", {}).get(prompt, {})
-    adhoc = prompt.startswith("adhoc:")
+    adhoc = prompt.startswith(ADHOC)
     return calibrate(
         series,
         annotated,

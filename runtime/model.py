@@ -7,7 +7,6 @@ scores.p_pos[region_index, prompt_index]
 
 from __future__ import annotations
 
-import hashlib
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -125,8 +124,7 @@ class Model:
 
     def adhoc_pair(self, positive: str, negative: str) -> PromptPair:
         """A prompt made of sentences given at run time, embedded by the ONNX text tower."""
-        digest = hashlib.sha256(f"{positive}\0{negative}".encode("utf-8")).hexdigest()[:8]
-        pair = PromptPair(f"adhoc:{digest}", positive, negative)
+        pair = PromptPair.adhoc(positive, negative)
         self.embed_sentences([positive, negative])
         return pair
 
@@ -150,7 +148,7 @@ class Model:
             return cached
         columns = []
         for prompt in prompts:
-            if isinstance(prompt, PromptPair) and prompt.name.startswith("adhoc:"):
+            if isinstance(prompt, PromptPair) and prompt.is_adhoc:
                 columns.extend(self.embed_sentences([prompt.positive, prompt.negative]))
                 continue
             name = prompt if isinstance(prompt, str) else prompt.name

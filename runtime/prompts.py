@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -11,11 +12,27 @@ from .files import read_toml
 ROLES = ("positive", "negative")
 
 
+ADHOC = "adhoc:"
+
+
 @dataclass(frozen=True)
 class PromptPair:
     name: str  # "CHANGE:STYLE", or "adhoc:<hash>" for sentences given directly
     positive: str
     negative: str
+
+    @classmethod
+    def adhoc(cls, positive: str, negative: str) -> "PromptPair":
+        """Sentences given at run time; the name is a hash of the text, so equal text gets one name."""
+        for role, text in (("positive", positive), ("negative", negative)):
+            if not isinstance(text, str) or not text.strip():
+                raise CookstateError(f"the {role} sentence must be non-empty text, got {text!r}")
+        digest = hashlib.sha256(f"{positive}\0{negative}".encode("utf-8")).hexdigest()[:8]
+        return cls(f"{ADHOC}{digest}", positive, negative)
+
+    @property
+    def is_adhoc(self) -> bool:
+        return self.name.startswith(ADHOC)
 
 
 def prompt_label(prompt: "str | PromptPair") -> str:

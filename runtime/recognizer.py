@@ -9,7 +9,7 @@ for t, frame in camera:
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Sequence
 
@@ -55,6 +55,10 @@ class Recognizer:
     detected_at: float | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
+        if (self.positive is None) != (self.negative is None):
+            raise CookstateError("a recognizer with ad-hoc sentences needs both positive and negative")
+        if self.positive is not None:
+            self.prompt = PromptPair.adhoc(self.positive, self.negative).name
         self.window = check_window(self.window)
         self.threshold = float(self.threshold)
         self._mean = RollingMean(1 if self.discrete else self.window)
@@ -91,7 +95,7 @@ class Recognizer:
         return Region(self.region, *self.box)
 
     def to_json(self) -> dict:
-        data = {k: v for k, v in asdict(self).items() if not k.startswith("_") and k != "detected_at"}
+        data = {f.name: getattr(self, f.name) for f in fields(self) if f.init}
         return {k: data[k] for k in RECOGNIZER_KEYS} | {
             k: v for k, v in data.items() if k not in RECOGNIZER_KEYS and v is not None
         }

@@ -98,10 +98,14 @@ def tiny_checkpoint(tmp_path_factory, tiny_config) -> Path:
 
 
 @pytest.fixture(scope="session")
-def vitb32_folder(tmp_path_factory, vitb32_checkpoint) -> Path:
-    """ViT-B-32 (random weights from a checkpoint file) exported through the CLI, with int8 and text tower."""
+def vitb32_folder(tmp_path_factory, vitb32_checkpoint, photos) -> Path:
+    """ViT-B-32 (random weights from a checkpoint file) exported through the CLI, with int8 and text tower,
+    checked against torch on real photographs as well as the exporter's own synthetic images."""
     out = tmp_path_factory.mktemp("models") / "vitb32"
-    result = cli("export", "--model", "ViT-B-32", "--checkpoint", vitb32_checkpoint, "--out", out, "--quantize", "int8")
+    checks = [arg for photo in photos for arg in ("--check-image", photo)]
+    result = cli(
+        "export", "--model", "ViT-B-32", "--checkpoint", vitb32_checkpoint, "--out", out, "--quantize", "int8", *checks
+    )
     assert result.returncode == 0, result.stderr
     return out
 

@@ -191,3 +191,37 @@ def test_model_without_text_tower_explains(tiny_config, tmp_path):
     )
     result = cli("score", out, "x.png", "--positive", "a", "--negative", "b")
     assert result.returncode == 2 and "no text encoder" in result.stderr
+
+
+def test_recognizer_with_sentences_in_the_python_api(tiny_folder, photos):
+    from cookstate.runtime.preprocess import Region
+    from cookstate.runtime.recognizer import Recognizer, Watcher
+    from cookstate.runtime.sources import read_image
+
+    model = Model(tiny_folder)
+    frame = read_image(photos[0])
+    region = Region("pot", 0, 0, 300, 300)
+    adhoc = Recognizer(threshold=0.0, region="pot", positive="Melted liquid butter", negative="Unmelted solid butter")
+    stored = Recognizer(threshold=0.0, region="pot", prompt="melting:b")
+    assert adhoc.prompt.startswith("adhoc:")
+    watcher = Watcher(model, [adhoc, stored], [region])
+    events = watcher.feed(0.0, frame)
+    assert [e.prompt for e in events] == [adhoc.prompt, "melting:b"]
+    p = watcher.last_scores.p_pos[0]
+    assert p[0] == pytest.approx(p[1], abs=2e-5)  # same sentences, text tower vs exported embeddings
+    with pytest.raises(Exception, match="both positive and negative"):
+        Recognizer(threshold=0.5, positive="Melted liquid butter")
+
+
+def test_detect_with_sentences_instead_of_the_recognizers_prompt(tiny_folder, tmp_path):
+    from conftest import make_video
+
+    video = make_video(tmp_path / "v.avi", seconds=1.0)
+    recognizer = tmp_path / "r.json"
+    recognizer.write_text(json.dumps({"model": None, "region": "full", "prompt": "melting:b", "window": 10,
+                                      "threshold": 0.0, "discrete": False, "box": [0, 0, 320, 240]}))
+    result = cli("detect", recognizer, video, "--model", tiny_folder, "--positive", "Boiling water",
+                 "--negative", "Still water", "--json", torch_free=True)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["detected"] is True
+    assert "calibrated for melting:b" in result.stderr

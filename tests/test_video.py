@@ -328,3 +328,11 @@ def test_a_live_stream_that_stops_is_an_error_with_the_csv_kept(tiny_folder, vid
     result = cli("run", tiny_folder, videos["ref"], "--live", "--prompt", "melting:b", "--out", tmp_path / "s")
     assert result.returncode == 1 and "stopped delivering frames" in result.stderr
     assert read_series(tmp_path / "s" / "series.csv")
+
+
+def test_select_scores_a_video_directly(tiny_folder, videos, tmp_path, ref_run):
+    result = cli("select", tiny_folder, videos["ref"], *REGIONS, *PROMPTS, "--out", tmp_path / "sel", "--json")
+    assert result.returncode == 0, result.stderr
+    direct = json.loads(result.stdout)
+    from_csv = json.loads(cli("select", ref_run / "series.csv", "--json").stdout)
+    assert direct == from_csv  # same video, same model: the same ranking, to the last digit
