@@ -219,7 +219,7 @@ def cmd_detect(args) -> int:
         recognizer.ignore_first = args.ignore_first
     if args.region:
         region = Region.parse(args.region)
-        recognizer.region, recognizer.box = region.name, [region.x, region.y, region.w, region.h]
+        recognizer.region, recognizer.box = region.name, region.box
     source_path = Path(str(args.input))
     if not args.live and (source_path.suffix.lower() == ".csv" or source_path.is_dir()):
         series = _table(source_path).get(recognizer.region, recognizer.prompt)

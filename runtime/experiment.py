@@ -144,9 +144,10 @@ def _reusable(folder: Path, model, video: Path, plan: EvaluationPlan) -> bool:
     return (
         meta.get("status") == "complete"
         and meta.get("model") == model.model_id
+        and meta.get("precision") == model.precision
         and meta.get("video") == str(video)
         and meta.get("rate_hz") == plan.rate_hz
-        and meta.get("regions") == {r.name: [r.x, r.y, r.w, r.h] for r in plan.regions}
+        and meta.get("regions") == {r.name: r.box for r in plan.regions}
         and list(meta.get("prompts", {})) == plan.prompts
     )
 

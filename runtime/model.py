@@ -140,18 +140,20 @@ class Model:
                 self._adhoc[sentence] = vector
         return np.stack([self._adhoc[s] for s in sentences])
 
-    def _pair_matrix(self, prompts: Sequence[str | PromptPair]) -> np.ndarray:
-        """(D, 2P) matrix: columns pos_0, neg_0, pos_1, neg_1, ..."""
-        key = tuple(p if isinstance(p, str) else f"{p.name}\0{p.positive}\0{p.negative}" for p in prompts)
+    def prompt_matrix(self, prompts: Sequence[str | PromptPair]) -> np.ndarray:
+        """(D, 2P) text embeddings, columns pos_0, neg_0, pos_1, ...; raises for an unknown prompt."""
+        key = tuple(prompts)
         cached = self._pairs.get(key)
         if cached is not None:
             return cached
+        if not prompts:
+            raise CookstateError("score needs at least one prompt (CHANGE:STYLE or a positive/negative pair)")
         columns = []
         for prompt in prompts:
             if isinstance(prompt, PromptPair) and prompt.is_adhoc:
                 columns.extend(self.embed_sentences([prompt.positive, prompt.negative]))
                 continue
-            name = prompt if isinstance(prompt, str) else prompt.name
+            name = prompt_label(prompt)
             split_name(name)
             try:
                 columns += [self._prompt_rows[f"{name}:positive"], self._prompt_rows[f"{name}:negative"]]
@@ -174,8 +176,7 @@ class Model:
         regions: Sequence[Region] | None = None,
         prompts: Sequence[str | PromptPair] = (),
     ) -> FrameScores:
-        if not prompts:
-            raise CookstateError("score needs at least one prompt (CHANGE:STYLE or a positive/negative pair)")
+        self.prompt_matrix(prompts)  # before the encode, so a wrong prompt costs nothing (then cached)
         if regions is None:
             regions = [full_region(frame_bgr)]
         embeddings = self.encode(frame_bgr, regions)
@@ -184,7 +185,7 @@ class Model:
     def score_embeddings(
         self, embeddings: np.ndarray, region_names: Sequence[str], prompts: Sequence[str | PromptPair]
     ) -> FrameScores:
-        cosines = embeddings @ self._pair_matrix(prompts)  # (R, 2P)
+        cosines = embeddings @ self.prompt_matrix(prompts)  # (R, 2P)
         cos_pos, cos_neg = cosines[:, 0::2], cosines[:, 1::2]
         return FrameScores(
             regions=tuple(region_names),

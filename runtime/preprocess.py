@@ -39,6 +39,10 @@ class Region:
             raise CookstateError(f"--region {text!r} is not NAME=x,y,w,h with whole pixel numbers") from None
         return cls(name, x, y, w, h)
 
+    @property
+    def box(self) -> list[int]:
+        return [self.x, self.y, self.w, self.h]
+
     def check_inside(self, frame_width: int, frame_height: int, where: str = "the frame") -> None:
         if self.w <= 0 or self.h <= 0:
             raise CookstateError(f"region {self.name!r} ({self.x},{self.y},{self.w},{self.h}) is empty")

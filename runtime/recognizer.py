@@ -136,14 +136,24 @@ def calibrate(
 
 
 class Watcher:
-    """Feeds frames to several recognisers with one image encode per region per frame."""
+    """Scores every frame once for all its regions and prompts, and feeds the recognisers from those scores.
 
-    def __init__(self, model, recognizers: Sequence[Recognizer], regions: Sequence[Region] | None = None):
-        if not recognizers:
-            raise CookstateError("a watcher needs at least one recognizer")
+    `prompts` may add prompts to score beside the recognisers' own (e.g. to record them in a series).
+    """
+
+    def __init__(
+        self,
+        model,
+        recognizers: Sequence[Recognizer] = (),
+        regions: Sequence[Region] = (),
+        prompts: Sequence[str | PromptPair] = (),
+    ):
         self.model = model
         self.recognizers = list(recognizers)
-        boxes = {r.name: r for r in regions or []}
+        names = [r.name for r in regions]
+        if len(set(names)) != len(names):
+            raise CookstateError(f"region names must be unique, got {names}")
+        boxes = {r.name: r for r in regions}
         for recognizer in self.recognizers:
             if recognizer.model is not None and recognizer.model != model.model_id:
                 raise CookstateError(
@@ -153,11 +163,13 @@ class Watcher:
             if recognizer.region not in boxes:
                 boxes[recognizer.region] = recognizer.region_box
         self.regions = list(boxes.values())
-        self.prompts = list(dict.fromkeys(r.prompt_pair for r in self.recognizers))
-        names = [prompt_label(p) for p in self.prompts]
-        self._index = [
-            ([b.name for b in self.regions].index(r.region), names.index(r.prompt)) for r in self.recognizers
-        ]
+        self.prompts = list(dict.fromkeys([*prompts, *(r.prompt_pair for r in self.recognizers)]))
+        if not self.regions or not self.prompts:
+            raise CookstateError("nothing to watch: give at least one region and one prompt or recognizer")
+        model.prompt_matrix(self.prompts)  # unknown prompts fail now, not on the first frame
+        labels = [prompt_label(p) for p in self.prompts]
+        region_names = [b.name for b in self.regions]
+        self._index = [(region_names.index(r.region), labels.index(r.prompt)) for r in self.recognizers]
         self.last_scores = None
 
     def feed(self, t: float, frame_bgr: np.ndarray) -> list[Event]:
@@ -172,4 +184,4 @@ class Watcher:
 
     @property
     def done(self) -> bool:
-        return all(r.detected_at is not None for r in self.recognizers)
+        return bool(self.recognizers) and all(r.detected_at is not None for r in self.recognizers)

@@ -51,20 +51,16 @@ def record_series(
     timeout_s: float | None = None,
     progress: bool = False,
 ) -> RunResult:
-    """Writes out_dir/series.csv row by row; Ctrl-C, a broken stream or a bad frame leave a valid file."""
+    """Writes out_dir/series.csv frame by frame; Ctrl-C, a broken stream or a crash leave a valid file
+    of whole frames, and run.json says how the run ended."""
     out_dir = Path(out_dir)
-    regions = list(regions) or ([] if recognizers else [Region("full", 0, 0, source.width, source.height)])
-    watch = Watcher(model, recognizers, regions) if recognizers else None
-    if watch is not None:
-        regions = watch.regions
-    for region in regions:  # before any work, so a wrong box costs nothing
+    if not regions and not recognizers:
+        regions = [Region("full", 0, 0, source.width, source.height)]
+    watch = Watcher(model, recognizers, regions, prompts)  # checks names, prompts and models up front
+    for region in watch.regions:  # before any work, so a wrong box costs nothing
         region.check_inside(source.width, source.height, where=f"the video {source.source}")
-    names = [r.name for r in regions]
-    if len(set(names)) != len(names):
-        raise CookstateError(f"region names must be unique, got {names}")
-    prompts = list(dict.fromkeys([*prompts, *(r.prompt_pair for r in recognizers)]))
-    labels = [prompt_label(p) for p in prompts]
-    means = {(r.name, label): RollingMean(window) for r in regions for label in labels}
+    labels = [prompt_label(p) for p in watch.prompts]
+    means = {(r.name, label): RollingMean(window) for r in watch.regions for label in labels}
     meta = {
         "video": str(source.source),
         "live": source.live,
@@ -75,10 +71,10 @@ def record_series(
         "model_name": model.manifest["model"],
         "precision": model.precision,
         "semantic": model.semantic,
-        "regions": {r.name: [r.x, r.y, r.w, r.h] for r in regions},
+        "regions": {r.name: r.box for r in watch.regions},
         "prompts": {
             pair.name: {"positive": pair.positive, "negative": pair.negative}
-            for pair in (p if isinstance(p, PromptPair) else model.prompt_sentences(p) for p in prompts)
+            for pair in (p if isinstance(p, PromptPair) else model.prompt_sentences(p) for p in watch.prompts)
         },
         "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "status": "running",
@@ -94,16 +90,14 @@ def record_series(
     with SeriesWriter(out_dir / SERIES) as writer:
         try:
             for sample in source:
-                if watch is not None:
-                    events = watch.feed(sample.t, sample.image)
-                    scores = watch.last_scores
-                else:
-                    events = []
-                    scores = model.score(sample.image, regions, prompts)
+                events = watch.feed(sample.t, sample.image)
+                scores = watch.last_scores
+                rows = []
                 for r, region in enumerate(scores.regions):
                     for p, label in enumerate(scores.prompts):
                         value = float(scores.p_pos[r, p])
-                        writer.write(sample.t, region, label, value, means[(region, label)].add(value))
+                        rows.append((sample.t, region, label, value, means[(region, label)].add(value)))
+                writer.write_frame(rows)
                 result.samples += 1
                 for event in events:
                     result.events.append(event)
@@ -111,7 +105,7 @@ def record_series(
                         on_event(event)
                 if progress:
                     _progress(result.samples, total)
-                if stop_when_detected and watch is not None and watch.done:
+                if stop_when_detected and watch.done:
                     result.status = "stopped"
                     break
                 if timeout_s is not None and time.monotonic() - started > timeout_s:
@@ -135,6 +129,9 @@ def record_series(
             result.status = "interrupted"
         except CookstateError as exc:
             result.status, result.error = "error", str(exc)
+        except Exception as exc:  # recorded, then raised: run.json must not keep saying "running"
+            result.status, result.error = "error", f"{type(exc).__name__}: {exc}"
+            raise
         finally:
             writer.close()
             meta.update(

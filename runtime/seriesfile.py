@@ -32,15 +32,17 @@ class SeriesWriter:
         self._handle.flush()
         self.rows = 0
 
-    def write(self, t: float, region: str, prompt: str, p_pos: float, sma: float) -> None:
-        line = io.StringIO()
+    def write_frame(self, rows: list[tuple[float, str, str, float, float]]) -> None:
+        """All rows of one frame in one write, so an interrupt never leaves part of a frame."""
+        buffer = io.StringIO()
         # repr of a float round-trips exactly, so numbers recomputed from the file match the run's.
-        csv.writer(line, lineterminator="\n").writerow(
-            [repr(float(t)), region, prompt, repr(float(p_pos)), repr(float(sma))]
+        csv.writer(buffer, lineterminator="\n").writerows(
+            (repr(float(t)), region, prompt, repr(float(p_pos)), repr(float(sma)))
+            for t, region, prompt, p_pos, sma in rows
         )
-        self._handle.write(line.getvalue())
+        self._handle.write(buffer.getvalue())
         self._handle.flush()
-        self.rows += 1
+        self.rows += len(rows)
 
     def close(self) -> None:
         if not self._handle.closed:

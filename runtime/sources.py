@@ -43,7 +43,7 @@ class VideoSource:
     """
 
     def __init__(self, source: str | int | Path, rate_hz: float = DEFAULT_RATE_HZ, live: bool = False):
-        if rate_hz is None or not rate_hz > 0:
+        if rate_hz is None or not 0 < rate_hz < float("inf"):
             raise CookstateError(f"--rate must be a positive number of Hz, got {rate_hz!r}")
         self.source = source
         self.rate_hz = float(rate_hz)
@@ -73,8 +73,13 @@ class VideoSource:
         if self.live:
             return time.monotonic() - start
         seconds = self._capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0  # timestamp of the frame just read
-        if seconds <= 0 and index > 0 and self.fps > 0:
-            seconds = index / self.fps  # backends without timestamps
+        if seconds <= 0 and index > 0:  # backends without timestamps
+            if self.fps <= 0:
+                raise CookstateError(
+                    f"video {self.source} has neither frame timestamps nor a frame rate, so it cannot be sampled "
+                    "by time; re-encode it (e.g. ffmpeg -i IN -r 30 OUT.mp4)"
+                )
+            seconds = index / self.fps
         return seconds
 
     def _read(self) -> tuple[bool, np.ndarray | None]:
