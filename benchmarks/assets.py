@@ -7,6 +7,7 @@
 
 The cache is $COOKSTATE_BENCH_CACHE, else $XDG_CACHE_HOME/cookstate-bench, else ~/.cache/cookstate-bench.
 """
+
 from __future__ import annotations
 
 import os
@@ -84,7 +85,7 @@ def ensure_model(cache: Path | None = None, log=lambda m: print(m, file=sys.stde
 
 def ensure_video(frames: int, cache: Path | None = None) -> Path:
     """A 640x480 MJPG .avi of the drawn pot, 10 fps, exactly `frames` frames (cached by length)."""
-    from cookstate.runtime.demo import make_sample_video
+    from cookstate.runtime.sample import make_sample_video
 
     cache = cache or cache_dir()
     path = cache / f"pot-640x480-10fps-{frames}f.avi"

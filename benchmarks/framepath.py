@@ -12,6 +12,7 @@ a fresh process, and reports which of torch / torchvision / open_clip it importe
 Top-level imports are the standard library only, so the child pays only for what its engine needs.
 Weights are random (pretrained=None): speed is real, recognition is not measured.
 """
+
 from __future__ import annotations
 
 import json
@@ -29,7 +30,7 @@ TORCH_MODULES = ("torch", "torchvision", "open_clip")
 
 def region_boxes() -> list[tuple[str, tuple[int, int, int, int]]]:
     """The two gaze regions of the drawn 640x480 pot: the entire pot and its contents."""
-    from cookstate.runtime.demo import CONTENTS, POT
+    from cookstate.runtime.sample import CONTENTS, POT
 
     return [("entire", tuple(POT)), ("contents", tuple(CONTENTS))]
 

@@ -20,11 +20,12 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+
 from cookstate.runtime.errors import CookstateError
 from cookstate.runtime.files import sha256_file
 from cookstate.runtime.manifest import FORMAT, RANDOM_WEIGHTS_WARNING, write_manifest
 from cookstate.runtime.preprocess import Preprocessor, Region
-from cookstate.runtime.prompts import ROLES, default_prompt_file, load_prompt_file
+from cookstate.runtime.prompts import ROLES, default_prompt_file, load_prompt_file, manifest_rows
 from cookstate.runtime.sources import read_image
 
 OPSET = 17
@@ -239,8 +240,9 @@ def quantize_int8(fp32_path: Path, int8_path: Path) -> None:
 
 def _text_tower_facts(model, tokenizer) -> dict | None:
     """What the runtime's tokenizer must match; None where the model does not use CLIP's BPE."""
-    from cookstate.runtime.tokenizer import vocab_sha256
     from open_clip.tokenizer import SimpleTokenizer
+
+    from cookstate.runtime.tokenizer import vocab_sha256
 
     if type(tokenizer) is not SimpleTokenizer or getattr(tokenizer, "reduction_fn", None) is not None:
         return None
@@ -279,6 +281,8 @@ def export_model(
     out_dir = Path(out_dir)
     if quantize not in (None, "int8"):
         raise CookstateError(f"--quantize {quantize!r}: only int8 is supported")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise CookstateError(f"--out {out_dir} is a file, not a folder")
     if out_dir.exists() and any(out_dir.iterdir()) and not overwrite:
         raise CookstateError(f"--out {out_dir} exists and is not empty; pass --overwrite to replace it")
     prompt_sets = load_prompt_file(prompts_file or default_prompt_file())
@@ -348,7 +352,7 @@ def export_model(
         manifest_sets = {}
         row = 0
         for change, styles in prompt_sets.items():
-            rows = [[pair.name.split(":")[1], role, getattr(pair, role)] for pair in styles.values() for role in ROLES]
+            rows = manifest_rows(styles)
             name = f"prompts/{change}.npy"
             np.save(work / name, text_embeddings[row : row + len(rows)])
             row += len(rows)
@@ -356,6 +360,7 @@ def export_model(
 
         import onnx
         import onnxruntime
+
         from cookstate.runtime import __version__
 
         manifest = {
@@ -385,7 +390,7 @@ def export_model(
         if not semantic:
             manifest["warning"] = RANDOM_WEIGHTS_WARNING
         manifest["files"] = {
-            str(path.relative_to(work)): sha256_file(path) for path in sorted(work.rglob("*")) if path.is_file()
+            path.relative_to(work).as_posix(): sha256_file(path) for path in sorted(work.rglob("*")) if path.is_file()
         }
         write_manifest(work, manifest)
         work.chmod(0o755)  # mkdtemp makes the folder private

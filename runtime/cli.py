@@ -171,8 +171,8 @@ def cmd_select(args) -> int:
                 args.out,
                 progress=sys.stderr.isatty(),
             )
-        if result.error:
-            raise CookstateError(result.error)
+        if result.status != "complete":
+            raise CookstateError(result.error or f"scoring stopped ({result.status}); nothing ranked")
         args.series = args.out
     table = _table(args.series)
     rows = rank_prompts(table)
@@ -204,14 +204,14 @@ def cmd_calibrate(args) -> int:
 
 def cmd_detect(args) -> int:
     from .recognizer import Recognizer
-    from .run import record_series
+    from .run import detect_in_video
 
     recognizer = Recognizer.load(args.recognizer)
     if args.positive or args.negative:
         if not (args.positive and args.negative):
             raise CookstateError("give --positive and --negative together")
         print(
-            f"cookstate: note: scoring with your sentences; the threshold was calibrated for {recognizer.prompt}",
+            f"cookstate: note: scoring your sentences with the threshold calibrated for {recognizer.prompt}",
             file=sys.stderr,
         )
         recognizer = Recognizer(**{**recognizer.to_json(), "positive": args.positive, "negative": args.negative})
@@ -222,51 +222,39 @@ def cmd_detect(args) -> int:
         recognizer.region, recognizer.box = region.name, region.box
     source_path = Path(str(args.input))
     if not args.live and (source_path.suffix.lower() == ".csv" or source_path.is_dir()):
-        series = _table(source_path).get(recognizer.region, recognizer.prompt)
-        detected = recognizer.detect(series.t, series.p_pos)
-        status = "complete"
+        table = _table(source_path)
+        series = table.get(recognizer.region, recognizer.prompt)
+        detected, status, semantic = recognizer.detect(series.t, series.p_pos), "complete", table.meta.get("semantic")
     else:
         args.model_dir = args.model or recognizer.model_dir
         if args.model_dir is None:
             raise CookstateError("detect on a video needs --model MODEL_DIR (the recognizer names none)")
-        args.video = args.input
-        import tempfile
-
-        out = args.out or tempfile.mkdtemp(prefix="cookstate-detect-")
+        args.video, args.rate = args.input, args.rate or recognizer.rate_hz or DEFAULT_RATE_HZ
+        model = _model(args)
         with _source(args) as source:
-            result = record_series(
-                _model(args),
-                source,
-                [],
-                [],
-                out,
-                window=recognizer.window,
-                recognizers=[recognizer],
-                on_event=None if args.json else _print_event,
-                stop_when_detected=True,
-                timeout_s=args.timeout,
+            result = detect_in_video(
+                model, recognizer, source, args.out, args.timeout, on_event=None if args.json else _print_event
             )
         if result.error:
             print(f"cookstate: error: {result.error}", file=sys.stderr)
-        detected, status = recognizer.detected_at, result.status
+        detected, status, semantic = recognizer.detected_at, result.status, model.semantic
     if args.json:
-        _print_json({"detected": detected is not None, "t": detected, "semantic": recognizer.semantic is not False})
+        _print_json({"detected": detected is not None, "t": detected, "semantic": semantic is not False})
     elif detected is None:
         print(f"not detected ({status})")
-    elif args.live is False and status != "stopped":
+    elif status != "stopped":  # on video the event line has been printed already
         print(f"detected at t={detected:.2f} s")
-    return 0 if detected is not None else (3 if status == "timeout" else 2)
+    return 0 if detected is not None else (3 if status == "timeout" else 1)
 
 
 def cmd_evaluate(args) -> int:
     from .experiment import EvaluationPlan, evaluate, format_results_table
-    from .model import Model
 
     plan = EvaluationPlan.load(args.plan)
-    model_dir = args.model or plan.model_dir
-    if model_dir is None:
+    args.model_dir = args.model or plan.model_dir
+    if args.model_dir is None:
         raise CookstateError(f"{args.plan} names no model; pass --model MODEL_DIR")
-    model = Model(model_dir, precision="int8" if args.int8 else "fp32", threads=args.threads)
+    model = _model(args)
     rows = evaluate(plan, model, args.out, progress=sys.stderr.isatty(), log=lambda m: print(m, file=sys.stderr))
     if args.json:
         _print_json(rows)
@@ -278,7 +266,10 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from .plot import plot_series
+    try:
+        from cookstate.plot import plot_series
+    except ImportError as exc:
+        raise CookstateError(f"plot needs matplotlib ({exc}): pip install 'cookstate[plot]'") from None
 
     plot_series(args.series, args.out, recognizer=args.recognizer, annotated=args.annotated, video=args.video)
     print(f"wrote {args.out}", file=sys.stderr)
@@ -286,7 +277,13 @@ def cmd_plot(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .demo import run_demo
+    try:
+        from cookstate.export.demo import run_demo
+    except ImportError as exc:
+        raise CookstateError(
+            f"the demo exports a model first, which needs torch and open_clip ({exc}): "
+            "pip install torch==2.14.1 torchvision==0.29.1 && pip install '.[export]'"
+        ) from None
 
     run_demo(args.out, threads=args.threads)
     return 0
@@ -379,7 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.add_argument("--ignore-first", type=float, metavar="SECONDS")
     p.add_argument("--region", metavar="NAME=x,y,w,h", help="where the recognizer's region is in this video")
-    p.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ)
+    p.add_argument("--rate", type=float, help="samples per second (default: the rate it was calibrated at, or 10)")
     p.add_argument("--live", action="store_true")
     p.add_argument("--out", metavar="DIR", help="keep the series scored on the way")
     p.add_argument("--timeout", type=float, metavar="SECONDS")

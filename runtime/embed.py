@@ -8,10 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import CookstateError
 from .files import atomic_write_bytes, sha256_file
 from .manifest import read_manifest, verify_files, write_manifest
-from .prompts import ROLES, load_prompt_file
+from .prompts import load_prompt_file, manifest_rows
 from .text import TextEncoder
 
 
@@ -27,7 +26,7 @@ def embed_prompt_file(folder: str | Path, prompts_file: str | Path, threads: int
     (folder / "prompts").mkdir(exist_ok=True)
     written, superseded = [], []
     for change, styles in sets.items():
-        rows = [[pair.name.split(":")[1], role, getattr(pair, role)] for pair in styles.values() for role in ROLES]
+        rows = manifest_rows(styles)
         embeddings = encoder([text for _, _, text in rows])
         buffer = io.BytesIO()
         np.save(buffer, embeddings)
@@ -46,8 +45,6 @@ def embed_prompt_file(folder: str | Path, prompts_file: str | Path, threads: int
         }
         manifest["files"][name] = sha256_file(folder / name)
         written.append(change)
-    if not written:
-        raise CookstateError(f"{prompts_file} defines no prompt sets")
     write_manifest(folder, manifest)
     for old in superseded:
         (folder / old).unlink(missing_ok=True)

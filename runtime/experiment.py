@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import CookstateError
@@ -10,7 +10,7 @@ from .files import read_toml
 from .preprocess import Region
 from .prompts import ADHOC
 from .recognizer import Recognizer, calibrate
-from .series import DEFAULT_WINDOW, la_slope
+from .series import DEFAULT_WINDOW, check_window, la_slope
 from .seriesfile import SeriesTable
 
 
@@ -53,6 +53,7 @@ def recognizer_from_table(
         discrete=discrete,
         model=meta.get("model"),
         model_dir=meta.get("model_dir"),
+        rate_hz=meta.get("rate_hz"),
         semantic=meta.get("semantic"),
         box=meta.get("regions", {}).get(region),
         positive=sentences.get("positive") if adhoc else None,
@@ -81,7 +82,6 @@ class EvaluationPlan:
     discrete: bool = False
     model_dir: Path | None = None
     ignore_first: float = 0.0
-    results: list[dict] = field(default_factory=list)
 
     @classmethod
     def load(cls, path: str | Path) -> "EvaluationPlan":
@@ -101,25 +101,25 @@ class EvaluationPlan:
             regions = [Region(name, *[int(v) for v in box]) for name, box in data["regions"].items()]
             prompts = [str(p) for p in data["prompts"]]
             reference = video(data["reference"], "[reference]")
-        except (KeyError, TypeError, ValueError) as exc:
+            settings = dict(
+                rate_hz=float(data.get("rate", 10.0)),
+                window=check_window(data.get("window", DEFAULT_WINDOW)),
+                discrete=bool(data.get("discrete", False)),
+                ignore_first=float(data.get("ignore_first", 0.0)),
+                model_dir=base / data["model"] if "model" in data else None,
+            )
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise CookstateError(
-                f'{path}: needs [regions] NAME = [x, y, w, h], prompts = ["CHANGE:STYLE", ...] and [reference] ({exc})'
+                f'{path}: needs [regions] NAME = [x, y, w, h], prompts = ["CHANGE:STYLE", ...], [reference] '
+                f"and numbers for rate, window, ignore_first ({type(exc).__name__}: {exc})"
             ) from None
         unknown = [video(entry, f"[[unknown]] #{i + 1}") for i, entry in enumerate(data.get("unknown", []))]
         if not unknown:
             raise CookstateError(f"{path}: list the unknown videos as [[unknown]] tables")
-        return cls(
-            path=path,
-            regions=regions,
-            prompts=prompts,
-            reference=reference,
-            unknown=unknown,
-            rate_hz=float(data.get("rate", 10.0)),
-            window=int(data.get("window", DEFAULT_WINDOW)),
-            discrete=bool(data.get("discrete", False)),
-            ignore_first=float(data.get("ignore_first", 0.0)),
-            model_dir=base / data["model"] if "model" in data else None,
-        )
+        names = [v.name for v in unknown]
+        if len(set(names)) != len(names):
+            raise CookstateError(f"{path}: the unknown videos need distinct names (name = ...), got {names}")
+        return cls(path=path, regions=regions, prompts=prompts, reference=reference, unknown=unknown, **settings)
 
 
 def format_results_table(rows: list[dict], videos: list[str]) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,18 +47,30 @@ def split_name(name: str) -> tuple[str, str]:
     return change, style
 
 
+NAME_PATTERN = re.compile(r"[A-Za-z0-9_-]+")  # change and style names become file names and CHANGE:STYLE
+
+
+def manifest_rows(styles: dict[str, PromptPair]) -> list[list[str]]:
+    """[style, role, sentence] rows in the fixed order of a prompt set's .npy: a+, a-, b+, b-, ..."""
+    return [[style, role, getattr(pair, role)] for style, pair in styles.items() for role in ROLES]
+
+
 def load_prompt_file(path: str | Path) -> dict[str, dict[str, PromptPair]]:
     """Read a TOML prompt file: {change: {style: PromptPair}}, in file order."""
     path = Path(path)
     data = read_toml(path, "prompt file")
     sets: dict[str, dict[str, PromptPair]] = {}
     for change, table in data.items():
-        if not isinstance(table, dict) or ":" in change:
-            raise CookstateError(f"prompt file {path}: [{change}] must be a table of styles without ':' in its name")
+        if not isinstance(table, dict) or not NAME_PATTERN.fullmatch(change):
+            raise CookstateError(
+                f"prompt file {path}: [{change}] must be a table of styles named with letters, digits, '_' or '-'"
+            )
         styles = {}
         for style, pair in table.items():
             if style == "description":
                 continue
+            if not NAME_PATTERN.fullmatch(style):
+                raise CookstateError(f"prompt file {path}: style {change}.{style} must be letters, digits, '_' or '-'")
             if not isinstance(pair, dict) or set(pair) != set(ROLES):
                 raise CookstateError(
                     f"prompt file {path}: {change}.{style} needs exactly 'positive' and 'negative' sentences"

@@ -49,6 +49,7 @@ class Recognizer:
     positive: str | None = None  # sentences of an ad-hoc prompt
     negative: str | None = None
     model_dir: str | None = None
+    rate_hz: float | None = None  # sampling rate of the reference: the window spans window / rate_hz seconds
     semantic: bool | None = None
     annotated: float | None = None
     _mean: RollingMean = field(init=False, repr=False)
@@ -60,7 +61,13 @@ class Recognizer:
         if self.positive is not None:
             self.prompt = PromptPair.adhoc(self.positive, self.negative).name
         self.window = check_window(self.window)
+        if isinstance(self.threshold, bool) or not isinstance(self.threshold, (int, float)):
+            raise CookstateError(f"threshold must be a number, got {self.threshold!r}")
         self.threshold = float(self.threshold)
+        if self.box is not None and (
+            len(self.box) != 4 or not all(isinstance(v, int) and not isinstance(v, bool) for v in self.box)
+        ):
+            raise CookstateError(f"box must be [x, y, w, h] in whole pixels, got {self.box!r}")
         self._mean = RollingMean(1 if self.discrete else self.window)
 
     # -- online ------------------------------------------------------------------------------------
@@ -111,8 +118,11 @@ class Recognizer:
         missing = [k for k in RECOGNIZER_KEYS if k not in data]
         if missing:
             raise CookstateError(f"recognizer {path} lacks {', '.join(missing)}")
-        known = {f for f in cls.__dataclass_fields__ if not f.startswith("_") and f != "detected_at"}
-        return cls(**{k: v for k, v in data.items() if k in known})
+        known = {f.name for f in fields(cls) if f.init}
+        try:
+            return cls(**{k: v for k, v in data.items() if k in known})
+        except CookstateError as exc:
+            raise CookstateError(f"recognizer {path}: {exc}") from None
 
 
 def calibrate(

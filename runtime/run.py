@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -145,6 +146,31 @@ def record_series(
             if progress:
                 sys.stderr.write("\n")
     return result
+
+
+def detect_in_video(
+    model: Model,
+    recognizer: Recognizer,
+    source: VideoSource,
+    out_dir: str | Path | None = None,
+    timeout_s: float | None = None,
+    on_event: Callable[[Event], None] | None = None,
+) -> RunResult:
+    """Scores the video until the recogniser fires (recognizer.detected_at), it ends, or the timeout;
+    the series is kept in out_dir where one is given."""
+    with tempfile.TemporaryDirectory(prefix="cookstate-detect-") as scratch:
+        return record_series(
+            model,
+            source,
+            [],
+            [],
+            out_dir or scratch,
+            window=recognizer.window,
+            recognizers=[recognizer],
+            on_event=on_event,
+            stop_when_detected=True,
+            timeout_s=timeout_s,
+        )
 
 
 def score_images(

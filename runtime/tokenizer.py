@@ -84,7 +84,6 @@ from __future__ import annotations
 
 import bisect
 import gzip
-import hashlib
 import html
 import html.entities
 import os
@@ -94,6 +93,8 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
+
+from .files import sha256_file
 
 __all__ = ["ClipTokenizer", "vocab_sha256", "default_vocab_path", "clean_text", "DEFAULT_CONTEXT_LENGTH"]
 
@@ -113,12 +114,7 @@ def default_vocab_path() -> Path:
 
 def vocab_sha256(path: str | os.PathLike | None = None) -> str:
     """SHA-256 (hex) of the vocabulary file's bytes, the shipped one by default."""
-    p = default_vocab_path() if path is None else Path(path)
-    digest = hashlib.sha256()
-    with open(p, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+    return sha256_file(default_vocab_path() if path is None else Path(path))
 
 
 # --------------------------------------------------------------------------------------

@@ -54,3 +54,16 @@ def test_bad_checkpoint_and_existing_output(tiny_config, tmp_path):
     result = cli("export", "--model-config", tiny_config, "--pretrained", "none", "--out", tmp_path / "full")
     assert result.returncode == 2 and "--overwrite" in result.stderr
     assert (tmp_path / "full" / "keep.txt").read_text() == "mine"
+
+
+def test_prompt_names_cannot_escape_the_model_folder(tiny_config, tmp_path):
+    prompts = tmp_path / "evil.toml"
+    prompts.write_text('["../../outside"]\nb = { positive = "x", negative = "y" }\n')
+    result = cli(
+        "export", "--model-config", tiny_config, "--pretrained", "none", "--prompts", prompts, "--out", tmp_path / "m"
+    )
+    assert result.returncode == 2 and "evil.toml" in result.stderr and "letters, digits" in result.stderr
+    assert not (tmp_path / "m").exists() and not (tmp_path.parent / "outside.npy").exists()
+    (tmp_path / "file").write_text("x")
+    result = cli("export", "--model-config", tiny_config, "--pretrained", "none", "--out", tmp_path / "file")
+    assert result.returncode == 2 and "is a file" in result.stderr

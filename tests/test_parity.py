@@ -6,10 +6,11 @@ import json
 
 import numpy as np
 import pytest
+from PIL import Image
+
 from cookstate.runtime.model import Model
 from cookstate.runtime.preprocess import Preprocessor, Region
 from cookstate.runtime.sources import read_image
-from PIL import Image
 
 PROMPTS = ["vaporization:b", "melting:b", "denaturation:a", "maillard:d"]
 CROP = Region("contents", 60, 40, 200, 150)  # inside every test photo (smallest is 451x300)

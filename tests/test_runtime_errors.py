@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 from conftest import cli
+
 from cookstate.runtime.errors import CookstateError
 from cookstate.runtime.model import Model
 from cookstate.runtime.preprocess import Region
@@ -85,7 +86,8 @@ def test_score_json_keys_and_full_region(tiny_folder, photos):
     for r in records:
         assert set(r) == {"image", "region", "prompt", "cos_pos", "cos_neg", "p_pos", "semantic"}
         scale = json.loads((tiny_folder / "manifest.json").read_text())["logit_scale"]
-        expected = 1 / (1 + np.exp(-scale * (r["cos_pos"] - r["cos_neg"])))
+        logits = scale * np.array([r["cos_pos"], r["cos_neg"]], dtype=np.float64)
+        expected = np.exp(logits[0]) / np.exp(logits).sum()  # softmax over (positive, negative)
         assert r["p_pos"] == pytest.approx(expected, abs=1e-6)
 
 

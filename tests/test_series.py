@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from cookstate.runtime.errors import CookstateError
 from cookstate.runtime.recognizer import Recognizer, calibrate
 from cookstate.runtime.series import first_crossing, la_slope, sma, smoothed, threshold_at

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 from conftest import cli, run_torch_free
+
 from cookstate.runtime.model import Model
 from cookstate.runtime.text import TextEncoder
 
@@ -58,14 +59,49 @@ def test_onnx_text_tower_matches_encode_text(which, request):
 
 
 def test_one_word_apart_gives_different_embeddings(vitb32_folder):
-    """Guards the causal mask: without it, every token sees the end and pairs collapse together."""
     manifest = json.loads((vitb32_folder / "manifest.json").read_text())
     encoder = TextEncoder(vitb32_folder, manifest, threads=2)
     positive, negative = encoder(["Melted liquid butter", "Unmelted liquid butter"])
     assert float(positive @ negative) < 0.999
-    # and it is the mask that keeps them apart: a prefix must embed as itself, not as its continuation
-    prefix, longer = encoder(["Melted", "Melted liquid butter on a hot pan"])
-    assert float(prefix @ longer) < 0.999
+
+
+def padding_sensitivity(onnx_path, tokenizer) -> float:
+    """Max change of the embedding when the padding after the end-of-text token changes. With the causal
+    mask the end-of-text position never sees what follows it, so this is ~0; without it, it is not."""
+    from cookstate.runtime.session import make_session
+
+    session = make_session(onnx_path, threads=2)
+    tokens = tokenizer(["Melted liquid butter", "Boiling and bubbling water"])
+    noisy = tokens.copy()
+    for row in noisy:
+        end = int(np.argmax(row == tokenizer.eot_token_id))
+        row[end + 1 :] = np.random.default_rng(0).integers(1, 49000, size=row.size - end - 1)
+    clean = session.run(None, {"tokens": tokens})[0]
+    return float(np.max(np.abs(session.run(None, {"tokens": noisy})[0] - clean)))
+
+
+@pytest.mark.parametrize("which", ["vitb32", "tiny"])
+def test_exported_text_tower_keeps_the_causal_mask(which, request):
+    from cookstate.runtime.tokenizer import ClipTokenizer
+
+    folder = request.getfixturevalue(f"{which}_folder")
+    assert padding_sensitivity(folder / "text_encoder.onnx", ClipTokenizer()) < 1e-5
+
+
+def test_the_mask_guard_catches_an_export_without_the_mask(tiny_config, tiny_checkpoint, tmp_path):
+    """The known trap, made on purpose: the same tower exported with its mask dropped fails the guard."""
+    import open_clip
+    import torch
+
+    from cookstate.export.exporter import _export_onnx, _towers
+    from cookstate.runtime.tokenizer import ClipTokenizer
+
+    model = open_clip.create_model("cookstate-tiny", pretrained=str(tiny_checkpoint)).eval()
+    model.attn_mask = None
+    _, text_tower = _towers(model)
+    tokens = torch.from_numpy(ClipTokenizer()(["a", "b"]))
+    _export_onnx(text_tower, tokens, tmp_path / "unmasked.onnx", "tokens")
+    assert padding_sensitivity(tmp_path / "unmasked.onnx", ClipTokenizer()) > 1e-3
 
 
 def test_adhoc_sentences_equal_exported_prompt_sets(vitb32_folder, photos):
@@ -218,10 +254,32 @@ def test_detect_with_sentences_instead_of_the_recognizers_prompt(tiny_folder, tm
 
     video = make_video(tmp_path / "v.avi", seconds=1.0)
     recognizer = tmp_path / "r.json"
-    recognizer.write_text(json.dumps({"model": None, "region": "full", "prompt": "melting:b", "window": 10,
-                                      "threshold": 0.0, "discrete": False, "box": [0, 0, 320, 240]}))
-    result = cli("detect", recognizer, video, "--model", tiny_folder, "--positive", "Boiling water",
-                 "--negative", "Still water", "--json", torch_free=True)
+    recognizer.write_text(
+        json.dumps(
+            {
+                "model": None,
+                "region": "full",
+                "prompt": "melting:b",
+                "window": 10,
+                "threshold": 0.0,
+                "discrete": False,
+                "box": [0, 0, 320, 240],
+            }
+        )
+    )
+    result = cli(
+        "detect",
+        recognizer,
+        video,
+        "--model",
+        tiny_folder,
+        "--positive",
+        "Boiling water",
+        "--negative",
+        "Still water",
+        "--json",
+        torch_free=True,
+    )
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout)["detected"] is True
     assert "calibrated for melting:b" in result.stderr

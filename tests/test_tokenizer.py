@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from cookstate.runtime import tokenizer as tk
 from cookstate.runtime.tokenizer import ClipTokenizer, clean_text, vocab_sha256
 

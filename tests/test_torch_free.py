@@ -24,8 +24,10 @@ frame = read_image({str(photos[0])!r})
 scores = model.score(frame, [Region("entire", 0, 0, 400, 400), Region("contents", 100, 100, 200, 200)],
                      ["vaporization:b", "melting:b"])
 assert scores.p_pos.shape == (2, 2) and np.all((scores.p_pos > 0) & (scores.p_pos < 1))
-watch = Watcher(model, [Recognizer(threshold=2.0, region="entire", prompt="vaporization:b", box=[0, 0, 400, 400])])
-watch.feed(0.0, frame)
+watch = Watcher(model, [Recognizer(threshold=0.0, region="entire", prompt="vaporization:b", box=[0, 0, 400, 400])])
+events = watch.feed(0.0, frame)
+assert [(e.region, e.prompt, e.t) for e in events] == [("entire", "vaporization:b", 0.0)], events
+assert watch.done and watch.last_scores.p_pos.shape == (1, 1)
 heavy = [m for m in sys.modules if m.split('.')[0] in ('torch', 'open_clip', 'torchvision', 'matplotlib')]
 assert not heavy, heavy
 print("ok", float(scores.p_pos[0, 0]))
@@ -49,3 +51,35 @@ def test_export_without_torch_says_how_to_install(tmp_path):
     result = cli("export", "--pretrained", "none", "--out", tmp_path / "m", torch_free=True)
     assert result.returncode == 2
     assert "pip install" in result.stderr and "export" in result.stderr
+
+
+def test_runtime_sources_import_only_the_allowed_libraries():
+    """Every import statement in runtime/, also those inside functions: numpy, onnxruntime, cv2, PIL,
+    the standard library, the runtime itself and its prompt data. The CLI alone may reach the exporter and the plots,
+    lazily, for the commands that need those extras."""
+    import ast
+    import sys
+    from pathlib import Path
+
+    import cookstate.runtime
+
+    allowed = {"numpy", "onnxruntime", "cv2", "PIL", "tomli"} | set(sys.stdlib_module_names)
+    cli_extras = {"cookstate.export.exporter", "cookstate.export.demo", "cookstate.plot"}
+    folder = Path(cookstate.runtime.__file__).parent
+    offending = []
+    for path in sorted(folder.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                names = [node.module]
+            else:
+                continue
+            for name in names:
+                if name.split(".")[0] in allowed or name.startswith(("cookstate.runtime", "cookstate.embeddings")):
+                    continue
+                if path.name == "cli.py" and name in cli_extras:
+                    continue
+                offending.append(f"{path.name}:{node.lineno} imports {name}")
+    assert not offending, offending
+    assert len(list(folder.glob("*.py"))) >= 15  # the walk really saw the runtime

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -12,10 +13,19 @@ import time
 import numpy as np
 import pytest
 from conftest import cli, make_video
+
 from cookstate.runtime.seriesfile import read_series
 
 REGIONS = ["--region", "entire=20,10,280,220", "--region", "contents=100,70,120,100"]
 PROMPTS = ["--prompt", "vaporization:a", "--prompt", "vaporization:b", "--prompt", "melting:b"]
+
+
+def exact_sma(values, window=10):
+    """Independent trailing mean with an exactly rounded sum, so ties at the threshold are decided exactly."""
+    return [
+        math.fsum(values[max(0, i - window + 1) : i + 1]) / len(values[max(0, i - window + 1) : i + 1])
+        for i in range(len(values))
+    ]
 
 
 def read_rows(path):
@@ -113,22 +123,23 @@ def test_ctrl_c_leaves_a_valid_csv(tiny_folder, videos, tmp_path):
     out = tmp_path / "interrupted"
     code = (
         "import sys\nfrom cookstate.runtime.cli import main\n"
-        f"sys.exit(main(['run', {str(tiny_folder)!r}, {str(videos['long'])!r}, '--prompt', 'melting:b', '--out', {str(out)!r}]))"
+        f"sys.exit(main(['run', {str(tiny_folder)!r}, {str(videos['long'])!r}, '--prompt', 'melting:b', "
+        f"'--prompt', 'maillard:b', '--region', 'a=0,0,100,100', '--region', 'b=50,50,200,150', '--out', {str(out)!r}]))"
     )
     process = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
-        if (out / "series.csv").exists() and len((out / "series.csv").read_text().splitlines()) > 20:
+        if (out / "series.csv").exists() and len((out / "series.csv").read_text().splitlines()) > 40:
             break
         time.sleep(0.05)
     process.send_signal(signal.SIGINT)
     _, stderr = process.communicate(timeout=60)
     assert process.returncode == 130, stderr
     rows = read_rows(out / "series.csv")
-    assert 20 <= len(rows) < 600
+    assert 40 <= len(rows) < 2400 and len(rows) % 4 == 0  # whole frames: 2 regions x 2 prompts each
     assert (out / "series.csv").read_text().endswith("\n")
     meta = json.loads((out / "run.json").read_text())
-    assert meta["status"] == "interrupted" and meta["samples"] == len(rows)
+    assert meta["status"] == "interrupted" and meta["samples"] * 4 == len(rows)
 
 
 def test_select_ranks_by_least_squares_slope(ref_run):
@@ -164,16 +175,16 @@ def test_calibrate_detect_agree_with_the_definitions(ref_run, videos, tiny_folde
     rows = [r for r in read_rows(ref_run / "series.csv") if r["region"] == "entire" and r["prompt"] == "vaporization:b"]
     t = [float(r["t"]) for r in rows]
     p = [float(r["p_pos"]) for r in rows]
-    loop_sma = [sum(p[max(0, i - 9) : i + 1]) / len(p[max(0, i - 9) : i + 1]) for i in range(len(p))]
+    loop_sma = exact_sma(p)
     at = max(i for i, tt in enumerate(t) if tt <= 2.25)
-    assert recognizer["threshold"] == pytest.approx(loop_sma[at], abs=1e-12)
+    assert recognizer["threshold"] == loop_sma[at]
     assert (recognizer["region"], recognizer["prompt"], recognizer["window"], recognizer["discrete"]) == (
         "entire",
         "vaporization:b",
         10,
         False,
     )
-    expected = next((tt for tt, s in zip(t, loop_sma) if s >= recognizer["threshold"] - 1e-15), None)
+    expected = next((tt for tt, s in zip(t, loop_sma) if s >= recognizer["threshold"]), None)
 
     from_csv = cli("detect", recognizer_path, ref_run / "series.csv", "--json")
     assert from_csv.returncode == 0, from_csv.stderr
@@ -187,7 +198,7 @@ def test_calibrate_detect_agree_with_the_definitions(ref_run, videos, tiny_folde
     never = dict(recognizer, threshold=2.0)
     (tmp_path / "never.json").write_text(json.dumps(never))
     result = cli("detect", tmp_path / "never.json", ref_run / "series.csv", "--json")
-    assert result.returncode != 0 and json.loads(result.stdout) == {"detected": False, "t": None, "semantic": True}
+    assert result.returncode == 1 and json.loads(result.stdout) == {"detected": False, "t": None, "semantic": True}
 
 
 def test_calibrate_defaults_to_the_best_prompt_and_supports_discrete(ref_run, tmp_path):
@@ -249,11 +260,11 @@ annotated = 3.0
         }
         assert row["prompt"] == max(slopes, key=slopes.get)
         index = max(i for i, tt in enumerate(ref.t) if tt <= 2.0)
-        assert row["threshold"] == pytest.approx(np.mean(ref.p_pos[max(0, index - 9) : index + 1]), abs=1e-12)
+        assert row["threshold"] == exact_sma(list(ref.p_pos))[index]
         folder = "unknown-1" if row["video"] == "same power" else "unknown-2"
         unknown = read_series(tmp_path / "eval" / folder / "series.csv").get(row["region"], row["prompt"])
-        sma = [np.mean(unknown.p_pos[max(0, i - 9) : i + 1]) for i in range(len(unknown.p_pos))]
-        detected = next((tt for tt, s in zip(unknown.t, sma) if s >= row["threshold"] - 1e-15), None)
+        sma = exact_sma(list(unknown.p_pos))
+        detected = next((tt for tt, s in zip(unknown.t, sma) if s >= row["threshold"]), None)
         assert row["detected"] == pytest.approx(detected) if detected is not None else row["detected"] is None
         if detected is not None:
             assert row["diff"] == pytest.approx(abs(detected - row["annotated"]))
@@ -262,12 +273,29 @@ annotated = 3.0
     assert "same power Diff (s)" in table.stdout and "different power Diff (s)" in table.stdout
 
 
-def test_plot_writes_the_figure(ref_run, tmp_path):
+def test_plot_writes_the_figure_and_flags_random_weights(ref_run, tmp_path):
+    import shutil
+
+    import cv2
+
     assert cli("calibrate", ref_run, "--at", "2.0", "--region", "entire", "--out", tmp_path / "r.json").returncode == 0
-    result = cli("plot", ref_run / "series.csv", "--recognizer", tmp_path / "r.json", "--out", tmp_path / "plot.png")
-    assert result.returncode == 0, result.stderr
-    data = (tmp_path / "plot.png").read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20000
+
+    def plot(run, name):
+        result = cli("plot", run / "series.csv", "--recognizer", tmp_path / "r.json", "--out", tmp_path / name)
+        assert result.returncode == 0, result.stderr
+        image = cv2.imread(str(tmp_path / name))
+        title = image[:30, 100:800]  # the band above the axes
+        return image, ((title[:, :, 2] > 150) & (title[:, :, 1] < 90) & (title[:, :, 0] < 90)).sum()
+
+    image, red = plot(ref_run, "semantic.png")
+    assert image.shape[:2] == (550, 1320)  # 12 x 5 in at 110 dpi: the curves plus the two frames beside them
+    assert red == 0
+    random_run = tmp_path / "random-run"
+    shutil.copytree(ref_run, random_run)
+    meta = json.loads((random_run / "run.json").read_text())
+    (random_run / "run.json").write_text(json.dumps(dict(meta, semantic=False)))
+    _, red = plot(random_run, "random.png")
+    assert red > 50  # the red "RANDOM WEIGHTS: not a semantic result" title
 
 
 @pytest.fixture
@@ -336,3 +364,79 @@ def test_select_scores_a_video_directly(tiny_folder, videos, tmp_path, ref_run):
     direct = json.loads(result.stdout)
     from_csv = json.loads(cli("select", ref_run / "series.csv", "--json").stdout)
     assert direct == from_csv  # same video, same model: the same ranking, to the last digit
+
+
+def test_run_with_recognizer_and_prompts_records_all_of_them(tiny_folder, videos, ref_run, tmp_path):
+    assert (
+        cli(
+            "calibrate",
+            ref_run,
+            "--at",
+            "1.0",
+            "--region",
+            "entire",
+            "--prompt",
+            "vaporization:b",
+            "--out",
+            tmp_path / "r.json",
+        ).returncode
+        == 0
+    )
+    result = cli(
+        "run",
+        tiny_folder,
+        videos["same"],
+        "--recognizer",
+        tmp_path / "r.json",
+        "--prompt",
+        "melting:b",
+        "--region",
+        "contents=100,70,120,100",
+        "--out",
+        tmp_path / "both",
+    )
+    assert result.returncode == 0, result.stderr
+    table = read_series(tmp_path / "both")
+    assert set(table.series) == {
+        ("contents", "melting:b"),
+        ("contents", "vaporization:b"),
+        ("entire", "melting:b"),
+        ("entire", "vaporization:b"),
+    }
+    recognizer = json.loads((tmp_path / "r.json").read_text())
+    series = table.get("entire", "vaporization:b")
+    expected = next((t for t, s in zip(series.t, exact_sma(list(series.p_pos))) if s >= recognizer["threshold"]), None)
+    events = json.loads((tmp_path / "both" / "run.json").read_text())["events"]
+    assert [e["t"] for e in events] == ([expected] if expected is not None else [])
+    assert recognizer["rate_hz"] == 10.0
+
+
+def test_bad_recognizer_and_plan_files_give_clear_errors(ref_run, tmp_path, videos):
+    bad = tmp_path / "bad.json"
+    bad.write_text(
+        json.dumps(
+            {
+                "model": None,
+                "region": "entire",
+                "prompt": "melting:b",
+                "window": 10,
+                "threshold": "high",
+                "discrete": False,
+            }
+        )
+    )
+    result = cli("detect", bad, ref_run / "series.csv")
+    assert result.returncode == 2 and "bad.json" in result.stderr and "threshold" in result.stderr
+    plan = tmp_path / "plan.toml"
+    plan.write_text(
+        f'prompts = ["melting:b"]\nregions = [1, 2]\n[reference]\nvideo = "{videos["ref"]}"\nannotated = 1\n'
+    )
+    result = cli("evaluate", plan, "--out", tmp_path / "e")
+    assert result.returncode == 2 and "plan.toml" in result.stderr and "Traceback" not in result.stderr
+    plan.write_text(
+        f'prompts = ["melting:b"]\n[regions]\nall = [0, 0, 100, 100]\n[reference]\nvideo = "{videos["ref"]}"\n'
+        f'annotated = 1\n[[unknown]]\nvideo = "a/x.avi"\nannotated = 1\n[[unknown]]\nvideo = "b/x.avi"\n'
+        "annotated = 2\n"
+    )
+    result = cli("evaluate", plan, "--out", tmp_path / "e")
+    assert result.returncode == 2 and "distinct names" in result.stderr

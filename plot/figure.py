@@ -1,28 +1,21 @@
-"""`cookstate plot`: the paper's figures. Needs matplotlib (pip install 'cookstate[plot]'); the rest of
-the runtime never imports it."""
+"""`cookstate plot`: the paper's figure for a series — P(positive) and its SMA over time, the threshold,
+the annotated and detected times, and the video frames at those times."""
 
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
 
 import cv2
+import matplotlib
 import numpy as np
 
-from .errors import CookstateError
-from .manifest import RANDOM_WEIGHTS_WARNING
-from .recognizer import Recognizer
-from .series import smoothed
-from .seriesfile import read_series
+from cookstate.runtime.manifest import RANDOM_WEIGHTS_WARNING
+from cookstate.runtime.recognizer import Recognizer
+from cookstate.runtime.series import smoothed
+from cookstate.runtime.seriesfile import read_series
 
-
-def _pyplot():
-    try:
-        matplotlib = importlib.import_module("matplotlib")
-    except ImportError:
-        raise CookstateError("plot needs matplotlib: pip install 'cookstate[plot]'") from None
-    matplotlib.use("Agg")
-    return importlib.import_module("matplotlib.pyplot")
+matplotlib.use("Agg")  # files only; a robot PC has no display
+import matplotlib.pyplot as plt  # noqa: E402
 
 
 def frame_at(video: str | Path, t: float) -> np.ndarray | None:
@@ -43,7 +36,6 @@ def plot_series(
     annotated: float | None = None,
     video: str | Path | None = None,
 ) -> Path:
-    plt = _pyplot()
     table = read_series(series_path)
     meta = table.meta
     rec = Recognizer.load(recognizer) if recognizer else None
