@@ -1,0 +1,1 @@
+"""cookstate benchmark suite (see benchmarks/README.md): python -m benchmarks.run [--ci]."""

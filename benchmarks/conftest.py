@@ -5,6 +5,7 @@
 
 Everything uses random weights (pretrained=None): the speed is real, recognition is not measured.
 """
+
 from __future__ import annotations
 
 import os
@@ -21,15 +22,31 @@ WEIGHTS = "random (speed only; recognition not measured)"
 
 def pytest_addoption(parser):
     group = parser.getgroup("cookstate benchmarks")
-    group.addoption("--bench-frames", type=int, default=200,
-                    help="timed frames per frame-path configuration (default 200; CI: 30)")
+    group.addoption(
+        "--bench-frames", type=int, default=200, help="timed frames per frame-path configuration (default 200; CI: 30)"
+    )
     group.addoption("--bench-warmup", type=int, default=5, help="untimed frames before timing (default 5)")
-    group.addoption("--bench-breakdown-frames", type=int, default=30,
-                    help="frames of the per-stage breakdown after each timing (default 30; CI: 10)")
-    group.addoption("--bench-cold-runs", type=int, default=3,
-                    help="fresh processes per cold-start configuration (default 3; CI: 1)")
-    group.addoption("--bench-rss-frames", type=int, default=20,
-                    help="frames the cold-start process scores before reading its peak RSS (default 20)")
+    group.addoption(
+        "--bench-breakdown-frames",
+        type=int,
+        default=30,
+        help="frames of the per-stage breakdown after each timing (default 30; CI: 10)",
+    )
+    group.addoption(
+        "--bench-cold-runs", type=int, default=3, help="fresh processes per cold-start configuration (default 3; CI: 1)"
+    )
+    group.addoption(
+        "--bench-gate-fps",
+        type=float,
+        default=10.0,
+        help="CI gate: fail when runtime int8, 2 regions, 2 threads is under this many frames/s (default 10)",
+    )
+    group.addoption(
+        "--bench-rss-frames",
+        type=int,
+        default=20,
+        help="frames the cold-start process scores before reading its peak RSS (default 20)",
+    )
 
 
 def pytest_configure(config):
@@ -50,12 +67,14 @@ def bench_settings(pytestconfig) -> dict:
         "breakdown_frames": pytestconfig.getoption("bench_breakdown_frames"),
         "cold_runs": pytestconfig.getoption("bench_cold_runs"),
         "rss_frames": pytestconfig.getoption("bench_rss_frames"),
+        "gate_fps": pytestconfig.getoption("bench_gate_fps"),
     }
     for key, value in settings.items():
         if value < (0 if key in ("warmup", "breakdown_frames") else 1):
             raise pytest.UsageError(f"--bench-{key.replace('_', '-')} must be a positive number, got {value}")
-    settings["video_frames"] = max(settings["warmup"] + settings["frames"] + settings["breakdown_frames"],
-                                   settings["rss_frames"])
+    settings["video_frames"] = max(
+        settings["warmup"] + settings["frames"] + settings["breakdown_frames"], settings["rss_frames"]
+    )
     pytestconfig._cookstate_bench["settings"] = settings
     return settings
 
@@ -76,8 +95,13 @@ def bench_model(pytestconfig) -> "os.PathLike":
 @pytest.fixture(scope="session")
 def bench_video(pytestconfig, bench_settings):
     path = ensure_video(bench_settings["video_frames"], cache_dir())
-    pytestconfig._cookstate_bench["video"] = {"path": str(path), "size": "640x480", "codec": "MJPG", "fps": 10,
-                                              "frames": bench_settings["video_frames"]}
+    pytestconfig._cookstate_bench["video"] = {
+        "path": str(path),
+        "size": "640x480",
+        "codec": "MJPG",
+        "fps": 10,
+        "frames": bench_settings["video_frames"],
+    }
     return path
 
 

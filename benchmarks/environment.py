@@ -1,13 +1,27 @@
 """The machine and the versions a benchmark ran on (read without importing torch)."""
+
 from __future__ import annotations
 
 import os
 import platform
 import sys
+import time
 from importlib import metadata
 
-PACKAGES = ("cookstate", "numpy", "onnxruntime", "opencv-python-headless", "pillow", "torch", "torchvision",
-            "open_clip_torch", "onnx", "scikit-image", "pytest", "pytest-benchmark")
+PACKAGES = (
+    "cookstate",
+    "numpy",
+    "onnxruntime",
+    "opencv-python-headless",
+    "pillow",
+    "torch",
+    "torchvision",
+    "open_clip_torch",
+    "onnx",
+    "scikit-image",
+    "pytest",
+    "pytest-benchmark",
+)
 
 
 def _cpu_model() -> str:
@@ -55,3 +69,33 @@ def versions() -> dict:
         except metadata.PackageNotFoundError:
             found[name] = None
     return found
+
+
+def cpu_sample() -> dict:
+    """Machine-wide busy/total CPU ticks (/proc/stat), this process's CPU seconds and the wall clock."""
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    sample = {"self_cpu_s": usage.ru_utime + usage.ru_stime, "wall_s": time.perf_counter()}
+    try:
+        with open("/proc/stat", encoding="ascii") as handle:
+            fields = [int(v) for v in handle.readline().split()[1:]]
+        idle = fields[3] + fields[4]
+        sample["busy_ticks"], sample["total_ticks"] = sum(fields[:8]) - idle, sum(fields[:8])
+    except (OSError, ValueError, IndexError):
+        pass
+    return sample
+
+
+def contention(before: dict, after: dict) -> dict:
+    """How busy the machine was with other processes between two samples, and this process's CPU use."""
+    wall = after["wall_s"] - before["wall_s"]
+    own = after["self_cpu_s"] - before["self_cpu_s"]
+    result = {"self_cpu_per_wall": round(own / wall, 2) if wall > 0 else None}
+    if "total_ticks" in before and "total_ticks" in after:
+        total = after["total_ticks"] - before["total_ticks"]
+        busy = after["busy_ticks"] - before["busy_ticks"]
+        hz = os.sysconf("SC_CLK_TCK")
+        if total > 0:
+            result["others_busy_pct"] = round(max(0.0, (busy - own * hz) / total) * 100, 1)
+    return result

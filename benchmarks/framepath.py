@@ -254,6 +254,19 @@ def _vm_hwm_mb() -> float | None:
     return None
 
 
+def _mallopt(mmap_threshold: int, trim_threshold: int | None = None) -> None:
+    """glibc mallopt (M_MMAP_THRESHOLD = -3, M_TRIM_THRESHOLD = -1); a no-op where there is no glibc."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    libc.mallopt(-3, int(mmap_threshold))
+    if trim_threshold is not None:
+        libc.mallopt(-1, int(trim_threshold))
+
+
 def _child(argv: list[str]) -> int:
     """Cold-start child: process start -> first score, then `--frames` frames in all; prints JSON."""
     import argparse
@@ -266,7 +279,16 @@ def _child(argv: list[str]) -> int:
     parser.add_argument("--precision", default="int8")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--frames", type=int, default=20)
+    parser.add_argument(
+        "--malloc-tuning",
+        choices=("none", "fixed128k", "load128k"),
+        default="none",
+        help="profiling only (benchmarks.profile_runtime): glibc mmap threshold fixed at 128 KiB for the whole "
+        "run, or only while the model loads (then 64 MiB, trim threshold 128 MiB)",
+    )
     args = parser.parse_args(argv)
+    if args.malloc_tuning != "none":
+        _mallopt(mmap_threshold=128 << 10)
 
     stamps = {"main": time.time()}
     if args.engine == "runtime":
@@ -276,6 +298,8 @@ def _child(argv: list[str]) -> int:
 
         stamps["imported"] = time.time()
         path = RuntimePath(args.model, args.video, args.precision, args.threads)
+        if args.malloc_tuning == "load128k":
+            _mallopt(mmap_threshold=64 << 20, trim_threshold=128 << 20)
     else:
         import open_clip  # noqa: F401
         import torch  # noqa: F401
@@ -285,9 +309,11 @@ def _child(argv: list[str]) -> int:
     stamps["loaded"] = time.time()
     path.step()
     stamps["first_score"] = time.time()
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for _ in range(args.frames - 1):
         path.step()
     stamps["last_score"] = time.time()
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults
     path.close()
     result = {
         "engine": args.engine,
@@ -298,6 +324,8 @@ def _child(argv: list[str]) -> int:
         "peak_rss_mb": _vm_hwm_mb(),
         "ru_maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,  # Linux: KiB
         "torch_modules_imported": sorted(m for m in TORCH_MODULES if m in sys.modules),
+        "minor_faults_per_frame": faults / max(1, args.frames - 1),
+        "malloc_tuning": args.malloc_tuning,
     }
     if args.engine == "runtime":
         # The proof the issue asks for: the torch-free runtime ran without importing torch.

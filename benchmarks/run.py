@@ -9,6 +9,7 @@ Run from the repository root. Writes SUMMARY.json, SUMMARY.md and the raw pytest
 The random-weight ViT-B-32 model folder is cached in $COOKSTATE_BENCH_CACHE (default
 ~/.cache/cookstate-bench). Weights are random: speed is real, recognition is not measured.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -23,11 +24,20 @@ DEFAULT_OUT = HERE / "results" / "summary.json"
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.run", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--ci", action="store_true", help="short form: 30 frames, 1 cold start, 10 breakdown frames")
     parser.add_argument("--frames", type=int, help="timed frames per configuration (default 200; --ci 30)")
-    parser.add_argument("--cold-runs", type=int, help="fresh processes per cold-start configuration (default 3; --ci 1)")
+    parser.add_argument(
+        "--cold-runs", type=int, help="fresh processes per cold-start configuration (default 3; --ci 1)"
+    )
+    parser.add_argument(
+        "--gate-fps",
+        type=float,
+        default=10.0,
+        help="fail when runtime int8, 2 regions, 2 threads is under this many frames/s (default 10)",
+    )
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"summary JSON (default {DEFAULT_OUT})")
     parser.add_argument("pytest_args", nargs=argparse.REMAINDER, help="after --: extra pytest arguments")
     args = parser.parse_args(argv)
@@ -43,11 +53,21 @@ def main(argv: list[str] | None = None) -> int:
 
     import pytest
 
-    rc = pytest.main([
-        str(HERE), "-p", "no:cacheprovider", f"--benchmark-json={raw}",
-        f"--bench-frames={frames}", f"--bench-cold-runs={cold_runs}", f"--bench-breakdown-frames={breakdown}",
-        "--benchmark-columns=min,median,mean,max,rounds", "--benchmark-sort=fullname", *extra,
-    ])
+    rc = pytest.main(
+        [
+            str(HERE),
+            "-p",
+            "no:cacheprovider",
+            f"--benchmark-json={raw}",
+            f"--bench-frames={frames}",
+            f"--bench-cold-runs={cold_runs}",
+            f"--bench-breakdown-frames={breakdown}",
+            f"--bench-gate-fps={args.gate_fps}",
+            "--benchmark-columns=min,median,mean,max,rounds",
+            "--benchmark-sort=fullname",
+            *extra,
+        ]
+    )
     if not raw.exists():
         print(f"benchmarks: pytest wrote no {raw} (exit {rc})", file=sys.stderr)
         return int(rc) or 1

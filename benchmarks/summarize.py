@@ -5,6 +5,7 @@
 Prints the markdown table; exits 1 when the CI gate (int8, two regions, 2 threads >= 10 frames/s)
 fails, 0 otherwise. Weights are random: speed is real, recognition is not measured.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -46,9 +47,16 @@ def summarize(raw: dict) -> dict:
         name = info.get("config")
         if not name:
             continue
-        row = configs.setdefault(name, {"label": LABELS.get(name, name), "engine": info.get("engine"),
-                                        "precision": info.get("precision"), "threads": info.get("threads"),
-                                        "regions": 2})
+        row = configs.setdefault(
+            name,
+            {
+                "label": LABELS.get(name, name),
+                "engine": info.get("engine"),
+                "precision": info.get("precision"),
+                "threads": info.get("threads"),
+                "regions": 2,
+            },
+        )
         if info.get("kind") == "frame_path":
             stats = bench["stats"]
             data_ms = [v * 1e3 for v in stats.get("data") or []]
@@ -62,14 +70,20 @@ def summarize(raw: dict) -> dict:
                 max_ms=_round(stats["max"] * 1e3),
                 fps=_round(1e3 / median, 2),
                 torch_in_process=info.get("torch_in_process"),
+                others_busy_pct=info.get("others_busy_pct"),
+                self_cpu_per_wall=info.get("self_cpu_per_wall"),
             )
         elif info.get("kind") == "cold_start":
             runs = info.get("runs", [])
             row.update(
                 cold_start_s=_round(info["cold_start_s"]),
                 cold_start_runs=len(runs),
-                cold_start_parts_s={k: _round(_median([r[k] for r in runs]))
-                                    for k in ("interpreter_s", "imports_s", "load_s", "first_frame_s")} if runs else None,
+                cold_start_parts_s={
+                    k: _round(_median([r[k] for r in runs]))
+                    for k in ("interpreter_s", "imports_s", "load_s", "first_frame_s")
+                }
+                if runs
+                else None,
                 peak_rss_mb=_round(info["peak_rss_mb"], 1),
                 torch_free=info.get("torch_free") if info.get("engine") == "runtime" else None,
             )
@@ -86,24 +100,34 @@ def summarize(raw: dict) -> dict:
         "date": extra.get("finished") or raw.get("datetime"),
         "machine": extra.get("machine", {}),
         "versions": extra.get("versions", {}),
-        "settings": {**extra.get("settings", {}), "video": extra.get("video"), "model": extra.get("model"),
-                     "regions": {"entire": [80, 60, 480, 360], "contents": [150, 130, 340, 220]},
-                     "prompts": ["vaporization:b", "melting:b", "denaturation:b", "maillard:b"],
-                     "sma_window": 10},
-        "noise": {"loadavg_start": extra.get("loadavg_start"), "loadavg_end": extra.get("loadavg_end"),
-                  "wall_s": extra.get("wall_s")},
+        "settings": {
+            **extra.get("settings", {}),
+            "video": extra.get("video"),
+            "model": extra.get("model"),
+            "regions": {"entire": [80, 60, 480, 360], "contents": [150, 130, 340, 220]},
+            "prompts": ["vaporization:b", "melting:b", "denaturation:b", "maillard:b"],
+            "sma_window": 10,
+        },
+        "noise": {
+            "loadavg_start": extra.get("loadavg_start"),
+            "loadavg_end": extra.get("loadavg_end"),
+            "wall_s": extra.get("wall_s"),
+        },
         "configurations": ordered,
         "int8_vs_fp32": accuracy,
         "breakdown_ms": results.get("breakdown_ms", {}),
         "reference_check": results.get("reference_check"),
+        "paired_speedup": results.get("paired_speedup"),
     }
     summary["targets"] = targets(summary)
     gate_row = ordered.get(GATE["config"], {})
     fps = gate_row.get("fps")
+    minimum = float(summary["settings"].get("gate_fps") or GATE["min_fps"])
     summary["gate"] = {
-        "rule": "runtime int8, two regions, 2 threads >= 10 frames/s (fails the run)",
+        "rule": f"runtime int8, two regions, 2 threads >= {minimum:g} frames/s (fails the run)",
+        "min_fps": minimum,
         "fps": fps,
-        "passed": None if fps is None else fps >= GATE["min_fps"],
+        "passed": None if fps is None else fps >= minimum,
     }
     return summary
 
@@ -124,33 +148,68 @@ def targets(summary: dict) -> list[dict]:
         return configs.get(name, {}).get(key)
 
     def row(target, value, text, ok):
-        return {"target": target, "measured": text if value is not None else "not measured",
-                "met": None if value is None else bool(ok)}
+        return {
+            "target": target,
+            "measured": text if value is not None else "not measured",
+            "met": None if value is None else bool(ok),
+        }
 
     fps = get("runtime-int8-2t", "fps")
     out = [
-        row("int8, 2 regions, 2 threads >= 30 fps end to end (median <= 33 ms)", fps,
-            f"{fps} fps, median {get('runtime-int8-2t', 'median_ms')} ms", fps is not None and fps >= 30),
+        row(
+            "int8, 2 regions, 2 threads >= 30 fps end to end (median <= 33 ms)",
+            fps,
+            f"{fps} fps, median {get('runtime-int8-2t', 'median_ms')} ms",
+            fps is not None and fps >= 30,
+        ),
     ]
     speedup = get("runtime-int8-2t", "speedup_vs_torch")
-    out.append(row("int8, 2 regions, 2 threads >= 3.5x the torch reference", speedup,
-                   f"{speedup}x (torch {get(REFERENCE, 'median_ms')} ms)", speedup is not None and speedup >= 3.5))
+    paired = summary.get("paired_speedup") or {}
+    paired_text = f"; paired A/B cross-check {paired['speedup_of_medians']}x" if paired else ""
+    out.append(
+        row(
+            "int8, 2 regions, 2 threads >= 3.5x the torch reference",
+            speedup,
+            f"{speedup}x (torch {get(REFERENCE, 'median_ms')} ms{paired_text})",
+            speedup is not None and speedup >= 3.5,
+        )
+    )
     fps1 = get("runtime-int8-1t", "fps")
     out.append(row("int8, 2 regions, 1 thread >= 10 fps", fps1, f"{fps1} fps", fps1 is not None and fps1 >= 10))
     fps32 = get("runtime-fp32-2t", "fps")
     out.append(row("fp32, 2 regions, 2 threads >= 10 fps", fps32, f"{fps32} fps", fps32 is not None and fps32 >= 10))
     rss = get("runtime-int8-2t", "peak_rss_mb")
-    out.append(row("torch-free peak RSS <= 250 MB with int8 (2 threads)", rss, f"{rss} MB", rss is not None and rss <= 250))
+    out.append(
+        row("torch-free peak RSS <= 250 MB with int8 (2 threads)", rss, f"{rss} MB", rss is not None and rss <= 250)
+    )
     cold = get("runtime-int8-2t", "cold_start_s")
     cold32 = get("runtime-fp32-2t", "cold_start_s")
-    out.append(row("cold start <= 1.5 s (torch-free, int8, 2 threads)", cold,
-                   f"{cold} s (fp32: {cold32} s)", cold is not None and cold <= 1.5))
+    out.append(
+        row(
+            "cold start <= 1.5 s (torch-free, int8, 2 threads)",
+            cold,
+            f"{cold} s (fp32: {cold32} s)",
+            cold is not None and cold <= 1.5,
+        )
+    )
     cosine = accuracy.get("min_cosine")
-    out.append(row("int8 vs fp32: embedding cosine >= 0.999 (min over 4 photos)", cosine,
-                   f"{cosine:.5f}" if cosine is not None else "", cosine is not None and cosine >= 0.999))
+    out.append(
+        row(
+            "int8 vs fp32: embedding cosine >= 0.999 (min over 4 photos)",
+            cosine,
+            f"{cosine:.5f}" if cosine is not None else "",
+            cosine is not None and cosine >= 0.999,
+        )
+    )
     delta = accuracy.get("max_abs_delta_p_pos")
-    out.append(row("int8 vs fp32: |delta p_pos| <= 0.01 (max over 4 photos x 4 prompts)", delta,
-                   f"{delta:.5f}" if delta is not None else "", delta is not None and delta <= 0.01))
+    out.append(
+        row(
+            "int8 vs fp32: |delta p_pos| <= 0.01 (max over 4 photos x 4 prompts)",
+            delta,
+            f"{delta:.5f}" if delta is not None else "",
+            delta is not None and delta <= 0.01,
+        )
+    )
     return out
 
 
@@ -178,49 +237,95 @@ def markdown(summary: dict) -> str:
         f"-> 4 state changes -> 8 SMA recognisers (window 10); {settings.get('frames')} timed frames per "
         f"configuration after {settings.get('warmup')} warm-up; cold start/RSS: median/max of "
         f"{settings.get('cold_runs')} fresh process(es), RSS after {settings.get('rss_frames')} frames",
-        f"- load average at start {_fmt_load(noise.get('loadavg_start'))}, at end {_fmt_load(noise.get('loadavg_end'))} "
-        f"(2 shared cores: timings are noisy; compare ratios within one run); run took {noise.get('wall_s')} s",
+        f"- load average at start {_fmt_load(noise.get('loadavg_start'))}, "
+        f"at end {_fmt_load(noise.get('loadavg_end'))} on {machine.get('cores')} cores (a shared machine makes "
+        f"timings noisy: compare ratios within one run); the run took {noise.get('wall_s')} s",
         "",
-        "| configuration | median ms/frame | p90 ms | frames/s | × torch | peak RSS MB | cold start s |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "| configuration | median ms/frame | p90 ms | frames/s | × torch | peak RSS MB | cold start s | other load % |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    notes = ["", "× torch: speed-up over the torch reference in this run (its median / this median). Peak RSS: "
-             "VmHWM (MiB) of a fresh process after its RSS frames (= its ru_maxrss when started from a shell). "
-             "Cold start: process spawn to first score, median."]
+    notes = [
+        "",
+        "× torch: speed-up over the torch reference in this run (its median / this median). Peak RSS: "
+        "VmHWM (MiB) of a fresh process after its RSS frames (= its ru_maxrss when started from a shell). "
+        "Cold start: process spawn to first score, median. Other load: share of the machine's CPU time "
+        "(all cores) that other processes used while this configuration was timed.",
+    ]
     for name, row in summary["configurations"].items():
         lines.append(
             f"| {row.get('label', name)} | {_cell(row.get('median_ms'), 1)} | {_cell(row.get('p90_ms'), 1)} | "
             f"{_cell(row.get('fps'), 1)} | {_cell(row.get('speedup_vs_torch'), 2)} | "
-            f"{_cell(row.get('peak_rss_mb'), 0)} | {_cell(row.get('cold_start_s'), 2)} |"
+            f"{_cell(row.get('peak_rss_mb'), 0)} | {_cell(row.get('cold_start_s'), 2)} | "
+            f"{_cell(row.get('others_busy_pct'), 0)} |"
         )
     lines += notes
-    cold_parts = [(n, r["cold_start_parts_s"]) for n, r in summary["configurations"].items() if r.get("cold_start_parts_s")]
+    free = [row.get("torch_free") for row in summary["configurations"].values() if row.get("engine") == "runtime"]
+    if free:
+        verdict = "yes" if all(free) else "**NO**" if any(f is False for f in free) else "not measured"
+        lines += [
+            "",
+            f"Torch-free: every runtime cold-start process ended without torch, torchvision or open_clip "
+            f"in sys.modules (asserted in the process): {verdict}.",
+        ]
+    cold_parts = [
+        (n, r["cold_start_parts_s"]) for n, r in summary["configurations"].items() if r.get("cold_start_parts_s")
+    ]
     if cold_parts:
-        lines += ["", "Cold start, median parts (s): interpreter start | imports | model load | first frame",
-                  "", "| configuration | interpreter | imports | load | first frame |", "|---|---:|---:|---:|---:|"]
+        lines += [
+            "",
+            "Cold start, median parts (s): interpreter start | imports | model load | first frame",
+            "",
+            "| configuration | interpreter | imports | load | first frame |",
+            "|---|---:|---:|---:|---:|",
+        ]
         for name, parts in cold_parts:
-            lines.append(f"| {name} | {_cell(parts['interpreter_s'], 2)} | {_cell(parts['imports_s'], 2)} | "
-                         f"{_cell(parts['load_s'], 2)} | {_cell(parts['first_frame_s'], 2)} |")
+            lines.append(
+                f"| {name} | {_cell(parts['interpreter_s'], 2)} | {_cell(parts['imports_s'], 2)} | "
+                f"{_cell(parts['load_s'], 2)} | {_cell(parts['first_frame_s'], 2)} |"
+            )
     breakdown = summary.get("breakdown_ms") or {}
     if breakdown:
-        lines += ["", "Stage breakdown, median ms per frame (separate instrumented pass):", "",
-                  "| configuration | decode | preprocess (2 crops) | encode | score + SMA | sum |",
-                  "|---|---:|---:|---:|---:|---:|"]
+        lines += [
+            "",
+            "Stage breakdown, median ms per frame (separate instrumented pass):",
+            "",
+            "| configuration | decode | preprocess (2 crops) | encode | score + SMA | sum |",
+            "|---|---:|---:|---:|---:|---:|",
+        ]
         for name, stages in breakdown.items():
-            lines.append(f"| {name} | {_cell(stages.get('decode'), 2)} | {_cell(stages.get('preprocess'), 2)} | "
-                         f"{_cell(stages.get('encode'), 2)} | {_cell(stages.get('score_sma'), 2)} | "
-                         f"{_cell(stages.get('sum'), 1)} |")
+            lines.append(
+                f"| {name} | {_cell(stages.get('decode'), 2)} | {_cell(stages.get('preprocess'), 2)} | "
+                f"{_cell(stages.get('encode'), 2)} | {_cell(stages.get('score_sma'), 2)} | "
+                f"{_cell(stages.get('sum'), 1)} |"
+            )
     accuracy = summary.get("int8_vs_fp32")
     if accuracy:
-        lines += ["", "int8 vs fp32 on photographs (whole image as the region; random weights, so p_pos stays "
-                  "near 0.5 and |Δ p_pos| understates what pretrained weights would show):", "",
-                  "| image | size | embedding cosine | max abs Δ p_pos |", "|---|---|---:|---:|"]
+        lines += [
+            "",
+            "int8 vs fp32 on photographs (whole image as the region; random weights, so p_pos stays "
+            "near 0.5 and |Δ p_pos| understates what pretrained weights would show):",
+            "",
+            "| image | size | embedding cosine | max abs Δ p_pos |",
+            "|---|---|---:|---:|",
+        ]
         for row in accuracy["images"]:
             lines.append(f"| {row['image']} | {row['size']} | {row['cosine']:.5f} | {row['max_abs_delta_p_pos']:.5f} |")
     check = summary.get("reference_check")
     if check:
-        lines += ["", f"Reference check (same weights: {check['same_weights']}): max |Δ| runtime fp32 vs torch on frame 0: "
-                  f"image embedding {check['max_abs_image_embedding_diff']:.1e}, p_pos {check['max_abs_p_pos_diff']:.1e}."]
+        lines += [
+            "",
+            f"Reference check (same weights: {check['same_weights']}): max |Δ| runtime fp32 vs torch on frame 0: "
+            f"image embedding {check['max_abs_image_embedding_diff']:.1e}, p_pos {check['max_abs_p_pos_diff']:.1e}.",
+        ]
+    paired = summary.get("paired_speedup")
+    if paired:
+        lines += [
+            "",
+            f"Paired A/B cross-check ({paired['frames']} frames, runtime int8 2 threads and torch taking "
+            f"turns): {paired['runtime_int8_2t_median_ms']:.1f} ms vs {paired['torch_median_ms']:.1f} ms, "
+            f"speed-up {paired['speedup_of_medians']}x (median of per-frame ratios "
+            f"{paired['median_of_pair_ratios']}x).",
+        ]
     lines += ["", "| target | measured | met |", "|---|---|---|"]
     for row in summary["targets"]:
         met = {True: "yes", False: "**no**", None: "–"}[row["met"]]

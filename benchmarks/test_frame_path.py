@@ -5,6 +5,7 @@ then the open_clip + torch reference, so torch is not loaded in this process whi
 Random weights (pretrained=None): the speed is real, recognition is not measured.
 The one timed assertion is the CI gate: int8, two regions, 2 threads must reach 10 frames/s.
 """
+
 from __future__ import annotations
 
 import statistics
@@ -13,11 +14,11 @@ import numpy as np
 import pytest
 
 from .assets import torch_free_check
+from .environment import contention, cpu_sample
 from .framepath import PROMPTS, ReferencePath, RuntimePath, folder_text_embeddings, region_boxes
 
 RUNTIME_CONFIGS = [("int8", 2), ("int8", 1), ("fp32", 2), ("fp32", 1)]
 GATE_CONFIG = "runtime-int8-2t"
-GATE_FPS = 10.0
 GROUP = "frame path: 2 regions, 4 changes, 8 recognisers (ms per frame)"
 
 
@@ -25,14 +26,26 @@ def config_name(engine: str, precision: str, threads: int) -> str:
     return f"{engine}-{precision}-{threads}t"
 
 
-def _describe(benchmark, path, name: str, engine: str, precision: str, threads: int, settings: dict) -> None:
+def _describe(
+    benchmark, path, name: str, engine: str, precision: str, threads: int, settings: dict, load: dict
+) -> None:
     data = np.asarray(benchmark.stats.stats.data) * 1e3
     benchmark.extra_info.update(
-        kind="frame_path", config=name, engine=engine, precision=precision, threads=threads,
-        regions=len(region_boxes()), prompts=len(PROMPTS), recognizers=len(region_boxes()) * len(PROMPTS),
-        frames=int(data.size), warmup=settings["warmup"],
-        median_ms=float(np.median(data)), p90_ms=float(np.percentile(data, 90)),
-        torch_in_process=bool(torch_free_check()), events=path.events,
+        kind="frame_path",
+        config=name,
+        engine=engine,
+        precision=precision,
+        threads=threads,
+        regions=len(region_boxes()),
+        prompts=len(PROMPTS),
+        recognizers=len(region_boxes()) * len(PROMPTS),
+        frames=int(data.size),
+        warmup=settings["warmup"],
+        median_ms=float(np.median(data)),
+        p90_ms=float(np.percentile(data, 90)),
+        torch_in_process=bool(torch_free_check()),
+        events=path.events,
+        **load,
     )
 
 
@@ -51,18 +64,20 @@ def test_runtime(benchmark, bench_model, bench_video, bench_settings, bench_resu
     name = config_name("runtime", precision, threads)
     path = RuntimePath(bench_model, bench_video, precision, threads)
     try:
-        benchmark.pedantic(path.step, rounds=bench_settings["frames"], warmup_rounds=bench_settings["warmup"],
-                           iterations=1)
+        before = cpu_sample()
+        benchmark.pedantic(
+            path.step, rounds=bench_settings["frames"], warmup_rounds=bench_settings["warmup"], iterations=1
+        )
+        load = contention(before, cpu_sample())
         assert path.frames == bench_settings["frames"] + bench_settings["warmup"]
         assert np.all(np.isfinite(path.p_pos)) and path.p_pos.shape == (2, len(PROMPTS))
-        _describe(benchmark, path, name, "runtime", precision, threads, bench_settings)
+        _describe(benchmark, path, name, "runtime", precision, threads, bench_settings, load)
         _breakdown(bench_results, name, path, bench_settings["breakdown_frames"])
     finally:
         path.close()
     if name == GATE_CONFIG:
-        fps = 1.0 / benchmark.stats.stats.median
-        assert fps >= GATE_FPS, (
-            f"CI gate: int8, two regions, 2 threads runs at {fps:.1f} frames/s, under {GATE_FPS:g} frames/s")
+        fps, gate = 1.0 / benchmark.stats.stats.median, bench_settings["gate_fps"]
+        assert fps >= gate, f"CI gate: int8, two regions, 2 threads runs at {fps:.1f} frames/s, under {gate:g} frames/s"
 
 
 @pytest.mark.benchmark(group=GROUP)
@@ -74,10 +89,13 @@ def test_torch_reference(benchmark, bench_model, bench_video, bench_settings, be
     path = ReferencePath(bench_video, threads=2)
     try:
         _parity(path, bench_model, bench_video, bench_results)
-        benchmark.pedantic(path.step, rounds=bench_settings["frames"], warmup_rounds=bench_settings["warmup"],
-                           iterations=1)
+        before = cpu_sample()
+        benchmark.pedantic(
+            path.step, rounds=bench_settings["frames"], warmup_rounds=bench_settings["warmup"], iterations=1
+        )
+        load = contention(before, cpu_sample())
         assert path.frames == bench_settings["frames"] + bench_settings["warmup"]
-        _describe(benchmark, path, name, "torch", "fp32", 2, bench_settings)
+        _describe(benchmark, path, name, "torch", "fp32", 2, bench_settings, load)
         _breakdown(bench_results, name, path, bench_settings["breakdown_frames"])
     finally:
         path.close()
@@ -109,4 +127,36 @@ def _parity(reference: ReferencePath, folder, video, bench_results: dict) -> Non
         "max_abs_text_embedding_diff": float(np.max(np.abs(text - reference.text.numpy()))),
         "max_abs_image_embedding_diff": float(np.max(np.abs(mine - theirs))),
         "max_abs_p_pos_diff": float(np.max(np.abs(p_runtime - p_reference))),
+    }
+
+
+def test_paired_speedup(bench_model, bench_video, bench_settings, bench_results):
+    """Cross-check of the speed-up on a shared machine: runtime int8 (2 threads) and the torch
+    reference take turns frame by frame, so bursts of other load hit both alike. Reported next to
+    the official speed-up (ratio of the pytest-benchmark medians above), never asserted."""
+    import time
+
+    frames = max(10, bench_settings["frames"] // 2)
+    runtime = RuntimePath(bench_model, bench_video, "int8", 2)
+    reference = ReferencePath(bench_video, threads=2)
+    mine, theirs = [], []
+    try:
+        for index in range(bench_settings["warmup"] + frames):
+            start = time.perf_counter()
+            runtime.step()
+            middle = time.perf_counter()
+            reference.step()
+            end = time.perf_counter()
+            if index >= bench_settings["warmup"]:
+                mine.append((middle - start) * 1e3)
+                theirs.append((end - middle) * 1e3)
+    finally:
+        runtime.close()
+        reference.close()
+    bench_results["paired_speedup"] = {
+        "frames": frames,
+        "runtime_int8_2t_median_ms": round(statistics.median(mine), 3),
+        "torch_median_ms": round(statistics.median(theirs), 3),
+        "speedup_of_medians": round(statistics.median(theirs) / statistics.median(mine), 2),
+        "median_of_pair_ratios": round(statistics.median(t / m for t, m in zip(theirs, mine)), 2),
     }

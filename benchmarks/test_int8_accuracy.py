@@ -4,6 +4,7 @@ the region: embedding cosine and |delta p_pos| over the four state changes. Repo
 Random weights: with random text embeddings p_pos stays near 0.5, so |delta p_pos| is smaller than
 it would be with pretrained weights; the cosine is the more telling number.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -32,9 +33,15 @@ def test_int8_vs_fp32_on_photographs(bench_model, bench_results):
         cosine = float(np.sum(a * b) / (np.linalg.norm(a) * np.linalg.norm(b)))
         pa = fp32.score_embeddings(a, [region.name], PROMPTS).p_pos
         pb = int8.score_embeddings(b, [region.name], PROMPTS).p_pos
-        rows.append({"image": name, "size": f"{bgr.shape[1]}x{bgr.shape[0]}", "cosine": cosine,
-                     "max_abs_delta_p_pos": float(np.max(np.abs(pa - pb))),
-                     "p_pos_fp32": [round(float(v), 6) for v in pa[0]]})
+        rows.append(
+            {
+                "image": name,
+                "size": f"{bgr.shape[1]}x{bgr.shape[0]}",
+                "cosine": cosine,
+                "max_abs_delta_p_pos": float(np.max(np.abs(pa - pb))),
+                "p_pos_fp32": [round(float(v), 6) for v in pa[0]],
+            }
+        )
         assert np.isfinite(cosine)
     bench_results["int8_vs_fp32"] = {
         "images": rows,

@@ -11,6 +11,7 @@ runtime child asserts that torch is not in sys.modules; this test checks it agai
 The pytest-benchmark timing of these entries is spawn-to-exit; the summary uses spawn-to-first-score.
 Random weights: the speed is real, recognition is not measured.
 """
+
 from __future__ import annotations
 
 import json
@@ -23,21 +24,40 @@ import pytest
 
 from . import framepath
 
-CONFIGS = [("runtime", "int8", 2), ("runtime", "int8", 1), ("runtime", "fp32", 2), ("runtime", "fp32", 1),
-           ("torch", "fp32", 2)]
+CONFIGS = [
+    ("runtime", "int8", 2),
+    ("runtime", "int8", 1),
+    ("runtime", "fp32", 2),
+    ("runtime", "fp32", 1),
+    ("torch", "fp32", 2),
+]
 MARK = "COOKSTATE_BENCH "
 
 
 def spawn(engine: str, precision: str, threads: int, folder, video, frames: int) -> dict:
-    command = [sys.executable, framepath.__file__, "--engine", engine, "--precision", precision,
-               "--threads", str(threads), "--model", str(folder), "--video", str(video), "--frames", str(frames)]
+    command = [
+        sys.executable,
+        framepath.__file__,
+        "--engine",
+        engine,
+        "--precision",
+        precision,
+        "--threads",
+        str(threads),
+        "--model",
+        str(folder),
+        "--video",
+        str(video),
+        "--frames",
+        str(frames),
+    ]
     start = time.time()
     result = subprocess.run(command, capture_output=True, text=True, timeout=600)
     ended = time.time()
     assert result.returncode == 0, f"cold-start child failed ({result.returncode}):\n{result.stderr[-3000:]}"
     lines = [line for line in result.stdout.splitlines() if line.startswith(MARK)]
     assert lines, f"cold-start child printed no result:\n{result.stdout[-2000:]}\n{result.stderr[-2000:]}"
-    report = json.loads(lines[-1][len(MARK):])
+    report = json.loads(lines[-1][len(MARK) :])
     stamps = report["stamps"]
     return {
         "cold_start_s": stamps["first_score"] - start,
@@ -64,12 +84,18 @@ def test_cold_start(benchmark, bench_model, bench_video, bench_settings, engine,
     benchmark.pedantic(once, rounds=bench_settings["cold_runs"], iterations=1, warmup_rounds=0)
     if engine == "runtime":
         for run in runs:
-            assert run["torch_modules_imported"] == [], f"the torch-free runtime imported {run['torch_modules_imported']}"
+            assert run["torch_modules_imported"] == [], (
+                f"the torch-free runtime imported {run['torch_modules_imported']}"
+            )
     else:
         assert "torch" in runs[0]["torch_modules_imported"]
     benchmark.extra_info.update(
-        kind="cold_start", config=f"{engine}-{precision}-{threads}t", engine=engine, precision=precision,
-        threads=threads, runs=[{k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()} for r in runs],
+        kind="cold_start",
+        config=f"{engine}-{precision}-{threads}t",
+        engine=engine,
+        precision=precision,
+        threads=threads,
+        runs=[{k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()} for r in runs],
         cold_start_s=statistics.median(r["cold_start_s"] for r in runs),
         peak_rss_mb=max(r["peak_rss_mb"] for r in runs),
         torch_free=all(not r["torch_modules_imported"] for r in runs),
