@@ -104,6 +104,18 @@ def build_open_clip_model(model_name: str, pretrained: str | None = None, checkp
     return model, preprocess, weights
 
 
+UNTRAINED_NOTE = (
+    "its logit scale is exactly open_clip's initial value ln(1/0.07), which training always moves, "
+    "so these weights are treated as random"
+)
+
+
+def looks_untrained(model) -> bool:
+    """Trained CLIPs end with logit_scale near ln(100); a freshly initialised one sits at ln(1/0.07)."""
+    value = float(model.logit_scale.detach().reshape(-1)[0])
+    return abs(value - float(np.log(1 / 0.07))) < 1e-6
+
+
 def _weights_fingerprint(model) -> str:
     """sha256 over every tensor of the state dict: the identity that ties text embeddings to this encoder."""
     digest = hashlib.sha256()
@@ -291,6 +303,10 @@ def export_model(
 
     model, _preprocess, weights = build_open_clip_model(model_name, pretrained, checkpoint)
     semantic = weights["source"] != "random"
+    if semantic and looks_untrained(model):
+        semantic = False
+        weights["untrained"] = UNTRAINED_NOTE
+        log(f"cookstate: WARNING: {weights.get('checkpoint', weights.get('pretrained'))}: {UNTRAINED_NOTE}")
     if not semantic:
         log(f"cookstate: WARNING: {model_name} with {RANDOM_WEIGHTS_WARNING}")
     facts = preprocess_facts(model)

@@ -62,12 +62,16 @@ def photos(tmp_path_factory) -> list[Path]:
     return paths
 
 
-def _write_checkpoint(model_name: str, path: Path, seed: int) -> Path:
+def _write_checkpoint(model_name: str, path: Path, seed: int, logit_scale: float | None = None) -> Path:
+    """Random weights as a checkpoint file; `logit_scale` (e.g. 100) makes them look trained to the exporter."""
     import open_clip
     import torch
 
     torch.manual_seed(seed)
     model = open_clip.create_model(model_name, pretrained=None)
+    if logit_scale is not None:
+        with torch.no_grad():
+            model.logit_scale.fill_(float(np.log(logit_scale)))
     if path.suffix == ".safetensors":
         from safetensors.torch import save_file
 
@@ -94,7 +98,10 @@ def vitb32_checkpoint(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory, tiny_config) -> Path:
-    return _write_checkpoint("cookstate-tiny", tmp_path_factory.mktemp("ckpt") / "tiny.safetensors", seed=2)
+    # logit scale 100, as trained CLIPs have: the exporter takes these weights as real (semantic)
+    return _write_checkpoint(
+        "cookstate-tiny", tmp_path_factory.mktemp("ckpt") / "tiny.safetensors", seed=2, logit_scale=100.0
+    )
 
 
 @pytest.fixture(scope="session")

@@ -82,14 +82,16 @@ def test_cv2_bicubic_is_not_open_clips_resize(photos):
     assert np.max(np.abs(with_cv2 - exact)) > 20  # grey levels
 
 
-def test_manifest_records_what_the_runtime_needs(vitb32_folder, vitb32_checkpoint):
+def test_manifest_records_what_the_runtime_needs(vitb32_folder, vitb32_checkpoint, tiny_folder):
     import hashlib
 
     manifest = json.loads((vitb32_folder / "manifest.json").read_text())
     assert manifest["model"] == "ViT-B-32"
     assert manifest["weights"]["source"] == "checkpoint"
     assert manifest["weights"]["checkpoint_sha256"] == hashlib.sha256(vitb32_checkpoint.read_bytes()).hexdigest()
-    assert manifest["semantic"] is True
+    # random weights saved as a checkpoint still have open_clip's initial logit scale: flagged as random
+    assert manifest["semantic"] is False and "initial value" in manifest["weights"]["untrained"]
+    assert "random weights" in manifest["warning"]
     assert manifest["embed_dim"] == 512
     assert manifest["preprocess"] == {
         "size": [224, 224],
@@ -102,6 +104,9 @@ def test_manifest_records_what_the_runtime_needs(vitb32_folder, vitb32_checkpoin
         "scale": "1/255",
     }
     assert manifest["logit_scale"] == pytest.approx(1 / 0.07, rel=1e-5)  # open_clip's init: exp(log(1/0.07))
+    tiny = json.loads((tiny_folder / "manifest.json").read_text())
+    assert tiny["semantic"] is True and tiny["logit_scale"] == pytest.approx(100.0, rel=1e-5)
+    assert "warning" not in tiny and "untrained" not in tiny["weights"]
     assert manifest["image_encoder"]["fp32"]["max_abs_diff_vs_torch"] <= 1e-4
     assert manifest["image_encoder"]["int8"]["min_cosine_vs_fp32"] >= 0.999
     assert set(manifest["tools"]) >= {"torch", "open_clip", "onnx"}
