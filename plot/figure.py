@@ -52,9 +52,11 @@ def plot_series(
     figure = plt.figure(figsize=(12 if frames else 9, 5))
     grid = figure.add_gridspec(len(frames) or 1, 3 if frames else 1)
     axis = figure.add_subplot(grid[:, :2] if frames else grid[:, 0])
-    for (region, prompt), s in table.series.items():
-        window = rec.window if rec is not None else int(meta.get("window", 10))
-        discrete = rec.discrete if rec is not None else False
+    # with a recogniser, its own series (as in the paper's result figures); otherwise every series
+    shown = {(rec.region, rec.prompt): table.get(rec.region, rec.prompt)} if rec is not None else table.series
+    window = rec.window if rec is not None else int(meta.get("window", 10))
+    discrete = rec.discrete if rec is not None else False
+    for (region, prompt), s in shown.items():
         (line,) = axis.plot(s.t, s.p_pos, lw=0.8, alpha=0.45, marker="o" if discrete else None, ms=3)
         if not discrete:
             axis.plot(

@@ -14,8 +14,8 @@ from .files import read_json, sha256_file, write_json
 MANIFEST = "manifest.json"
 FORMAT = "cookstate-model/1"
 RANDOM_WEIGHTS_WARNING = (
-    "random weights: this model was exported without pretrained weights, so its scores prove the "
-    "machinery and the speed, not recognition; do not read them as a semantic result"
+    "random weights: this model has no trained weights, so its scores prove the machinery and the "
+    "speed, not recognition; do not read them as a semantic result"
 )
 
 
