@@ -12,8 +12,10 @@ import itertools
 import logging
 import os
 import shutil
+import socket
 import sys
 import tempfile
+import urllib.parse
 import warnings
 from datetime import datetime, timezone
 from pathlib import Path
@@ -57,6 +59,16 @@ def register_model_config(path: str | Path) -> str:
     return path.stem
 
 
+def _reachable(url: str, timeout_s: float = 3.0) -> bool:
+    parts = urllib.parse.urlsplit(url)
+    port = parts.port or (443 if parts.scheme == "https" else 80)
+    try:
+        with socket.create_connection((parts.hostname, port), timeout=timeout_s):
+            return True
+    except (OSError, ValueError):
+        return False
+
+
 def build_open_clip_model(model_name: str, pretrained: str | None = None, checkpoint: str | Path | None = None):
     """The open_clip model exactly as open_clip.create_model_and_transforms builds it, and its weights' identity."""
     torch, open_clip = _torch()
@@ -80,9 +92,16 @@ def build_open_clip_model(model_name: str, pretrained: str | None = None, checkp
             )
         weights = {"source": "pretrained", "pretrained": pretrained}
         source = pretrained
-        # Fail in seconds, not minutes, where there is no route to the model hub.
-        os.environ.setdefault("HF_HUB_ETAG_TIMEOUT", "5")
-        os.environ.setdefault("HF_HUB_DOWNLOAD_TIMEOUT", "10")
+        # The hub client retries for about a minute where there is no route; a 3 s probe fails at once.
+        offline = os.environ.get("HF_HUB_OFFLINE", "").lower() in ("1", "true", "yes")
+        endpoint = os.environ.get("HF_ENDPOINT", "https://huggingface.co")
+        if not offline and not _reachable(endpoint):
+            raise CookstateError(
+                f"cannot reach the model hub ({endpoint}) to download the {model_name}/{pretrained} weights. "
+                f"Download the checkpoint on a machine that can and pass --checkpoint FILE (an open_clip state "
+                f"dict: .pt, .bin or .safetensors), or, if the weights are in your Hugging Face cache, set "
+                f"HF_HUB_OFFLINE=1"
+            )
     else:
         weights = {"source": "random"}
         source = None

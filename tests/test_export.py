@@ -33,14 +33,15 @@ def test_unknown_tag_fails_fast_and_points_to_checkpoint(tmp_path):
 
 
 def test_no_network_fails_in_seconds_and_points_to_checkpoint(tmp_path, monkeypatch):
-    # a fresh, empty hub cache: nothing can be found locally, and this machine has no route to the hub
+    # a hub endpoint nothing listens on (loopback, discard port) and an empty cache: no route, no weights
+    monkeypatch.setenv("HF_ENDPOINT", "http://127.0.0.1:9")
     monkeypatch.setenv("HF_HOME", str(tmp_path / "hf"))
     started = time.monotonic()
     result = cli("export", "--model", "ViT-B-32", "--pretrained", "openai", "--out", tmp_path / "m")
     elapsed = time.monotonic() - started
     assert result.returncode == 2
-    assert "--checkpoint FILE" in result.stderr
-    assert elapsed < 60, f"took {elapsed:.0f} s"
+    assert "cannot reach the model hub (http://127.0.0.1:9)" in result.stderr and "--checkpoint FILE" in result.stderr
+    assert elapsed < 20, f"took {elapsed:.0f} s"
     assert not (tmp_path / "m").exists()
 
 
