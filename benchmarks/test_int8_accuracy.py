@@ -27,7 +27,7 @@ def test_int8_vs_fp32_on_photographs(bench_model, bench_results):
     for name in PHOTOS:
         rgb = getattr(data, name)()
         bgr = np.ascontiguousarray(cv2.cvtColor(rgb[..., :3], cv2.COLOR_RGB2BGR))
-        region = full_region(bgr)
+        region = full_region(bgr.shape[1], bgr.shape[0])
         a = fp32.encode(bgr, [region]).copy()
         b = int8.encode(bgr, [region]).copy()
         cosine = float(np.sum(a * b) / (np.linalg.norm(a) * np.linalg.norm(b)))

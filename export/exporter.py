@@ -28,6 +28,7 @@ from cookstate.runtime.files import sha256_file
 from cookstate.runtime.manifest import FORMAT, RANDOM_WEIGHTS_WARNING, write_manifest
 from cookstate.runtime.preprocess import Preprocessor, Region
 from cookstate.runtime.prompts import ROLES, default_prompt_file, load_prompt_file, manifest_rows
+from cookstate.runtime.session import make_session
 from cookstate.runtime.sources import read_image
 
 OPSET = 17
@@ -180,26 +181,19 @@ def synthetic_check_images(count: int = 4, seed: int = 0) -> list[np.ndarray]:
 
 
 def _towers(model):
-    """torch modules whose outputs are the L2-normalised embeddings the runtime uses."""
+    """torch modules whose outputs are the L2-normalised embeddings the runtime uses: (image, text)."""
     torch, _ = _torch()
 
-    class ImageTower(torch.nn.Module):
-        def __init__(self):
+    class NormalizedTower(torch.nn.Module):
+        def __init__(self, encode):
             super().__init__()
-            self.model = model
+            self.model = model  # registered, so export sees the weights
+            self.encode = encode
 
-        def forward(self, image):
-            return torch.nn.functional.normalize(self.model.encode_image(image), dim=-1)
+        def forward(self, x):
+            return torch.nn.functional.normalize(self.encode(x), dim=-1)
 
-    class TextTower(torch.nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.model = model
-
-        def forward(self, tokens):
-            return torch.nn.functional.normalize(self.model.encode_text(tokens), dim=-1)
-
-    return ImageTower().eval(), TextTower().eval()
+    return NormalizedTower(model.encode_image).eval(), NormalizedTower(model.encode_text).eval()
 
 
 def _export_onnx(module, example, path: Path, input_name: str) -> None:
@@ -223,8 +217,6 @@ def _export_onnx(module, example, path: Path, input_name: str) -> None:
 
 
 def _onnx_run(path: Path, array: np.ndarray) -> np.ndarray:
-    from cookstate.runtime.session import make_session
-
     session = make_session(path, threads=2)
     return session.run(None, {session.get_inputs()[0].name: array})[0]
 
@@ -233,8 +225,6 @@ def _check_parity(what: str, path: Path, torch_fn, inputs: np.ndarray) -> float:
     """Fails loudly unless ONNX matches torch on every input, fed in batches of 1, 2 and 3
     (an export can silently fix the batch axis at the example's size)."""
     torch, _ = _torch()
-    from cookstate.runtime.session import make_session
-
     session = make_session(path, threads=2)
     name = session.get_inputs()[0].name
     worst, start, sizes = 0.0, 0, itertools.cycle((1, 2, 3))

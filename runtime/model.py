@@ -176,16 +176,20 @@ class Model:
         regions: Sequence[Region] | None = None,
         prompts: Sequence[str | PromptPair] = (),
     ) -> FrameScores:
-        self.prompt_matrix(prompts)  # before the encode, so a wrong prompt costs nothing (then cached)
+        matrix = self.prompt_matrix(prompts)  # before the encode, so a wrong prompt costs nothing
         if regions is None:
-            regions = [full_region(frame_bgr)]
+            regions = [full_region(frame_bgr.shape[1], frame_bgr.shape[0])]
         embeddings = self.encode(frame_bgr, regions)
-        return self.score_embeddings(embeddings, [r.name for r in regions], prompts)
+        return self._scores(embeddings, [r.name for r in regions], prompts, matrix)
 
     def score_embeddings(
         self, embeddings: np.ndarray, region_names: Sequence[str], prompts: Sequence[str | PromptPair]
     ) -> FrameScores:
-        cosines = embeddings @ self.prompt_matrix(prompts)  # (R, 2P)
+        """Scores of image embeddings already computed (e.g. by `encode`)."""
+        return self._scores(embeddings, region_names, prompts, self.prompt_matrix(prompts))
+
+    def _scores(self, embeddings, region_names, prompts, matrix: np.ndarray) -> FrameScores:
+        cosines = embeddings @ matrix  # (R, 2P)
         cos_pos, cos_neg = cosines[:, 0::2], cosines[:, 1::2]
         return FrameScores(
             regions=tuple(region_names),

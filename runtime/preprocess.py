@@ -53,8 +53,9 @@ class Region:
             )
 
 
-def full_region(frame: np.ndarray) -> Region:
-    return Region("full", 0, 0, frame.shape[1], frame.shape[0])
+def full_region(width: int, height: int) -> Region:
+    """The whole frame, the region used when none is given."""
+    return Region("full", 0, 0, width, height)
 
 
 def resized_size(width: int, height: int, size: int) -> tuple[int, int]:

@@ -13,7 +13,7 @@ from typing import Callable, Iterable, Sequence
 from .errors import CookstateError
 from .manifest import RANDOM_WEIGHTS_WARNING
 from .model import Model
-from .preprocess import Region
+from .preprocess import Region, full_region
 from .prompts import PromptPair, prompt_label
 from .recognizer import Event, Recognizer, Watcher
 from .series import DEFAULT_WINDOW, RollingMean
@@ -56,7 +56,7 @@ def record_series(
     of whole frames, and run.json says how the run ended."""
     out_dir = Path(out_dir)
     if not regions and not recognizers:
-        regions = [Region("full", 0, 0, source.width, source.height)]
+        regions = [full_region(source.width, source.height)]
     watch = Watcher(model, recognizers, regions, prompts)  # checks names, prompts and models up front
     for region in watch.regions:  # before any work, so a wrong box costs nothing
         region.check_inside(source.width, source.height, where=f"the video {source.source}")

@@ -30,7 +30,6 @@ class SeriesWriter:
         self._handle = open(self.path, "w", encoding="utf-8", newline="")
         self._handle.write(",".join(COLUMNS) + "\n")
         self._handle.flush()
-        self.rows = 0
 
     def write_frame(self, rows: list[tuple[float, str, str, float, float]]) -> None:
         """All rows of one frame in one write, so an interrupt never leaves part of a frame."""
@@ -42,7 +41,6 @@ class SeriesWriter:
         )
         self._handle.write(buffer.getvalue())
         self._handle.flush()
-        self.rows += len(rows)
 
     def close(self) -> None:
         if not self._handle.closed:
