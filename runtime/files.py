@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import difflib
 import hashlib
 import json
+import math
 import os
 import sys
 import tempfile
+import unicodedata
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -43,24 +46,164 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
         raise
 
 
-def write_json(path: str | Path, data: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(data, indent=2) + "\n").encode("utf-8"))
-
-
-def _read(path: Path, what: str, missing: str, parse, errors) -> Any:
+def json_text(data: Any, what: str, indent: int | None = None) -> str:
+    """The one place cookstate turns data into JSON: a NaN or infinity is refused, never written as invalid JSON."""
     try:
-        return parse(path.read_text(encoding="utf-8"))
+        return json.dumps(data, indent=indent, allow_nan=False)
+    except ValueError as exc:
+        raise CookstateError(f"cannot write {what} as JSON: {exc} (a value is NaN or infinite)") from None
+
+
+def write_json(path: str | Path, data: Any) -> None:
+    atomic_write_bytes(path, (json_text(data, str(path), indent=2) + "\n").encode("utf-8"))
+
+
+class _NonFinite:
+    """Stands in for a NaN or infinite number while a file is parsed, so that the error can name its key."""
+
+    def __init__(self, text: str):
+        self.text = text
+
+
+def _finite_float(text: str) -> float | _NonFinite:
+    value = float(text)
+    return value if math.isfinite(value) else _NonFinite(text)
+
+
+def _non_finite_key(data: Any, key: str = "") -> tuple[str, str] | None:
+    """(key path, literal) of the first NaN or infinity in parsed data, e.g. ('preprocess.std[1]', 'NaN')."""
+    if isinstance(data, _NonFinite):
+        return key, data.text
+    items = data.items() if isinstance(data, dict) else enumerate(data) if isinstance(data, list) else ()
+    for name, value in items:
+        found = _non_finite_key(value, f"{key}[{name}]" if isinstance(name, int) else f"{key}.{name}" if key else name)
+        if found:
+            return found
+    return None
+
+
+def _parse_json(text: str) -> Any:
+    # Python's json accepts NaN and Infinity, and 1e999 overflows to infinity: neither is a number a file may hold
+    return json.loads(text, parse_constant=_NonFinite, parse_float=_finite_float)
+
+
+def _parse_toml(text: str) -> dict:
+    return tomllib.loads(text, parse_float=_finite_float)  # TOML has nan and inf literals
+
+
+def _read(path: Path, what: str, missing: str, parse) -> Any:
+    kind = "JSON" if parse is _parse_json else "TOML"
+    try:
+        data = parse(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise CookstateError(f"{what} {path} {missing}") from None
+    except IsADirectoryError:
+        raise CookstateError(f"{what} {path} is a folder, not a file") from None
     except UnicodeDecodeError as exc:
         raise CookstateError(f"{what} {path} is not UTF-8 text: {exc}") from None
-    except errors as exc:
-        raise CookstateError(f"{what} {path} is not valid {'JSON' if parse is json.loads else 'TOML'}: {exc}") from None
+    except (ValueError, RecursionError) as exc:  # the decoders' errors are ValueErrors; so is a 5000-digit number
+        raise CookstateError(f"{what} {path} is not valid {kind}: {exc}") from None
+    found = _non_finite_key(data)
+    if found:
+        raise CookstateError(f"{what} {path}: {found[0]!r} is {found[1]}; numbers must be finite")
+    return data
 
 
 def read_json(path: str | Path, what: str, missing: str = "does not exist") -> Any:
-    return _read(Path(path), what, missing, json.loads, json.JSONDecodeError)
+    return _read(Path(path), what, missing, _parse_json)
 
 
 def read_toml(path: str | Path, what: str, missing: str = "does not exist") -> dict:
-    return _read(Path(path), what, missing, tomllib.loads, tomllib.TOMLDecodeError)
+    return _read(Path(path), what, missing, _parse_toml)
+
+
+# -- values read from those files: each check names the file and key (`what`) and returns the value -------------
+def check_bool(value: Any, what: str) -> bool:
+    if not isinstance(value, bool):
+        raise CookstateError(f"{what} must be true or false, got {value!r}")
+    return value
+
+
+def check_int(value: Any, what: str, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or (minimum is not None and value < minimum):
+        at_least = "" if minimum is None else f" ≥ {minimum}"
+        raise CookstateError(f"{what} must be a whole number{at_least}, got {value!r}")
+    return value
+
+
+def check_number(value: Any, what: str, minimum: float | None = None, positive: bool = False) -> float:
+    """A finite int or float (never a bool or a string), ≥ minimum, and > 0 where `positive`."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or (minimum is not None and value < minimum) or (positive and value <= 0):
+        bound = " > 0" if positive else "" if minimum is None else f" ≥ {minimum:g}"
+        raise CookstateError(f"{what} must be a finite number{bound}, got {value!r}")
+    return float(value)
+
+
+def check_str(value: Any, what: str) -> str:
+    if not isinstance(value, str) or not value:
+        raise CookstateError(f"{what} must be a non-empty string, got {value!r}")
+    return value
+
+
+def check_dict(value: Any, what: str) -> dict:
+    if not isinstance(value, dict):
+        raise CookstateError(f"{what} must be a table of keys and values, got {value!r}")
+    return value
+
+
+def check_list(value: Any, what: str, length: int | None = None) -> list:
+    if not isinstance(value, list) or (length is not None and len(value) != length):
+        raise CookstateError(f"{what} must be a list{'' if length is None else f' of {length}'}, got {value!r}")
+    return value
+
+
+def check_known_keys(data: dict, what: str, known: Iterable[str]) -> None:
+    """Refuse a key nobody reads (a typo would otherwise be ignored), suggesting the closest known one."""
+    known = list(known)
+    for key in data:
+        if key not in known:
+            close = difflib.get_close_matches(str(key), known, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else f"; known keys: {', '.join(known)}"
+            raise CookstateError(f"{what}: unknown key {key!r}{hint}")
+
+
+# Characters that no name or sentence may hold: they break lines (str.splitlines splits on all of them, csv
+# quoting protects only \n and \r), are invisible controls, or are lone surrogates, which is what undecodable
+# bytes of a command-line argument become and which cannot be written as UTF-8.
+_REFUSED_CATEGORIES = {"Cc": "a control character", "Zl": "a line break", "Zp": "a line break", "Cs": None}
+_CONTROL_NAMES = {
+    "\t": "CHARACTER TABULATION",
+    "\n": "LINE FEED",
+    "\v": "LINE TABULATION",
+    "\f": "FORM FEED",
+    "\r": "CARRIAGE RETURN",
+    "\x1c": "FILE SEPARATOR",
+    "\x1d": "GROUP SEPARATOR",
+    "\x1e": "RECORD SEPARATOR",
+    "\x85": "NEXT LINE (NEL)",
+}
+
+
+def refused_character(text: str) -> str | None:
+    """Why `text` cannot be a name or sentence in cookstate's files (the first bad character), or None."""
+    for char in text:
+        category = unicodedata.category(char)
+        if category in _REFUSED_CATEGORIES:
+            code = f"U+{ord(char):04X}"
+            if category == "Cs":
+                return f"{code}, a lone surrogate (bytes that are not valid UTF-8)"
+            name = unicodedata.name(char, "") or _CONTROL_NAMES.get(char, _REFUSED_CATEGORIES[category])
+            return f"{code} {name}"
+    return None
+
+
+def check_text(value: Any, what: str) -> str:
+    """The one rule for names and sentences that files hold: non-blank text without line-breaking or control
+    characters or lone surrogates. Quotes, commas, spaces and any other Unicode are kept as they are."""
+    if not isinstance(value, str) or not value.strip():
+        raise CookstateError(f"{what} must be non-empty text, got {value!r}")
+    bad = refused_character(value)
+    if bad:
+        raise CookstateError(f"{what} {value!r} contains {bad}")
+    return value

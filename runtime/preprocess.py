@@ -14,6 +14,7 @@ import numpy as np
 from PIL import Image
 
 from .errors import CookstateError
+from .files import check_text
 
 _PIL_FILTERS = {"bicubic": Image.Resampling.BICUBIC, "bilinear": Image.Resampling.BILINEAR}
 RESIZE_MODES = ("shortest", "squash")
@@ -26,6 +27,9 @@ class Region:
     y: int
     w: int
     h: int
+
+    def __post_init__(self) -> None:
+        check_text(self.name, "region name")  # the name goes into series.csv, run.json and recognizers
 
     @classmethod
     def parse(cls, text: str) -> "Region":

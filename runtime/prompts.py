@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import CookstateError
-from .files import read_toml
+from .files import check_text, read_toml
 
 ROLES = ("positive", "negative")
 
@@ -26,8 +26,7 @@ class PromptPair:
     def adhoc(cls, positive: str, negative: str) -> "PromptPair":
         """Sentences given at run time; the name is a hash of the text, so equal text gets one name."""
         for role, text in (("positive", positive), ("negative", negative)):
-            if not isinstance(text, str) or not text.strip():
-                raise CookstateError(f"the {role} sentence must be non-empty text, got {text!r}")
+            check_text(text, f"the {role} sentence")
         digest = hashlib.sha256(f"{positive}\0{negative}".encode("utf-8")).hexdigest()[:8]
         return cls(f"{ADHOC}{digest}", positive, negative)
 
@@ -41,7 +40,7 @@ def prompt_label(prompt: "str | PromptPair") -> str:
 
 
 def split_name(name: str) -> tuple[str, str]:
-    change, sep, style = name.partition(":")
+    change, sep, style = check_text(name, "prompt name").partition(":")
     if not sep or not change or not style:
         raise CookstateError(f"prompt {name!r} is not of the form CHANGE:STYLE, e.g. vaporization:b")
     return change, style
@@ -76,8 +75,7 @@ def load_prompt_file(path: str | Path) -> dict[str, dict[str, PromptPair]]:
                     f"prompt file {path}: {change}.{style} needs exactly 'positive' and 'negative' sentences"
                 )
             for role in ROLES:
-                if not isinstance(pair[role], str) or not pair[role].strip():
-                    raise CookstateError(f"prompt file {path}: {change}.{style}.{role} must be a non-empty string")
+                check_text(pair[role], f"prompt file {path}: {change}.{style}.{role}")
             styles[style] = PromptPair(f"{change}:{style}", pair["positive"], pair["negative"])
         if not styles:
             raise CookstateError(f"prompt file {path}: [{change}] has no styles")
