@@ -102,9 +102,9 @@ def cmd_embed(args) -> int:
 
 
 def _source(args):
-    from .sources import VideoSource
+    from .sources import open_source
 
-    return VideoSource(args.video, rate_hz=args.rate, live=args.live)
+    return open_source(args.video, rate_hz=args.rate, live=args.live, topic=args.topic)
 
 
 def _print_event(event) -> None:
@@ -203,6 +203,7 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_detect(args) -> int:
+    from .bags import is_bag
     from .recognizer import Recognizer
     from .run import detect_in_video
 
@@ -221,7 +222,7 @@ def cmd_detect(args) -> int:
         region = Region.parse(args.region)
         recognizer.region, recognizer.box = region.name, region.box
     source_path = Path(str(args.input))
-    if not args.live and (source_path.suffix.lower() == ".csv" or source_path.is_dir()):
+    if not args.live and not is_bag(source_path) and (source_path.suffix.lower() == ".csv" or source_path.is_dir()):
         table = _table(source_path)
         series = table.get(recognizer.region, recognizer.prompt)
         detected, status, semantic = recognizer.detect(series.t, series.p_pos), "complete", table.meta.get("semantic")
@@ -338,6 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--region", action="append", metavar="NAME=x,y,w,h")
         p.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, help="samples per second (default 10)")
         p.add_argument("--live", action="store_true", help="VIDEO is a camera index or stream URL")
+        p.add_argument("--topic", metavar="NAME", help="image topic of a bag (default: its only image topic)")
         p.add_argument("--out", required=out_required, metavar="DIR")
         p.add_argument("--timeout", type=float, metavar="SECONDS", help="stop after this long")
 
@@ -371,13 +373,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("detect", help="first time the SMA reaches the threshold")
     p.add_argument("recognizer")
-    p.add_argument("input", metavar="VIDEO|SERIES_CSV")
+    p.add_argument("input", metavar="VIDEO|BAG|SERIES_CSV")
     p.add_argument("--model", metavar="MODEL_DIR", help="default: the folder the recognizer was calibrated with")
     p.add_argument("--json", action="store_true")
     p.add_argument("--ignore-first", type=float, metavar="SECONDS")
     p.add_argument("--region", metavar="NAME=x,y,w,h", help="where the recognizer's region is in this video")
     p.add_argument("--rate", type=float, help="samples per second (default: the rate it was calibrated at, or 10)")
     p.add_argument("--live", action="store_true")
+    p.add_argument("--topic", metavar="NAME", help="image topic of a bag (default: its only image topic)")
     p.add_argument("--out", metavar="DIR", help="keep the series scored on the way")
     p.add_argument("--timeout", type=float, metavar="SECONDS")
     p.add_argument("--positive", metavar="TEXT", help="score these sentences instead of the recognizer's prompt")

@@ -66,6 +66,7 @@ class Video:
     name: str
     path: Path
     annotated: float
+    topic: str | None = None  # image topic where the video is a bag
 
 
 @dataclass
@@ -91,11 +92,19 @@ class EvaluationPlan:
 
         def video(entry: dict, what: str) -> Video:
             try:
+                topic = entry.get("topic", data.get("topic"))
+                if topic is not None and not isinstance(topic, str):
+                    raise TypeError
                 return Video(
-                    str(entry.get("name", Path(entry["video"]).stem)), base / entry["video"], float(entry["annotated"])
+                    str(entry.get("name", Path(entry["video"]).stem)),
+                    base / entry["video"],
+                    float(entry["annotated"]),
+                    topic,
                 )
             except (KeyError, TypeError, ValueError):
-                raise CookstateError(f'{path}: {what} needs video = "FILE" and annotated = SECONDS') from None
+                raise CookstateError(
+                    f'{path}: {what} needs video = "FILE" and annotated = SECONDS (and topic = "NAME" a string)'
+                ) from None
 
         try:
             regions = [Region(name, *[int(v) for v in box]) for name, box in data["regions"].items()]
@@ -137,7 +146,7 @@ def format_results_table(rows: list[dict], videos: list[str]) -> str:
     return "\n".join([render(header), render(["-" * w for w in widths]), *map(render, lines)])
 
 
-def _reusable(folder: Path, model, video: Path, plan: EvaluationPlan) -> bool:
+def _reusable(folder: Path, model, video: Video, plan: EvaluationPlan) -> bool:
     from .seriesfile import read_run_meta
 
     meta = read_run_meta(folder / "series.csv")
@@ -145,7 +154,8 @@ def _reusable(folder: Path, model, video: Path, plan: EvaluationPlan) -> bool:
         meta.get("status") == "complete"
         and meta.get("model") == model.model_id
         and meta.get("precision") == model.precision
-        and meta.get("video") == str(video)
+        and meta.get("video") == str(video.path)
+        and meta.get("topic") == video.topic
         and meta.get("rate_hz") == plan.rate_hz
         and meta.get("regions") == {r.name: r.box for r in plan.regions}
         and list(meta.get("prompts", {})) == plan.prompts
@@ -156,14 +166,14 @@ def evaluate(plan: EvaluationPlan, model, out_dir: str | Path, progress: bool = 
     """Select the best prompt per region on the reference, calibrate, detect on every unknown video."""
     from .run import record_series
     from .seriesfile import read_series
-    from .sources import VideoSource
+    from .sources import open_source
 
     out_dir = Path(out_dir)
 
     def series_of(video: Video, folder: Path) -> SeriesTable:
-        if not _reusable(folder, model, video.path, plan):
+        if not _reusable(folder, model, video, plan):
             log(f"scoring {video.path} ...")
-            with VideoSource(video.path, plan.rate_hz) as source:
+            with open_source(video.path, plan.rate_hz, topic=video.topic) as source:
                 result = record_series(
                     model, source, plan.regions, plan.prompts, folder, plan.window, progress=progress
                 )

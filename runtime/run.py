@@ -63,8 +63,7 @@ def record_series(
     labels = [prompt_label(p) for p in watch.prompts]
     means = {(r.name, label): RollingMean(window) for r in watch.regions for label in labels}
     meta = {
-        "video": str(source.source),
-        "live": source.live,
+        **source.describe(),  # video, live; a bag adds its topic, message type and first stamp (robot time)
         "rate_hz": source.rate_hz,
         "window": window,
         "model_dir": str(model.folder),
@@ -90,7 +89,9 @@ def record_series(
     started = time.monotonic()
     with SeriesWriter(out_dir / SERIES) as writer:
         try:
-            for sample in source:
+            # A live source waits for frames, so it watches the deadline itself while it waits.
+            deadline = None if timeout_s is None else started + timeout_s
+            for sample in source.frames(until=deadline) if source.live else source:
                 events = watch.feed(sample.t, sample.image)
                 scores = watch.last_scores
                 rows = []
@@ -114,7 +115,9 @@ def record_series(
                     break
             else:
                 result.status = "complete"
-                if source.live:  # a camera or stream does not end by itself
+                if source.live and source.timed_out:
+                    result.status = "timeout"
+                elif source.live:  # a camera or stream does not end by itself
                     result.status = "error"
                     result.error = (
                         f"live source {source.source} stopped delivering frames after "

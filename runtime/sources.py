@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
+import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import cv2
 import numpy as np
 
 from .errors import CookstateError
-
-DEFAULT_RATE_HZ = 10.0
+from .sampling import DEFAULT_RATE_HZ, TickRule
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -30,23 +31,97 @@ def read_image(path: str | Path) -> np.ndarray:
 
 @dataclass
 class SampledFrame:
-    t: float  # seconds since the start of the video (file) or of the capture (live)
+    t: float  # seconds since the start of the video (file) or since the source was opened (live)
     index: int  # frame number in the source
     image: np.ndarray
+
+
+SILENCE_WARNING_S = 3.0  # a live source silent this long gets one warning per silent spell; it may resume
+GRABBER_JOIN_S = 0.25  # close() waits this long for the grabber; a read blocked on a stalled stream ends alone
+
+
+class _NewestFrame:
+    """Reads a live source in its own thread and keeps only the newest frame, stamped when it was grabbed.
+
+    A slow consumer so always gets the freshest frame rather than the oldest one in OpenCV's and the network's
+    buffers (latency does not build up), and it can stop waiting at a deadline even while OpenCV blocks in a
+    read of a stalled stream (OpenCV's own stream timeout is 30 s).
+    """
+
+    def __init__(self, read: Callable[[], tuple[bool, np.ndarray | None]], release: Callable[[], None], name: str):
+        self._read = read
+        self._release = release
+        self._changed = threading.Condition()
+        self._newest: tuple[int, float, np.ndarray] | None = None  # (frame number, t, image)
+        self._stopping = False
+        self.ended = False
+        self.error: str | None = None
+        self.started = time.monotonic()
+        self.last_grab = self.started
+        self._thread = threading.Thread(target=self._grab_forever, name=f"cookstate grabber {name}", daemon=True)
+        self._thread.start()
+
+    def _grab_forever(self) -> None:
+        number = 0
+        try:
+            while not self._stopping:
+                ok, image = self._read()
+                grabbed = time.monotonic()
+                if not ok or image is None:
+                    break
+                with self._changed:
+                    self._newest = (number, grabbed - self.started, image)
+                    self.last_grab = grabbed
+                    self._changed.notify_all()
+                number += 1
+        except Exception as exc:  # handed to the consumer, which raises it as the run's error
+            self.error = f"{type(exc).__name__}: {exc}"
+        finally:
+            self._release()  # in this thread: releasing a capture while another thread reads it crashes OpenCV
+            with self._changed:
+                self.ended = True
+                self._changed.notify_all()
+
+    def newer_than(self, seen: int, until: float | None, on_silence: Callable[[float], None]):
+        """The newest frame after frame number `seen`, or None when the source ended or `until` (a
+        time.monotonic() deadline) passed first."""
+        warned = False
+        with self._changed:
+            while True:
+                if self._newest is not None and self._newest[0] > seen:
+                    return self._newest
+                if self.ended:
+                    return None
+                now = time.monotonic()
+                if until is not None and now >= until:
+                    return None
+                silent = now - self.last_grab
+                if not warned and silent >= SILENCE_WARNING_S:
+                    on_silence(silent)
+                    warned = True
+                waits = [until - now] if until is not None else []
+                if not warned:
+                    waits.append(SILENCE_WARNING_S - silent)
+                self._changed.wait(min(waits) if waits else None)
+
+    def stop(self) -> None:
+        self._stopping = True
+        self._thread.join(GRABBER_JOIN_S)
 
 
 class VideoSource:
     """Frames of a video file or live source, sampled at `rate_hz` by timestamp (not by frame count).
 
-    A frame is kept when its timestamp reaches the next sampling instant k / rate_hz, so a 30 fps file
-    at 10 Hz keeps every third frame and a variable-rate stream keeps the frame nearest after each tick.
+    A frame is kept when its timestamp reaches the next sampling instant k / rate_hz (sampling.TickRule), so
+    a 30 fps file at 10 Hz keeps every third frame and a variable-rate stream keeps the frame nearest after
+    each tick. A file's frames are all grabbed but only kept ones are converted to BGR. A live source is read
+    in a grabber thread from the moment it is opened; its frames are stamped when grabbed, and the consumer
+    always gets the newest one.
     """
 
     def __init__(self, source: str | int | Path, rate_hz: float = DEFAULT_RATE_HZ, live: bool = False):
-        if rate_hz is None or not 0 < rate_hz < float("inf"):
-            raise CookstateError(f"--rate must be a positive number of Hz, got {rate_hz!r}")
+        self.rate_hz = TickRule(rate_hz).rate_hz
         self.source = source
-        self.rate_hz = float(rate_hz)
         self.live = live
         if not live:
             if not Path(source).is_file():
@@ -62,6 +137,13 @@ class VideoSource:
         self.height = int(self._capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
         self.frames_read = 0
         self.ended_early = False  # the decoder stopped before the container's frame count
+        self.timed_out = False  # a live source was still waiting for a frame at the deadline
+        self._closed = False
+        self._grabber = _NewestFrame(self._read, self._capture.release, str(source)) if live else None
+
+    def describe(self) -> dict:
+        """What run.json records about the source."""
+        return {"video": str(self.source), "live": self.live}
 
     def expected_samples(self) -> int | None:
         if self.frame_count is None or self.fps <= 0:
@@ -69,10 +151,8 @@ class VideoSource:
         duration = self.frame_count / self.fps
         return int(np.floor(duration * self.rate_hz - 1e-9)) + 1
 
-    def _timestamp(self, index: int, start: float) -> float:
-        if self.live:
-            return time.monotonic() - start
-        seconds = self._capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0  # timestamp of the frame just read
+    def _file_timestamp(self, index: int) -> float:
+        seconds = self._capture.get(cv2.CAP_PROP_POS_MSEC) / 1000.0  # timestamp of the frame just grabbed
         if seconds <= 0 and index > 0:  # backends without timestamps
             if self.fps <= 0:
                 raise CookstateError(
@@ -83,31 +163,76 @@ class VideoSource:
         return seconds
 
     def _read(self) -> tuple[bool, np.ndarray | None]:
+        """One decoded BGR frame of a live source (called in the grabber thread)."""
         return self._capture.read()
 
-    def __iter__(self) -> Iterator[SampledFrame]:
-        start = time.monotonic()
-        next_tick = 0
+    def _file_frames(self) -> Iterator[tuple[int, float, None]]:
         index = -1
-        while True:
-            ok, image = self._read()
-            if not ok or image is None:
-                break
+        while self._capture.grab():
             index += 1
             self.frames_read = index + 1
-            t = self._timestamp(index, start)
-            if t + 1e-9 < next_tick / self.rate_hz:
+            yield index, self._file_timestamp(index), None
+
+    def _live_frames(self, until: float | None) -> Iterator[tuple[int, float, np.ndarray]]:
+        seen = -1
+        while True:
+            newest = self._grabber.newer_than(seen, until, self._warn_silence)
+            if newest is None:
+                if self._grabber.error is not None:
+                    raise CookstateError(f"live source {self.source} failed: {self._grabber.error}")
+                self.timed_out = not self._grabber.ended
+                return
+            seen, t, image = newest
+            self.frames_read = seen + 1
+            yield newest
+
+    def _warn_silence(self, silent_s: float) -> None:
+        print(
+            f"cookstate: warning: live source {self.source} has sent no frame for {silent_s:.0f} s; still waiting",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def frames(self, until: float | None = None) -> Iterator[SampledFrame]:
+        """The sampled frames; a live source waiting for a frame stops at `until` (a time.monotonic()
+        deadline) and sets `timed_out`."""
+        ticks = TickRule(self.rate_hz)
+        for index, t, image in self._live_frames(until) if self.live else self._file_frames():
+            if not ticks.keep(t):
                 continue
-            next_tick = int(np.floor(t * self.rate_hz + 1e-9)) + 1
+            if image is None:  # a file frame grabbed but not yet converted: only kept ones pay for it
+                ok, image = self._capture.retrieve()
+                if not ok or image is None:
+                    break
             yield SampledFrame(t=round(t, 6), index=index, image=image)
         if self.frame_count is not None and self.frames_read < self.frame_count - 1:
             self.ended_early = True
 
+    def __iter__(self) -> Iterator[SampledFrame]:
+        return self.frames()
+
     def close(self) -> None:
-        self._capture.release()
+        if self._closed:
+            return
+        self._closed = True
+        if self._grabber is not None:
+            self._grabber.stop()  # the grabber thread releases the capture when its read returns
+        else:
+            self._capture.release()
 
     def __enter__(self) -> "VideoSource":
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def open_source(source: str | int | Path, rate_hz: float = DEFAULT_RATE_HZ, live: bool = False, topic=None):
+    """The source for a VIDEO argument: a bag (ROS 1 .bag, ROS 2 folder, .mcap) or a video file or live stream."""
+    from .bags import BagSource, is_bag
+
+    if not live and is_bag(source):
+        return BagSource(source, topic=topic, rate_hz=rate_hz)
+    if topic is not None:
+        raise CookstateError(f"--topic {topic} applies to bags; {source} is not a bag (.bag, .mcap or a ROS 2 folder)")
+    return VideoSource(source, rate_hz=rate_hz, live=live)

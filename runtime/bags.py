@@ -1,0 +1,178 @@
+"""Rosbags as frame sources: a ROS 1 `.bag`, a ROS 2 bag folder (metadata.yaml + .db3/.mcap), a bare `.mcap`.
+
+Read with the `rosbags` library (the `ros` extra), which needs no ROS installation. A frame's time is its
+header stamp minus the first stamp on the topic, in integer nanoseconds before it becomes seconds; the tick
+rule is applied to that time before a message is decoded, so frames that are not scored cost no decode.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Iterator
+
+from .errors import CookstateError
+from .rosimage import IMAGE_TYPES, check_supported, normalise_type, stamp_ns, to_bgr
+from .sampling import DEFAULT_RATE_HZ, TickRule
+
+INSTALL_HINT = 'pip install "cookstate[ros]"'
+
+
+def is_bag(path: str | Path) -> bool:
+    path = Path(path)
+    if path.is_dir():
+        return (path / "metadata.yaml").is_file()
+    return path.suffix.lower() in (".bag", ".mcap")
+
+
+def _any_reader():
+    try:
+        from rosbags.highlevel import AnyReader
+    except ImportError:
+        raise CookstateError(f"reading bags needs the rosbags library: {INSTALL_HINT}") from None
+    return AnyReader
+
+
+class BagSource:
+    """Frames of one image topic of a bag, sampled at `rate_hz` by header stamp; same shape as VideoSource."""
+
+    live = False
+    fps = 0.0
+    frame_count = None
+
+    def __init__(self, path: str | Path, topic: str | None = None, rate_hz: float = DEFAULT_RATE_HZ):
+        self.source = Path(path)
+        self.rate_hz = TickRule(rate_hz).rate_hz
+        if not self.source.exists():
+            raise CookstateError(f"bag {self.source} does not exist")
+        reader_class = _any_reader()
+        try:
+            self._reader = reader_class([self.source])
+            self._reader.open()
+        except Exception as exc:  # rosbags raises its own, struct's and sqlite's errors for broken files
+            hint = ""
+            if self.source.suffix.lower() == ".bag":  # a ROS 1 bag cut short has lost its index at the end
+                hint = f" (if the recording was cut short, `rosbag reindex {self.source}` recovers its messages)"
+            raise CookstateError(f"cannot open bag {self.source}: {exc}{hint}") from None
+        try:
+            self._choose_topic(topic)
+            self._peek()
+        except BaseException:
+            self.close()
+            raise
+        self.frames_read = 0
+        self.ended_early = False
+        self.used_receive_time = False
+
+    # -- topics ------------------------------------------------------------------------------------
+    def image_topics(self) -> dict[str, tuple[str, int]]:
+        """{topic: (message type, message count)} of the bag's image topics."""
+        return {
+            name: (normalise_type(info.msgtype), info.msgcount)
+            for name, info in sorted(self._reader.topics.items())
+            if info.msgtype and normalise_type(info.msgtype) in IMAGE_TYPES
+        }
+
+    def _topic_list(self) -> str:
+        topics = self.image_topics()
+        if not topics:
+            others = ", ".join(f"{n} ({i.msgtype})" for n, i in sorted(self._reader.topics.items())) or "none"
+            return f"it has no image topics ({' or '.join(IMAGE_TYPES)}); its topics: {others}"
+        listed = "; ".join(f"{name} ({msgtype}, {count} messages)" for name, (msgtype, count) in topics.items())
+        return f"its image topics: {listed}"
+
+    def _choose_topic(self, topic: str | None) -> None:
+        topics = self.image_topics()
+        if topic is None:
+            if len(topics) != 1:
+                raise CookstateError(f"bag {self.source} needs --topic NAME; {self._topic_list()}")
+            topic = next(iter(topics))
+        elif topic not in topics:
+            raise CookstateError(f"bag {self.source} has no image topic {topic}; {self._topic_list()}")
+        self.topic = topic
+        self.message_type = topics[topic][0]
+        self.message_count = topics[topic][1]
+        self._connections = [c for c in self._reader.connections if c.topic == topic]
+
+    def _messages(self) -> Iterator[tuple[int, object]]:
+        for connection, receive_ns, raw in self._reader.messages(connections=self._connections):
+            yield receive_ns, self._reader.deserialize(raw, connection.msgtype)
+
+    def _peek(self) -> None:
+        """The first message fixes the frame size, the clock (stamps or receive time) and the start."""
+        try:
+            receive_ns, message = next(self._messages())
+        except StopIteration:
+            raise CookstateError(f"bag {self.source}: topic {self.topic} has no messages") from None
+        except CookstateError:
+            raise
+        except Exception as exc:
+            raise CookstateError(f"cannot read bag {self.source}, topic {self.topic}: {exc}") from None
+        check_supported(self.message_type, message, self.topic)
+        image = to_bgr(self.message_type, message, self.topic)
+        self.height, self.width = image.shape[:2]
+        header_ns = stamp_ns(message.header)
+        self.clock = "header.stamp" if header_ns != 0 else "receive time"
+        self.first_stamp_ns = header_ns if header_ns != 0 else receive_ns
+
+    def describe(self) -> dict:
+        """What run.json records so that an event maps back to robot time."""
+        return {
+            "video": str(self.source),
+            "live": False,
+            "bag": str(self.source),
+            "topic": self.topic,
+            "message_type": self.message_type,
+            "clock": self.clock,
+            "first_stamp_ns": self.first_stamp_ns,
+            "first_stamp": self.first_stamp_ns / 1e9,
+        }
+
+    def expected_samples(self) -> int | None:
+        return None  # stamps, not a frame rate, decide: unknown until read
+
+    # -- frames ------------------------------------------------------------------------------------
+    def __iter__(self):
+        from .sources import SampledFrame
+
+        if self.clock == "receive time":
+            print(
+                f"cookstate: warning: bag {self.source}, topic {self.topic}: header stamps are zero; "
+                "using the bag's receive times",
+                file=sys.stderr,
+            )
+        ticks = TickRule(self.rate_hz)
+        index = -1
+        messages = self._messages()
+        while True:
+            try:
+                receive_ns, message = next(messages)
+            except StopIteration:
+                break
+            except Exception as exc:  # a truncated or corrupt bag: what was read so far stays valid
+                self.ended_early = True
+                raise CookstateError(
+                    f"bag {self.source} is damaged after {self.frames_read} messages on {self.topic}: {exc}"
+                ) from None
+            index += 1
+            self.frames_read = index + 1
+            moment = stamp_ns(message.header) if self.clock == "header.stamp" else receive_ns
+            t = (moment - self.first_stamp_ns) / 1e9  # integers first: nothing lost to epoch-sized floats
+            if not ticks.keep(t):
+                continue
+            image = to_bgr(self.message_type, message, self.topic)
+            yield SampledFrame(t=round(t, 6), index=index, image=image)
+
+    def close(self) -> None:
+        reader = getattr(self, "_reader", None)
+        if reader is not None:
+            try:
+                reader.close()
+            except Exception:  # closing a damaged bag must not hide the error that ended the run
+                pass
+
+    def __enter__(self) -> "BagSource":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,103 @@
+"""Bags written with rosbags' own writers (ROS 1 .bag, ROS 2 .db3 / .mcap folders, a bare .mcap) for the tests."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import cv2
+import numpy as np
+
+EPOCH_NS = 1_765_000_000 * 1_000_000_000  # stamps near real robot time, so epoch-sized integers are exercised
+KINDS = ("ros1", "db3", "mcap", "mcap-file")
+
+
+def video_frames(path: Path) -> list[tuple[int, np.ndarray]]:
+    """(stamp_ns, BGR frame) of every frame of a video, stamped with its own timestamp (CAP_PROP_POS_MSEC)."""
+    capture = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, image = capture.read()
+        if not ok:
+            break
+        frames.append((EPOCH_NS + int(round(capture.get(cv2.CAP_PROP_POS_MSEC) * 1e6)), image))
+    capture.release()
+    return frames
+
+
+def _typestore(kind: str):
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE)
+
+
+def image_message(typestore, kind: str, stamp_ns: int, image: np.ndarray, encoding="bgr8", compressed=None, pad=0):
+    """A sensor_msgs Image (raw, rows padded by `pad` bytes) or CompressedImage (`compressed` = its format)."""
+    types = typestore.types
+    time = types["builtin_interfaces/msg/Time"](sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
+    header_type = types["std_msgs/msg/Header"]
+    header = header_type(seq=0, stamp=time, frame_id="camera") if kind == "ros1" else header_type(time, "camera")
+    if compressed is not None:
+        codec = ".png" if "png" in compressed else ".jpg"
+        ok, data = cv2.imencode(codec, image)
+        assert ok
+        return types["sensor_msgs/msg/CompressedImage"](header=header, format=compressed, data=data.ravel())
+    pixels = {
+        "bgr8": image,
+        "rgb8": image[:, :, ::-1],
+        "bgra8": cv2.cvtColor(image, cv2.COLOR_BGR2BGRA),
+        "rgba8": cv2.cvtColor(image, cv2.COLOR_BGR2RGBA),
+        "mono8": cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)[:, :, None],
+    }.get(encoding, image)
+    height, width = image.shape[:2]
+    rows = pixels.reshape(height, -1)
+    step = rows.shape[1] + pad
+    data = np.zeros((height, step), np.uint8)
+    data[:, : rows.shape[1]] = rows
+    return types["sensor_msgs/msg/Image"](
+        header=header, height=height, width=width, encoding=encoding, is_bigendian=0, step=step, data=data.ravel()
+    )
+
+
+def write_bag(
+    path: Path,
+    frames: Sequence[tuple[int, np.ndarray]],
+    kind: str = "ros1",
+    topic: str = "/camera/rgb/image_rect_color",
+    compressed: str | None = None,
+    encoding: str = "bgr8",
+    pad: int = 0,
+    zero_stamps: bool = False,
+    extra_topics: Iterable[tuple[str, str | None]] = (),
+) -> Path:
+    """Writes `frames` (stamp_ns, BGR) to one image topic; the receive time is the stamp plus 5 ms.
+
+    `extra_topics`: more image topics (name, compressed format or None) carrying the same frames.
+    Returns what a user passes to cookstate: the .bag, the ROS 2 folder, or the bare .mcap file."""
+    typestore = _typestore(kind)
+    topics = [(topic, compressed), *extra_topics]
+    if kind == "ros1":
+        from rosbags.rosbag1 import Writer
+
+        writer, serialize = Writer(path), typestore.serialize_ros1
+    else:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        folder = path.with_suffix("") if kind == "mcap-file" else path
+        plugin = StoragePlugin.SQLITE3 if kind == "db3" else StoragePlugin.MCAP
+        writer, serialize = Writer(folder, version=9, storage_plugin=plugin), typestore.serialize_cdr
+    with writer:
+        connections = []
+        for name, fmt in topics:
+            msgtype = "sensor_msgs/msg/CompressedImage" if fmt is not None else "sensor_msgs/msg/Image"
+            connections.append((writer.add_connection(name, msgtype, typestore=typestore), msgtype, fmt))
+        for stamp, image in frames:
+            for connection, msgtype, fmt in connections:
+                message = image_message(typestore, kind, 0 if zero_stamps else stamp, image, encoding, fmt, pad)
+                writer.write(connection, stamp + 5_000_000, serialize(message, msgtype))
+    if kind == "mcap-file":
+        folder = path.with_suffix("")
+        shutil.move(next(folder.glob("*.mcap")), path)
+        shutil.rmtree(folder)
+    return path

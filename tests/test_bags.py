@@ -1,0 +1,360 @@
+"""Bags as sources: ROS 1 and ROS 2 bags written with rosbags' own writers (and one by Debian's rosbag)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from bagmaker import EPOCH_NS, image_message, video_frames, write_bag
+from conftest import cli, make_video
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cookstate.runtime.errors import CookstateError
+from cookstate.runtime.rosimage import to_bgr
+from cookstate.runtime.sampling import TickRule
+from cookstate.runtime.seriesfile import read_series
+
+TOPIC = "/camera/rgb/image_rect_color"
+PROMPTS = ["--prompt", "vaporization:b", "--prompt", "melting:b"]
+REGIONS = ["--region", "entire=20,10,280,220", "--region", "contents=100,70,120,100"]
+DEBIAN_PYTHON = "/usr/bin/python3"
+
+
+@pytest.fixture(scope="module")
+def video(tmp_path_factory) -> Path:
+    return make_video(tmp_path_factory.mktemp("bagvideo") / "pot.avi", seconds=3.0, fps=30, seed=7)
+
+
+@pytest.fixture(scope="module")
+def frames(video):
+    return video_frames(video)
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory, frames) -> dict[str, Path]:
+    folder = tmp_path_factory.mktemp("bags")
+    return {
+        "ros1": write_bag(folder / "raw.bag", frames, "ros1"),
+        "db3": write_bag(folder / "raw_db3", frames, "db3"),
+        "mcap": write_bag(folder / "raw_mcap", frames, "mcap"),
+        "mcap-file": write_bag(folder / "raw.mcap", frames, "mcap-file"),
+        "ros1-jpeg": write_bag(folder / "jpeg.bag", frames, "ros1", topic=TOPIC + "/compressed", compressed="jpeg"),
+        "db3-jpeg": write_bag(folder / "jpeg_db3", frames, "db3", topic=TOPIC + "/compressed", compressed="jpeg"),
+    }
+
+
+def run(model, source, out, *extra):
+    result = cli("run", model, source, *REGIONS, *PROMPTS, "--out", out, *extra)
+    assert result.returncode == 0, result.stderr
+    return (out / "series.csv").read_bytes()
+
+
+def test_a_raw_bag_of_a_videos_frames_gives_exactly_the_videos_series(tiny_folder, video, bags, tmp_path):
+    from_video = run(tiny_folder, video, tmp_path / "video")
+    from_bag = run(tiny_folder, bags["ros1"], tmp_path / "bag")
+    assert from_bag == from_video  # same samples, t and p_pos, to the last bit
+    assert len(read_series(tmp_path / "bag").get("entire", "melting:b").t) == 30
+
+
+@pytest.mark.parametrize("kind", ["db3", "mcap", "mcap-file"])
+def test_ros2_bags_give_the_ros1_bags_series(tiny_folder, bags, tmp_path, kind):
+    assert run(tiny_folder, bags[kind], tmp_path / kind) == run(tiny_folder, bags["ros1"], tmp_path / "ros1")
+
+
+def test_compressed_ros1_and_ros2_bags_agree(tiny_folder, bags, tmp_path):
+    ros1 = run(tiny_folder, bags["ros1-jpeg"], tmp_path / "a")
+    assert run(tiny_folder, bags["db3-jpeg"], tmp_path / "b") == ros1
+
+
+def test_run_json_maps_events_back_to_robot_time(tiny_folder, bags, frames, tmp_path):
+    run(tiny_folder, bags["ros1-jpeg"], tmp_path / "r", "--topic", TOPIC + "/compressed")
+    meta = json.loads((tmp_path / "r" / "run.json").read_text())
+    assert meta["bag"] == str(bags["ros1-jpeg"]) and meta["topic"] == TOPIC + "/compressed"
+    assert meta["message_type"] == "sensor_msgs/msg/CompressedImage" and meta["clock"] == "header.stamp"
+    assert meta["first_stamp_ns"] == frames[0][0] and isinstance(meta["first_stamp_ns"], int)
+    assert meta["status"] == "complete" and meta["samples"] == 30
+
+
+def test_compressed_photographs_score_as_the_same_jpeg_files_do(tiny_folder, photos, tmp_path):
+    """Real photographs as a JPEG camera topic: each sample scores exactly as `score` does on that JPEG."""
+    images = [cv2.resize(cv2.imread(str(p)), (640, 480), interpolation=cv2.INTER_AREA) for p in photos]
+    jpegs = []
+    for number, image in enumerate(images):
+        path = tmp_path / f"photo{number}.jpg"
+        path.write_bytes(cv2.imencode(".jpg", image)[1].tobytes())
+        jpegs.append(path)
+    stamps = [EPOCH_NS + k * 100_000_000 for k in range(8)]  # 10 Hz, each photo twice
+    frames = [(stamp, images[k // 2]) for k, stamp in enumerate(stamps)]
+    bag = write_bag(
+        tmp_path / "photos.bag", frames, "ros1", topic="/k4a/rgb/image_rect_color/compressed", compressed="jpeg"
+    )
+    result = cli("run", tiny_folder, bag, "--prompt", "melting:b", "--out", tmp_path / "r")
+    assert result.returncode == 0, result.stderr
+    scored = cli("score", tiny_folder, *jpegs, "--prompt", "melting:b", "--json")
+    expected = [json.loads(line)["p_pos"] for line in scored.stdout.splitlines()]
+    series = read_series(tmp_path / "r").get("full", "melting:b")
+    assert series.t.tolist() == pytest.approx([k / 10 for k in range(8)])
+    assert series.p_pos.tolist() == [expected[k // 2] for k in range(8)]
+
+
+@pytest.mark.parametrize("encoding", ["bgr8", "rgb8", "bgra8", "rgba8", "mono8"])
+@pytest.mark.parametrize("pad", [0, 3])
+def test_raw_encodings_and_padded_rows_decode_to_the_same_frame(encoding, pad):
+    from rosbags.typesys import Stores, get_typestore
+
+    typestore = get_typestore(Stores.ROS1_NOETIC)
+    image = np.random.default_rng(3).integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    message = image_message(typestore, "ros1", EPOCH_NS, image, encoding=encoding, pad=pad)
+    raw = typestore.deserialize_ros1(
+        typestore.serialize_ros1(message, "sensor_msgs/msg/Image"), "sensor_msgs/msg/Image"
+    )
+    expected = (
+        cv2.cvtColor(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR) if encoding == "mono8" else image
+    )
+    assert np.array_equal(to_bgr("sensor_msgs/Image", raw, "/cam"), expected)
+
+
+@pytest.mark.parametrize("fmt", ["png", "bgr8; png compressed bgr8", "rgb8; png compressed bgr8"])
+def test_png_formats_decode_losslessly(fmt):
+    from rosbags.typesys import Stores, get_typestore
+
+    typestore = get_typestore(Stores.ROS2_HUMBLE)
+    image = np.random.default_rng(4).integers(0, 256, (20, 30, 3), dtype=np.uint8)
+    message = image_message(typestore, "db3", EPOCH_NS, image, compressed=fmt)
+    assert np.array_equal(to_bgr("sensor_msgs/msg/CompressedImage", message, "/cam/compressed"), image)
+
+
+def test_a_raw_image_whose_data_is_short_is_refused_naming_the_topic():
+    from rosbags.typesys import Stores, get_typestore
+
+    typestore = get_typestore(Stores.ROS1_NOETIC)
+    message = image_message(typestore, "ros1", EPOCH_NS, np.zeros((10, 10, 3), np.uint8))
+    message.height = 11
+    with pytest.raises(CookstateError, match="/cam.*cannot hold"):
+        to_bgr("sensor_msgs/msg/Image", message, "/cam")
+
+
+def test_several_image_topics_need_topic_and_an_unknown_topic_lists_them(tiny_folder, frames, tmp_path):
+    bag = write_bag(tmp_path / "two.bag", frames[:6], "ros1", extra_topics=[("/head/compressed", "jpeg")])
+    for extra, words in (([], "needs --topic"), (["--topic", "/nope"], "no image topic /nope")):
+        result = cli("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / "o", *extra)
+        assert result.returncode == 2, result.stderr
+        assert words in result.stderr
+        assert f"{TOPIC} (sensor_msgs/msg/Image, 6 messages)" in result.stderr
+        assert "/head/compressed (sensor_msgs/msg/CompressedImage, 6 messages)" in result.stderr
+        assert "Traceback" not in result.stderr and not (tmp_path / "o").exists()
+    result = cli("run", tiny_folder, bag, *PROMPTS, "--topic", "/head/compressed", "--out", tmp_path / "ok")
+    assert result.returncode == 0, result.stderr
+
+
+@pytest.mark.parametrize(
+    "options, named",
+    [({"encoding": "bayer_rggb8"}, "'bayer_rggb8'"), ({"compressed": "16UC1; compressedDepth png"}, "compressedDepth")],
+)
+def test_an_unsupported_encoding_is_refused_before_work(tiny_folder, frames, tmp_path, options, named):
+    bag = write_bag(tmp_path / "odd.bag", frames[:3], "ros1", **options)
+    result = cli("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / "o")
+    assert result.returncode == 2 and TOPIC in result.stderr and named in result.stderr
+    assert "Traceback" not in result.stderr and not (tmp_path / "o").exists()
+
+
+def test_a_bag_damaged_in_the_middle_keeps_the_frames_read(tiny_folder, bags, tmp_path):
+    data = bytearray(bags["ros1-jpeg"].read_bytes())
+    records = [i for i in range(len(data)) if data[i : i + 4] == b"op=\x02"]
+    start = records[len(records) // 2] - 20
+    data[start : start + 200] = bytes(200)
+    damaged = tmp_path / "damaged.bag"
+    damaged.write_bytes(bytes(data))
+    result = cli("run", tiny_folder, damaged, *PROMPTS, "--out", tmp_path / "d")
+    assert result.returncode == 1, result.stderr
+    assert "damaged.bag is damaged" in result.stderr and "Traceback" not in result.stderr
+    meta = json.loads((tmp_path / "d" / "run.json").read_text())
+    kept = read_series(tmp_path / "d").get("full", "melting:b").t
+    assert meta["status"] == "error" and "damaged" in meta["error"]
+    assert meta["samples"] == len(kept) and 5 <= len(kept) < 30
+    assert len((tmp_path / "d" / "series.csv").read_text().splitlines()) == 1 + 2 * len(kept)  # whole frames
+
+
+def test_a_bag_that_cannot_be_opened_fails_before_work(tiny_folder, bags, tmp_path):
+    data = bags["ros1"].read_bytes()
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(data[: len(data) // 2])
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"\x89MCAP0\r\n" + bytes(100))
+    for bag in (cut, garbage):
+        result = cli("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / bag.stem)
+        assert result.returncode == 2 and f"cannot open bag {bag}" in result.stderr
+        assert "Traceback" not in result.stderr and not (tmp_path / bag.stem).exists()
+    assert "rosbag reindex" in cli("run", tiny_folder, cut, *PROMPTS, "--out", tmp_path / "x").stderr
+
+
+def test_zero_stamps_fall_back_to_receive_time_with_one_warning(tiny_folder, frames, tmp_path):
+    bag = write_bag(tmp_path / "zero.bag", frames, "ros1", zero_stamps=True)
+    result = cli("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / "z")
+    assert result.returncode == 0, result.stderr
+    assert result.stderr.count("header stamps are zero") == 1
+    meta = json.loads((tmp_path / "z" / "run.json").read_text())
+    assert meta["clock"] == "receive time" and meta["first_stamp_ns"] == frames[0][0] + 5_000_000
+    assert read_series(tmp_path / "z").get("full", "melting:b").t.size == 30
+
+
+def test_a_topic_given_for_a_video_is_refused(tiny_folder, video, tmp_path):
+    result = cli("run", tiny_folder, video, *PROMPTS, "--topic", TOPIC, "--out", tmp_path / "o")
+    assert result.returncode == 2 and "--topic" in result.stderr and "not a bag" in result.stderr
+
+
+def test_without_the_ros_extra_a_bag_names_the_pip_command(tiny_folder, bags, tmp_path):
+    block = textwrap.dedent(
+        """
+        import sys
+        class _Block:
+            def find_spec(self, name, path=None, target=None):
+                if name.split('.')[0] == 'rosbags':
+                    raise ImportError('rosbags is not installed (blocked by the test)')
+        sys.meta_path.insert(0, _Block())
+        from cookstate.runtime.cli import main
+        sys.exit(main(sys.argv[1:]))
+        """
+    )
+    args = ["run", tiny_folder, bags["ros1"], *PROMPTS, "--out", tmp_path / "o"]
+    result = subprocess.run([sys.executable, "-c", block, *map(str, args)], capture_output=True, text=True)
+    assert result.returncode == 2 and 'pip install "cookstate[ros]"' in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_select_calibrate_detect_on_a_bag_as_on_a_video(tiny_folder, bags, tmp_path):
+    compressed = TOPIC + "/compressed"
+    result = cli("select", tiny_folder, bags["ros1-jpeg"], "--topic", compressed, *REGIONS, "--out", tmp_path / "s")
+    assert result.returncode == 0, result.stderr
+    assert "<- best" in result.stdout
+    series = read_series(tmp_path / "s")
+    prompt = "melting:b"
+    recognizer = tmp_path / "r.json"
+    result = cli(
+        "calibrate",
+        tmp_path / "s" / "series.csv",
+        "--at",
+        "1.5",
+        "--region",
+        "entire",
+        "--prompt",
+        prompt,
+        "--out",
+        recognizer,
+    )
+    assert result.returncode == 0, result.stderr
+    offline = cli("detect", recognizer, tmp_path / "s" / "series.csv", "--json")
+    on_bag = cli("detect", recognizer, bags["ros1-jpeg"], "--topic", compressed, "--json")
+    on_ros2 = cli("detect", recognizer, bags["db3-jpeg"], "--json")
+    assert on_bag.returncode == offline.returncode == on_ros2.returncode, on_bag.stderr
+    assert json.loads(on_bag.stdout) == json.loads(offline.stdout) == json.loads(on_ros2.stdout)
+    expected = next(
+        t
+        for t, v in zip(series.get("entire", prompt).t, series.get("entire", prompt).sma)
+        if v >= json.loads(recognizer.read_text())["threshold"]
+    )
+    assert json.loads(on_bag.stdout)["t"] == expected
+
+
+def test_evaluate_plans_take_bags_with_a_topic_key(tiny_folder, bags, tmp_path):
+    plan = tmp_path / "plan.toml"
+    plan.write_text(
+        textwrap.dedent(
+            f"""
+            model = "{tiny_folder}"
+            prompts = ["vaporization:b", "melting:b"]
+            topic = "{TOPIC}/compressed"
+            [regions]
+            entire = [20, 10, 280, 220]
+            [reference]
+            video = "{bags["ros1-jpeg"]}"
+            annotated = 1.5
+            [[unknown]]
+            name = "ros2"
+            video = "{bags["db3-jpeg"]}"
+            annotated = 1.0
+            [[unknown]]
+            name = "raw"
+            video = "{bags["ros1"]}"
+            topic = "{TOPIC}"
+            annotated = 1.0
+            """
+        )
+    )
+    result = cli("evaluate", plan, "--out", tmp_path / "e", "--json")
+    assert result.returncode == 0, result.stderr
+    rows = json.loads(result.stdout)
+    assert {r["video"] for r in rows} == {"ros2", "raw"}
+    meta = json.loads((tmp_path / "e" / "unknown-2" / "run.json").read_text())
+    assert meta["topic"] == TOPIC and meta["message_type"] == "sensor_msgs/msg/Image"
+
+
+DEBIAN_WRITER = """
+import pickle, sys
+import rosbag, rospy
+from sensor_msgs.msg import CompressedImage, Image
+frames, out = pickle.load(open(sys.argv[1], "rb")), sys.argv[2]
+with rosbag.Bag(out, "w") as bag:
+    for stamp_ns, height, width, pixels, jpeg in frames:
+        stamp = rospy.Time(stamp_ns // 10**9, stamp_ns % 10**9)
+        raw = Image(height=height, width=width, encoding="bgr8", step=width * 3, data=pixels)
+        raw.header.stamp = stamp
+        bag.write("/camera/rgb/image_rect_color", raw, stamp)
+        compressed = CompressedImage(format="jpeg", data=jpeg)
+        compressed.header.stamp = stamp
+        bag.write("/camera/rgb/image_rect_color/compressed", compressed, stamp)
+"""
+
+
+def _debian_rosbag_available() -> bool:
+    if not Path(DEBIAN_PYTHON).exists():
+        return False
+    check = subprocess.run([DEBIAN_PYTHON, "-c", "import rosbag, rospy, sensor_msgs.msg"], capture_output=True)
+    return check.returncode == 0
+
+
+def test_a_bag_written_by_debians_rosbag_reads_as_ours(tiny_folder, frames, bags, tmp_path):
+    if not _debian_rosbag_available():
+        if os.environ.get("CI") == "true":
+            pytest.fail(
+                "CI must have Debian's rosbag: apt-get install -y python3-rosbag python3-sensor-msgs python3-opencv"
+            )
+        pytest.skip("Debian's rosbag (python3-rosbag) is not installed here")
+    import pickle
+
+    bag, frames_file = tmp_path / "debian.bag", tmp_path / "frames.pickle"
+    with open(frames_file, "wb") as handle:  # plain ints and bytes: Debian's python3 needs no numpy or OpenCV
+        pickle.dump([(s, *f.shape[:2], f.tobytes(), cv2.imencode(".jpg", f)[1].tobytes()) for s, f in frames], handle)
+    written = subprocess.run([DEBIAN_PYTHON, "-c", DEBIAN_WRITER, frames_file, bag], capture_output=True, text=True)
+    assert written.returncode == 0, written.stderr
+    raw = run(tiny_folder, bag, tmp_path / "raw", "--topic", TOPIC)
+    assert raw == run(tiny_folder, bags["ros1"], tmp_path / "ours")
+    compressed = run(tiny_folder, bag, tmp_path / "jpeg", "--topic", TOPIC + "/compressed")
+    assert compressed == run(tiny_folder, bags["ros1-jpeg"], tmp_path / "ours-jpeg")
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    gaps=st.lists(st.integers(min_value=0, max_value=400_000_000), min_size=1, max_size=60),
+    rate=st.sampled_from([1.0, 2.5, 4.0, 10.0, 30.0]),
+)
+def test_the_tick_rule_keeps_the_first_frame_at_or_after_each_tick(gaps, rate):
+    stamps = np.cumsum(gaps)  # nanoseconds, non-decreasing, as header stamps are
+    rule = TickRule(rate)
+    kept = [int(s) for s in stamps if rule.keep(s / 1e9)]
+    period_ns = 1e9 / rate
+    expected, tick = [], 0
+    for s in stamps:  # brute force: the first stamp at or after tick k (1 ns tolerance), then the next tick
+        if s + 1 >= tick * period_ns:
+            expected.append(int(s))
+            while tick * period_ns <= s + 1:
+                tick += 1
+    assert kept == expected
