@@ -17,7 +17,9 @@ from .errors import CookstateError
 from .files import check_text
 
 _PIL_FILTERS = {"bicubic": Image.Resampling.BICUBIC, "bilinear": Image.Resampling.BILINEAR}
+INTERPOLATIONS = tuple(_PIL_FILTERS)
 RESIZE_MODES = ("shortest", "squash")
+INTERPOLATIONS = tuple(_PIL_FILTERS)
 
 
 @dataclass(frozen=True)
