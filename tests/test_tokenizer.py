@@ -1,7 +1,7 @@
 """cookstate.runtime.tokenizer against open_clip's own tokenizer (ViT-B-32's SimpleTokenizer).
 
-The reference comparisons need open_clip (and, through it, ftfy and regex), which the dev/CI
-environment has; the runtime module itself must not import any of them.
+The reference comparisons need open_clip, which the dev/CI environment has; the runtime module
+uses the same regex and ftfy as open_clip, and must not import torch or open_clip.
 """
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ from __future__ import annotations
 import ast
 import hashlib
 import html
+import html.entities
 import random
-import subprocess
 import sys
 import time
 import unicodedata
@@ -18,6 +18,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import run_torch_free
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from cookstate.runtime import tokenizer as tk
 from cookstate.runtime.tokenizer import ClipTokenizer, clean_text, vocab_sha256
@@ -472,121 +475,113 @@ def test_special_attributes_match_open_clip(ours, ref):
     assert ClipTokenizer(context_length=32)("hi").shape == (1, 32)
 
 
-def test_random_unicode_matches_open_clip_except_mojibake_repair(ours, ref):
-    """Fuzz over all of Unicode: every difference must come from ftfy's fix_encoding step
-    (the one documented as not reproduced), and the rest of the cleaning must be exact."""
-    import ftfy  # comes with open_clip
-    from open_clip.tokenizer import whitespace_clean
-
-    rng = random.Random(7)
-    tricky = list("<>'sStTrRvVeEmMlLdDſ&#;_\n\r\t \x85\xa0\u3000\u2028\u0345\u200b\ufeff\x1b[01m") + [
-        "<start_of_text>",
-        "<end_of_text>",
-        "'s",
-        "'ll",
-        "&amp;",
-        "&lt;",
-        "&#39;",
-        "&#x27;",
-        "&EACUTE;",
-        "&ldquo;",
-        "&#8220;",
-        "\x1b[31m",
-        "\ud83d\ude00",
-        "\ud800",
-        "e\u0301",
-        "ﬁ",
-        "Ａ",
-        "ｶﾞ",
-        "\x93",
-        "\x81",
-        "İ",
-        "ẞ",
-        "ῼ",
-        "ᾳ",
-        "α\u0345",
-    ]
-
-    def char():
-        r = rng.random()
-        if r < 0.3:
-            return rng.choice(tricky)
-        if r < 0.5:
-            return chr(rng.randrange(0x20, 0x250))
-        if r < 0.7:
-            return chr(rng.randrange(0, 0x3000))
-        return chr(rng.randrange(0, 0x110000))
-
-    mojibake_only = 0
-    for _ in range(1500):
-        text = "".join(char() for _ in range(rng.randrange(0, 20)))
-        without_encoding_fix = ftfy.fix_text(text, fix_encoding=False)
-        expected_clean = whitespace_clean(html.unescape(html.unescape(without_encoding_fix)).strip()).lower()
-        assert clean_text(text) == expected_clean, ascii(text)
-        if ours.encode(text) != ref.encode(text):
-            assert ftfy.fix_text(text) != without_encoding_fix, ascii(text)
-            mojibake_only += 1
-    assert mojibake_only < 50  # only the rare strings where ftfy's badness heuristic fires
+def test_pre_tokens_come_from_open_clips_own_pattern(ref):
+    assert tk._PRE_TOKEN.pattern == ref.pat.pattern
+    assert tk._PRE_TOKEN.flags == ref.pat.flags
 
 
-def test_pretokenizer_matches_regex_pattern_on_every_code_point(ref):
-    """Each code point c is probed as 'a' + c + '!' + ' ', whose split under open_clip's
-    pattern tells letter / number / other / dropped apart."""
-    import regex  # comes with open_clip
-
-    chars = [chr(cp) for cp in range(0x110000) if not 0xD800 <= cp <= 0xDFFF]
-    probe = "".join("a" + c + "! " for c in chars)
-    assert tk._pretokenize(probe) == regex.findall(ref.pat, probe)
-    # and the pattern's alternatives in context, lower- and upper-case
-    samples = [
-        "it's",
-        "IT'S",
-        "'sand",
-        "''s",
-        "x.'s",
-        "a'ſ",
-        "<start_of_text>x",
-        "<START_OF_TEXT>",
-        "<<start_of_text>",
-        "<ſtart_of_text>",
-        "a\u0345b",
-        "!\u0345!",
-        "12ab",
-        "ab12",
-        "Ⅻ一二",
-        "a\x1cb",
-        "a\u200bb",
-        "_'_",
-        "'ll'LL'Ll",
-        "we'd've",
-    ]
-    for s in samples:
-        assert tk._pretokenize(s) == regex.findall(ref.pat, s), s
+def test_every_code_point_of_the_basic_plane_matches_open_clip(ours, ref):
+    """Each code point c is probed as 'a' + c + '! ', whose split tells letter / number / other / dropped
+    apart; the other planes are left to the generated test below (the whole range takes ~15 s)."""
+    probe = "".join("a" + chr(cp) + "! " for cp in range(0x10000) if not 0xD800 <= cp <= 0xDFFF)
+    assert ours.encode(probe) == ref.encode(probe)
 
 
-# --------------------------------------------------------------------------------------
-# Documented limitation: no mojibake repair
-# --------------------------------------------------------------------------------------
+MOJIBAKE = [
+    "CafÃ©",  # UTF-8 read as Latin-1
+    "Caf&Atilde;&copy;",  # the same, written as entities: ftfy unescapes before it repairs
+    "â€œBoilingâ€\x9d water",  # curly quotes read as Windows-1252
+    "crÃ¨me brÃ»lÃ©e",
+    "ðŸ”¥ hot",  # an emoji read as Windows-1252
+    "3×²",  # legitimate pairs that ftfy's heuristic takes for mojibake
+    "É°",
+    "à½",
+]
 
 
-def test_mojibake_is_not_repaired_and_that_is_documented(ours, ref):
-    doc = tk.__doc__
-    assert "fix_encoding" in doc and "NOT reproduced" in doc and "CafÃ©" in doc
-    # open_clip (through ftfy) repairs the mojibake and sees "café" ...
-    assert ref.encode("CafÃ©") == ref.encode("Café")
-    # ... this tokenizer keeps the characters as written
-    assert clean_text("CafÃ©") == "cafã©"
-    assert ours.encode("CafÃ©") != ref.encode("CafÃ©")
-    assert ours.encode("CafÃ©") == ours.encode("cafã©")
-    assert ours.encode("Café") == ref.encode("Café")
-    # the rare legitimate pairs the docstring names are the same story
-    # entities are decoded before ftfy's repair, so ASCII can turn into mojibake too
-    assert "Caf&Atilde;&copy;" in doc
-    assert ref.encode("Caf&Atilde;&copy;") == ref.encode("Café")
-    assert ours.encode("Caf&Atilde;&copy;") == ours.encode("CafÃ©")
-    for pair in ["×²", "É°"]:
-        assert pair in doc
-        assert ours.encode("3" + pair) != ref.encode("3" + pair)
+def test_mojibake_is_repaired_as_open_clip_does(ours, ref):
+    for text in MOJIBAKE:
+        assert ours.encode(text) == ref.encode(text), repr(text)
+    assert ours.encode("CafÃ©") == ours.encode("Café") != ours.encode("cafã©")
+    assert "NOT reproduced" not in tk.__doc__ and "fix_encoding" not in tk.__doc__
+
+
+# Text that stresses each cleaning step: scripts, emoji sequences, combining marks, invisible and
+# line-breaking characters, HTML entities, mojibake, contractions and the special tokens.
+SCRIPT_RANGES = [
+    (0x41, 0x7A),  # ASCII letters
+    (0xC0, 0x24F),  # Latin-1 and Latin Extended
+    (0x370, 0x3FF),  # Greek
+    (0x400, 0x4FF),  # Cyrillic
+    (0x530, 0x58F),  # Armenian
+    (0x590, 0x5FF),  # Hebrew
+    (0x600, 0x6FF),  # Arabic
+    (0x900, 0x97F),  # Devanagari
+    (0xB80, 0xBFF),  # Tamil
+    (0xE00, 0xE7F),  # Thai
+    (0x10A0, 0x10FF),  # Georgian
+    (0x1200, 0x137F),  # Ethiopic
+    (0x1E00, 0x1FFF),  # Latin Extended Additional, Greek Extended (ᾳ, ῼ)
+    (0x2150, 0x218F),  # number forms (½, Ⅻ)
+    (0x2460, 0x24FF),  # enclosed alphanumerics
+    (0x3040, 0x30FF),  # Hiragana, Katakana
+    (0x4E00, 0x4FFF),  # CJK
+    (0xAC00, 0xAD00),  # Hangul
+    (0xFB00, 0xFB4F),  # ligatures (ﬁ, ﬂ)
+    (0xFF00, 0xFFEF),  # full- and half-width forms
+    (0x1D400, 0x1D7FF),  # mathematical alphanumerics
+    (0x20000, 0x2A6DF),  # CJK Extension B
+]
+EMOJI = ["🍳", "🔥", "👩", "👨", "👧", "🍲", "❤", "☕", "🏴", "🇯", "🇵", "👍"]
+SKIN_TONES = ["", "\U0001f3fb", "\U0001f3fd", "\U0001f3ff"]
+INVISIBLE = ["\u200b", "\u200c", "\u200d", "\u2060", "\ufeff", "\u00ad", "\u200e", "\u200f", "\u202e", "\u2066"]
+INVISIBLE += ["\u180e", "\ufe0f", "\U000e0067", "\x00", "\x07", "\x1b[31m", "\x7f", "\x93", "\x81"]
+LINE_BREAKS = ["\n", "\r", "\r\n", "\v", "\f", "\x1c", "\x1d", "\x1e", "\x85", "\u2028", "\u2029", "\t", " "]
+LINE_BREAKS += ["  ", "\u00a0", "\u3000", "\u202f", "\u2009"]
+ENTITY_NAMES = sorted(html.entities.html5)  # with and without the ';', as browsers accept them
+WORDS = ["boiling", "Water", "it's", "WE'LL", "don't", "'s", "ſtraße", "100°C", "3.5kg", "<b>", "</b>", "<", "&"]
+WORDS += ["<start_of_text>", "<END_OF_TEXT>", "<ſtart_of_text>", "a<end_of_text>b"]
+
+emoji_sequence = st.lists(
+    st.tuples(st.sampled_from(EMOJI), st.sampled_from(SKIN_TONES)).map("".join), min_size=1, max_size=4
+).map("\u200d".join)
+script_text = st.one_of(
+    *(st.text(st.characters(min_codepoint=a, max_codepoint=b), max_size=6) for a, b in SCRIPT_RANGES)
+)
+combining = st.tuples(
+    st.sampled_from("aeoAEOnuαиא"), st.text(st.characters(categories=["Mn", "Mc", "Me"]), min_size=1, max_size=3)
+).map("".join)
+entity = st.one_of(
+    st.sampled_from(ENTITY_NAMES).map(lambda name: "&" + name),
+    st.sampled_from(ENTITY_NAMES).map(lambda name: "&" + name.upper()),
+    st.integers(0, 0x10FFFF).map(lambda cp: f"&#{cp};"),
+    st.integers(0, 0x10FFFF).map(lambda cp: f"&#x{cp:x};"),
+    st.sampled_from(["&amp;lt;", "&amp;amp;", "&amp;#39;", "&lt;b&gt;", "&#128293;"]),
+)
+mojibake = st.tuples(
+    st.text(st.characters(max_codepoint=0x2FFF) | st.sampled_from(EMOJI + ["“", "”", "’", "€", "—"]), max_size=8),
+    st.sampled_from(["latin-1", "cp1252"]),
+).map(lambda pair: pair[0].encode("utf-8").decode(pair[1], errors="replace"))
+piece = st.one_of(
+    script_text,
+    emoji_sequence,
+    combining,
+    st.sampled_from(INVISIBLE),
+    st.sampled_from(LINE_BREAKS),
+    entity,
+    mojibake,
+    st.sampled_from(WORDS),
+    st.characters(),  # anything, other planes and lone surrogates included
+)
+hard_text = st.lists(piece, max_size=10).map("".join)
+
+
+@settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(text=hard_text)
+def test_generated_text_matches_open_clip(ours, ref, text):
+    assert clean_text(text) == ref.clean_fn(text)
+    assert ours.encode(text) == ref.encode(text)
+    np.testing.assert_array_equal(ours(text), _ref_array(ref, text))
 
 
 # --------------------------------------------------------------------------------------
@@ -662,11 +657,11 @@ def test_non_integer_context_length_raises_type_error(ours, bad):
 
 
 # --------------------------------------------------------------------------------------
-# Runtime constraints: stdlib + numpy only; speed
+# Runtime constraints: stdlib, numpy, regex and ftfy only, no torch; speed
 # --------------------------------------------------------------------------------------
 
 
-def test_module_imports_only_stdlib_and_numpy():
+def test_module_imports_only_stdlib_numpy_regex_and_ftfy():
     tree = ast.parse(Path(tk.__file__).read_text(encoding="utf-8"))
     roots = set()
     for node in ast.walk(tree):
@@ -674,16 +669,24 @@ def test_module_imports_only_stdlib_and_numpy():
             roots.update(alias.name.split(".")[0] for alias in node.names)
         elif isinstance(node, ast.ImportFrom) and node.level == 0:
             roots.add(node.module.split(".")[0])
-    assert roots <= set(sys.stdlib_module_names) | {"numpy", "__future__"}, roots
+    assert {"regex", "ftfy"} <= roots <= set(sys.stdlib_module_names) | {"numpy", "regex", "ftfy", "__future__"}, roots
 
 
-def test_importing_tokenizer_pulls_in_no_torch_regex_or_ftfy():
+def test_tokenizer_works_where_torch_and_open_clip_cannot_be_imported(ours):
     code = (
-        "import sys, cookstate.runtime.tokenizer as t; t.ClipTokenizer()('Boiling water'); "
-        "print(sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'regex', 'ftfy', 'open_clip'}))"
+        "import sys, cookstate.runtime.tokenizer as t; print(t.ClipTokenizer()('CafÃ© Boiling water')[0, :6].tolist()); "
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'open_clip'}))"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    result = run_torch_free(code)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines() == [str(ours("Café Boiling water")[0, :6].tolist()), "[]"]
+
+
+def test_library_versions_are_the_installed_ones():
+    import ftfy
+    import regex
+
+    assert tk.library_versions() == {"regex": regex.__version__, "ftfy": ftfy.__version__}
 
 
 def test_one_prompt_takes_well_under_a_millisecond(ours):
@@ -705,3 +708,4 @@ def test_cleaning_examples():
     assert clean_text("esc\x1b[31mred\x1b[0m") == "escred"
     assert clean_text("&ldquo;x&rdquo;") == '"x"'
     assert clean_text("<b>&ldquo;x&rdquo;</b>") == "<b>\u201cx\u201d</b>"  # ftfy leaves HTML alone
+    assert clean_text("CafÃ©") == "café"

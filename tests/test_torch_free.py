@@ -55,15 +55,15 @@ def test_export_without_torch_says_how_to_install(tmp_path):
 
 def test_runtime_sources_import_only_the_allowed_libraries():
     """Every import statement in runtime/, also those inside functions: numpy, onnxruntime, cv2, PIL,
-    the standard library, the runtime itself and its prompt data. The CLI alone may reach the exporter and the plots,
-    lazily, for the commands that need those extras."""
+    regex and ftfy (the tokenizer), the standard library, the runtime itself and its prompt data. The CLI
+    alone may reach the exporter and the plots, lazily, for the commands that need those extras."""
     import ast
     import sys
     from pathlib import Path
 
     import cookstate.runtime
 
-    allowed = {"numpy", "onnxruntime", "cv2", "PIL", "tomli"} | set(sys.stdlib_module_names)
+    allowed = {"numpy", "onnxruntime", "cv2", "PIL", "tomli", "regex", "ftfy"} | set(sys.stdlib_module_names)
     cli_extras = {"cookstate.export.exporter", "cookstate.export.demo", "cookstate.plot"}
     folder = Path(cookstate.runtime.__file__).parent
     offending = []
