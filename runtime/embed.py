@@ -8,10 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
+from . import __version__
 from .files import atomic_write_bytes, sha256_file
 from .manifest import read_manifest, verify_files, write_manifest
 from .prompts import load_prompt_file, manifest_rows
 from .text import TextEncoder
+from .tokenizer import library_versions
 
 
 def embed_prompt_file(folder: str | Path, prompts_file: str | Path, threads: int = 2) -> list[str]:
@@ -42,6 +44,8 @@ def embed_prompt_file(folder: str | Path, prompts_file: str | Path, threads: int
             "model_id": manifest["model_id"],
             "rows": rows,
             "embedded_by": "cookstate embed (ONNX text tower)",
+            # the ids depend on these libraries' versions, so an embedding can be traced to what tokenised it
+            "tokenizer": {"cookstate": __version__, **library_versions()},
         }
         manifest["files"][name] = sha256_file(folder / name)
         written.append(change)

@@ -76,7 +76,6 @@ class Model:
         self.preprocess = Preprocessor(self.manifest["preprocess"])
         self._session = make_session(self.folder / encoder_file, threads)
         self._input_name = self._session.get_inputs()[0].name
-        self._text = None  # built on first ad-hoc sentence (torch-free text tower)
         self._adhoc: dict[str, np.ndarray] = {}
         self._pairs: dict[tuple[str, ...], np.ndarray] = {}
         if not self.semantic and str(self.folder) not in _warned_random:
@@ -129,15 +128,17 @@ class Model:
         return pair
 
     def embed_sentences(self, sentences: Sequence[str]) -> np.ndarray:
-        """L2-normalised text embeddings (N, D), cached by sentence."""
+        """L2-normalised text embeddings (N, D), cached by sentence.
+
+        The text tower is loaded for the sentences not yet cached and dropped when they are embedded:
+        held, it would more than double the RSS of a process that scores frames for hours. A new sentence
+        later (e.g. sent to the ROS node) loads it again: 0.3 s (tiny) to 2 s (ViT-B-32) measured here.
+        """
         missing = [s for s in dict.fromkeys(sentences) if s not in self._adhoc]
         if missing:
-            if self._text is None:
-                from .text import TextEncoder
+            from .text import TextEncoder
 
-                self._text = TextEncoder(self.folder, self.manifest, self.threads)
-            for sentence, vector in zip(missing, self._text(missing)):
-                self._adhoc[sentence] = vector
+            self._adhoc.update(zip(missing, TextEncoder(self.folder, self.manifest, self.threads)(missing)))
         return np.stack([self._adhoc[s] for s in sentences])
 
     def prompt_matrix(self, prompts: Sequence[str | PromptPair]) -> np.ndarray:

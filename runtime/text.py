@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Sequence
 
@@ -10,12 +11,15 @@ import numpy as np
 from .errors import CookstateError
 from .manifest import verify_files
 from .session import make_session
+from .tokenizer import ClipTokenizer, vocab_sha256
+
+_warned_cut: set[str] = set()  # sentences already warned about, so a process says it once per sentence
 
 
 class TextEncoder:
-    def __init__(self, folder: str | Path, manifest: dict, threads: int):
-        from .tokenizer import ClipTokenizer, vocab_sha256
+    """Holds the ONNX text session (more memory than the int8 image tower): build it, embed, drop it."""
 
+    def __init__(self, folder: str | Path, manifest: dict, threads: int):
         facts = manifest.get("text_encoder")
         if not facts:
             raise CookstateError(
@@ -34,5 +38,15 @@ class TextEncoder:
         for sentence in sentences:
             if not isinstance(sentence, str) or not sentence.strip():
                 raise CookstateError(f"a prompt sentence must be non-empty text, got {sentence!r}")
-        tokens = self.tokenizer(list(sentences)).astype(np.int64)
+        tokens, lengths = self.tokenizer.tokenize(list(sentences))
+        context = self.tokenizer.context_length
+        for sentence, length in zip(sentences, lengths):
+            if length > context and sentence not in _warned_cut:
+                _warned_cut.add(sentence)
+                shown = sentence if len(sentence) <= 60 else sentence[:59] + "…"
+                print(
+                    f"cookstate: warning: sentence {shown!r} is {length} tokens long and is cut at the "
+                    f"{context}-token context; the text tower sees only its first {context - 2} tokens",
+                    file=sys.stderr,
+                )
         return self._session.run(None, {self._input_name: tokens})[0].astype(np.float32)

@@ -125,19 +125,90 @@ def test_adhoc_sentences_equal_exported_prompt_sets(vitb32_folder, photos):
         assert b[key] == pytest.approx(a[key], abs=2e-5), key
 
 
-def test_adhoc_embeddings_are_cached_by_text(tiny_folder):
+def test_adhoc_embeddings_are_cached_by_text(tiny_folder, monkeypatch):
+    from cookstate.runtime import text
+
+    batches = []
+    embed = text.TextEncoder.__call__
+    monkeypatch.setattr(text.TextEncoder, "__call__", lambda self, s: batches.append(list(s)) or embed(self, s))
     model = Model(tiny_folder)
     first = model.adhoc_pair("Boiling water", "Still water")
     assert model.adhoc_pair("Boiling water", "Still water") == first
-    calls = []
-    session_run = model._text._session.run
-    model._text._session.run = lambda *a, **k: calls.append(1) or session_run(*a, **k)
     model.embed_sentences(["Boiling water", "Still water"])
-    assert calls == []
-    model.embed_sentences(["Something new", "Boiling water"])
-    assert calls == [1]
+    model.embed_sentences(["Something new", "Boiling water", "Something new"])
+    assert batches == [["Boiling water", "Still water"], ["Something new"]]
     with pytest.raises(Exception, match="non-empty"):
         model.adhoc_pair("", "Still water")
+
+
+def test_text_tower_is_released_after_embedding_and_reloaded_for_new_sentences(tiny_folder, monkeypatch):
+    import gc
+    import weakref
+
+    from cookstate.runtime import text
+
+    encoders = []
+    embed = text.TextEncoder.__call__
+    monkeypatch.setattr(
+        text.TextEncoder, "__call__", lambda self, s: encoders.append(weakref.ref(self)) or embed(self, s)
+    )
+    model = Model(tiny_folder)
+    model.embed_sentences(["Boiling water", "Still water"])
+    gc.collect()
+    assert len(encoders) == 1 and encoders[0]() is None  # nothing holds the tower once the sentences are in
+    # a sentence that arrives later (the ROS node's case) loads the tower again and gets the same numbers
+    late = model.embed_sentences(["Melted liquid butter"])
+    gc.collect()
+    assert len(encoders) == 2 and encoders[1]() is None
+    fresh = TextEncoder(tiny_folder, model.manifest, threads=2)(["Melted liquid butter"])
+    np.testing.assert_allclose(late, fresh, atol=1e-6)
+
+
+RSS_PROBE = """
+from cookstate.runtime.model import Model
+from cookstate.runtime.text import TextEncoder
+
+def rss_mib():
+    with open("/proc/self/status") as status:
+        return next(int(line.split()[1]) for line in status if line.startswith("VmRSS")) / 1024
+
+model = Model({folder!r}, precision="int8")
+sentences = ["Boiling and bubbling water", "Not boiling liquid water"]
+if {hold}:  # what a process that keeps the tower loaded holds: the same work, the encoder still alive
+    encoder = TextEncoder({folder!r}, model.manifest, 2)
+    encoder(sentences)
+else:
+    model.embed_sentences(sentences)
+print(rss_mib())
+"""
+
+
+def test_rss_after_embedding_is_lower_than_with_the_tower_loaded(tiny_folder):
+    """Each state in a fresh process; the gap must be at least half the tower's file size."""
+
+    def rss_after(hold: bool) -> float:
+        result = run_torch_free(RSS_PROBE.format(folder=str(tiny_folder), hold=hold))
+        assert result.returncode == 0, result.stderr
+        return float(result.stdout.split()[-1])
+
+    tower_mib = (tiny_folder / "text_encoder.onnx").stat().st_size / 2**20
+    released, held = rss_after(False), rss_after(True)
+    assert held - released > 0.5 * tower_mib, (released, held, tower_mib)
+
+
+def test_a_sentence_cut_at_the_context_is_warned_about_once(tiny_folder, capsys):
+    model = Model(tiny_folder)
+    capsys.readouterr()
+    fits, cut = "a " * 74 + "pot", "a " * 75 + "pot"  # 75 tokens + sot/eot = 77 fit; 76 do not
+    long = "A pot of pasta water at a rolling boil, with steam rising from it, " * 6
+    model.embed_sentences([fits, "Boiling water"])
+    assert capsys.readouterr().err == ""
+    model.embed_sentences([cut, long])
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 2 and all("cut at the 77-token context" in line for line in lines), lines
+    assert lines[0].startswith("cookstate: warning: ") and "is 78 tokens long" in lines[0]
+    Model(tiny_folder).embed_sentences([long, "Still water"])  # another model, the same sentence: said once
+    assert "cut at the" not in capsys.readouterr().err
 
 
 def test_embed_adds_prompt_sets_atomically(tiny_folder, copy_folder, tmp_path):
@@ -155,6 +226,13 @@ def test_embed_adds_prompt_sets_atomically(tiny_folder, copy_folder, tmp_path):
         ["b", "positive", "Al dente pasta"],
         ["b", "negative", "Raw dry pasta"],
     ]
+    import ftfy
+    import regex
+
+    from cookstate.runtime import __version__
+
+    tokenizer = {"cookstate": __version__, "regex": regex.__version__, "ftfy": ftfy.__version__}
+    assert manifest["prompt_sets"]["pasta"]["tokenizer"] == manifest["prompt_sets"]["melting"]["tokenizer"] == tokenizer
     # re-embedding melting:b with the ONNX text tower gives the exporter's (torch) embeddings
     old = np.load(tiny_folder / before["prompt_sets"]["melting"]["file"])[2:4]
     new = np.load(folder / manifest["prompt_sets"]["melting"]["file"])
