@@ -19,7 +19,11 @@ from .files import check_text
 _PIL_FILTERS = {"bicubic": Image.Resampling.BICUBIC, "bilinear": Image.Resampling.BILINEAR}
 INTERPOLATIONS = tuple(_PIL_FILTERS)
 RESIZE_MODES = ("shortest", "squash")
-INTERPOLATIONS = tuple(_PIL_FILTERS)
+# The long side of a region may be at most this many times its short side. The shortest-side resize makes
+# an image of 224 x (224 * ratio) pixels before the centre crop keeps 224 x 224 of it, so the bound keeps
+# time and memory to about MAX_ASPECT_RATIO crops' worth (~6 MB), and the model still sees 1/16 of the
+# region or more; a 1x4000 strip would need 224x896000 pixels (~0.8 GB) to show CLIP a 1x1 speck of it.
+MAX_ASPECT_RATIO = 16
 
 
 @dataclass(frozen=True)
@@ -50,8 +54,15 @@ class Region:
         return [self.x, self.y, self.w, self.h]
 
     def check_inside(self, frame_width: int, frame_height: int, where: str = "the frame") -> None:
+        """A region that can be scored in a frame of this size: not empty, inside it, not too thin."""
         if self.w <= 0 or self.h <= 0:
             raise CookstateError(f"region {self.name!r} ({self.x},{self.y},{self.w},{self.h}) is empty")
+        if max(self.w, self.h) > MAX_ASPECT_RATIO * min(self.w, self.h):
+            raise CookstateError(
+                f"region {self.name!r} ({self.x},{self.y},{self.w},{self.h}) in {where} is {self.w}x{self.h} pixels; "
+                f"its long side may be at most {MAX_ASPECT_RATIO} times its short side (the model would see "
+                "only a small centre square of it): choose a squarer region"
+            )
         if self.x < 0 or self.y < 0 or self.x + self.w > frame_width or self.y + self.h > frame_height:
             raise CookstateError(
                 f"region {self.name!r} ({self.x},{self.y},{self.w},{self.h}) lies outside {where}, "
@@ -99,13 +110,15 @@ class Preprocessor:
         self._lut = ((levels[None, :] - mean[:, None]) / std[:, None]).astype(np.float32)  # (3, 256)
         self._batch = np.empty((0, 3, self.size, self.size), dtype=np.float32)
 
-    def _resize_rgb(self, rgb: np.ndarray) -> np.ndarray:
-        height, width = rgb.shape[:2]
+    def _resize(self, crop: np.ndarray) -> np.ndarray:
+        """Resized and centre-cropped, in the crop's channel order: PIL filters each channel alone with the
+        same coefficients, so resizing BGR and swapping channels after equals resizing RGB (tested)."""
+        height, width = crop.shape[:2]
         if self.resize_mode == "squash":
             target = (self.size, self.size)
         else:
             target = resized_size(width, height, self.size)
-        image = Image.fromarray(rgb)
+        image = Image.fromarray(crop)
         if image.size != target:
             image = image.resize(target, self.resample)
         resized = np.asarray(image)
@@ -128,7 +141,7 @@ class Preprocessor:
         batch = self._batch[: len(regions)]
         for index, region in enumerate(regions):
             crop = frame_bgr[region.y : region.y + region.h, region.x : region.x + region.w]
-            rgb = self._resize_rgb(cv2.cvtColor(crop, cv2.COLOR_BGR2RGB))
-            for channel in range(3):
-                np.take(self._lut[channel], rgb[:, :, channel], out=batch[index, channel])
+            blue, green, red = cv2.split(self._resize(crop))
+            for channel, plane in enumerate((red, green, blue)):  # RGB, as open_clip feeds the model
+                cv2.LUT(plane, self._lut[channel], dst=batch[index, channel])
         return batch

@@ -134,3 +134,116 @@ def test_closing_a_source_blocked_on_a_stalled_stream_returns_at_once(frames):
         started = time.monotonic()
         source.close()
         assert time.monotonic() - started < 0.5
+
+
+# -- extreme shapes: preprocessing is bounded by the crop, not by the aspect ratio ---------------------
+
+OPENAI_MEAN = (0.48145466, 0.4578275, 0.40821073)
+OPENAI_STD = (0.26862954, 0.26130258, 0.27577711)
+PREPROCESS = {
+    "size": 224,
+    "resize_mode": "shortest",
+    "interpolation": "bicubic",
+    "mean": OPENAI_MEAN,
+    "std": OPENAI_STD,
+}
+
+
+@pytest.mark.parametrize("w,h", [(300, 300), (37, 139), (480, 51), (20, 320), (320, 20), (13, 208), (641, 41)])
+def test_thin_regions_within_the_bound_are_open_clips_tensor_bit_for_bit(w, h):
+    import numpy as np
+    import open_clip
+    from PIL import Image
+
+    from cookstate.runtime.preprocess import Preprocessor, Region
+
+    rng = np.random.default_rng(w * 1000 + h)
+    frame = rng.integers(0, 256, (h + 10, w + 20, 3), dtype=np.uint8)  # BGR
+    region = Region("thin", 7, 3, w, h)
+    ours = Preprocessor(PREPROCESS)(frame, [region])[0]
+    transform = open_clip.image_transform(224, is_train=False, mean=OPENAI_MEAN, std=OPENAI_STD)
+    rgb = np.ascontiguousarray(frame[3 : 3 + h, 7 : 7 + w, ::-1])
+    assert np.array_equal(ours, transform(Image.fromarray(rgb)).numpy())
+
+
+def test_resizing_bgr_then_swapping_channels_equals_resizing_rgb():
+    """Why the preprocessor resizes the BGR crop as it is: PIL filters every channel alone."""
+    import numpy as np
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+    from PIL import Image
+
+    @settings(max_examples=40, deadline=None)
+    @given(
+        st.integers(1, 300), st.integers(1, 300), st.integers(1, 260), st.integers(1, 260), st.integers(0, 2**32 - 1)
+    )
+    def check(w, h, out_w, out_h, seed):
+        bgr = np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
+        size = (out_w, out_h)
+        via_bgr = np.asarray(Image.fromarray(bgr).resize(size, Image.Resampling.BICUBIC))[:, :, ::-1]
+        via_rgb = np.asarray(
+            Image.fromarray(np.ascontiguousarray(bgr[:, :, ::-1])).resize(size, Image.Resampling.BICUBIC)
+        )
+        assert np.array_equal(via_bgr, via_rgb)
+
+    check()
+
+
+def test_a_region_beyond_the_aspect_bound_is_refused_naming_it():
+    import numpy as np
+
+    from cookstate.runtime.errors import CookstateError
+    from cookstate.runtime.preprocess import MAX_ASPECT_RATIO, Preprocessor, Region, full_region
+
+    preprocess = Preprocessor(PREPROCESS)
+    Region("edge", 0, 0, MAX_ASPECT_RATIO * 10, 10).check_inside(640, 480)  # at the bound: fine
+    with pytest.raises(CookstateError, match=r"region 'edge' \(0,0,171,10\).*at most 16 times"):
+        Region("edge", 0, 0, 171, 10).check_inside(640, 480)
+    strip = np.zeros((4000, 1, 3), np.uint8)  # a 1x4000 image: today 224x896000 pixels, ~0.8 GB
+    started = time.monotonic()
+    with pytest.raises(CookstateError, match="region 'full'.*1x4000"):
+        preprocess(strip, [full_region(1, 4000)])
+    assert time.monotonic() - started < 0.1
+
+
+def test_run_refuses_a_thin_region_before_any_work(tiny_folder, tmp_path):
+    from conftest import cli, make_video
+
+    video = make_video(tmp_path / "v.avi", seconds=1.0)
+    out = tmp_path / "run"
+    result = cli("run", tiny_folder, video, "--prompt", "melting:b", "--region", "rim=0,0,320,10", "--out", out)
+    assert result.returncode == 2
+    assert "region 'rim'" in result.stderr and "Traceback" not in result.stderr
+    assert not (out / "series.csv").exists()
+
+
+def test_peak_memory_of_thin_shapes_is_bounded_by_the_crop():
+    """Peak RSS of a fresh torch-free process: a 16:1 region and a refused 1x4000 image cost little more than
+    a square crop (the unbounded resize took ~1.6 GB for the strip)."""
+    from conftest import run_torch_free
+
+    code = f"""
+import resource, numpy as np
+from cookstate.runtime.errors import CookstateError
+from cookstate.runtime.preprocess import Preprocessor, Region, full_region
+preprocess = Preprocessor({PREPROCESS!r})
+frame = np.random.default_rng(0).integers(0, 256, (1100, 1100, 3), dtype=np.uint8)
+def peak_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+for _ in range(3):
+    preprocess(frame, [Region("square", 0, 0, 1024, 1024)])
+square = peak_mb()
+for _ in range(3):
+    preprocess(frame, [Region("tall", 0, 0, 64, 1024), Region("wide", 0, 0, 1024, 64)])
+thin = peak_mb()
+try:
+    preprocess(np.zeros((4000, 1, 3), np.uint8), [full_region(1, 4000)])
+except CookstateError:
+    pass
+print(square, thin, peak_mb())
+"""
+    result = run_torch_free(code)
+    assert result.returncode == 0, result.stderr
+    square, thin, strip = map(float, result.stdout.split())
+    assert thin - square < 20, (square, thin)
+    assert strip - thin < 5, (thin, strip)
