@@ -6,12 +6,23 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import CookstateError
-from .files import read_toml
+from .files import (
+    check_bool,
+    check_dict,
+    check_int,
+    check_known_keys,
+    check_list,
+    check_number,
+    check_str,
+    check_text,
+    read_toml,
+)
 from .preprocess import Region
 from .prompts import ADHOC
 from .recognizer import Recognizer, calibrate
-from .series import DEFAULT_WINDOW, check_window, la_slope
+from .series import DEFAULT_WINDOW, la_slope
 from .seriesfile import SeriesTable
+from .sources import DEFAULT_RATE_HZ
 
 
 def rank_prompts(table: SeriesTable) -> list[dict]:
@@ -69,6 +80,21 @@ class Video:
     topic: str | None = None  # image topic where the video is a bag
 
 
+PLAN_KEYS = (
+    "model",
+    "prompts",
+    "rate",
+    "window",
+    "discrete",
+    "ignore_first",
+    "topic",
+    "regions",
+    "reference",
+    "unknown",
+)
+VIDEO_KEYS = ("name", "video", "annotated", "topic")
+
+
 @dataclass
 class EvaluationPlan:
     """An evaluation file (TOML): regions, prompts, one reference and the unknown videos, all annotated."""
@@ -78,7 +104,7 @@ class EvaluationPlan:
     prompts: list[str]
     reference: Video
     unknown: list[Video]
-    rate_hz: float = 10.0
+    rate_hz: float = DEFAULT_RATE_HZ
     window: int = DEFAULT_WINDOW
     discrete: bool = False
     model_dir: Path | None = None
@@ -86,49 +112,62 @@ class EvaluationPlan:
 
     @classmethod
     def load(cls, path: str | Path) -> "EvaluationPlan":
+        """Every key checked here, once: type, finite, in range; an unknown key (a typo) is refused."""
         path = Path(path)
         data = read_toml(path, "evaluation file")
         base = path.parent
 
-        def video(entry: dict, what: str) -> Video:
-            try:
-                topic = entry.get("topic", data.get("topic"))
-                if topic is not None and not isinstance(topic, str):
-                    raise TypeError
-                return Video(
-                    str(entry.get("name", Path(entry["video"]).stem)),
-                    base / entry["video"],
-                    float(entry["annotated"]),
-                    topic,
-                )
-            except (KeyError, TypeError, ValueError):
-                raise CookstateError(
-                    f'{path}: {what} needs video = "FILE" and annotated = SECONDS (and topic = "NAME" a string)'
-                ) from None
+        def key(name: str) -> str:
+            return f"{path}: {name!r}"
 
-        try:
-            regions = [Region(name, *[int(v) for v in box]) for name, box in data["regions"].items()]
-            prompts = [str(p) for p in data["prompts"]]
-            reference = video(data["reference"], "[reference]")
-            settings = dict(
-                rate_hz=float(data.get("rate", 10.0)),
-                window=check_window(data.get("window", DEFAULT_WINDOW)),
-                discrete=bool(data.get("discrete", False)),
-                ignore_first=float(data.get("ignore_first", 0.0)),
-                model_dir=base / data["model"] if "model" in data else None,
+        check_known_keys(data, str(path), PLAN_KEYS)
+        for name in ("regions", "prompts", "reference", "unknown"):
+            if name not in data:
+                raise CookstateError(
+                    f'{path}: needs [regions] NAME = [x, y, w, h], prompts = ["CHANGE:STYLE", ...], [reference] '
+                    f"and [[unknown]] tables; {name!r} is missing"
+                )
+        topic = check_str(data["topic"], key("topic")) if "topic" in data else None  # default for every bag
+
+        def video(entry: dict, where: str) -> Video:
+            check_dict(entry, key(where))
+            check_known_keys(entry, f"{path}: {where}", VIDEO_KEYS)
+            if "video" not in entry or "annotated" not in entry:
+                raise CookstateError(f'{path}: {where} needs video = "FILE" and annotated = SECONDS')
+            file = check_str(entry["video"], key(f"{where}.video"))
+            return Video(
+                check_text(entry["name"], key(f"{where}.name")) if "name" in entry else Path(file).stem,
+                base / file,
+                check_number(entry["annotated"], key(f"{where}.annotated"), minimum=0),
+                check_str(entry["topic"], key(f"{where}.topic")) if "topic" in entry else topic,
             )
-        except (KeyError, TypeError, ValueError, AttributeError) as exc:
-            raise CookstateError(
-                f'{path}: needs [regions] NAME = [x, y, w, h], prompts = ["CHANGE:STYLE", ...], [reference] '
-                f"and numbers for rate, window, ignore_first ({type(exc).__name__}: {exc})"
-            ) from None
-        unknown = [video(entry, f"[[unknown]] #{i + 1}") for i, entry in enumerate(data.get("unknown", []))]
+
+        regions = []
+        for name, box in check_dict(data["regions"], key("regions")).items():
+            values = check_list(box, key(f"regions.{name}"), length=4)
+            regions.append(Region(name, *(check_int(v, key(f"regions.{name}"), minimum=0) for v in values)))
+        prompts = [check_text(p, key("prompts")) for p in check_list(data["prompts"], key("prompts"))]
+        if not regions or not prompts:
+            raise CookstateError(f"{path}: name at least one region and one prompt")
+        reference = video(data["reference"], "reference")
+        unknown = [video(e, f"unknown[{i}]") for i, e in enumerate(check_list(data["unknown"], key("unknown")))]
         if not unknown:
             raise CookstateError(f"{path}: list the unknown videos as [[unknown]] tables")
         names = [v.name for v in unknown]
         if len(set(names)) != len(names):
             raise CookstateError(f"{path}: the unknown videos need distinct names (name = ...), got {names}")
-        return cls(path=path, regions=regions, prompts=prompts, reference=reference, unknown=unknown, **settings)
+        return cls(
+            path=path,
+            regions=regions,
+            prompts=prompts,
+            reference=reference,
+            unknown=unknown,
+            rate_hz=check_number(data.get("rate", DEFAULT_RATE_HZ), key("rate"), positive=True),
+            window=check_int(data.get("window", DEFAULT_WINDOW), key("window"), minimum=1),
+            discrete=check_bool(data.get("discrete", False), key("discrete")),
+            ignore_first=check_number(data.get("ignore_first", 0.0), key("ignore_first"), minimum=0),
+            model_dir=base / check_str(data["model"], key("model")) if "model" in data else None,
+        )
 
 
 def format_results_table(rows: list[dict], videos: list[str]) -> str:
@@ -174,9 +213,12 @@ def evaluate(plan: EvaluationPlan, model, out_dir: str | Path, progress: bool = 
         if not _reusable(folder, model, video, plan):
             log(f"scoring {video.path} ...")
             with open_source(video.path, plan.rate_hz, topic=video.topic) as source:
+                # overwrite: a folder of its own that is not reusable is scored again, by design
                 result = record_series(
-                    model, source, plan.regions, plan.prompts, folder, plan.window, progress=progress
+                    model, source, plan.regions, plan.prompts, folder, plan.window, progress=progress, overwrite=True
                 )
+            if result.status == "interrupted":
+                raise KeyboardInterrupt  # as Ctrl-C ends any command: exit 130, run.json says "interrupted"
             if result.status != "complete":
                 raise CookstateError(result.error or f"scoring {video.path} stopped: {result.status}")
         return read_series(folder)

@@ -5,11 +5,24 @@ The exporter writes it, `cookstate embed` extends it, the runtime verifies every
 
 from __future__ import annotations
 
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 from .errors import CookstateError
-from .files import read_json, sha256_file, write_json
+from .files import (
+    check_bool,
+    check_dict,
+    check_int,
+    check_list,
+    check_number,
+    check_str,
+    check_text,
+    read_json,
+    sha256_file,
+    write_json,
+)
+from .preprocess import INTERPOLATIONS, RESIZE_MODES
+from .prompts import NAME_PATTERN, ROLES
 
 MANIFEST = "manifest.json"
 FORMAT = "cookstate-model/1"
@@ -29,15 +42,111 @@ def read_manifest(folder: str | Path) -> dict[str, Any]:
     if not folder.is_dir():
         raise CookstateError(f"model folder {folder} does not exist (make one with `cookstate export`)")
     manifest = read_json(path, "manifest", missing=f"is missing: {folder} is not a cookstate model folder")
+    if not isinstance(manifest, dict):
+        raise CookstateError(f"{path} is not a JSON object")
     if manifest.get("format") != FORMAT:
         raise CookstateError(f"{path}: format {manifest.get('format')!r} is not {FORMAT!r}")
+    check_manifest(path, manifest)
     return manifest
+
+
+def check_manifest(path: Path, manifest: dict[str, Any]) -> None:
+    """Every key the runtime reads, checked once here, so that its readers may index the manifest safely.
+
+    Other keys (tools, weights, created, parity figures) are facts for people and are not read.
+    """
+
+    def key(where: str) -> str:
+        return f"{path}: {where!r}"
+
+    def read(table: dict, where: str, check, **limits) -> Any:
+        """table[last part of `where`], present and passing `check`; `where` is the key's dotted path."""
+        name = where.rsplit(".", 1)[-1]
+        if name not in table:
+            raise CookstateError(f"{key(where)} is missing")
+        return check(table[name], key(where), **limits)
+
+    def file_name(value: Any, what: str) -> str:
+        name = check_str(value, what)
+        if PurePosixPath(name).is_absolute() or ".." in PurePosixPath(name).parts or "\\" in name:
+            raise CookstateError(f"{what} must be a path inside the model folder, got {name!r}")
+        return name
+
+    def one_of(known: tuple[str, ...]):
+        def check(value: Any, what: str) -> str:
+            if value not in known:
+                raise CookstateError(f"{what} must be one of {', '.join(known)}, got {value!r}")
+            return value
+
+        return check
+
+    def square_size(value: Any, what: str) -> int:
+        if isinstance(value, list):  # the exporter writes [size, size]
+            if len(value) != 2 or value[0] != value[1]:
+                raise CookstateError(f"{what} must be one size or a square [size, size], got {value!r}")
+            value = value[0]
+        return check_int(value, what, minimum=1)
+
+    read(manifest, "model", check_str)
+    read(manifest, "model_id", check_str)
+    read(manifest, "semantic", check_bool)
+    read(manifest, "embed_dim", check_int, minimum=1)
+    read(manifest, "logit_scale", check_number, positive=True)
+
+    preprocess = read(manifest, "preprocess", check_dict)
+    read(preprocess, "preprocess.size", square_size)
+    read(preprocess, "preprocess.resize_mode", one_of(RESIZE_MODES))
+    read(preprocess, "preprocess.interpolation", one_of(INTERPOLATIONS))
+    for name in ("mean", "std"):
+        for value in read(preprocess, f"preprocess.{name}", check_list, length=3):
+            check_number(value, key(f"preprocess.{name}"), positive=name == "std")
+
+    encoders = read(manifest, "image_encoder", check_dict)
+    if not encoders:
+        raise CookstateError(f"{key('image_encoder')} names no encoder")
+    for precision in encoders:
+        read(read(encoders, f"image_encoder.{precision}", check_dict), f"image_encoder.{precision}.file", file_name)
+
+    if manifest.get("text_encoder") is not None:  # null or absent: exported with --no-text-encoder
+        text = read(manifest, "text_encoder", check_dict)
+        read(text, "text_encoder.file", file_name)
+        read(text, "text_encoder.context_length", check_int, minimum=2)
+        read(text, "text_encoder.tokenizer", check_str)
+        read(text, "text_encoder.vocab_sha256", check_str)
+        for name in ("sot_token_id", "eot_token_id", "pad_token_id"):
+            if name in text:
+                read(text, f"text_encoder.{name}", check_int, minimum=0)
+
+    for change, entry in read(manifest, "prompt_sets", check_dict).items():
+        where = f"prompt_sets.{change}"
+        if not NAME_PATTERN.fullmatch(change):
+            raise CookstateError(f"{path}: prompt set name {change!r} must be letters, digits, '_' or '-'")
+        entry = read(manifest["prompt_sets"], where, check_dict)
+        read(entry, f"{where}.file", file_name)
+        read(entry, f"{where}.model_id", check_str)
+        roles: dict[str, list[str]] = {}
+        for number, row in enumerate(read(entry, f"{where}.rows", check_list)):
+            what = key(f"{where}.rows[{number}]")
+            if not isinstance(row, list) or len(row) != 3 or not isinstance(row[0], str) or row[1] not in ROLES:
+                raise CookstateError(f'{what} must be [style, "positive" or "negative", sentence], got {row!r}')
+            style, role, sentence = row
+            if not NAME_PATTERN.fullmatch(style):
+                raise CookstateError(f"{what}: style {style!r} must be letters, digits, '_' or '-'")
+            check_text(sentence, f"{what}: the sentence")
+            roles.setdefault(style, []).append(role)
+        for style, found in roles.items():
+            if sorted(found) != sorted(ROLES):
+                raise CookstateError(f"{key(where + '.rows')}: style {style!r} needs one positive and one negative row")
+
+    for name, digest in read(manifest, "files", check_dict).items():
+        file_name(name, key(f"files.{name}"))
+        check_str(digest, key(f"files.{name}"))
 
 
 def verify_files(folder: str | Path, manifest: dict[str, Any], names: list[str] | None = None) -> None:
     """Refuse any file whose sha256 differs from the manifest (tampered, truncated or swapped)."""
     folder = Path(folder)
-    files = manifest.get("files", {})
+    files = manifest["files"]
     for name in names if names is not None else list(files):
         if name not in files:
             raise CookstateError(f"{folder / MANIFEST} lists no sha256 for {name}")

@@ -66,9 +66,9 @@ class Model:
             )
         self.precision = precision
         self.threads = threads
-        self.model_id = self.manifest["model_id"]
+        self.model_id = self.manifest["model_id"]  # every key read here was checked by read_manifest
         self.logit_scale = float(self.manifest["logit_scale"])
-        self.semantic = bool(self.manifest["semantic"])
+        self.semantic = self.manifest["semantic"]
         encoder_file = encoders[precision]["file"]
         prompt_files = [entry["file"] for entry in self.manifest["prompt_sets"].values()]
         verify_files(self.folder, self.manifest, [encoder_file, *prompt_files])
@@ -83,13 +83,13 @@ class Model:
             print(f"cookstate: WARNING: {self.folder}: {RANDOM_WEIGHTS_WARNING}", file=sys.stderr)
 
     def _load_prompt_sets(self) -> dict[str, np.ndarray]:
-        dim = int(self.manifest["embed_dim"])
+        dim = self.manifest["embed_dim"]
         rows: dict[str, np.ndarray] = {}
         for change, entry in self.manifest["prompt_sets"].items():
             path = self.folder / entry["file"]
-            if entry.get("model_id") != self.model_id:
+            if entry["model_id"] != self.model_id:
                 raise CookstateError(
-                    f"{path} holds text embeddings of another model ({entry.get('model_id', '?')[:12]}…) "
+                    f"{path} holds text embeddings of another model ({entry['model_id'][:12]}…) "
                     f"than this image encoder ({self.model_id[:12]}…); re-embed it with `cookstate embed`"
                 )
             try:
@@ -98,6 +98,10 @@ class Model:
                 raise CookstateError(f"{path} is not a readable .npy file: {exc}") from None
             if table.shape != (len(entry["rows"]), dim):
                 raise CookstateError(f"{path} has shape {table.shape}, the manifest says ({len(entry['rows'])}, {dim})")
+            if not np.issubdtype(table.dtype, np.floating):
+                raise CookstateError(f"{path} holds {table.dtype} values, not float text embeddings")
+            if not np.isfinite(table).all():  # a NaN row would make every score of its prompt NaN
+                raise CookstateError(f"{path} holds NaN or infinite values; export the model or embed the set again")
             for (style, role, _text), vector in zip(entry["rows"], table.astype(np.float32)):
                 rows[f"{change}:{style}:{role}"] = vector
         return rows

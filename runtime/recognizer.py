@@ -9,6 +9,7 @@ for t, frame in camera:
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Sequence
@@ -16,7 +17,7 @@ from typing import Sequence
 import numpy as np
 
 from .errors import CookstateError
-from .files import read_json, write_json
+from .files import check_bool, check_int, check_known_keys, check_number, check_str, check_text, read_json, write_json
 from .preprocess import Region
 from .prompts import PromptPair, prompt_label
 from .series import DEFAULT_WINDOW, RollingMean, check_window, first_crossing, smoothed, threshold_at
@@ -56,19 +57,42 @@ class Recognizer:
     detected_at: float | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
+        """Every field checked here, so a recognizer made in code and one loaded from a file obey one rule."""
         if (self.positive is None) != (self.negative is None):
             raise CookstateError("a recognizer with ad-hoc sentences needs both positive and negative")
         if self.positive is not None:
             self.prompt = PromptPair.adhoc(self.positive, self.negative).name
+        if self.prompt != "":  # "" where a recognizer is fed plain arrays in code and watches no prompt
+            check_text(self.prompt, "'prompt' (CHANGE:STYLE, or positive and negative sentences)")
+        check_text(self.region, "'region'")
         self.window = check_window(self.window)
-        if isinstance(self.threshold, bool) or not isinstance(self.threshold, (int, float)):
-            raise CookstateError(f"threshold must be a number, got {self.threshold!r}")
-        self.threshold = float(self.threshold)
-        if self.box is not None and (
-            len(self.box) != 4 or not all(isinstance(v, int) and not isinstance(v, bool) for v in self.box)
-        ):
-            raise CookstateError(f"box must be [x, y, w, h] in whole pixels, got {self.box!r}")
+        self.threshold = check_number(self.threshold, "'threshold'")  # NaN would never fire, -inf at once
+        self.ignore_first = check_number(self.ignore_first, "'ignore_first' (seconds)", minimum=0)
+        check_bool(self.discrete, "'discrete'")
+        if self.rate_hz is not None:
+            self.rate_hz = check_number(self.rate_hz, "'rate_hz'", positive=True)
+        if self.annotated is not None:
+            self.annotated = check_number(self.annotated, "'annotated' (seconds)")
+        if self.model is not None:
+            check_str(self.model, "'model' (the model_id it was calibrated with)")
+        if self.model_dir is not None:
+            check_str(self.model_dir, "'model_dir'")
+        if self.semantic is not None:
+            check_bool(self.semantic, "'semantic'")
+        if self.box is not None:
+            if not isinstance(self.box, list) or len(self.box) != 4:
+                raise CookstateError(f"'box' must be [x, y, w, h] in whole pixels, got {self.box!r}")
+            for value in self.box:
+                check_int(value, "'box' [x, y, w, h]", minimum=0)
         self._mean = RollingMean(1 if self.discrete else self.window)
+
+    def check_model(self, model_id: str | None, where: str) -> None:
+        """Refuse scores of another model than the one this threshold was calibrated with."""
+        if self.model is not None and model_id is not None and model_id != self.model:
+            raise CookstateError(
+                f"recognizer for {self.prompt!r} was calibrated with model {self.model[:12]}…, but {where} is "
+                f"model {model_id[:12]}…; its threshold does not hold there: calibrate it again with that model"
+            )
 
     # -- online ------------------------------------------------------------------------------------
     def update(self, t: float, p_pos: float) -> tuple[float, Event | None]:
@@ -108,19 +132,28 @@ class Recognizer:
         }
 
     def save(self, path: str | Path) -> None:
-        write_json(path, self.to_json())
+        """model_dir is written relative to the file's folder (load resolves it there), so a folder holding
+        the model and its recognizers can be moved or copied to the robot as a whole."""
+        data = self.to_json()
+        if self.model_dir is not None:
+            data["model_dir"] = Path(
+                os.path.relpath(os.path.abspath(self.model_dir), os.path.abspath(Path(path).parent))
+            ).as_posix()
+        write_json(path, data)
 
     @classmethod
     def load(cls, path: str | Path) -> "Recognizer":
         data = read_json(path, "recognizer", missing="does not exist (make one with `cookstate calibrate`)")
         if not isinstance(data, dict):
             raise CookstateError(f"recognizer {path} is not a JSON object")
+        check_known_keys(data, f"recognizer {path}", [f.name for f in fields(cls) if f.init])
         missing = [k for k in RECOGNIZER_KEYS if k not in data]
         if missing:
             raise CookstateError(f"recognizer {path} lacks {', '.join(missing)}")
-        known = {f.name for f in fields(cls) if f.init}
+        if isinstance(data.get("model_dir"), str) and not Path(data["model_dir"]).is_absolute():
+            data["model_dir"] = str(Path(path).parent / data["model_dir"])  # relative to the file, not the cwd
         try:
-            return cls(**{k: v for k, v in data.items() if k in known})
+            return cls(**data)
         except CookstateError as exc:
             raise CookstateError(f"recognizer {path}: {exc}") from None
 
@@ -165,11 +198,7 @@ class Watcher:
             raise CookstateError(f"region names must be unique, got {names}")
         boxes = {r.name: r for r in regions}
         for recognizer in self.recognizers:
-            if recognizer.model is not None and recognizer.model != model.model_id:
-                raise CookstateError(
-                    f"recognizer for {recognizer.prompt!r} was calibrated with another model "
-                    f"({recognizer.model[:12]}…) than {model.folder} ({model.model_id[:12]}…); calibrate it again"
-                )
+            recognizer.check_model(model.model_id, str(model.folder))
             if recognizer.region not in boxes:
                 boxes[recognizer.region] = recognizer.region_box
         self.regions = list(boxes.values())

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import csv
 import io
-import json
+import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,7 +16,17 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CookstateError
-from .files import write_json
+from .files import (
+    check_bool,
+    check_dict,
+    check_int,
+    check_list,
+    check_number,
+    check_str,
+    check_text,
+    read_json,
+    write_json,
+)
 
 COLUMNS = ("t", "region", "prompt", "p_pos", "sma")
 SERIES = "series.csv"
@@ -30,9 +40,20 @@ class SeriesWriter:
         self._handle = open(self.path, "w", encoding="utf-8", newline="")
         self._handle.write(",".join(COLUMNS) + "\n")
         self._handle.flush()
+        self._checked_names: set[tuple[str, str]] = set()
 
     def write_frame(self, rows: list[tuple[float, str, str, float, float]]) -> None:
-        """All rows of one frame in one write, so an interrupt never leaves part of a frame."""
+        """All rows of one frame in one write, so an interrupt never leaves part of a frame. A row that
+        read_series would refuse (a name with a line break, a NaN score) is refused here, before it is written."""
+        for t, region, prompt, p_pos, sma in rows:
+            if (region, prompt) not in self._checked_names:
+                check_text(region, "region name")
+                check_text(prompt, "prompt name")
+                self._checked_names.add((region, prompt))
+            if not all(math.isfinite(v) for v in (t, p_pos, sma)):
+                raise CookstateError(
+                    f"frame at t={t!r}: {region}/{prompt} scored p_pos={p_pos!r}, sma={sma!r}; scores must be finite"
+                )
         buffer = io.StringIO()
         # repr of a float round-trips exactly, so numbers recomputed from the file match the run's.
         csv.writer(buffer, lineterminator="\n").writerows(
@@ -58,13 +79,41 @@ def write_run_meta(folder: str | Path, meta: dict) -> None:
 
 
 def read_run_meta(series_path: str | Path) -> dict:
+    """run.json beside a series, checked where its readers look ({} where there is none: a series may be
+    made by hand); a run.json that is there but damaged is an error naming it and the key."""
     path = Path(series_path).with_name(RUN_META)
-    if not path.is_file():
+    if not path.exists():
         return {}
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        return {}
+    meta = read_json(path, "run record")
+    if not isinstance(meta, dict):
+        raise CookstateError(f"run record {path} is not a JSON object")
+    where = lambda key: f"{path}: {key!r}"  # noqa: E731
+    optional = {
+        "video": check_str,
+        "model": check_str,
+        "model_dir": check_str,
+        "model_name": check_str,
+        "precision": check_str,
+        "status": check_str,
+        "topic": check_str,
+        "live": check_bool,
+        "semantic": check_bool,
+        "window": lambda v, what: check_int(v, what, minimum=1),
+        "rate_hz": lambda v, what: check_number(v, what, positive=True),
+        "samples": lambda v, what: check_int(v, what, minimum=0),
+    }
+    for key, check in optional.items():
+        if meta.get(key) is not None:
+            check(meta[key], where(key))
+    for name, box in check_dict(meta.get("regions", {}), where("regions")).items():
+        check_text(name, f"{path}: region name")
+        for value in check_list(box, where(f"regions.{name}"), length=4):
+            check_int(value, where(f"regions.{name}"))
+    for name, pair in check_dict(meta.get("prompts", {}), where("prompts")).items():
+        check_text(name, f"{path}: prompt name")
+        for role in ("positive", "negative"):
+            check_text(check_dict(pair, where(f"prompts.{name}")).get(role), where(f"prompts.{name}.{role}"))
+    return meta
 
 
 @dataclass
@@ -99,27 +148,43 @@ def read_series(path: str | Path) -> SeriesTable:
     if path.is_dir():
         path = path / SERIES
     try:
-        text = path.read_text(encoding="utf-8")
+        with open(path, encoding="utf-8", newline="") as handle:  # as written: no \r turned into \n
+            text = handle.read()
     except FileNotFoundError:
         raise CookstateError(f"series file {path} does not exist") from None
     except UnicodeDecodeError:
         raise CookstateError(f"series file {path} is not a text CSV") from None
-    lines = text.splitlines(keepends=True)
-    if lines and not lines[-1].endswith("\n"):
+    except OSError as exc:
+        raise CookstateError(f"series file {path} cannot be read: {exc.strerror}") from None
+    if text and not text.endswith("\n"):
         print(f"cookstate: {path}: ignoring an incomplete last line (the run was cut off)", file=sys.stderr)
-        lines = lines[:-1]
-    reader = csv.reader(lines)
-    header = next(reader, None)
-    if header is None or tuple(header) != COLUMNS:
-        raise CookstateError(f"{path} is not a cookstate series: its header must be {','.join(COLUMNS)}")
+        text = text[: text.rfind("\n") + 1]
+    # The csv module splits the rows (str.splitlines would also split at \v, \x85, U+2028 and the like, where
+    # csv quoting protects only \n and \r); names never hold any of them (check_text, shared with the writer).
+    reader = csv.reader(io.StringIO(text, newline=""))
     columns: dict[tuple[str, str], list[list[float]]] = {}
-    for number, row in enumerate(reader, start=2):
-        try:
-            t, region, prompt, p_pos, sma_value = row
-            values = [float(t), float(p_pos), float(sma_value)]
-        except ValueError:
-            raise CookstateError(f"{path}, line {number}: expected {','.join(COLUMNS)}, got {row!r}") from None
-        columns.setdefault((region, prompt), []).append(values)
+    try:
+        header = next(reader, None)
+        if header is None or tuple(header) != COLUMNS:
+            raise CookstateError(f"{path} is not a cookstate series: its header must be {','.join(COLUMNS)}")
+        for row in reader:
+            line = f"{path}, line {reader.line_num}"
+            try:
+                t, region, prompt, p_pos, sma_value = row
+                values = [float(t), float(p_pos), float(sma_value)]
+            except ValueError:
+                raise CookstateError(f"{line}: expected {','.join(COLUMNS)}, got {row!r}") from None
+            for column, value in zip(("t", "p_pos", "sma"), values):
+                if not math.isfinite(value):
+                    raise CookstateError(f"{line}: {column} is {value!r}; every number must be finite")
+            key = (region, prompt)
+            if key not in columns:
+                check_text(region, f"{line}: region name")
+                check_text(prompt, f"{line}: prompt name")
+                columns[key] = []
+            columns[key].append(values)
+    except csv.Error as exc:
+        raise CookstateError(f"{path}, line {reader.line_num}: not a CSV row ({exc})") from None
     table = SeriesTable(path=path, meta=read_run_meta(path))
     for (region, prompt), rows in columns.items():
         array = np.array(rows, dtype=np.float64)
