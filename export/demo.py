@@ -51,7 +51,7 @@ def run_demo(out: str | Path, threads: int = 2, log=lambda m: print(m, file=sys.
     for record in model.score(cv2.imread(str(photo)), regions, prompts).records():
         print(f"  {record['region']:<9} {record['prompt']:<15} p_pos={record['p_pos']:.4f}")
     with VideoSource(video) as source:
-        result = record_series(model, source, regions, prompts, out / "run")
+        result = record_series(model, source, regions, prompts, out / "run", overwrite=True)  # a demo run again
     table = read_series(result.series_path)
     print(f"# run {video}: {result.samples} frames at 10 Hz -> {result.series_path}")
     print("# select (LA slope, best first)")

@@ -3,15 +3,45 @@
 from __future__ import annotations
 
 import argparse
-import json
+import math
+import re
 import sys
 from pathlib import Path
 
 from .errors import CookstateError
+from .files import check_writable_output
 from .preprocess import Region
 from .series import DEFAULT_WINDOW
 from .session import DEFAULT_THREADS
+from .signals import interrupt_on_termination
 from .sources import DEFAULT_RATE_HZ
+
+
+def _number_type(rule: str, integer: bool = False, minimum: float | None = None, positive: bool = False):
+    """An argparse type: a finite number (whole where `integer`) within bounds. argparse names the flag in
+    its error and exits 2, before any work."""
+
+    def parse(text: str):
+        try:
+            value = int(text) if integer else float(text)
+        except ValueError:
+            value = None
+        if (
+            value is None
+            or not math.isfinite(value)
+            or (minimum is not None and value < minimum)
+            or (positive and value <= 0)
+        ):
+            raise argparse.ArgumentTypeError(f"must be {rule}, got {text!r}")
+        return value
+
+    return parse
+
+
+FINITE = _number_type("a finite number")
+POSITIVE = _number_type("a finite number > 0", positive=True)
+NON_NEGATIVE = _number_type("a finite number ≥ 0", minimum=0)
+COUNT = _number_type("a whole number ≥ 1", integer=True, minimum=1)
 
 
 def _model(args):
@@ -31,7 +61,7 @@ def _prompts(args, model) -> list:
 
 def _add_model_args(p, prompts: bool = True) -> None:
     p.add_argument("--int8", action="store_true", help="use the int8 image encoder (export with --quantize int8)")
-    p.add_argument("--threads", type=int, default=DEFAULT_THREADS, help="onnxruntime threads (default 2)")
+    p.add_argument("--threads", type=COUNT, default=DEFAULT_THREADS, help="onnxruntime threads (default 2)")
     if prompts:
         p.add_argument(
             "--prompt", action="append", metavar="CHANGE:STYLE", help="prompt set entry, e.g. vaporization:b"
@@ -41,7 +71,9 @@ def _add_model_args(p, prompts: bool = True) -> None:
 
 
 def _print_json(obj) -> None:
-    print(json.dumps(obj), flush=True)
+    from .files import json_text
+
+    print(json_text(obj, "the output"), flush=True)
 
 
 # -- commands -------------------------------------------------------------------------------------
@@ -137,6 +169,7 @@ def cmd_run(args) -> int:
             on_event=_print_event,
             timeout_s=args.timeout,
             progress=not args.live and sys.stderr.isatty(),
+            overwrite=args.overwrite,
         )
     print(f"wrote {result.series_path}: {result.samples} frames ({result.status})", file=sys.stderr)
     if result.error:
@@ -170,7 +203,10 @@ def cmd_select(args) -> int:
                 prompts,
                 args.out,
                 progress=sys.stderr.isatty(),
+                overwrite=args.overwrite,
             )
+        if result.status == "interrupted":
+            return 130
         if result.status != "complete":
             raise CookstateError(result.error or f"scoring stopped ({result.status}); nothing ranked")
         args.series = args.out
@@ -224,6 +260,7 @@ def cmd_detect(args) -> int:
     source_path = Path(str(args.input))
     if not args.live and not is_bag(source_path) and (source_path.suffix.lower() == ".csv" or source_path.is_dir()):
         table = _table(source_path)
+        recognizer.check_model(table.meta.get("model"), f"the model that scored {table.path}")
         series = table.get(recognizer.region, recognizer.prompt)
         detected, status, semantic = recognizer.detect(series.t, series.p_pos), "complete", table.meta.get("semantic")
     else:
@@ -234,7 +271,13 @@ def cmd_detect(args) -> int:
         model = _model(args)
         with _source(args) as source:
             result = detect_in_video(
-                model, recognizer, source, args.out, args.timeout, on_event=None if args.json else _print_event
+                model,
+                recognizer,
+                source,
+                args.out,
+                args.timeout,
+                on_event=None if args.json else _print_event,
+                overwrite=args.overwrite,
             )
         if result.error:
             print(f"cookstate: error: {result.error}", file=sys.stderr)
@@ -245,18 +288,22 @@ def cmd_detect(args) -> int:
         print(f"not detected ({status})")
     elif status != "stopped":  # on video the event line has been printed already
         print(f"detected at t={detected:.2f} s")
-    return 0 if detected is not None else (3 if status == "timeout" else 1)
+    if detected is not None:
+        return 0
+    return {"timeout": 3, "interrupted": 130}.get(status, 1)
 
 
 def cmd_evaluate(args) -> int:
     from .experiment import EvaluationPlan, evaluate, format_results_table
+    from .outfolder import claim_output
 
     plan = EvaluationPlan.load(args.plan)
     args.model_dir = args.model or plan.model_dir
     if args.model_dir is None:
         raise CookstateError(f"{args.plan} names no model; pass --model MODEL_DIR")
     model = _model(args)
-    rows = evaluate(plan, model, args.out, progress=sys.stderr.isatty(), log=lambda m: print(m, file=sys.stderr))
+    with claim_output(args.out, overwrite=True):  # one evaluate per --out; it reuses its own valid series
+        rows = evaluate(plan, model, args.out, progress=sys.stderr.isatty(), log=lambda m: print(m, file=sys.stderr))
     if args.json:
         _print_json(rows)
     else:
@@ -275,6 +322,34 @@ def cmd_plot(args) -> int:
     plot_series(args.series, args.out, recognizer=args.recognizer, annotated=args.annotated, video=args.video)
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
+
+
+def cmd_ros(args) -> int:
+    from .recognizer import Recognizer
+    from .rosnode import CookstateNode, import_ros
+
+    import_ros()  # without rospy: exit 2 naming the Debian packages, before the model loads
+    model = _model(args)
+    node = CookstateNode(
+        model,
+        recognizers=[Recognizer.load(r) for r in args.recognizer or []],
+        regions=[Region.parse(r) for r in args.region or []],
+        prompts=_prompts(args, model),
+        rate_hz=args.rate,
+        window=args.window,
+        transport=args.transport,
+        ros_argv=args.ros_arguments,
+    )
+    node.spin()
+    return 0
+
+
+def _split_ros_arguments(argv: list[str]) -> tuple[list[str], list[str]]:
+    """`cookstate ros ... image:=/camera/rgb state:=/lab/state __name:=pot`: ROS remappings go to rospy."""
+    if not argv or argv[0] != "ros":
+        return argv, []
+    remapping = re.compile(r"^(__[a-z]+|[~/A-Za-z_][\w/~]*):=")
+    return [a for a in argv if not remapping.match(a)], [a for a in argv if remapping.match(a)]
 
 
 def cmd_demo(args) -> int:
@@ -319,7 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--check-image", action="append", metavar="FILE", help="photograph for the ONNX-vs-torch check (repeatable)"
     )
     p.add_argument("--overwrite", action="store_true")
-    p.set_defaults(func=cmd_export)
+    p.set_defaults(func=cmd_export, writes=("out", "folder"))
 
     p = sub.add_parser("score", help="P(positive) of images")
     p.add_argument("model_dir")
@@ -332,25 +407,26 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("embed", help="add prompt sets to a model folder, torch-free")
     p.add_argument("model_dir")
     p.add_argument("--prompts", required=True, metavar="FILE")
-    p.add_argument("--threads", type=int, default=DEFAULT_THREADS)
-    p.set_defaults(func=cmd_embed)
+    p.add_argument("--threads", type=COUNT, default=DEFAULT_THREADS)
+    p.set_defaults(func=cmd_embed, writes=("model_dir", "folder"))
 
     def video_args(p, out_required: bool):
         p.add_argument("--region", action="append", metavar="NAME=x,y,w,h")
-        p.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, help="samples per second (default 10)")
+        p.add_argument("--rate", type=POSITIVE, default=DEFAULT_RATE_HZ, help="samples per second (default 10)")
         p.add_argument("--live", action="store_true", help="VIDEO is a camera index or stream URL")
         p.add_argument("--topic", metavar="NAME", help="image topic of a bag (default: its only image topic)")
         p.add_argument("--out", required=out_required, metavar="DIR")
-        p.add_argument("--timeout", type=float, metavar="SECONDS", help="stop after this long")
+        p.add_argument("--overwrite", action="store_true", help="replace the run --out holds already")
+        p.add_argument("--timeout", type=POSITIVE, metavar="SECONDS", help="stop after this long")
 
     p = sub.add_parser("run", help="score a video into DIR/series.csv")
     p.add_argument("model_dir")
     p.add_argument("video")
-    p.add_argument("--window", type=int, default=DEFAULT_WINDOW)
+    p.add_argument("--window", type=COUNT, default=DEFAULT_WINDOW)
     p.add_argument("--recognizer", action="append", metavar="FILE", help="also watch for this change")
     video_args(p, True)
     _add_model_args(p)
-    p.set_defaults(func=cmd_run)
+    p.set_defaults(func=cmd_run, writes=("out", "folder"))
 
     p = sub.add_parser("select", help="rank prompts by LA slope (SERIES_CSV, or MODEL_DIR VIDEO)")
     p.add_argument("series", metavar="SERIES_CSV|MODEL_DIR")
@@ -358,35 +434,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     video_args(p, False)
     _add_model_args(p)
-    p.set_defaults(func=cmd_select)
+    p.set_defaults(func=cmd_select, writes=("out", "folder"))
 
     p = sub.add_parser("calibrate", help="threshold = SMA at the annotated time -> recognizer.json")
     p.add_argument("series", metavar="SERIES_CSV")
-    p.add_argument("--at", type=float, required=True, metavar="SECONDS", help="annotated change time")
+    p.add_argument("--at", type=FINITE, required=True, metavar="SECONDS", help="annotated change time")
     p.add_argument("--region", required=True)
     p.add_argument("--prompt", help="default: the best by LA slope for that region")
-    p.add_argument("--window", type=int, default=DEFAULT_WINDOW)
+    p.add_argument("--window", type=COUNT, default=DEFAULT_WINDOW)
     p.add_argument("--discrete", action="store_true", help="snapshot data: no SMA")
-    p.add_argument("--ignore-first", type=float, default=0.0, metavar="SECONDS")
+    p.add_argument("--ignore-first", type=NON_NEGATIVE, default=0.0, metavar="SECONDS")
     p.add_argument("--out", required=True)
-    p.set_defaults(func=cmd_calibrate)
+    p.set_defaults(func=cmd_calibrate, writes=("out", "file"))
 
     p = sub.add_parser("detect", help="first time the SMA reaches the threshold")
     p.add_argument("recognizer")
     p.add_argument("input", metavar="VIDEO|BAG|SERIES_CSV")
     p.add_argument("--model", metavar="MODEL_DIR", help="default: the folder the recognizer was calibrated with")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--ignore-first", type=float, metavar="SECONDS")
+    p.add_argument("--ignore-first", type=NON_NEGATIVE, metavar="SECONDS")
     p.add_argument("--region", metavar="NAME=x,y,w,h", help="where the recognizer's region is in this video")
-    p.add_argument("--rate", type=float, help="samples per second (default: the rate it was calibrated at, or 10)")
+    p.add_argument("--rate", type=POSITIVE, help="samples per second (default: the rate it was calibrated at, or 10)")
     p.add_argument("--live", action="store_true")
     p.add_argument("--topic", metavar="NAME", help="image topic of a bag (default: its only image topic)")
     p.add_argument("--out", metavar="DIR", help="keep the series scored on the way")
-    p.add_argument("--timeout", type=float, metavar="SECONDS")
+    p.add_argument("--overwrite", action="store_true", help="replace the run --out holds already")
+    p.add_argument("--timeout", type=POSITIVE, metavar="SECONDS")
     p.add_argument("--positive", metavar="TEXT", help="score these sentences instead of the recognizer's prompt")
     p.add_argument("--negative", metavar="TEXT")
     _add_model_args(p, prompts=False)
-    p.set_defaults(func=cmd_detect)
+    p.set_defaults(func=cmd_detect, writes=("out", "folder"))
 
     p = sub.add_parser("evaluate", help="the paper's result table from an evaluation file")
     p.add_argument("plan", metavar="PLAN_TOML")
@@ -394,27 +471,57 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR", help="series of every video go here (reused when valid)")
     p.add_argument("--json", action="store_true")
     _add_model_args(p, prompts=False)
-    p.set_defaults(func=cmd_evaluate)
+    p.set_defaults(func=cmd_evaluate, writes=("out", "folder"))
 
     p = sub.add_parser("plot", help="the paper's figure: P(positive), SMA, threshold, annotated/detected frames")
     p.add_argument("series", metavar="SERIES_CSV")
     p.add_argument("--recognizer")
-    p.add_argument("--annotated", type=float, metavar="SECONDS")
+    p.add_argument("--annotated", type=FINITE, metavar="SECONDS")
     p.add_argument("--video", help="video to take the frames from (default: the one run.json names)")
     p.add_argument("--out", required=True)
-    p.set_defaults(func=cmd_plot)
+    p.set_defaults(func=cmd_plot, writes=("out", "file"))
+
+    p = sub.add_parser(
+        "ros",
+        help="the ROS 1 node: image topic in, state/event/scores out, ~start ~stop ~reload services",
+        epilog="ROS remapping arguments follow the options: image:=/camera/rgb/image_rect_color "
+        "state:=/inference_probability_sma/state __name:=NAME __ns:=NS",
+    )
+    p.add_argument("model_dir")
+    p.add_argument("--recognizer", action="append", metavar="FILE", help="watch for this change (repeatable)")
+    p.add_argument("--region", action="append", metavar="NAME=x,y,w,h")
+    p.add_argument("--rate", type=POSITIVE, default=DEFAULT_RATE_HZ, help="samples per second by header stamp")
+    p.add_argument("--window", type=COUNT, default=DEFAULT_WINDOW, help="SMA window of ~sma (default 10)")
+    p.add_argument("--transport", choices=["raw", "compressed"], default="raw", help="image_transport (default raw)")
+    _add_model_args(p)
+    p.set_defaults(func=cmd_ros, ros_arguments=[])
 
     p = sub.add_parser("demo", help="export (random weights if none can be had), make a sample, score it")
     p.add_argument("--out", default="cookstate-demo")
-    p.add_argument("--threads", type=int, default=DEFAULT_THREADS)
-    p.set_defaults(func=cmd_demo)
+    p.add_argument("--threads", type=COUNT, default=DEFAULT_THREADS)
+    p.set_defaults(func=cmd_demo, writes=("out", "folder"))
     return parser
 
 
+def _check_output(args) -> None:
+    """The path the command writes (its `writes` default), refused before the model loads if it cannot be."""
+    if getattr(args, "writes", None) is None:  # score, ros: nothing written
+        return
+    attr, kind = args.writes
+    path = getattr(args, attr, None)
+    if path is not None:
+        check_writable_output(path, "--out" if attr == "out" else "the model folder", folder=kind == "folder")
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
+        # SIGTERM (systemd, roslaunch) and SIGHUP end a command as Ctrl-C does, from argument parsing on
+        with interrupt_on_termination():
+            argv, ros_arguments = _split_ros_arguments(list(sys.argv[1:] if argv is None else argv))
+            args = build_parser().parse_args(argv)
+            args.ros_arguments = ros_arguments
+            _check_output(args)
+            return args.func(args)
     except CookstateError as exc:
         print(f"cookstate: error: {exc}", file=sys.stderr)
         return 2

@@ -207,3 +207,28 @@ def check_text(value: Any, what: str) -> str:
     if bad:
         raise CookstateError(f"{what} {value!r} contains {bad}")
     return value
+
+
+def check_writable_output(path: str | Path, what: str, folder: bool = True) -> Path:
+    """Refuses, before any work, an output that cannot be written: `path` is a file where a folder is meant
+    (or a folder where a file is), lies under a file, or lies where nothing can be created. A missing parent
+    is fine (it is created as the output is written). Writability is tried, not inferred from permission
+    bits, which root ignores; the test file is removed again, and nothing else is created."""
+    path = Path(path)
+    if path.exists() and path.is_dir() != folder:
+        kind, wanted = ("a file", "folder") if folder else ("a folder", "file")
+        raise CookstateError(f"{what} {path} is {kind}; give a {wanted}")
+    existing = path if path.is_dir() else path.parent
+    while not existing.exists() and not existing.is_symlink() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise CookstateError(f"{what} {path} cannot be created: {existing} is not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(dir=existing, prefix=".cookstate-write-test-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise CookstateError(
+            f"{what} {path} cannot be written: no file can be created in {existing} ({exc.strerror or exc})"
+        ) from None
+    return path

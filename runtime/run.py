@@ -13,11 +13,13 @@ from typing import Callable, Iterable, Sequence
 from .errors import CookstateError
 from .manifest import RANDOM_WEIGHTS_WARNING
 from .model import Model
+from .outfolder import claim_output
 from .preprocess import Region, full_region
 from .prompts import PromptPair, prompt_label
 from .recognizer import Event, Recognizer, Watcher
 from .series import DEFAULT_WINDOW, RollingMean
 from .seriesfile import SERIES, SeriesWriter, write_run_meta
+from .signals import hold_signals, run_to_end
 from .sources import VideoSource
 
 
@@ -51,9 +53,12 @@ def record_series(
     stop_when_detected: bool = False,
     timeout_s: float | None = None,
     progress: bool = False,
+    overwrite: bool = False,
 ) -> RunResult:
-    """Writes out_dir/series.csv frame by frame; Ctrl-C, a broken stream or a crash leave a valid file
-    of whole frames, and run.json says how the run ended."""
+    """Writes out_dir/series.csv frame by frame; Ctrl-C (or SIGTERM/SIGHUP under
+    signals.interrupt_on_termination), a broken stream or a crash leave a valid file of whole frames, and
+    run.json says how the run ended. A folder another process writes is refused, and so, unless `overwrite`,
+    is one that holds a run already."""
     out_dir = Path(out_dir)
     if not regions and not recognizers:
         regions = [full_region(source.width, source.height)]
@@ -82,13 +87,13 @@ def record_series(
     }
     if not model.semantic:
         meta["warning"] = RANDOM_WEIGHTS_WARNING
-    out_dir.mkdir(parents=True, exist_ok=True)  # only now: bad regions or prompts (above) cost nothing
-    write_run_meta(out_dir, meta)
     result = RunResult(series_path=out_dir / SERIES, samples=0, status="running")
     total = source.expected_samples()
     started = time.monotonic()
-    with SeriesWriter(out_dir / SERIES) as writer:
+    # claimed only now, so bad regions or prompts (above) cost nothing and leave no folder
+    with claim_output(out_dir, overwrite), SeriesWriter(out_dir / SERIES) as writer:
         try:
+            write_run_meta(out_dir, meta)
             # A live source waits for frames, so it watches the deadline itself while it waits.
             deadline = None if timeout_s is None else started + timeout_s
             for sample in source.frames(until=deadline) if source.live else source:
@@ -129,25 +134,35 @@ def record_series(
                     f"video {source.source} ended after {source.frames_read} of its {source.frame_count} frames: "
                     f"the file is truncated or damaged; {out_dir / SERIES} holds the {result.samples} samples read"
                 )
+            hold_signals()  # every way into the clean-up holds signals first (see signals.py)
         except KeyboardInterrupt:
             result.status = "interrupted"
         except CookstateError as exc:
+            hold_signals()
             result.status, result.error = "error", str(exc)
         except Exception as exc:  # recorded, then raised: run.json must not keep saying "running"
+            hold_signals()
             result.status, result.error = "error", f"{type(exc).__name__}: {exc}"
             raise
         finally:
-            writer.close()
-            meta.update(
-                status=result.status,
-                samples=result.samples,
-                error=result.error,
-                finished=datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                events=[e.__dict__ for e in result.events],
-            )
-            write_run_meta(out_dir, meta)
-            if progress:
-                sys.stderr.write("\n")
+
+            def finish() -> None:
+                if result.status == "running":  # a signal cut the except clause short
+                    result.status = "interrupted"
+                writer.close()
+                meta.update(
+                    status=result.status,
+                    samples=result.samples,
+                    error=result.error,
+                    finished=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                    events=[e.__dict__ for e in result.events],
+                )
+                write_run_meta(out_dir, meta)
+                if progress:
+                    sys.stderr.write("\n")
+
+            if run_to_end(finish) and result.status != "interrupted":
+                raise KeyboardInterrupt  # a signal during the clean-up of a run that ended otherwise
     return result
 
 
@@ -158,9 +173,10 @@ def detect_in_video(
     out_dir: str | Path | None = None,
     timeout_s: float | None = None,
     on_event: Callable[[Event], None] | None = None,
+    overwrite: bool = False,
 ) -> RunResult:
     """Scores the video until the recogniser fires (recognizer.detected_at), it ends, or the timeout;
-    the series is kept in out_dir where one is given."""
+    the series is kept in out_dir where one is given (replacing a run there only where `overwrite`)."""
     with tempfile.TemporaryDirectory(prefix="cookstate-detect-") as scratch:
         return record_series(
             model,
@@ -173,6 +189,7 @@ def detect_in_video(
             on_event=on_event,
             stop_when_detected=True,
             timeout_s=timeout_s,
+            overwrite=overwrite,
         )
 
 
@@ -182,6 +199,10 @@ def score_images(
     """Yields (path, FrameScores or None, error message or None) per image; a bad image does not stop the rest."""
     from .sources import read_image
 
+    if regions:
+        Watcher(model, regions=regions, prompts=prompts)  # its checks (unique region names, known prompts) ...
+    else:
+        model.prompt_matrix(prompts)  # ... fail once, before the first image, not once per image
     for path in paths:
         try:
             image = read_image(path)

@@ -29,6 +29,21 @@ def read_image(path: str | Path) -> np.ndarray:
     return image
 
 
+MAX_PLAUSIBLE_FPS = 1000.0  # a header above this (or ≤ 0) is not believed without frame timestamps
+
+
+def _first_timestamps(path: str, count: int = 2) -> list[float]:
+    """Timestamps (ms) of a video file's first frames, read by a capture of its own."""
+    capture = cv2.VideoCapture(path)
+    try:
+        stamps = []
+        while len(stamps) < count and capture.grab():
+            stamps.append(capture.get(cv2.CAP_PROP_POS_MSEC))
+        return stamps
+    finally:
+        capture.release()
+
+
 @dataclass
 class SampledFrame:
     t: float  # seconds since the start of the video (file) or since the source was opened (live)
@@ -131,6 +146,8 @@ class VideoSource:
         if not self._capture.isOpened():
             raise CookstateError(f"cannot open video {source}: OpenCV cannot read it")
         self.fps = float(self._capture.get(cv2.CAP_PROP_FPS) or 0.0)
+        if not live:
+            self._refuse_unsampleable(str(source))
         frames = int(self._capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
         self.frame_count = frames if frames > 0 and not live else None
         self.width = int(self._capture.get(cv2.CAP_PROP_FRAME_WIDTH))
@@ -140,6 +157,25 @@ class VideoSource:
         self.timed_out = False  # a live source was still waiting for a frame at the deadline
         self._closed = False
         self._grabber = _NewestFrame(self._read, self._capture.release, str(source)) if live else None
+
+    def _refuse_unsampleable(self, path: str) -> None:
+        """A still image, or a file whose frames cannot be placed in time, is refused before any work."""
+        still = cv2.haveImageReader(path)
+        plausible_fps = 0 < self.fps <= MAX_PLAUSIBLE_FPS
+        if not still and plausible_fps:
+            return
+        stamps = _first_timestamps(path)
+        problem = None
+        if still and len(stamps) < 2:
+            problem = f"{path} is a still image, not a video; use `cookstate score`"
+        elif not plausible_fps and (len(stamps) < 2 or stamps[1] - stamps[0] < 1000 / MAX_PLAUSIBLE_FPS):
+            problem = (
+                f"video {path} has no usable frame timestamps and its header's frame rate ({self.fps:g} fps) is "
+                "implausible, so it cannot be sampled by time; re-encode it (e.g. ffmpeg -i IN -r 30 OUT.mp4)"
+            )
+        if problem:
+            self._capture.release()
+            raise CookstateError(problem)
 
     def describe(self) -> dict:
         """What run.json records about the source."""
