@@ -527,6 +527,13 @@ def test_a_plan_with_a_bad_annotated_time_is_refused(tmp_path, annotated, expect
         EvaluationPlan.load(path)
 
 
+def test_a_plan_with_a_line_break_in_a_region_name_is_refused_naming_the_plan(tmp_path):
+    path = tmp_path / "plan.toml"
+    path.write_text(GOOD_PLAN.format(top="", annotated="2").replace("entire =", '"pot\\u2028lid" ='))
+    with pytest.raises(CookstateError, match=r"plan\.toml: region name 'pot\\u2028lid' contains U\+2028"):
+        EvaluationPlan.load(path)
+
+
 def test_a_good_plan_loads(tmp_path):
     path = tmp_path / "plan.toml"
     path.write_text(GOOD_PLAN.format(top="rate = 5\nwindow = 3\ndiscrete = true\nignore_first = 1", annotated="2"))
