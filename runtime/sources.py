@@ -114,10 +114,12 @@ class _NewestFrame:
                 if not warned and silent >= SILENCE_WARNING_S:
                     on_silence(silent)
                     warned = True
-                waits = [until - now] if until is not None else []
+                waits = [1.0]  # bounded, so a signal handler never waits behind an endless wait
+                if until is not None:
+                    waits.append(until - now)
                 if not warned:
                     waits.append(SILENCE_WARNING_S - silent)
-                self._changed.wait(min(waits) if waits else None)
+                self._changed.wait(min(waits))
 
     def stop(self) -> None:
         self._stopping = True
