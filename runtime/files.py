@@ -224,11 +224,13 @@ def check_writable_output(path: str | Path, what: str, folder: bool = True) -> P
     if not existing.is_dir():
         raise CookstateError(f"{what} {path} cannot be created: {existing} is not a folder")
     try:
-        fd, probe = tempfile.mkstemp(dir=existing, prefix=".cookstate-write-test-")
-        os.close(fd)
-        os.unlink(probe)
+        if path.is_file():  # to be replaced: opened for appending, which writes nothing
+            open(path, "ab").close()
+        else:
+            fd, probe = tempfile.mkstemp(dir=existing, prefix=".cookstate-write-test-")
+            os.close(fd)
+            os.unlink(probe)
     except OSError as exc:
-        raise CookstateError(
-            f"{what} {path} cannot be written: no file can be created in {existing} ({exc.strerror or exc})"
-        ) from None
+        where = "" if path.is_file() else f": nothing can be created in {existing}"
+        raise CookstateError(f"{what} {path} cannot be written{where} ({exc.strerror or exc})") from None
     return path

@@ -65,12 +65,14 @@ def run_to_end(step: Callable[[], None]) -> bool:
     A KeyboardInterrupt from a handler not ours (SIGINT's default, outside `interrupt_on_termination`)
     starts the step again, so it always completes once. Not reentrant: `step` must not call run_to_end."""
     interrupted = False
-    while True:
-        try:
-            _State.holding = True
-            step()
-            break
-        except KeyboardInterrupt:
-            interrupted = True
-    held, _State.holding, _State.held = _State.held, False, False
-    return interrupted or held
+    try:
+        while True:
+            try:
+                _State.holding = True
+                step()
+                break
+            except KeyboardInterrupt:
+                interrupted = True
+        return interrupted or _State.held
+    finally:  # also when the step fails (a full disk): signals must not stay held
+        _State.holding = _State.held = False

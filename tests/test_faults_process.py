@@ -295,6 +295,9 @@ def test_a_file_output_that_is_a_folder_is_refused_and_a_missing_parent_is_made(
     for name in ("calibrate", "plot"):
         assert main(list(map(str, writing_commands(tmp_path, folder)[name]))) == 2
         assert f"{folder} is a folder; give a file" in capsys.readouterr().err
+        # an existing file that cannot be opened for writing, even by root
+        assert main(list(map(str, writing_commands(tmp_path, "/proc/version")[name]))) == 2
+        assert "--out /proc/version cannot be written" in capsys.readouterr().err
     deep = tmp_path / "new" / "deeper" / "out"
     assert main(list(map(str, writing_commands(tmp_path, deep)["run"]))) == 2  # the missing model, now
     assert "no-model" in capsys.readouterr().err and not (tmp_path / "new").exists()
