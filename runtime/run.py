@@ -71,7 +71,7 @@ def record_series(
         **source.describe(),  # video, live; a bag adds its topic, message type and first stamp (robot time)
         "rate_hz": source.rate_hz,
         "window": window,
-        "model_dir": str(model.folder),
+        "model_dir": str(model.folder.absolute()),  # calibrate may run from another directory
         "model": model.model_id,
         "model_name": model.manifest["model"],
         "precision": model.precision,

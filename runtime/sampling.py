@@ -12,7 +12,9 @@ import math
 from .errors import CookstateError
 
 DEFAULT_RATE_HZ = 10.0
-_EPS = 1e-9  # seconds: times that land on a tick up to float rounding count as on it
+# A frame within a microsecond before a tick counts as on it: stamps made with float seconds (rospy.Time.from_sec,
+# CAP_PROP_POS_MSEC) land a nanosecond or so either side of the tick they mean; real frames are ms apart.
+_EPS = 1e-6
 
 
 def check_rate(rate_hz, what: str = "--rate") -> float:

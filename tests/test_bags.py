@@ -352,9 +352,9 @@ def test_the_tick_rule_keeps_the_first_frame_at_or_after_each_tick(gaps, rate):
     kept = [int(s) for s in stamps if rule.keep(s / 1e9)]
     period_ns = 1e9 / rate
     expected, tick = [], 0
-    for s in stamps:  # brute force: the first stamp at or after tick k (1 ns tolerance), then the next tick
-        if s + 1 >= tick * period_ns:
+    for s in stamps:  # brute force: the first stamp at or after tick k (1 µs tolerance), then the next tick
+        if s + 1000 >= tick * period_ns:
             expected.append(int(s))
-            while tick * period_ns <= s + 1:
+            while tick * period_ns <= s + 1000:
                 tick += 1
     assert kept == expected

@@ -65,6 +65,8 @@ def test_runtime_sources_import_only_the_allowed_libraries():
 
     allowed = {"numpy", "onnxruntime", "cv2", "PIL", "tomli", "regex", "ftfy"} | set(sys.stdlib_module_names)
     cli_extras = {"cookstate.export.exporter", "cookstate.export.demo", "cookstate.plot"}
+    # the `ros` extra and ROS 1 itself, each in the one module that adapts it, imported lazily
+    ros_extras = {"bags.py": {"rosbags"}, "rosnode.py": {"rospy", "sensor_msgs", "std_msgs", "std_srvs"}}
     folder = Path(cookstate.runtime.__file__).parent
     offending = []
     for path in sorted(folder.glob("*.py")):
@@ -79,6 +81,8 @@ def test_runtime_sources_import_only_the_allowed_libraries():
                 if name.split(".")[0] in allowed or name.startswith(("cookstate.runtime", "cookstate.embeddings")):
                     continue
                 if path.name == "cli.py" and name in cli_extras:
+                    continue
+                if name.split(".")[0] in ros_extras.get(path.name, ()):
                     continue
                 offending.append(f"{path.name}:{node.lineno} imports {name}")
     assert not offending, offending

@@ -1,0 +1,309 @@
+"""`cookstate ros`: the ROS 1 node, a thin adapter over Monitor (the only module that imports rospy).
+
+In: `image` (sensor_msgs/Image) or `image/compressed` (sensor_msgs/CompressedImage), sampled by header stamp.
+Out: `state` (std_msgs/String, the lab's contract: a recogniser's positive sentence once per arming),
+`~event` (JSON), `~scores` and `~sma` (Float32MultiArray [region, prompt]), `~debug_image` (while watched).
+Control (std_srvs/Trigger): `~start` arms, `~stop` pauses, `~reload` re-reads `~recognizers` and `~regions`;
+`~region/NAME` (sensor_msgs/RegionOfInterest) re-aims a region live.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from types import SimpleNamespace
+from typing import Sequence
+
+from .errors import CookstateError
+from .files import check_int, check_known_keys, json_text
+from .monitor import Monitor, Sample
+from .overlay import draw_overlay
+from .preprocess import Region
+from .prompts import PromptPair, prompt_label
+from .recognizer import Recognizer
+from .rosimage import COMPRESSED_TYPE, RAW_TYPE, stamp_ns, to_bgr
+
+ROS_PACKAGES = (
+    "python3-rospy python3-sensor-msgs python3-std-msgs python3-std-srvs python3-roslaunch "
+    "python3-rostopic python3-rosservice"
+)
+RECEIVE_BUFFER = 2 * 1920 * 1080 * 4  # two 1080p BGRA frames: rospy's default (64 KiB) makes a backlog
+PARAM_KEYS = ("prompt", "positive", "negative", "threshold", "region", "window", "discrete", "ignore_first", "model")
+
+
+def import_ros() -> SimpleNamespace:
+    """rospy and the message classes the node uses, as one namespace; a clear error where ROS is missing."""
+    try:
+        import rospy
+        from sensor_msgs import msg as sensor_msgs
+        from std_msgs import msg as std_msgs
+        from std_srvs import srv as std_srvs
+    except ImportError as exc:
+        raise CookstateError(
+            f"cookstate ros needs ROS 1's rospy and messages ({exc}). On Debian: apt-get install {ROS_PACKAGES}, "
+            "then make the venv with /usr/bin/python3 -m venv --system-site-packages; on ROS Noetic, source "
+            "/opt/ros/noetic/setup.bash first (see the README)"
+        ) from None
+    return SimpleNamespace(
+        rospy=rospy,
+        Image=sensor_msgs.Image,
+        CompressedImage=sensor_msgs.CompressedImage,
+        RegionOfInterest=sensor_msgs.RegionOfInterest,
+        String=std_msgs.String,
+        Float32MultiArray=std_msgs.Float32MultiArray,
+        MultiArrayDimension=std_msgs.MultiArrayDimension,
+        Trigger=std_srvs.Trigger,
+        TriggerResponse=std_srvs.TriggerResponse,
+    )
+
+
+def regions_from_param(value) -> list[Region]:
+    """`~regions`: {name: [x, y, w, h]}."""
+    if not isinstance(value, dict):
+        raise CookstateError(f"~regions must map region names to [x, y, w, h], got {value!r}")
+    regions = []
+    for name, box in value.items():
+        if not isinstance(box, (list, tuple)) or len(box) != 4:
+            raise CookstateError(f"~regions/{name} must be [x, y, w, h] in whole pixels, got {box!r}")
+        x, y, w, h = (check_int(v, f"~regions/{name}", minimum=0) for v in box)
+        regions.append(Region(name, x, y, w, h))
+    return regions
+
+
+def recognizers_from_param(value, regions: Sequence[Region]) -> list[Recognizer]:
+    """`~recognizers`: a list of objects with the recogniser file's keys; boxes come from `~regions`."""
+    if not isinstance(value, list):
+        raise CookstateError(f"~recognizers must be a list of objects, got {value!r}")
+    boxes = {r.name: r.box for r in regions}
+    recognizers = []
+    for number, item in enumerate(value):
+        where = f"~recognizers[{number}]"
+        if not isinstance(item, dict):
+            raise CookstateError(f"{where} must be an object with threshold, region and prompt, got {item!r}")
+        check_known_keys(item, where, PARAM_KEYS)
+        if "threshold" not in item:
+            raise CookstateError(f"{where} needs a threshold")
+        region = item.get("region", "full")
+        if region not in boxes:
+            raise CookstateError(f"{where}: region {region!r} is not in ~regions ({', '.join(boxes) or 'none'})")
+        try:
+            recognizers.append(Recognizer(**{**item, "region": region, "box": boxes[region]}))
+        except (CookstateError, TypeError) as exc:
+            raise CookstateError(f"{where}: {exc}") from None
+    return recognizers
+
+
+def recognizer_param(recognizer: Recognizer) -> dict:
+    data = recognizer.to_json()
+    return {k: data[k] for k in PARAM_KEYS if data.get(k) is not None and not (k == "prompt" and recognizer.positive)}
+
+
+class CookstateNode:
+    def __init__(
+        self,
+        model,
+        recognizers: Sequence[Recognizer],
+        regions: Sequence[Region],
+        prompts: Sequence[str | PromptPair],
+        rate_hz: float,
+        window: int,
+        transport: str,
+        ros_argv: Sequence[str] = (),
+    ):
+        self.ros = ros = import_ros()
+        self.rospy = rospy = ros.rospy
+        self.model = model
+        self.prompts = list(prompts)  # scored beside the recognisers' own prompts, published on ~scores
+        rospy.init_node("cookstate", argv=["cookstate", *ros_argv])
+        if not recognizers and not regions and not prompts and rospy.has_param("~recognizers"):
+            regions = regions_from_param(rospy.get_param("~regions", {}))
+            recognizers = recognizers_from_param(rospy.get_param("~recognizers"), regions)
+        self.monitor = Monitor(model, recognizers, regions, self.prompts, rate_hz=rate_hz, window=window)
+        self._publish_params()
+        self._positives = {}
+        self._pending = None  # the newest kept frame: (t, stamp_ns, message type, message)
+        self._wake = threading.Condition()
+        self._last_frame = time.monotonic()
+        self._warned_stall = False
+        self._warned_zero_stamp = False
+        self._region_subscribers = {}
+
+        image_topic = rospy.resolve_name("image")
+        if transport == "compressed":
+            image_topic, message_class, self._type = f"{image_topic}/compressed", ros.CompressedImage, COMPRESSED_TYPE
+        else:
+            message_class, self._type = ros.Image, RAW_TYPE
+        self.image_topic = image_topic
+        self.state = rospy.Publisher("state", ros.String, queue_size=10)
+        self.event = rospy.Publisher("~event", ros.String, queue_size=10)
+        self.scores = rospy.Publisher("~scores", ros.Float32MultiArray, queue_size=1)
+        self.sma = rospy.Publisher("~sma", ros.Float32MultiArray, queue_size=1)
+        self.debug = rospy.Publisher("~debug_image", ros.Image, queue_size=1)
+        rospy.Service("~start", ros.Trigger, self._trigger(self._start))
+        rospy.Service("~stop", ros.Trigger, self._trigger(self._stop))
+        rospy.Service("~reload", ros.Trigger, self._trigger(self._reload))
+        self._subscribe_regions()
+        # queue of one + a receive buffer for whole frames: the newest frame wins, no backlog builds up
+        rospy.Subscriber(image_topic, message_class, self._on_image, queue_size=1, buff_size=RECEIVE_BUFFER)
+        rospy.loginfo(
+            f"cookstate: watching {image_topic} at {rate_hz:g} Hz: "
+            + ", ".join(f"{prompt_label(r.prompt_pair)}@{r.region}" for r in self.monitor.recognizers)
+        )
+        if not model.semantic:
+            rospy.logwarn("cookstate: the model has random weights: its state messages are not recognition")
+
+    # -- control -----------------------------------------------------------------------------------
+    def _trigger(self, action):
+        def handle(_request):
+            try:
+                message = action()
+                return self.ros.TriggerResponse(success=True, message=message)
+            except CookstateError as exc:
+                self.rospy.logwarn(f"cookstate: {exc}")
+                return self.ros.TriggerResponse(success=False, message=str(exc))
+
+        return handle
+
+    def _start(self) -> str:
+        self.monitor.arm()
+        return "armed: SMAs and detections cleared; t restarts at the next frame"
+
+    def _stop(self) -> str:
+        self.monitor.pause()
+        return "paused: frames are not scored until ~start"
+
+    def _reload(self) -> str:
+        rospy = self.rospy
+        regions = regions_from_param(rospy.get_param("~regions", {}))
+        recognizers = recognizers_from_param(rospy.get_param("~recognizers", []), regions)
+        self.monitor.configure(recognizers, regions, self.prompts)  # new sentences: the text tower embeds them
+        self._subscribe_regions()
+        self.monitor.armed = True
+        return f"reloaded {len(recognizers)} recognizers on {len(self.monitor.regions)} regions; armed"
+
+    def _publish_params(self) -> None:
+        """The running configuration, so `rosparam get` shows it and a robot program edits it for ~reload."""
+        self.rospy.set_param("~regions", {r.name: r.box for r in self.monitor.regions})
+        self.rospy.set_param("~recognizers", [recognizer_param(r) for r in self.monitor.recognizers])
+
+    def _subscribe_regions(self) -> None:
+        names = {r.name for r in self.monitor.regions}
+        for name in set(self._region_subscribers) - names:
+            self._region_subscribers.pop(name).unregister()
+        for name in names - set(self._region_subscribers):
+            self._region_subscribers[name] = self.rospy.Subscriber(
+                f"~region/{name}", self.ros.RegionOfInterest, self._on_region, callback_args=name, queue_size=1
+            )
+
+    def _on_region(self, roi, name: str) -> None:
+        box = Region(name, int(roi.x_offset), int(roi.y_offset), int(roi.width), int(roi.height))
+        try:
+            if box.w <= 0 or box.h <= 0:
+                raise CookstateError(f"region {name!r} re-aimed to an empty box {box.box}")
+            self.monitor.reaim(name, box)
+            self.rospy.loginfo(f"cookstate: region {name} re-aimed to {box.box}")
+        except CookstateError as exc:
+            self.rospy.logwarn(f"cookstate: {exc}")
+
+    # -- frames ------------------------------------------------------------------------------------
+    def _on_image(self, message) -> None:
+        """Subscriber thread: the tick rule on the stamp, before any decode; the newest kept frame waits."""
+        stamp = stamp_ns(message.header)
+        if stamp == 0:
+            if not self._warned_zero_stamp:
+                self._warned_zero_stamp = True
+                self.rospy.logwarn(f"cookstate: {self.image_topic} sends zero header stamps; using arrival time")
+            stamp = self.rospy.Time.now().to_nsec()
+        t = self.monitor.offer(stamp)
+        self._last_frame = time.monotonic()
+        if t is None:
+            return
+        with self._wake:
+            self._pending = (t, stamp, message)
+            self._wake.notify()
+
+    def spin(self) -> None:
+        """Main thread: score the newest kept frame, publish; until SIGINT/SIGTERM (rospy's handlers)."""
+        rospy = self.rospy
+        stall_s = max(2.0, 10.0 / self.monitor.rate_hz)
+        while not rospy.is_shutdown():
+            with self._wake:
+                if self._pending is None:
+                    self._wake.wait(timeout=0.25)
+                pending, self._pending = self._pending, None
+            if pending is None:
+                if self.monitor.armed and time.monotonic() - self._last_frame > stall_s and not self._warned_stall:
+                    self._warned_stall = True
+                    rospy.logwarn(f"cookstate: no frames on {self.image_topic} for {stall_s:.0f} s")
+                continue
+            self._warned_stall = False
+            t, stamp, message = pending
+            try:
+                frame = to_bgr(self._type, message, self.image_topic)
+                sample = self.monitor.feed(t, frame, stamp)
+            except CookstateError as exc:  # a bad frame is skipped; the node goes on
+                rospy.logwarn(f"cookstate: skipped the frame stamped {stamp / 1e9:.3f}: {exc}")
+                continue
+            except Exception as exc:
+                rospy.logerr(f"cookstate: skipped the frame stamped {stamp / 1e9:.3f}: {type(exc).__name__}: {exc}")
+                continue
+            self._publish(sample, frame)
+
+    def _positive(self, recognizer: Recognizer) -> str:
+        if recognizer.positive is not None:
+            return recognizer.positive
+        return self.model.prompt_sentences(recognizer.prompt).positive
+
+    def _publish(self, sample: Sample, frame) -> None:
+        for event in sample.events:
+            recognizer = next(
+                r for r in self.monitor.recognizers if (r.region, r.prompt) == (event.region, event.prompt)
+            )
+            positive = self._positive(recognizer)
+            self.state.publish(self.ros.String(data=positive))
+            record = {
+                "t": event.t,
+                "stamp": sample.stamp_ns / 1e9,
+                "region": event.region,
+                "prompt": event.prompt,
+                "positive": positive,
+                "value": event.value,
+                "threshold": event.threshold,
+            }
+            self.event.publish(self.ros.String(data=json_text(record, "the event")))
+            self.rospy.loginfo(f"cookstate: {positive!r} ({event.prompt}@{event.region}) at t={event.t:.2f} s")
+        self.scores.publish(self._array(sample.scores.p_pos, sample))
+        self.sma.publish(self._array(sample.sma, sample))
+        if self.debug.get_num_connections() > 0:
+            self.debug.publish(self._debug_image(sample, frame))
+
+    def _array(self, values, sample: Sample):
+        dimension, array = self.ros.MultiArrayDimension, self.ros.Float32MultiArray()
+        regions, prompts = list(sample.scores.regions), list(sample.scores.prompts)
+        array.layout.dim = [
+            dimension(label=json.dumps({"region": regions}), size=len(regions), stride=len(regions) * len(prompts)),
+            dimension(label=json.dumps({"prompt": prompts}), size=len(prompts), stride=len(prompts)),
+        ]
+        array.data = [float(v) for v in values.ravel()]
+        return array
+
+    def _debug_image(self, sample: Sample, frame):
+        scores = sample.scores
+        keyed = lambda values: {  # noqa: E731
+            (r, p): float(values[i, j]) for i, r in enumerate(scores.regions) for j, p in enumerate(scores.prompts)
+        }
+        image = draw_overlay(
+            frame,
+            sample.t,
+            self.monitor.regions,
+            self.monitor.recognizers,
+            keyed(scores.p_pos),
+            keyed(sample.sma),
+            self.model.semantic,
+        )
+        height, width = image.shape[:2]
+        message = self.ros.Image(height=height, width=width, encoding="bgr8", step=width * 3)
+        message.header.stamp = self.rospy.Time(sample.stamp_ns // 1_000_000_000, sample.stamp_ns % 1_000_000_000)
+        message.data = image.tobytes()
+        return message

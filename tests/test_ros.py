@@ -1,0 +1,369 @@
+"""The ROS 1 node against a real roscore (Debian's ROS 1), with Debian's own rosparam/rosservice/rosbag tools."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from bagmaker import video_frames, write_bag
+from conftest import cli, make_video
+
+from cookstate.runtime.model import Model
+from cookstate.runtime.preprocess import Region
+from cookstate.runtime.recognizer import Recognizer
+
+REPO = Path(__file__).resolve().parents[1]
+
+try:
+    import rospy
+    from sensor_msgs.msg import Image, RegionOfInterest
+    from std_msgs.msg import Float32MultiArray, String
+except ImportError:  # only CI must have it: there a missing ROS fails the module
+    if os.environ.get("CI") == "true":
+        raise
+    pytest.skip("Debian's ROS 1 (python3-rospy, ...) is not installed here", allow_module_level=True)
+
+ENTIRE = "entire=20,10,280,220"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def ros(tmp_path_factory):
+    """A private roscore on a free port; this test process joins it as a node."""
+    port = _free_port()
+    home = tmp_path_factory.mktemp("ros_home")
+    env = {"ROS_MASTER_URI": f"http://127.0.0.1:{port}", "ROS_HOSTNAME": "127.0.0.1", "ROS_HOME": str(home)}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    core = subprocess.Popen(
+        ["roscore", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
+    try:
+        import rosgraph
+
+        deadline = time.monotonic() + 60
+        while not rosgraph.is_master_online():
+            assert time.monotonic() < deadline, "roscore did not come up"
+            time.sleep(0.2)
+        rospy.init_node("cookstate_test", anonymous=True, disable_signals=True)
+        yield dict(os.environ)
+    finally:
+        os.killpg(core.pid, signal.SIGINT)
+        try:
+            core.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(core.pid, signal.SIGKILL)
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
+class Node:
+    """`cookstate ros ...` in its own process; stopped with SIGTERM, as roslaunch does."""
+
+    def __init__(self, env, *args, name="cookstate"):
+        self.name = name
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "cookstate.runtime.cli", "ros", *map(str, args), f"__name:={name}"],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        try:
+            rospy.wait_for_service(f"/{name}/start", timeout=60)
+        except rospy.ROSException:
+            self.process.kill()
+            raise AssertionError(f"the node did not come up:\n{self.process.communicate()[0]}") from None
+
+    def stop(self) -> tuple[int, str]:
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+        output = self.process.communicate(timeout=30)[0]
+        return self.process.returncode, output
+
+
+class Inbox:
+    def __init__(self, topic, message_class):
+        self.messages = []
+        self.subscriber = rospy.Subscriber(topic, message_class, self.messages.append, queue_size=1000)
+
+    def wait(self, count=1, timeout=30.0):
+        deadline = time.monotonic() + timeout
+        while len(self.messages) < count and time.monotonic() < deadline:
+            time.sleep(0.02)
+        return self.messages
+
+    def close(self):
+        self.subscriber.unregister()
+
+
+def _connected(*ends, timeout=20.0):
+    """Publishers and subscribers (Inbox) wait until the other side is connected: ROS connects lazily."""
+    deadline = time.monotonic() + timeout
+    for end in ends:
+        end = getattr(end, "subscriber", end)
+        while end.get_num_connections() == 0:
+            assert time.monotonic() < deadline, f"{end.resolved_name}: nothing connected"
+            time.sleep(0.05)
+    time.sleep(0.2)
+
+
+def _raw(image, stamp_s, encoding="bgr8"):
+    message = Image(height=image.shape[0], width=image.shape[1], encoding=encoding, step=image.shape[1] * 3)
+    message.data = image.tobytes()
+    message.header.stamp = rospy.Time.from_sec(stamp_s)
+    return message
+
+
+def _publish(publisher, images, start=1000.0, period=0.1):
+    """Frames stamped `period` apart, sent at that pace (the node keeps up; nothing is dropped)."""
+    for number, image in enumerate(images):
+        publisher.publish(_raw(image, start + number * period))
+        time.sleep(period)
+
+
+def _rostool(env, *args):
+    result = subprocess.run(list(args), env=env, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stdout + result.stderr
+    return result.stdout
+
+
+@pytest.fixture(scope="module")
+def pot_video(tmp_path_factory):
+    return make_video(tmp_path_factory.mktemp("rosvideo") / "pot.avi", seconds=3.0, fps=30, seed=11)
+
+
+@pytest.fixture(scope="module")
+def images(pot_video):
+    return [image for _, image in video_frames(pot_video)][::3]  # 10 Hz worth of frames
+
+
+def test_frames_give_scores_sma_and_the_labs_state_message(ros, tiny_folder, images, tmp_path):
+    model = Model(tiny_folder)
+    region = Region.parse(ENTIRE)
+    offline = [float(model.score(image, [region], ["melting:b"]).p_pos[0, 0]) for image in images]
+    sma = [np.mean(offline[max(0, k - 9) : k + 1]) for k in range(len(offline))]
+    threshold = float(sorted(sma)[len(sma) // 2])  # fires part-way through
+    expected_t = next(k for k, v in enumerate(sma) if v >= threshold) / 10
+    recognizer = tmp_path / "melt.json"
+    Recognizer(threshold=threshold, region="entire", prompt="melting:b", box=region.box).save(recognizer)
+
+    node = Node(
+        ros, tiny_folder, "--recognizer", recognizer, "image:=/pot/image", "state:=/inference_probability_sma/state"
+    )
+    state, event = Inbox("/inference_probability_sma/state", String), Inbox("/cookstate/event", String)
+    scores, smas = Inbox("/cookstate/scores", Float32MultiArray), Inbox("/cookstate/sma", Float32MultiArray)
+    publisher = rospy.Publisher("/pot/image", Image, queue_size=100)
+    _connected(publisher, state, event, scores, smas)
+    _publish(publisher, images)
+    scores.wait(len(images))
+    code, output = node.stop()
+    assert code == 0 and "Traceback" not in output, output
+
+    assert [m.data for m in state.messages] == [model.prompt_sentences("melting:b").positive]  # once per arming
+    record = json.loads(event.messages[0].data)
+    assert record["t"] == pytest.approx(expected_t) and record["threshold"] == threshold
+    assert record["stamp"] == pytest.approx(1000.0 + expected_t) and record["region"] == "entire"
+    assert record["prompt"] == "melting:b" and record["positive"] == state.messages[0].data
+    assert len(scores.messages) == len(images)
+    assert [m.data[0] for m in scores.messages] == pytest.approx(offline, abs=1e-6)
+    assert [m.data[0] for m in smas.messages] == pytest.approx(sma, abs=1e-6)
+    layout = scores.messages[0].layout.dim
+    assert json.loads(layout[0].label) == {"region": ["entire"]} and layout[0].size == 1
+    assert json.loads(layout[1].label) == {"prompt": ["melting:b"]} and layout[1].size == 1
+    for inbox in (state, event, scores, smas):
+        inbox.close()
+
+
+def test_params_and_services_from_debians_tools_rearm_and_change_sentences(ros, tiny_folder, images):
+    node = Node(ros, tiny_folder, "--prompt", "melting:b", "--region", ENTIRE, "image:=/pot2/image", name="chef")
+    state = Inbox("/state", String)
+    publisher = rospy.Publisher("/pot2/image", Image, queue_size=100)
+    _connected(publisher, state)
+    _publish(publisher, images[:3])
+    time.sleep(0.5)
+    assert state.messages == []  # prompts without recognisers only score
+
+    sentences = {"positive": "Melted liquid butter", "negative": "Unmelted solid butter"}
+    param = json.dumps([{**sentences, "threshold": 0.0, "region": "pot"}])
+    _rostool(ros, "rosparam", "set", "/chef/regions", json.dumps({"pot": [30, 20, 200, 150]}))
+    _rostool(ros, "rosparam", "set", "/chef/recognizers", param)
+    reply = _rostool(ros, "rosservice", "call", "/chef/reload")
+    assert "success: True" in reply, reply
+    _publish(publisher, images[:3], start=2000.0)
+    assert [m.data for m in state.wait(1)] == ["Melted liquid butter"]  # threshold 0 fires on the first sample
+    time.sleep(0.3)
+    assert len(state.messages) == 1  # once per arming
+
+    assert "success: True" in _rostool(ros, "rosservice", "call", "/chef/start")
+    _publish(publisher, images[:2], start=3000.0)
+    assert [m.data for m in state.wait(2)] == ["Melted liquid butter"] * 2  # re-armed: fires again
+
+    for bad, words in (
+        ([{"threshold": "high", "region": "pot", **sentences}], "threshold"),
+        ([{"threshold": 0.5, "region": "nowhere", **sentences}], "nowhere"),
+        ([{"treshold": 0.5, "region": "pot", **sentences}], "did you mean 'threshold'"),
+    ):
+        _rostool(ros, "rosparam", "set", "/chef/recognizers", json.dumps(bad))
+        reply = _rostool(ros, "rosservice", "call", "/chef/reload")
+        assert "success: False" in reply and words in reply, reply
+    assert "success: True" in _rostool(ros, "rosservice", "call", "/chef/stop")
+    _publish(publisher, images[:2], start=4000.0)
+    time.sleep(0.3)
+    assert len(state.messages) == 2  # paused, and the failed reloads kept the working configuration
+    assert "success: True" in _rostool(ros, "rosservice", "call", "/chef/start")
+    _publish(publisher, images[:1], start=5000.0)
+    assert len(state.wait(3)) == 3
+    code, output = node.stop()
+    assert code == 0 and "Traceback" not in output, output
+    state.close()
+
+
+def test_a_region_reaimed_on_its_topic_changes_the_crop_and_bad_frames_are_skipped(ros, tiny_folder, images):
+    model = Model(tiny_folder)
+    node = Node(ros, tiny_folder, "--prompt", "melting:b", "--region", ENTIRE, "image:=/pot3/image", name="aim")
+    scores = Inbox("/aim/scores", Float32MultiArray)
+    debug = Inbox("/aim/debug_image", Image)
+    publisher = rospy.Publisher("/pot3/image", Image, queue_size=100)
+    aim = rospy.Publisher("/aim/region/entire", RegionOfInterest, queue_size=1, latch=True)
+    _connected(publisher, aim, scores, debug)
+    frame = images[5]
+    _publish(publisher, [frame], start=10.0)
+    scores.wait(1)
+    aim.publish(RegionOfInterest(x_offset=100, y_offset=70, width=120, height=100))
+    time.sleep(0.5)
+    bad = _raw(frame, 10.2, encoding="bayer_rggb8")
+    publisher.publish(bad)
+    short = _raw(frame, 10.3)
+    short.data = short.data[:100]
+    publisher.publish(short)
+    time.sleep(0.3)
+    _publish(publisher, [frame], start=10.4)
+    scores.wait(2)
+    code, output = node.stop()
+    assert code == 0 and "Traceback" not in output, output
+    before = float(model.score(frame, [Region.parse(ENTIRE)], ["melting:b"]).p_pos[0, 0])
+    after = float(model.score(frame, [Region("entire", 100, 70, 120, 100)], ["melting:b"]).p_pos[0, 0])
+    assert abs(before - after) > 1e-4
+    assert [m.data[0] for m in scores.messages] == pytest.approx([before, after], abs=1e-6)
+    assert "bayer_rggb8" in output and "cannot hold" in output  # logged and skipped, the node lives on
+    assert debug.messages and debug.messages[0].encoding == "bgr8"
+    assert (debug.messages[0].height, debug.messages[0].width) == frame.shape[:2]
+    scores.close()
+    debug.close()
+
+
+def test_rosbag_play_fires_at_the_sample_detect_finds_offline_and_start_rearms(ros, tiny_folder, pot_video, tmp_path):
+    compressed = "/camera/rgb/image_rect_color/compressed"
+    bag = write_bag(tmp_path / "recording.bag", video_frames(pot_video), "ros1", topic=compressed, compressed="jpeg")
+    scored = cli(
+        "run", tiny_folder, bag, "--region", ENTIRE, "--prompt", "melting:b", "--int8", "--out", tmp_path / "s"
+    )
+    assert scored.returncode == 0, scored.stderr
+    recognizer = tmp_path / "melt.json"
+    calibrated = cli(
+        "calibrate", tmp_path / "s" / "series.csv", "--at", "1.5", "--region", "entire", "--out", recognizer
+    )
+    assert calibrated.returncode == 0, calibrated.stderr
+    offline = cli("detect", recognizer, bag, "--topic", compressed, "--int8", "--json")  # the node's precision
+    expected = json.loads(offline.stdout)
+    assert expected["detected"], offline.stderr
+
+    node = Node(
+        ros,
+        tiny_folder,
+        "--recognizer",
+        recognizer,
+        "--int8",
+        "--transport",
+        "compressed",
+        "image:=/camera/rgb/image_rect_color",
+        "state:=/inference_probability_sma/state",
+    )
+    state, event = Inbox("/inference_probability_sma/state", String), Inbox("/cookstate/event", String)
+    _connected(state, event)
+    for play in range(2):
+        if play:
+            assert "success: True" in _rostool(ros, "rosservice", "call", "/cookstate/start")
+        _rostool(ros, "rosbag", "play", "-q", "-d", "1", str(bag))
+        state.wait(play + 1)
+    code, output = node.stop()
+    assert code == 0, output
+    assert len(state.messages) == 2 and len(event.messages) == 2, output
+    positive = Model(tiny_folder).prompt_sentences(json.loads(recognizer.read_text())["prompt"]).positive
+    assert [m.data for m in state.messages] == [positive, positive]
+    assert [json.loads(m.data)["t"] for m in event.messages] == pytest.approx([expected["t"]] * 2, abs=1e-6)
+    state.close()
+    event.close()
+
+
+def test_roslaunch_starts_the_node_from_the_shipped_package(ros, tiny_folder, tmp_path):
+    env = {
+        **ros,
+        "ROS_PACKAGE_PATH": f"{REPO / 'ros'}:{ros.get('ROS_PACKAGE_PATH', '')}".rstrip(":"),
+        "PATH": f"{Path(sys.executable).parent}:{ros['PATH']}",
+    }
+    launch = subprocess.Popen(
+        ["roslaunch", "cookstate_ros", "cookstate.launch", f"model:={tiny_folder}", f"args:=--prompt melting:b --region {ENTIRE}"],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        rospy.wait_for_service("/cookstate/start", timeout=60)
+        topics = dict(rospy.get_published_topics())
+        assert topics.get("/inference_probability_sma/state") == "std_msgs/String"
+    finally:
+        os.killpg(launch.pid, signal.SIGINT)
+        output = launch.communicate(timeout=60)[0]
+    assert "Traceback" not in output, output
+
+
+def test_without_rospy_the_command_names_the_debian_packages(tiny_folder):
+    block = textwrap.dedent(
+        """
+        import sys
+        class _Block:
+            def find_spec(self, name, path=None, target=None):
+                if name.split('.')[0] in ('rospy', 'sensor_msgs', 'std_msgs', 'std_srvs'):
+                    raise ImportError(f'{name} is not installed (blocked by the test)')
+        sys.meta_path.insert(0, _Block())
+        from cookstate.runtime.cli import main
+        sys.exit(main(sys.argv[1:]))
+        """
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", block, "ros", str(tiny_folder), "--prompt", "melting:b"], capture_output=True, text=True
+    )
+    assert result.returncode == 2 and "apt-get install python3-rospy" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_nothing_outside_the_node_imports_rospy():
+    offenders = [
+        path.name
+        for path in (REPO / "runtime").glob("*.py")
+        if path.name != "rosnode.py" and ("import rospy" in path.read_text() or "from rospy" in path.read_text())
+    ]
+    assert offenders == []
+    assert shutil.which("roscore") is not None
