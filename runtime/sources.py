@@ -114,7 +114,7 @@ class _NewestFrame:
                 if not warned and silent >= SILENCE_WARNING_S:
                     on_silence(silent)
                     warned = True
-                waits = [1.0]  # bounded, so a signal handler never waits behind an endless wait
+                waits = [1.0]  # the loop re-checks its conditions at least once a second
                 if until is not None:
                     waits.append(until - now)
                 if not warned:
