@@ -151,6 +151,8 @@ def cmd_run(args) -> int:
     from .recognizer import Recognizer
     from .run import record_series
 
+    if args.overlay is not None:
+        check_writable_output(args.overlay, "--overlay", folder=False)
     model = _model(args)
     prompts = _prompts(args, model)
     recognizers = [Recognizer.load(r) for r in args.recognizer or []]
@@ -170,6 +172,7 @@ def cmd_run(args) -> int:
             timeout_s=args.timeout,
             progress=not args.live and sys.stderr.isatty(),
             overwrite=args.overwrite,
+            overlay=args.overlay,
         )
     print(f"wrote {result.series_path}: {result.samples} frames ({result.status})", file=sys.stderr)
     if result.error:
@@ -424,6 +427,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("video")
     p.add_argument("--window", type=COUNT, default=DEFAULT_WINDOW)
     p.add_argument("--recognizer", action="append", metavar="FILE", help="also watch for this change")
+    p.add_argument(
+        "--overlay", metavar="VIDEO", help="also write the sampled frames with boxes, scores and events drawn on them"
+    )
     video_args(p, True)
     _add_model_args(p)
     p.set_defaults(func=cmd_run, writes=("out", "folder"))

@@ -14,6 +14,7 @@ from .errors import CookstateError
 from .manifest import RANDOM_WEIGHTS_WARNING
 from .model import Model
 from .outfolder import claim_output
+from .overlay import OverlayVideo, draw_overlay
 from .preprocess import Region, full_region
 from .prompts import PromptPair, prompt_label
 from .recognizer import Event, Recognizer, Watcher
@@ -54,11 +55,13 @@ def record_series(
     timeout_s: float | None = None,
     progress: bool = False,
     overwrite: bool = False,
+    overlay: str | Path | None = None,
 ) -> RunResult:
     """Writes out_dir/series.csv frame by frame; Ctrl-C (or SIGTERM/SIGHUP under
     signals.interrupt_on_termination), a broken stream or a crash leave a valid file of whole frames, and
     run.json says how the run ended. A folder another process writes is refused, and so, unless `overwrite`,
-    is one that holds a run already."""
+    is one that holds a run already. `overlay`: a video of the sampled frames with what the recogniser saw
+    drawn on them (the ROS node's ~debug_image drawing)."""
     out_dir = Path(out_dir)
     if not regions and not recognizers:
         regions = [full_region(source.width, source.height)]
@@ -90,10 +93,13 @@ def record_series(
     result = RunResult(series_path=out_dir / SERIES, samples=0, status="running")
     total = source.expected_samples()
     started = time.monotonic()
+    drawn = None
     # claimed only now, so bad regions or prompts (above) cost nothing and leave no folder
     with claim_output(out_dir, overwrite), SeriesWriter(out_dir / SERIES) as writer:
         try:
             write_run_meta(out_dir, meta)
+            if overlay is not None:
+                drawn = OverlayVideo(overlay, source.rate_hz, source.width, source.height)
             # A live source waits for frames, so it watches the deadline itself while it waits.
             deadline = None if timeout_s is None else started + timeout_s
             for sample in source.frames(until=deadline) if source.live else source:
@@ -105,6 +111,18 @@ def record_series(
                         value = float(scores.p_pos[r, p])
                         rows.append((sample.t, region, label, value, means[(region, label)].add(value)))
                 writer.write_frame(rows)
+                if drawn is not None:
+                    drawn.write(
+                        draw_overlay(
+                            sample.image,
+                            sample.t,
+                            watch.regions,
+                            watch.recognizers,
+                            {(region, label): p_pos for _, region, label, p_pos, _ in rows},
+                            {(region, label): sma for _, region, label, _, sma in rows},
+                            model.semantic,
+                        )
+                    )
                 result.samples += 1
                 for event in events:
                     result.events.append(event)
@@ -150,6 +168,8 @@ def record_series(
                 if result.status == "running":  # a signal cut the except clause short
                     result.status = "interrupted"
                 writer.close()
+                if drawn is not None:
+                    drawn.close()
                 meta.update(
                     status=result.status,
                     samples=result.samples,
