@@ -146,9 +146,12 @@ class CookstateNode:
         self._subscribe_regions()
         # queue of one + a receive buffer for whole frames: the newest frame wins, no backlog builds up
         rospy.Subscriber(image_topic, message_class, self._on_image, queue_size=1, buff_size=RECEIVE_BUFFER)
+        watched = [f"{r.prompt}@{r.region} >= {r.threshold:g}" for r in self.monitor.recognizers]
+        scored = [prompt_label(p) for p in self.monitor.watcher.prompts]
+        regions = [r.name for r in self.monitor.regions]
         rospy.loginfo(
-            f"cookstate: watching {image_topic} at {rate_hz:g} Hz: "
-            + ", ".join(f"{prompt_label(r.prompt_pair)}@{r.region}" for r in self.monitor.recognizers)
+            f"cookstate: {image_topic} at {rate_hz:g} Hz; recognizers: {', '.join(watched) or 'none'}; "
+            f"scoring {', '.join(scored)} on {', '.join(regions)}"
         )
         if not model.semantic:
             rospy.logwarn("cookstate: the model has random weights: its state messages are not recognition")
