@@ -6,7 +6,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -18,6 +17,7 @@ import pytest
 from bagmaker import video_frames, write_bag
 from conftest import cli, make_video
 
+from benchmarks.roscore import private_roscore
 from cookstate.runtime.model import Model
 from cookstate.runtime.preprocess import Region
 from cookstate.runtime.recognizer import Recognizer
@@ -36,43 +36,12 @@ except ImportError:  # only CI must have it: there a missing ROS fails the modul
 ENTIRE = "entire=20,10,280,220"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def ros(tmp_path_factory):
     """A private roscore on a free port; this test process joins it as a node."""
-    port = _free_port()
-    home = tmp_path_factory.mktemp("ros_home")
-    env = {"ROS_MASTER_URI": f"http://127.0.0.1:{port}", "ROS_HOSTNAME": "127.0.0.1", "ROS_HOME": str(home)}
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    core = subprocess.Popen(
-        ["roscore", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
-    )
-    try:
-        import rosgraph
-
-        deadline = time.monotonic() + 60
-        while not rosgraph.is_master_online():
-            assert time.monotonic() < deadline, "roscore did not come up"
-            time.sleep(0.2)
+    with private_roscore(tmp_path_factory.mktemp("ros_home")) as env:
         rospy.init_node("cookstate_test", anonymous=True, disable_signals=True)
-        yield dict(os.environ)
-    finally:
-        os.killpg(core.pid, signal.SIGINT)
-        try:
-            core.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            os.killpg(core.pid, signal.SIGKILL)
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
+        yield env
 
 
 class Node:
@@ -322,7 +291,13 @@ def test_roslaunch_starts_the_node_from_the_shipped_package(ros, tiny_folder, tm
         "PATH": f"{Path(sys.executable).parent}:{ros['PATH']}",
     }
     launch = subprocess.Popen(
-        ["roslaunch", "cookstate_ros", "cookstate.launch", f"model:={tiny_folder}", f"args:=--prompt melting:b --region {ENTIRE}"],
+        [
+            "roslaunch",
+            "cookstate_ros",
+            "cookstate.launch",
+            f"model:={tiny_folder}",
+            f"args:=--prompt melting:b --region {ENTIRE}",
+        ],
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
