@@ -12,7 +12,7 @@ from .errors import CookstateError
 from .files import check_writable_output
 from .preprocess import Region
 from .series import DEFAULT_WINDOW
-from .session import DEFAULT_THREADS
+from .session import AUTO, DEFAULT_THREADS
 from .signals import interrupt_on_termination
 from .sources import DEFAULT_RATE_HZ
 
@@ -42,6 +42,12 @@ FINITE = _number_type("a finite number")
 POSITIVE = _number_type("a finite number > 0", positive=True)
 NON_NEGATIVE = _number_type("a finite number ≥ 0", minimum=0)
 COUNT = _number_type("a whole number ≥ 1", integer=True, minimum=1)
+_THREAD_COUNT = _number_type("a whole number ≥ 1 or 'auto'", integer=True, minimum=1)
+
+
+def THREADS(text: str):  # noqa: N802 (an argparse type, named like the others)
+    """--threads: a whole number ≥ 1, or "auto" (measured at start-up, see session.EncoderSession)."""
+    return AUTO if text == AUTO else _THREAD_COUNT(text)
 
 
 def _model(args):
@@ -61,7 +67,12 @@ def _prompts(args, model) -> list:
 
 def _add_model_args(p, prompts: bool = True) -> None:
     p.add_argument("--int8", action="store_true", help="use the int8 image encoder (export with --quantize int8)")
-    p.add_argument("--threads", type=COUNT, default=DEFAULT_THREADS, help="onnxruntime threads (default 2)")
+    p.add_argument(
+        "--threads",
+        type=THREADS,
+        default=DEFAULT_THREADS,
+        help="onnxruntime threads: a whole number, or auto (default: measures 1 and 2 at start-up)",
+    )
     if prompts:
         p.add_argument(
             "--prompt", action="append", metavar="CHANGE:STYLE", help="prompt set entry, e.g. vaporization:b"
@@ -410,7 +421,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("embed", help="add prompt sets to a model folder, torch-free")
     p.add_argument("model_dir")
     p.add_argument("--prompts", required=True, metavar="FILE")
-    p.add_argument("--threads", type=COUNT, default=DEFAULT_THREADS)
+    p.add_argument("--threads", type=THREADS, default=DEFAULT_THREADS)
     p.set_defaults(func=cmd_embed, writes=("model_dir", "folder"))
 
     def video_args(p, out_required: bool):
@@ -504,7 +515,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="export (random weights if none can be had), make a sample, score it")
     p.add_argument("--out", default="cookstate-demo")
-    p.add_argument("--threads", type=COUNT, default=DEFAULT_THREADS)
+    p.add_argument("--threads", type=THREADS, default=DEFAULT_THREADS)
     p.set_defaults(func=cmd_demo, writes=("out", "folder"))
     return parser
 

@@ -1,6 +1,6 @@
 """The frame path: crop -> open_clip preprocessing -> one batched ONNX encode -> cosine -> softmax.
 
-model = Model("models/vit-b-32", precision="int8", threads=2)
+model = Model("models/vit-b-32", precision="int8")  # threads="auto": measured at start-up
 scores = model.score(frame_bgr, regions=[Region("entire", 80, 40, 400, 360)], prompts=["vaporization:b"])
 scores.p_pos[region_index, prompt_index]
 """
@@ -18,7 +18,7 @@ from .errors import CookstateError
 from .manifest import RANDOM_WEIGHTS_WARNING, read_manifest, verify_files
 from .preprocess import Preprocessor, Region, full_region
 from .prompts import PromptPair, prompt_label, split_name
-from .session import DEFAULT_THREADS, make_session
+from .session import DEFAULT_THREADS, EncoderSession, check_threads
 
 PRECISIONS = ("fp32", "int8")
 _warned_random: set[str] = set()
@@ -54,7 +54,8 @@ class FrameScores:
 class Model:
     """An exported model folder, verified and ready to score frames; load once, call per frame."""
 
-    def __init__(self, folder: str | Path, precision: str = "fp32", threads: int = DEFAULT_THREADS):
+    def __init__(self, folder: str | Path, precision: str = "fp32", threads: int | str = DEFAULT_THREADS):
+        check_threads(threads)  # before the files are hashed, so a bad value costs nothing
         self.folder = Path(folder)
         self.manifest = read_manifest(self.folder)
         if precision not in PRECISIONS:
@@ -65,7 +66,6 @@ class Model:
                 f"{self.folder} has no {precision} image encoder; export with --quantize int8 to add one"
             )
         self.precision = precision
-        self.threads = threads
         self.model_id = self.manifest["model_id"]  # every key read here was checked by read_manifest
         self.logit_scale = float(self.manifest["logit_scale"])
         self.semantic = self.manifest["semantic"]
@@ -74,13 +74,41 @@ class Model:
         verify_files(self.folder, self.manifest, [encoder_file, *prompt_files])
         self._prompt_rows = self._load_prompt_sets()
         self.preprocess = Preprocessor(self.manifest["preprocess"])
-        self._session = make_session(self.folder / encoder_file, threads)
-        self._input_name = self._session.get_inputs()[0].name
+        side = self.preprocess.size  # "auto" times this probe, one crop's shape, at start-up
+        probe = np.random.default_rng(0).standard_normal((1, 3, side, side)).astype(np.float32)
+        self._encoder = EncoderSession(self.folder / encoder_file, threads, probe)
         self._adhoc: dict[str, np.ndarray] = {}
         self._pairs: dict[tuple[str, ...], np.ndarray] = {}
         if not self.semantic and str(self.folder) not in _warned_random:
             _warned_random.add(str(self.folder))
             print(f"cookstate: WARNING: {self.folder}: {RANDOM_WEIGHTS_WARNING}", file=sys.stderr)
+
+    # -- threads ---------------------------------------------------------------------------------
+    @property
+    def threads(self) -> int:
+        """onnxruntime threads of the image encoder now (what "auto" chose, or the fixed count)."""
+        return self._encoder.threads
+
+    @property
+    def thread_setting(self) -> int | str:
+        return self._encoder.setting
+
+    def retune(self) -> int:
+        """With threads="auto": measures 1 and 2 threads again on the last frame's batch and keeps the
+        faster by session.pick_threads (0.3-2 s); the count in use. Fixed counts: nothing changes."""
+        return self._encoder.retune()
+
+    def late_sample(self) -> None:
+        """For a live loop: this sample took longer than its tick. With "auto", enough of them re-check threads."""
+        self._encoder.late_sample()
+
+    @property
+    def _session(self):  # the benchmarks' stage breakdown times the raw session
+        return self._encoder.session
+
+    @property
+    def _input_name(self) -> str:
+        return self._encoder.input_name
 
     def _load_prompt_sets(self) -> dict[str, np.ndarray]:
         dim = self.manifest["embed_dim"]
@@ -171,9 +199,7 @@ class Model:
     # -- the frame path --------------------------------------------------------------------------
     def encode(self, frame_bgr: np.ndarray, regions: Sequence[Region]) -> np.ndarray:
         """L2-normalised image embeddings (N_regions, D), one batched ONNX call."""
-        batch = self.preprocess(frame_bgr, list(regions))
-        (embeddings,) = self._session.run(None, {self._input_name: batch})
-        return embeddings
+        return self._encoder.run(self.preprocess(frame_bgr, list(regions)))
 
     def score(
         self,

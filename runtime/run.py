@@ -78,6 +78,8 @@ def record_series(
         "model": model.model_id,
         "model_name": model.manifest["model"],
         "precision": model.precision,
+        "threads": model.threads,  # what --threads auto chose (updated at the end: a re-check may change it)
+        "thread_setting": model.thread_setting,
         "semantic": model.semantic,
         "regions": {r.name: r.box for r in watch.regions},
         "prompts": {
@@ -102,7 +104,9 @@ def record_series(
                 drawn = OverlayVideo(overlay, source.rate_hz, source.width, source.height)
             # A live source waits for frames, so it watches the deadline itself while it waits.
             deadline = None if timeout_s is None else started + timeout_s
+            tick_s = 1.0 / source.rate_hz
             for sample in source.frames(until=deadline) if source.live else source:
+                taken = time.monotonic()
                 events = watch.feed(sample.t, sample.image)
                 scores = watch.last_scores
                 rows = []
@@ -124,6 +128,8 @@ def record_series(
                         )
                     )
                 result.samples += 1
+                if source.live and time.monotonic() - taken > tick_s:
+                    model.late_sample()  # this sample made the next tick wait; "auto" re-checks threads
                 for event in events:
                     result.events.append(event)
                     if on_event is not None:
@@ -173,6 +179,7 @@ def record_series(
                 meta.update(
                     status=result.status,
                     samples=result.samples,
+                    threads=model.threads,
                     error=result.error,
                     finished=datetime.now(timezone.utc).isoformat(timespec="seconds"),
                     events=[e.__dict__ for e in result.events],

@@ -1,17 +1,40 @@
-"""The one place that builds onnxruntime sessions, with options that suit a small robot PC."""
+"""The one place that builds onnxruntime sessions and decides their thread count, for a small robot PC.
+
+A thread count is a whole number ≥ 1 or "auto" (the default). `EncoderSession` measures "auto" at start-up
+and again when the frame path falls behind; sessions that are not measured (the text tower, run once per
+new sentence) take `UNMEASURED_AUTO_THREADS`.
+"""
 
 from __future__ import annotations
 
 import ctypes
+import os
+import statistics
 import sys
+import time
+from collections import deque
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable, Sequence
 
+import numpy as np
 import onnxruntime as ort
 
 from .errors import CookstateError
 
-DEFAULT_THREADS = 2
+AUTO = "auto"
+DEFAULT_THREADS = AUTO
+AUTO_CANDIDATES = (1, 2)  # timed in this order at start-up; the last one timed is kept when it wins, not rebuilt
+UNMEASURED_AUTO_THREADS = 2
+# The fewest threads whose encode is within this factor of the fastest: a second thread costs 15-55 % more
+# CPU per encode (measured here), so it must buy more than 10 % of speed; this is also the issue's bound.
+WITHIN_FASTEST = 1.10
+TIMED_RUNS = 3  # per candidate, after one warm-up run (the first run of a session allocates)
+LATE_SAMPLES_TO_RETUNE = 3  # late samples within LATE_WINDOW_S that make a re-check due ...
+LATE_WINDOW_S = 10.0
+RETUNE_COOLDOWN_S = 30.0  # ... at most this often: a re-check stalls the frame path for 0.3-2 s
+SLOWDOWN_TO_RETUNE = 1.5  # median of the last encodes over the median of the first ones after a tune
 
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc mallopt parameters
@@ -38,9 +61,26 @@ def _load_buffers_returned_to_the_os():
             mallopt(_M_TRIM_THRESHOLD, 128 * 1024 * 1024)
 
 
-def make_session(path: str | Path, threads: int = DEFAULT_THREADS) -> ort.InferenceSession:
-    if not isinstance(threads, int) or threads < 1:
-        raise CookstateError(f"--threads must be a whole number ≥ 1, got {threads!r}")
+def check_threads(threads) -> int | str:
+    """A thread count as cookstate takes it: a whole number ≥ 1 or "auto"."""
+    if threads == AUTO or (isinstance(threads, int) and not isinstance(threads, bool) and threads >= 1):
+        return threads
+    raise CookstateError(f"--threads must be a whole number ≥ 1 or 'auto', got {threads!r}")
+
+
+def usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def make_session(path: str | Path, threads: int | str = DEFAULT_THREADS) -> ort.InferenceSession:
+    """A session at a fixed thread count; "auto" here (an unmeasured one-off session) is
+    UNMEASURED_AUTO_THREADS where that many cores are usable."""
+    threads = check_threads(threads)
+    if threads == AUTO:
+        threads = min(UNMEASURED_AUTO_THREADS, usable_cores())
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
@@ -48,7 +88,10 @@ def make_session(path: str | Path, threads: int = DEFAULT_THREADS) -> ort.Infere
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     # Spin between the operators of one run (measured here: int8, two crops, 35 -> 27 ms), but stop the
     # moment the run returns, so at 10 Hz the idle pool takes no CPU from planning and control (CPU per
-    # frame stayed at ~52 ms; spinning without the stop costs ~76 ms).
+    # frame stayed at ~52 ms; spinning without the stop costs ~76 ms). While another process keeps a core
+    # busy, the spinning worker takes CPU from it during each run (int8, batch 2: 40 -> 60-70 CPU-ms per
+    # encode, and slower than 1 thread); "auto" then measures 1 thread faster, and 1 thread has no worker
+    # to spin. Spinning off does not pay on an idle machine (22 -> 30 ms for the same CPU).
     options.add_session_config_entry("session.intra_op.allow_spinning", "1")
     options.add_session_config_entry("session.force_spinning_stop", "1")
     options.log_severity_level = 3
@@ -57,3 +100,127 @@ def make_session(path: str | Path, threads: int = DEFAULT_THREADS) -> ort.Infere
             return ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime raises its own exception types for corrupt files
         raise CookstateError(f"onnxruntime cannot load {path}: {exc}") from None
+
+
+@dataclass(frozen=True)
+class Timing:
+    """One candidate's encodes as measured: median wall and process CPU milliseconds."""
+
+    threads: int
+    wall_ms: float
+    cpu_ms: float
+
+
+def pick_threads(timings: Sequence[Timing]) -> int:
+    """The fewest threads whose encode is within WITHIN_FASTEST of the fastest measured."""
+    fastest = min(t.wall_ms for t in timings)
+    return min(t.threads for t in timings if t.wall_ms <= fastest * WITHIN_FASTEST)
+
+
+class EncoderSession:
+    """An image encoder's session at a fixed thread count, or at the count "auto" measures.
+
+    "auto" times a few encodes at 1 and at 2 threads (one session alive at a time, so peak memory is that
+    of one session) and keeps pick_threads' choice. It measures again (`retune`) when the frame path falls
+    behind: LATE_SAMPLES_TO_RETUNE late samples within LATE_WINDOW_S (`late_sample`, called by the run
+    loop), or encodes SLOWDOWN_TO_RETUNE times slower than just after the last tune; never more often than
+    every RETUNE_COOLDOWN_S. A fixed count is never measured.
+    """
+
+    def __init__(
+        self, path: str | Path, threads: int | str, probe: np.ndarray, clock: Callable[[], float] = time.monotonic
+    ):
+        self.path = Path(path)
+        self.setting = check_threads(threads)
+        self.auto = self.setting == AUTO
+        self.timings: tuple[Timing, ...] = ()  # of the last tune
+        self.tune_s = 0.0  # wall seconds spent measuring, start-up and re-checks together
+        self.retunes = 0
+        self._clock = clock
+        self._late: deque[float] = deque()
+        self._recent: deque[float] = deque(maxlen=10)
+        self._baseline: float | None = None
+        self._last_batch = probe
+        self._tuned_at = -float("inf")
+        self.session: ort.InferenceSession | None = None
+        self.threads = 0
+        if self.auto:
+            self._tune(probe)
+        else:
+            self.threads = self.setting
+            self.session = make_session(self.path, self.threads)
+        self.input_name = self.session.get_inputs()[0].name
+
+    def run(self, batch: np.ndarray) -> np.ndarray:
+        started = time.perf_counter()
+        (outputs,) = self.session.run(None, {self.input_name: batch})
+        if self.auto:
+            self._last_batch = batch
+            self._watch(time.perf_counter() - started)
+        return outputs
+
+    def retune(self) -> int:
+        """Measures the candidates again on the last batch encoded and keeps the choice; the count in use."""
+        if self.auto:
+            self.retunes += 1
+            self._tune(self._last_batch)
+        return self.threads
+
+    def late_sample(self) -> None:
+        """The run loop's report that a sample took longer than its tick; re-checks when they pile up."""
+        if not self.auto:
+            return
+        now = self._clock()
+        self._late.append(now)
+        while self._late and self._late[0] < now - LATE_WINDOW_S:
+            self._late.popleft()
+        if len(self._late) >= LATE_SAMPLES_TO_RETUNE:
+            self._retune_if_due()
+
+    def _watch(self, wall_s: float) -> None:
+        self._recent.append(wall_s)
+        if self._baseline is None:
+            if len(self._recent) == 5:
+                self._baseline = statistics.median(self._recent)
+        elif len(self._recent) == self._recent.maxlen:
+            if statistics.median(self._recent) > SLOWDOWN_TO_RETUNE * self._baseline:
+                self._retune_if_due()
+
+    def _retune_if_due(self) -> None:
+        if self._clock() - self._tuned_at >= RETUNE_COOLDOWN_S:
+            self.retune()
+
+    def _tune(self, batch: np.ndarray) -> None:
+        started = time.perf_counter()
+        candidates = [n for n in AUTO_CANDIDATES if n <= usable_cores()] or [1]
+        candidates.sort(key=lambda n: n != self.threads)  # the session in use is timed first, not rebuilt
+        in_use, session, timings = self.threads, self.session, []
+        self.session = None
+        for threads in candidates if len(candidates) > 1 else ():
+            if threads != in_use:
+                session = None  # dropped before the next is built: one session alive at a time
+                session = make_session(self.path, threads)
+            timings.append(_time_encodes(session, threads, batch))
+            in_use = threads
+        chosen = pick_threads(timings) if timings else candidates[0]
+        if chosen != in_use:
+            session = None
+            session = make_session(self.path, chosen)
+        self.session, self.threads, self.timings = session, chosen, tuple(timings)
+        self.tune_s += time.perf_counter() - started
+        self._tuned_at = self._clock()
+        self._late.clear()
+        self._recent.clear()
+        self._baseline = None
+
+
+def _time_encodes(session: ort.InferenceSession, threads: int, batch: np.ndarray) -> Timing:
+    feed = {session.get_inputs()[0].name: batch}
+    session.run(None, feed)  # warm-up
+    walls, cpus = [], []
+    for _ in range(TIMED_RUNS):
+        cpu, wall = time.process_time(), time.perf_counter()
+        session.run(None, feed)
+        walls.append(time.perf_counter() - wall)
+        cpus.append(time.process_time() - cpu)
+    return Timing(threads, round(statistics.median(walls) * 1e3, 2), round(statistics.median(cpus) * 1e3, 2))

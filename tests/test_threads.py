@@ -1,0 +1,175 @@
+"""--threads auto (the default): a measured thread count, recorded, re-checked when the frame path falls behind.
+
+No timings are asserted: what "auto" picks depends on the machine at that moment. What is asserted: it picks a
+count it may pick, records it, gives the scores a fixed count gives, switches sessions without changing them,
+re-checks only when late samples pile up, and refuses a bad value with exit 2.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import cli, make_video
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from benchmarks.mjpeg import MjpegServer, pot_frames
+from cookstate.runtime.errors import CookstateError
+from cookstate.runtime.model import Model
+from cookstate.runtime.preprocess import Region
+from cookstate.runtime.session import (
+    LATE_SAMPLES_TO_RETUNE,
+    LATE_WINDOW_S,
+    RETUNE_COOLDOWN_S,
+    WITHIN_FASTEST,
+    EncoderSession,
+    Timing,
+    pick_threads,
+)
+
+REGIONS = [Region("entire", 10, 10, 200, 180), Region("contents", 60, 50, 120, 100)]
+
+
+def _frame(seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (240, 320, 3), dtype=np.uint8)
+
+
+def test_auto_picks_a_count_it_measured_and_run_json_records_it(tiny_folder, tmp_path):
+    model = Model(tiny_folder, threads="auto")
+    assert model.thread_setting == "auto" and model.threads in (1, 2)
+    timed = {t.threads for t in model._encoder.timings}
+    assert model.threads in timed or timed == set()  # nothing timed only where one core is usable
+    assert all(t.wall_ms > 0 and t.cpu_ms >= 0 for t in model._encoder.timings)
+
+    video = make_video(tmp_path / "v.avi", seconds=1.0)
+    for flag, setting in ((), "auto"), (("--threads", "1"), 1):  # the default is auto
+        out = tmp_path / f"run-{setting}"
+        result = cli("run", tiny_folder, video, "--prompt", "melting:b", "--out", out, *flag)
+        assert result.returncode == 0, result.stderr
+        meta = json.loads((out / "run.json").read_text())
+        assert meta["thread_setting"] == setting and meta["status"] == "complete"
+        assert meta["threads"] in ((1, 2) if setting == "auto" else (1,))
+
+
+@pytest.mark.parametrize("int8", [False, True], ids=["fp32", "int8"])
+def test_auto_and_one_thread_give_the_same_scores(tiny_folder, photos, int8):
+    """onnxruntime's CPU results do not depend on the thread count here (measured: max |Δ| = 0 for the
+    ViT-B-32 fp32 and int8 encoders at 1, 2 and 3 threads), so the scores must be equal, not close."""
+    records = {}
+    for threads in ("auto", "1"):
+        args = ["score", tiny_folder, *photos[:2], "--prompt", "melting:b", "--json", "--threads", threads]
+        result = cli(*args, *(["--int8"] if int8 else []))
+        assert result.returncode == 0, result.stderr
+        records[threads] = [json.loads(line) for line in result.stdout.splitlines()]
+    assert len(records["1"]) == 2 and records["auto"] == records["1"]
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "1.5", "two", "Auto", "", "nan"])
+def test_a_bad_thread_value_is_exit_2_naming_the_flag(tiny_folder, value):
+    result = cli("score", tiny_folder, "x.png", "--prompt", "melting:b", "--threads", value)
+    assert result.returncode == 2
+    assert "argument --threads: must be a whole number ≥ 1 or 'auto'" in result.stderr
+    assert repr(value) in result.stderr and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("value", [0, "2", True, 1.0, None])
+def test_the_python_api_refuses_a_bad_thread_value_before_reading_the_folder(tmp_path, value):
+    with pytest.raises(CookstateError, match="--threads must be a whole number ≥ 1 or 'auto'"):
+        Model(tmp_path / "no-such-folder", threads=value)
+
+
+def test_retune_switches_sessions_without_changing_results(tiny_folder):
+    model = Model(tiny_folder, threads="auto")
+    fixed = Model(tiny_folder, threads=1)
+    before = model.score(_frame(), REGIONS, ["melting:b"])
+    session = model._encoder.session
+    chosen = model.retune()
+    assert chosen == model.threads in (1, 2) and model._encoder.retunes == 1
+    assert model._encoder.session is not session  # measured again: a new session, whichever count won
+    after = model.score(_frame(), REGIONS, ["melting:b"])
+    np.testing.assert_array_equal(after.cos_pos, before.cos_pos)
+    np.testing.assert_array_equal(after.p_pos, before.p_pos)
+    np.testing.assert_array_equal(fixed.score(_frame(), REGIONS, ["melting:b"]).p_pos, before.p_pos)
+
+    session = fixed._encoder.session
+    assert fixed.retune() == 1 and fixed._encoder.session is session  # a fixed count is never re-measured
+
+
+class FakeClock:
+    def __init__(self):
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_late_samples_make_a_recheck_due_only_when_they_pile_up_and_not_too_often(tiny_folder):
+    clock = FakeClock()
+    manifest = json.loads((tiny_folder / "manifest.json").read_text())
+    encoder_file = tiny_folder / manifest["image_encoder"]["fp32"]["file"]
+    side = Model(tiny_folder, threads=1).preprocess.size
+    probe = np.zeros((1, 3, side, side), np.float32)
+    sessions = EncoderSession(encoder_file, "auto", probe, clock=clock)
+
+    clock.now += RETUNE_COOLDOWN_S + 1
+    for _ in range(LATE_SAMPLES_TO_RETUNE - 1):  # too few
+        sessions.late_sample()
+    assert sessions.retunes == 0
+    clock.now += LATE_WINDOW_S + 1  # those fall out of the window
+    sessions.late_sample()
+    assert sessions.retunes == 0
+    for _ in range(LATE_SAMPLES_TO_RETUNE - 1):  # now enough within the window
+        sessions.late_sample()
+    assert sessions.retunes == 1 and sessions.threads in (1, 2)
+
+    for _ in range(3 * LATE_SAMPLES_TO_RETUNE):  # within the cooldown: no second re-check
+        sessions.late_sample()
+    clock.now += RETUNE_COOLDOWN_S / 2
+    for _ in range(LATE_SAMPLES_TO_RETUNE):
+        sessions.late_sample()
+    assert sessions.retunes == 1
+    clock.now += RETUNE_COOLDOWN_S / 2 + 1
+    for _ in range(LATE_SAMPLES_TO_RETUNE):
+        sessions.late_sample()
+    assert sessions.retunes == 2
+
+    fixed = EncoderSession(encoder_file, 2, probe, clock=clock)
+    for _ in range(10 * LATE_SAMPLES_TO_RETUNE):
+        fixed.late_sample()
+    assert fixed.retunes == 0 and fixed.threads == 2 and fixed.timings == ()
+
+
+timings_ms = st.floats(min_value=0.1, max_value=1e4, allow_nan=False)
+
+
+@settings(max_examples=200, deadline=None)
+@given(one=timings_ms, two=timings_ms)
+def test_the_rule_takes_the_fewest_threads_within_ten_percent_of_the_fastest(one, two):
+    chosen = pick_threads([Timing(1, one, one), Timing(2, two, 2 * two)])
+    fastest = min(one, two)
+    walls = {1: one, 2: two}
+    assert walls[chosen] <= fastest * WITHIN_FASTEST  # never more than 10 % slower than the best
+    assert chosen == (1 if one <= fastest * WITHIN_FASTEST else 2)  # the extra thread must buy > 10 %
+
+
+def test_a_live_run_reports_its_late_samples_to_the_model(tiny_folder, tmp_path):
+    """At 1000 Hz every sample takes longer than its 1 ms tick, so the run loop reports each one late."""
+    from cookstate.runtime.run import record_series
+    from cookstate.runtime.sources import VideoSource
+
+    class CountingModel(Model):
+        late = 0
+
+        def late_sample(self) -> None:
+            CountingModel.late += 1
+            super().late_sample()
+
+    model = CountingModel(tiny_folder, threads="auto")
+    with MjpegServer(pot_frames(320, 240, count=10), fps=30) as camera:
+        with VideoSource(camera.url, rate_hz=1000, live=True) as source:
+            result = record_series(model, source, REGIONS, ["melting:b"], tmp_path / "run", timeout_s=1.5)
+    assert result.status == "timeout" and result.samples >= 5
+    assert CountingModel.late >= result.samples - 1
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["threads"] == model.threads
