@@ -42,6 +42,12 @@ def pytest_addoption(parser):
         help="CI gate: fail when runtime int8, 2 regions, 2 threads is under this many frames/s (default 10)",
     )
     group.addoption(
+        "--bench-guest-seconds",
+        type=float,
+        default=30.0,
+        help="seconds per configuration and load of the live 10 Hz guest runs (default 30; CI: 5)",
+    )
+    group.addoption(
         "--bench-rss-frames",
         type=int,
         default=20,
@@ -68,6 +74,7 @@ def bench_settings(pytestconfig) -> dict:
         "cold_runs": pytestconfig.getoption("bench_cold_runs"),
         "rss_frames": pytestconfig.getoption("bench_rss_frames"),
         "gate_fps": pytestconfig.getoption("bench_gate_fps"),
+        "guest_seconds": pytestconfig.getoption("bench_guest_seconds"),
     }
     for key, value in settings.items():
         if value < (0 if key in ("warmup", "breakdown_frames") else 1):

@@ -99,3 +99,32 @@ def contention(before: dict, after: dict) -> dict:
         if total > 0:
             result["others_busy_pct"] = round(max(0.0, (busy - own * hz) / total) * 100, 1)
     return result
+
+
+_MATMUL_PROBE = """
+import sys, time
+import numpy as np
+size, seconds = 512, float(sys.argv[1])
+a = np.random.default_rng(0).standard_normal((size, size)).astype(np.float32)
+a @ a
+runs, started = 0, time.perf_counter()
+while time.perf_counter() - started < seconds:
+    a @ a
+    runs += 1
+print(2 * size**3 * runs / (time.perf_counter() - started) / 1e9)
+"""
+
+
+def machine_speed(seconds: float = 0.3) -> float | None:
+    """The machine's speed now: GFLOP/s of a one-thread float32 512x512 matmul in a fresh process. These
+    shared machines swing by 2-3x within an hour, so each timing is reported beside this reading."""
+    import subprocess
+
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", _MATMUL_PROBE, str(seconds)], capture_output=True, text=True, env=env, timeout=60
+        )
+        return round(float(done.stdout.strip()), 1)
+    except (subprocess.SubprocessError, ValueError):
+        return None

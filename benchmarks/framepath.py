@@ -133,7 +133,7 @@ class ReferencePath:
 
     engine = "torch"
 
-    def __init__(self, video: str | Path, threads: int = 2, text_embeddings=None, seed: int = 0):
+    def __init__(self, video: str | Path | None, threads: int = 2, text_embeddings=None, seed: int = 0):
         from collections import deque
 
         import cv2
@@ -160,19 +160,24 @@ class ReferencePath:
         self.boxes = [(x, y, x + w, y + h) for _name, (x, y, w, h) in region_boxes()]
         self.sma = [[deque(maxlen=WINDOW) for _ in PROMPTS] for _ in self.boxes]
         self.detected = [[None for _ in PROMPTS] for _ in self.boxes]
-        self.capture = cv2.VideoCapture(str(video))
-        if not self.capture.isOpened():
-            raise RuntimeError(f"OpenCV cannot open {video}")
+        self.capture = None  # without a video, frames come through score() (benchmarks.guest: a live source)
+        if video is not None:
+            self.capture = cv2.VideoCapture(str(video))
+            if not self.capture.isOpened():
+                raise RuntimeError(f"OpenCV cannot open {video}")
         self.frames = 0
         self.events = 0
         self.last_p_pos = None
 
     def step(self) -> None:
-        cv2, torch = self._cv2, self._torch
         ok, bgr = self.capture.read()
         if not ok:
             raise StopIteration
-        t = self.frames / RATE_HZ
+        self.score(bgr, self.frames / RATE_HZ)
+
+    def score(self, bgr, t: float) -> None:
+        """One frame already decoded (BGR): crops, preprocess, encode, softmax, SMA."""
+        cv2, torch = self._cv2, self._torch
         image = self._Image.fromarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
         batch = torch.stack([self.preprocess(image.crop(box)) for box in self.boxes])
         with torch.no_grad():
@@ -234,7 +239,8 @@ class ReferencePath:
         return stages
 
     def close(self) -> None:
-        self.capture.release()
+        if self.capture is not None:
+            self.capture.release()
 
 
 def _vm_hwm_mb() -> float | None:

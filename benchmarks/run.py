@@ -1,7 +1,9 @@
 """One command for the whole benchmark: pytest-benchmark run + JSON summary + markdown table.
 
-    python -m benchmarks.run                 # full: 200 frames per configuration, 3 cold starts each
-    python -m benchmarks.run --ci            # CI: 30 frames, 1 cold start; fails under 10 fps (int8, 2t)
+    python -m benchmarks.run                 # full: 200 frames per configuration, 3 cold starts each,
+                                             # 30 s per live 10 Hz guest run (benchmarks/guest.py)
+    python -m benchmarks.run --ci            # CI: 30 frames, 1 cold start, 5 s guest runs; fails under 10 fps
+                                             # (int8, 2t)
     python -m benchmarks.run --frames 100 --out /tmp/bench.json [-- -k int8]
 
 Run from the repository root. Writes SUMMARY.json, SUMMARY.md and the raw pytest-benchmark JSON
@@ -27,7 +29,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m benchmarks.run", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--ci", action="store_true", help="short form: 30 frames, 1 cold start, 10 breakdown frames")
+    parser.add_argument(
+        "--ci", action="store_true", help="short form: 30 frames, 1 cold start, 10 breakdown frames, 5 s guest runs"
+    )
     parser.add_argument("--frames", type=int, help="timed frames per configuration (default 200; --ci 30)")
     parser.add_argument(
         "--cold-runs", type=int, help="fresh processes per cold-start configuration (default 3; --ci 1)"
@@ -45,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     frames = args.frames or (30 if args.ci else 200)
     cold_runs = args.cold_runs or (1 if args.ci else 3)
     breakdown = 10 if args.ci else 30
+    guest_seconds = 5 if args.ci else 30  # benchmarks.guest: per configuration and load
     raw = args.out.with_suffix(".raw.json")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if raw.exists():
@@ -63,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
             f"--bench-cold-runs={cold_runs}",
             f"--bench-breakdown-frames={breakdown}",
             f"--bench-gate-fps={args.gate_fps}",
+            f"--bench-guest-seconds={guest_seconds}",
             "--benchmark-columns=min,median,mean,max,rounds",
             "--benchmark-sort=fullname",
             *extra,

@@ -118,6 +118,7 @@ def summarize(raw: dict) -> dict:
         "breakdown_ms": results.get("breakdown_ms", {}),
         "reference_check": results.get("reference_check"),
         "paired_speedup": results.get("paired_speedup"),
+        "guest": results.get("guest"),  # benchmarks/guest.py: CPU per sample and loaded throughput at 10 Hz
     }
     summary["targets"] = targets(summary)
     gate_row = ordered.get(GATE["config"], {})
@@ -326,6 +327,10 @@ def markdown(summary: dict) -> str:
             f"speed-up {paired['speedup_of_medians']}x (median of per-frame ratios "
             f"{paired['median_of_pair_ratios']}x).",
         ]
+    if summary.get("guest"):
+        from .guest import markdown as guest_markdown
+
+        lines += ["", *guest_markdown(summary["guest"]).rstrip("\n").replace("## ", "### ", 1).split("\n")]
     lines += ["", "| target | measured | met |", "|---|---|---|"]
     for row in summary["targets"]:
         met = {True: "yes", False: "**no**", None: "–"}[row["met"]]
