@@ -25,7 +25,7 @@ from .errors import CookstateError
 
 AUTO = "auto"
 DEFAULT_THREADS = AUTO
-AUTO_CANDIDATES = (1, 2)  # timed in this order at start-up; the last one timed is kept when it wins, not rebuilt
+AUTO_CANDIDATES = (1, 2)
 UNMEASURED_AUTO_THREADS = 2
 # The fewest threads whose encode is within this factor of the fastest: a second thread costs 15-55 % more
 # CPU per encode (measured here), so it must buy more than 10 % of speed; this is also the issue's bound.
@@ -120,11 +120,10 @@ def pick_threads(timings: Sequence[Timing]) -> int:
 class EncoderSession:
     """An image encoder's session at a fixed thread count, or at the count "auto" measures.
 
-    "auto" times a few encodes at 1 and at 2 threads (one session alive at a time, so peak memory is that
-    of one session) and keeps pick_threads' choice. It measures again (`retune`) when the frame path falls
-    behind: LATE_SAMPLES_TO_RETUNE late samples within LATE_WINDOW_S (`late_sample`, called by the run
-    loop), or encodes SLOWDOWN_TO_RETUNE times slower than just after the last tune; never more often than
-    every RETUNE_COOLDOWN_S. A fixed count is never measured.
+    "auto" times a few encodes at 1 and at 2 threads, in turns, and keeps pick_threads' choice. It measures
+    again (`retune`) when the frame path falls behind: LATE_SAMPLES_TO_RETUNE late samples within
+    LATE_WINDOW_S (`late_sample`, called by the run loop), or encodes SLOWDOWN_TO_RETUNE times slower than
+    just after the last tune; never more often than every RETUNE_COOLDOWN_S. A fixed count is never measured.
     """
 
     def __init__(
@@ -193,20 +192,16 @@ class EncoderSession:
     def _tune(self, batch: np.ndarray) -> None:
         started = time.perf_counter()
         candidates = [n for n in AUTO_CANDIDATES if n <= usable_cores()] or [1]
-        candidates.sort(key=lambda n: n != self.threads)  # the session in use is timed first, not rebuilt
-        in_use, session, timings = self.threads, self.session, []
-        self.session = None
-        for threads in candidates if len(candidates) > 1 else ():
-            if threads != in_use:
-                session = None  # dropped before the next is built: one session alive at a time
-                session = make_session(self.path, threads)
-            timings.append(_time_encodes(session, threads, batch))
-            in_use = threads
-        chosen = pick_threads(timings) if timings else candidates[0]
-        if chosen != in_use:
-            session = None
-            session = make_session(self.path, chosen)
-        self.session, self.threads, self.timings = session, chosen, tuple(timings)
+        # Every candidate alive while they are timed (memory peaks at two sessions for about a second):
+        # rebuilding the winner afterwards would add a build (0.3 s int8, 1 s fp32) to start-up.
+        sessions = {self.threads: self.session} if self.session is not None else {}
+        for threads in candidates:
+            if threads not in sessions:
+                sessions[threads] = make_session(self.path, threads)
+        timings = _time_encodes(sessions, batch) if len(candidates) > 1 else []
+        self.threads = pick_threads(timings) if timings else candidates[0]
+        self.session, self.timings = sessions[self.threads], tuple(timings)
+        sessions.clear()  # the others go now
         self.tune_s += time.perf_counter() - started
         self._tuned_at = self._clock()
         self._late.clear()
@@ -214,13 +209,20 @@ class EncoderSession:
         self._baseline = None
 
 
-def _time_encodes(session: ort.InferenceSession, threads: int, batch: np.ndarray) -> Timing:
-    feed = {session.get_inputs()[0].name: batch}
-    session.run(None, feed)  # warm-up
-    walls, cpus = [], []
+def _time_encodes(sessions: dict[int, ort.InferenceSession], batch: np.ndarray) -> list[Timing]:
+    """Median wall and process CPU per encode of each session, timed in turns so drift hits all alike."""
+    feeds = {n: {session.get_inputs()[0].name: batch} for n, session in sessions.items()}
+    for n, session in sessions.items():
+        session.run(None, feeds[n])  # warm-up: a session's first run allocates
+    walls: dict[int, list[float]] = {n: [] for n in sessions}
+    cpus: dict[int, list[float]] = {n: [] for n in sessions}
     for _ in range(TIMED_RUNS):
-        cpu, wall = time.process_time(), time.perf_counter()
-        session.run(None, feed)
-        walls.append(time.perf_counter() - wall)
-        cpus.append(time.process_time() - cpu)
-    return Timing(threads, round(statistics.median(walls) * 1e3, 2), round(statistics.median(cpus) * 1e3, 2))
+        for n, session in sessions.items():
+            cpu, wall = time.process_time(), time.perf_counter()
+            session.run(None, feeds[n])
+            walls[n].append(time.perf_counter() - wall)
+            cpus[n].append(time.process_time() - cpu)
+    return [
+        Timing(n, round(statistics.median(walls[n]) * 1e3, 2), round(statistics.median(cpus[n]) * 1e3, 2))
+        for n in sorted(sessions)
+    ]

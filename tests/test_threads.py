@@ -80,18 +80,26 @@ def test_the_python_api_refuses_a_bad_thread_value_before_reading_the_folder(tmp
         Model(tmp_path / "no-such-folder", threads=value)
 
 
-def test_retune_switches_sessions_without_changing_results(tiny_folder):
+def test_retune_switches_sessions_without_changing_results(tiny_folder, monkeypatch):
+    import cookstate.runtime.session as session_module
+
     model = Model(tiny_folder, threads="auto")
     fixed = Model(tiny_folder, threads=1)
     before = model.score(_frame(), REGIONS, ["melting:b"])
-    session = model._encoder.session
-    chosen = model.retune()
-    assert chosen == model.threads in (1, 2) and model._encoder.retunes == 1
-    assert model._encoder.session is not session  # measured again: a new session, whichever count won
-    after = model.score(_frame(), REGIONS, ["melting:b"])
-    np.testing.assert_array_equal(after.cos_pos, before.cos_pos)
-    np.testing.assert_array_equal(after.p_pos, before.p_pos)
+    for _ in range(2):  # 1 -> 2 -> 1 or 2 -> 1 -> 2: the rule is made to pick the count not in use
+        in_use, session = model.threads, model._encoder.session
+        monkeypatch.setattr(session_module, "pick_threads", lambda timings, other=3 - in_use: other)
+        assert model.retune() == 3 - in_use == model.threads
+        assert model._encoder.session is not session and {t.threads for t in model._encoder.timings} == {1, 2}
+        after = model.score(_frame(), REGIONS, ["melting:b"])
+        np.testing.assert_array_equal(after.cos_pos, before.cos_pos)
+        np.testing.assert_array_equal(after.p_pos, before.p_pos)
+    assert model._encoder.retunes == 2
     np.testing.assert_array_equal(fixed.score(_frame(), REGIONS, ["melting:b"]).p_pos, before.p_pos)
+
+    monkeypatch.undo()  # the real rule: whichever count it keeps, the scores stay the same
+    assert model.retune() in (1, 2)
+    np.testing.assert_array_equal(model.score(_frame(), REGIONS, ["melting:b"]).p_pos, before.p_pos)
 
     session = fixed._encoder.session
     assert fixed.retune() == 1 and fixed._encoder.session is session  # a fixed count is never re-measured
