@@ -12,8 +12,8 @@ from pathlib import Path
 from typing import Iterator
 
 from .errors import CookstateError
-from .rosimage import IMAGE_TYPES, check_supported, normalise_type, stamp_ns, to_bgr
-from .sampling import DEFAULT_RATE_HZ, TickRule
+from .rosimage import IMAGE_TYPES, normalise_type, stamp_ns, to_bgr
+from .sampling import DEFAULT_RATE_HZ, StampClock, TickRule
 
 INSTALL_HINT = 'pip install "cookstate[ros]"'
 
@@ -108,12 +108,12 @@ class BagSource:
             raise
         except Exception as exc:
             raise CookstateError(f"cannot read bag {self.source}, topic {self.topic}: {exc}") from None
-        check_supported(self.message_type, message, self.topic)
-        image = to_bgr(self.message_type, message, self.topic)
+        image = to_bgr(self.message_type, message, self.topic)  # refuses an encoding it cannot read
         self.height, self.width = image.shape[:2]
         header_ns = stamp_ns(message.header)
         self.clock = "header.stamp" if header_ns != 0 else "receive time"
         self.first_stamp_ns = header_ns if header_ns != 0 else receive_ns
+        self.dropped: dict[str, int] = {}
 
     def describe(self) -> dict:
         """What run.json records so that an event maps back to robot time."""
@@ -126,6 +126,7 @@ class BagSource:
             "clock": self.clock,
             "first_stamp_ns": self.first_stamp_ns,
             "first_stamp": self.first_stamp_ns / 1e9,
+            **({"dropped": self.dropped} if self.dropped else {}),
         }
 
     def expected_samples(self) -> int | None:
@@ -141,27 +142,40 @@ class BagSource:
                 "using the bag's receive times",
                 file=sys.stderr,
             )
-        ticks = TickRule(self.rate_hz)
+        clock = StampClock(self.rate_hz)
         index = -1
         messages = self._messages()
-        while True:
-            try:
-                receive_ns, message = next(messages)
-            except StopIteration:
-                break
-            except Exception as exc:  # a truncated or corrupt bag: what was read so far stays valid
-                self.ended_early = True
-                raise CookstateError(
-                    f"bag {self.source} is damaged after {self.frames_read} messages on {self.topic}: {exc}"
-                ) from None
-            index += 1
-            self.frames_read = index + 1
-            moment = stamp_ns(message.header) if self.clock == "header.stamp" else receive_ns
-            t = (moment - self.first_stamp_ns) / 1e9  # integers first: nothing lost to epoch-sized floats
-            if not ticks.keep(t):
-                continue
-            image = to_bgr(self.message_type, message, self.topic)
-            yield SampledFrame(t=round(t, 6), index=index, image=image)
+        try:
+            while True:
+                try:
+                    receive_ns, message = next(messages)
+                except StopIteration:
+                    break
+                except Exception as exc:  # a truncated or corrupt bag: what was read so far stays valid
+                    self.ended_early = True
+                    raise CookstateError(
+                        f"bag {self.source} is damaged after {self.frames_read} messages on {self.topic}: {exc}"
+                    ) from None
+                index += 1
+                self.frames_read = index + 1
+                t = clock.offer(stamp_ns(message.header), receive_ns)  # before decoding: unkept frames cost none
+                if t is None:
+                    continue
+                try:
+                    image = to_bgr(self.message_type, message, self.topic)
+                except CookstateError as exc:
+                    raise CookstateError(f"bag {self.source}, message {index} (t={t:.3f} s): {exc}") from None
+                yield SampledFrame(t=t, index=index, image=image)
+        finally:
+            counts = {"zero_stamps": clock.zero_stamps, "backwards": clock.backwards}
+            self.dropped = {what: count for what, count in counts.items() if count}
+            if self.dropped:
+                said = {"zero_stamps": "with a zero header stamp", "backwards": "stamped before the frame kept last"}
+                print(
+                    f"cookstate: warning: bag {self.source}, topic {self.topic}: dropped messages: "
+                    + ", ".join(f"{count} {said[what]}" for what, count in self.dropped.items()),
+                    file=sys.stderr,
+                )
 
     def close(self) -> None:
         reader = getattr(self, "_reader", None)

@@ -70,10 +70,12 @@ def write_bag(
     pad: int = 0,
     zero_stamps: bool = False,
     extra_topics: Iterable[tuple[str, str | None]] = (),
+    header_stamps: dict[int, int] | None = None,
 ) -> Path:
     """Writes `frames` (stamp_ns, BGR) to one image topic; the receive time is the stamp plus 5 ms.
 
     `extra_topics`: more image topics (name, compressed format or None) carrying the same frames.
+    `header_stamps`: {frame number: header stamp} where the header says otherwise than the receive time.
     Returns what a user passes to cookstate: the .bag, the ROS 2 folder, or the bare .mcap file."""
     typestore = _typestore(kind)
     topics = [(topic, compressed), *extra_topics]
@@ -92,9 +94,10 @@ def write_bag(
         for name, fmt in topics:
             msgtype = "sensor_msgs/msg/CompressedImage" if fmt is not None else "sensor_msgs/msg/Image"
             connections.append((writer.add_connection(name, msgtype, typestore=typestore), msgtype, fmt))
-        for stamp, image in frames:
+        for number, (stamp, image) in enumerate(frames):
+            header = 0 if zero_stamps else (header_stamps or {}).get(number, stamp)
             for connection, msgtype, fmt in connections:
-                message = image_message(typestore, kind, 0 if zero_stamps else stamp, image, encoding, fmt, pad)
+                message = image_message(typestore, kind, header, image, encoding, fmt, pad)
                 writer.write(connection, stamp + 5_000_000, serialize(message, msgtype))
     if kind == "mcap-file":
         folder = path.with_suffix("")

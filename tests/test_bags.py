@@ -206,6 +206,19 @@ def test_zero_stamps_fall_back_to_receive_time_with_one_warning(tiny_folder, fra
     assert read_series(tmp_path / "z").get("full", "melting:b").t.size == 30
 
 
+def test_zero_and_backward_stamps_mid_bag_are_dropped_counted_and_said(tiny_folder, frames, tmp_path):
+    odd = {9: 0, 21: frames[5][0]}  # on ticks 0.3 s and 0.7 s: a zero stamp, and one from before the frame kept last
+    bag = write_bag(tmp_path / "odd.bag", frames, "ros1", header_stamps=odd)
+    result = cli("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / "o")
+    assert result.returncode == 0, result.stderr
+    assert "dropped messages: 1 with a zero header stamp, 1 stamped before the frame kept last" in result.stderr
+    meta = json.loads((tmp_path / "o" / "run.json").read_text())
+    assert meta["dropped"] == {"zero_stamps": 1, "backwards": 1}
+    times = read_series(tmp_path / "o").get("full", "melting:b").t.tolist()
+    assert len(times) == 30 and times == sorted(times)
+    assert 0.3 not in times and 0.333333 in times and 0.7 not in times and 0.733333 in times  # the next frames serve
+
+
 def test_a_topic_given_for_a_video_is_refused(tiny_folder, video, tmp_path):
     result = cli("run", tiny_folder, video, *PROMPTS, "--topic", TOPIC, "--out", tmp_path / "o")
     assert result.returncode == 2 and "--topic" in result.stderr and "not a bag" in result.stderr
@@ -291,6 +304,10 @@ def test_evaluate_plans_take_bags_with_a_topic_key(tiny_folder, bags, tmp_path):
     )
     result = cli("evaluate", plan, "--out", tmp_path / "e", "--json")
     assert result.returncode == 0, result.stderr
+    assert result.stderr.count("scoring ") == 3
+    again = cli("evaluate", plan, "--out", tmp_path / "e", "--json")
+    assert again.returncode == 0 and "scoring " not in again.stderr  # every bag's series is reused
+    assert json.loads(again.stdout) == json.loads(result.stdout)
     rows = json.loads(result.stdout)
     assert {r["video"] for r in rows} == {"ros2", "raw"}
     meta = json.loads((tmp_path / "e" / "unknown-2" / "run.json").read_text())
