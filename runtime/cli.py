@@ -544,6 +544,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except OSError as exc:  # a full disk or a vanished folder mid-run: run.json has recorded it where it could
+        where = f" ({exc.filename})" if exc.filename else ""
+        print(f"cookstate: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -195,7 +195,7 @@ def _reusable(folder: Path, model, video: Video, plan: EvaluationPlan) -> bool:
         and meta.get("model") == model.model_id
         and meta.get("precision") == model.precision
         and meta.get("video") == str(video.path)
-        and meta.get("topic") == video.topic
+        and (video.topic is None or meta.get("topic") == video.topic)  # None: the bag's only image topic
         and meta.get("rate_hz") == plan.rate_hz
         and meta.get("regions") == {r.name: r.box for r in plan.regions}
         and list(meta.get("prompts", {})) == plan.prompts

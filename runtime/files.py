@@ -103,6 +103,8 @@ def _read(path: Path, what: str, missing: str, parse) -> Any:
         raise CookstateError(f"{what} {path} is not UTF-8 text: {exc}") from None
     except (ValueError, RecursionError) as exc:  # the decoders' errors are ValueErrors; so is a 5000-digit number
         raise CookstateError(f"{what} {path} is not valid {kind}: {exc}") from None
+    except OSError as exc:  # a parent that is a file, no permission, an I/O error
+        raise CookstateError(f"{what} {path} cannot be read: {exc.strerror or exc}") from None
     found = _non_finite_key(data)
     if found:
         raise CookstateError(f"{what} {path}: {found[0]!r} is {found[1]}; numbers must be finite")

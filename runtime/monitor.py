@@ -1,12 +1,12 @@
 """What a long-running watcher keeps between frames: armed or paused, t since arming, SMAs, detections.
 
 The ROS node is a thin adapter over this (no ROS here): it offers each message's stamp, feeds the frames
-the tick rule keeps, and can be re-armed, paused and reconfigured between a robot's actions.
+the tick rule keeps, and can be re-armed, paused, re-aimed and reconfigured between a robot's actions.
 
 monitor = Monitor(model, recognizers, regions, prompts, rate_hz=10, window=10)
-t = monitor.offer(stamp_ns)                  # None: not a tick, or paused
-if t is not None:
-    sample = monitor.feed(t, frame_bgr)      # sample.scores, sample.sma [region, prompt], sample.events
+ticket = monitor.offer(stamp_ns, received_ns)    # None: not a tick, or paused
+if ticket is not None:
+    sample = monitor.feed(ticket, frame_bgr)     # None when re-armed or paused since the offer
 """
 
 from __future__ import annotations
@@ -20,10 +20,21 @@ import numpy as np
 from .errors import CookstateError
 from .model import FrameScores
 from .preprocess import Region
-from .prompts import PromptPair, prompt_label
+from .prompts import PromptPair
 from .recognizer import Event, Recognizer, Watcher
-from .sampling import DEFAULT_RATE_HZ, TickRule
+from .sampling import DEFAULT_RATE_HZ, StampClock, check_rate
 from .series import DEFAULT_WINDOW, RollingMean, check_window
+
+RESTART_AFTER_S = 1.0  # stamps that jump back further than this restart t (a recording played again)
+
+
+@dataclass(frozen=True)
+class Ticket:
+    """A frame the tick rule kept: valid only within the arming (generation) it was offered in."""
+
+    generation: int
+    t: float
+    stamp_ns: int
 
 
 @dataclass
@@ -32,6 +43,7 @@ class Sample:
     stamp_ns: int
     scores: FrameScores
     sma: np.ndarray  # [region, prompt], trailing mean over `window` samples since arming
+    watcher: Watcher  # the configuration that scored it (a reload may swap the monitor's since)
     events: list[Event] = field(default_factory=list)
 
 
@@ -46,73 +58,79 @@ class Monitor:
         window: int = DEFAULT_WINDOW,
     ):
         self.model = model
-        self.rate_hz = TickRule(rate_hz).rate_hz
+        self.rate_hz = check_rate(rate_hz)
         self.window = check_window(window)
         self._lock = threading.RLock()  # frames arrive on one thread, control calls on others
-        self.armed = True
+        self._generation = 0
+        self._frame_size: tuple[int, int] | None = None
         self.configure(recognizers, regions, prompts)
 
     # -- control -----------------------------------------------------------------------------------
     def configure(
         self, recognizers: Sequence[Recognizer], regions: Sequence[Region], prompts: Sequence[str | PromptPair] = ()
     ) -> None:
-        """Replace what is watched (and re-arm); on any error the previous configuration stays."""
+        """Replace what is watched, and arm; on any error the previous configuration stays."""
         watcher = Watcher(self.model, recognizers, regions, prompts)  # validates names, prompts, models
-        for recognizer in watcher.recognizers:
-            recognizer.reset()
         with self._lock:
+            if self._frame_size is not None:
+                for region in watcher.regions:
+                    region.check_inside(*self._frame_size)
             self.watcher = watcher
-            self._restart()
+            self._arm()
 
     def arm(self) -> None:
         """Clear SMAs and detections; t starts again at the next frame."""
         with self._lock:
-            for recognizer in self.watcher.recognizers:
-                recognizer.reset()
-            self._restart()
-            self.armed = True
+            self._arm()
 
     def pause(self) -> None:
         with self._lock:
             self.armed = False
+            self._generation += 1  # a frame offered before the pause is not scored after it
 
     def reaim(self, name: str, box: Region) -> None:
-        """Move region `name` (same name, new box); SMAs go on, as the lab's node does when it re-crops."""
+        """Move region `name` to a new box (SMAs go on); a box outside the last frame is refused, the old kept."""
         with self._lock:
             names = [r.name for r in self.watcher.regions]
             if name not in names:
                 raise CookstateError(f"there is no region {name!r} to re-aim; regions: {', '.join(names)}")
-            self.watcher.regions[names.index(name)] = Region(name, box.x, box.y, box.w, box.h)
+            moved = Region(name, box.x, box.y, box.w, box.h)
+            width, height = self._frame_size or (moved.x + moved.w, moved.y + moved.h)  # shape checks only
+            moved.check_inside(width, height)
+            self.watcher.regions[names.index(name)] = moved
             for recognizer in self.watcher.recognizers:
                 if recognizer.region == name:
-                    recognizer.box = box.box
+                    recognizer.box = moved.box
 
-    def _restart(self) -> None:
-        self._ticks = TickRule(self.rate_hz)
-        self._first_stamp_ns: int | None = None
-        labels = [prompt_label(p) for p in self.watcher.prompts]
-        self._means = [[RollingMean(self.window) for _ in labels] for _ in self.watcher.regions]
+    def _arm(self) -> None:
+        for recognizer in self.watcher.recognizers:
+            recognizer.reset()
+        self.clock = StampClock(self.rate_hz, restart_after_s=RESTART_AFTER_S)
+        self._means = [[RollingMean(self.window) for _ in self.watcher.prompts] for _ in self.watcher.regions]
+        self._generation += 1
+        self.armed = True
 
     # -- frames ------------------------------------------------------------------------------------
-    def offer(self, stamp_ns: int) -> float | None:
-        """t in seconds since the first frame after arming, when this stamp is to be scored; else None."""
+    def offer(self, stamp_ns: int, received_ns: int) -> Ticket | None:
+        """A ticket when this frame is to be scored (the tick rule on its stamp, before any decode); else None."""
         with self._lock:
             if not self.armed:
                 return None
-            if self._first_stamp_ns is None:
-                self._first_stamp_ns = int(stamp_ns)
-            t = (int(stamp_ns) - self._first_stamp_ns) / 1e9
-            return round(t, 6) if self._ticks.keep(t) else None
+            t = self.clock.offer(stamp_ns, received_ns)
+            return None if t is None else Ticket(self._generation, t, stamp_ns or received_ns)
 
-    def feed(self, t: float, frame_bgr: np.ndarray, stamp_ns: int = 0) -> Sample:
+    def feed(self, ticket: Ticket, frame_bgr: np.ndarray) -> Sample | None:
+        """Scores the frame; None when the monitor was re-armed, reconfigured or paused since its offer."""
         with self._lock:
-            watcher = self.watcher
-            events = watcher.feed(t, frame_bgr)
-            scores = watcher.last_scores
+            if ticket.generation != self._generation or not self.armed:
+                return None
+            events = self.watcher.feed(ticket.t, frame_bgr)
+            self._frame_size = (frame_bgr.shape[1], frame_bgr.shape[0])
+            scores = self.watcher.last_scores
             sma = np.array(
-                [[mean.add(float(v)) for mean, v in zip(row, values)] for row, values in zip(self._means, scores.p_pos)]
+                [[m.add(float(v)) for m, v in zip(row, values)] for row, values in zip(self._means, scores.p_pos)]
             )
-            return Sample(t=t, stamp_ns=stamp_ns, scores=scores, sma=sma, events=events)
+            return Sample(ticket.t, ticket.stamp_ns, scores, sma, self.watcher, events)
 
     @property
     def regions(self) -> list[Region]:

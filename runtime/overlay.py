@@ -6,46 +6,41 @@ One drawing for the ROS node's ~debug_image and `cookstate run --overlay out.mp4
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
 
 import cv2
 import numpy as np
 
 from .errors import CookstateError
-from .preprocess import Region
-from .recognizer import Recognizer
+from .recognizer import Watcher
 
 _BOX, _FIRED, _TEXT = (255, 200, 0), (0, 0, 255), (255, 255, 255)
 
 
-def draw_overlay(
-    frame_bgr: np.ndarray,
-    t: float,
-    regions: Sequence[Region],
-    recognizers: Sequence[Recognizer],
-    p_pos: dict[tuple[str, str], float],
-    sma: dict[tuple[str, str], float],
-    semantic: bool = True,
-) -> np.ndarray:
-    """A copy of the frame with the drawing; `p_pos` and `sma` are keyed by (region, prompt)."""
+def draw_overlay(frame_bgr: np.ndarray, t: float, watcher: Watcher, sma: np.ndarray) -> np.ndarray:
+    """A copy of the frame with the drawing of the watcher's last frame: each recogniser's P(positive) and its own
+    SMA (raw value if discrete) beside its threshold; without recognisers, every prompt's P(positive) and `sma`
+    ([region, prompt], the run's window)."""
     image = frame_bgr.copy()
-    fired = {r.region for r in recognizers if r.detected_at is not None}
-    for region in regions:
+    scores = watcher.last_scores
+    fired = {r.region for r in watcher.recognizers if r.detected_at is not None}
+    for region in watcher.regions:
         colour = _FIRED if region.name in fired else _BOX
         cv2.rectangle(image, (region.x, region.y), (region.x + region.w - 1, region.y + region.h - 1), colour, 2)
         cv2.putText(image, region.name, (region.x + 4, region.y + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1)
-    lines = [f"t={t:.2f} s" + ("" if semantic else "  RANDOM WEIGHTS: not recognition")]
-    for recognizer in recognizers:
-        key = (recognizer.region, recognizer.prompt)
-        line = (
-            f"{recognizer.prompt}@{recognizer.region}: p={p_pos.get(key, float('nan')):.3f} "
-            f"sma={sma.get(key, float('nan')):.3f} thr={recognizer.threshold:.3f}"
-        )
+    lines = [f"t={t:.2f} s" + ("" if watcher.model.semantic else "  RANDOM WEIGHTS: not recognition")]
+    for recognizer, value in zip(watcher.recognizers, watcher.last_values):
+        p_pos = scores.p_pos[scores.regions.index(recognizer.region), scores.prompts.index(recognizer.prompt)]
+        smoothing = "raw" if recognizer.discrete else f"sma{recognizer.window}"
+        line = f"{recognizer.prompt}@{recognizer.region}: p={p_pos:.3f} {smoothing}={value:.3f}"
+        line += f" thr={recognizer.threshold:.3f}"
         if recognizer.detected_at is not None:
             line += f"  CHANGED at {recognizer.detected_at:.2f} s"
         lines.append(line)
-    if not recognizers:
-        lines += [f"{p}@{r}: p={v:.3f} sma={sma.get((r, p), float('nan')):.3f}" for (r, p), v in p_pos.items()]
+    if not watcher.recognizers:
+        for r, region in enumerate(scores.regions):
+            lines += [
+                f"{p}@{region}: p={scores.p_pos[r, k]:.3f} sma={sma[r, k]:.3f}" for k, p in enumerate(scores.prompts)
+            ]
     for number, line in enumerate(lines):
         origin = (8, 20 + 18 * number)
         cv2.putText(image, line, origin, cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3)
@@ -53,12 +48,24 @@ def draw_overlay(
     return image
 
 
+FOURCC = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG", ".mkv": "MJPG"}
+
+
+def check_overlay_path(path: str | Path, overwrite: bool) -> None:
+    """Before any work: a container OpenCV writes, and no earlier video replaced unless asked."""
+    path = Path(path)
+    if path.suffix.lower() not in FOURCC:
+        raise CookstateError(f"--overlay {path}: name a video file ending in {', '.join(FOURCC)}")
+    if path.exists() and not overwrite:
+        raise CookstateError(f"--overlay {path} exists already; pass --overwrite to replace it")
+
+
 class OverlayVideo:
-    """Sampled frames with the drawing, written as an MJPG/mp4v video at the sampling rate."""
+    """Sampled frames with the drawing, written as a video at the sampling rate."""
 
     def __init__(self, path: str | Path, rate_hz: float, width: int, height: int):
         self.path = Path(path)
-        fourcc = "mp4v" if self.path.suffix.lower() in (".mp4", ".m4v", ".mov") else "MJPG"
+        fourcc = FOURCC.get(self.path.suffix.lower(), "MJPG")
         self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*fourcc), rate_hz, (width, height))
         if not self._writer.isOpened():
             raise CookstateError(f"--overlay {self.path}: OpenCV cannot write a video there (use .mp4 or .avi)")

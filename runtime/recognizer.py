@@ -33,6 +33,7 @@ class Event:
     prompt: str
     value: float  # the SMA (raw value in discrete mode) that reached the threshold
     threshold: float
+    positive: str | None = None  # the positive sentence (a Watcher fills it in): the lab's state message
 
 
 @dataclass
@@ -209,15 +210,22 @@ class Watcher:
         labels = [prompt_label(p) for p in self.prompts]
         region_names = [b.name for b in self.regions]
         self._index = [(region_names.index(r.region), labels.index(r.prompt)) for r in self.recognizers]
+        self._positives = [
+            r.positive if r.positive is not None else model.prompt_sentences(r.prompt).positive
+            for r in self.recognizers
+        ]
         self.last_scores = None
+        self.last_values: list[float] = []  # each recogniser's own SMA (raw value if discrete) at the last frame
 
     def feed(self, t: float, frame_bgr: np.ndarray) -> list[Event]:
         scores = self.model.score(frame_bgr, self.regions, self.prompts)
         self.last_scores = scores
-        events = []
-        for recognizer, (r, p) in zip(self.recognizers, self._index):
-            _, event = recognizer.update(t, float(scores.p_pos[r, p]))
+        events, self.last_values = [], []
+        for recognizer, (r, p), positive in zip(self.recognizers, self._index, self._positives):
+            value, event = recognizer.update(t, float(scores.p_pos[r, p]))
+            self.last_values.append(value)
             if event is not None:
+                event.positive = positive
                 events.append(event)
         return events
 

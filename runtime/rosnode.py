@@ -10,6 +10,7 @@ Control (std_srvs/Trigger): `~start` arms, `~stop` pauses, `~reload` re-reads `~
 from __future__ import annotations
 
 import json
+import signal
 import threading
 import time
 from types import SimpleNamespace
@@ -115,18 +116,23 @@ class CookstateNode:
         self.rospy = rospy = ros.rospy
         self.model = model
         self.prompts = list(prompts)  # scored beside the recognisers' own prompts, published on ~scores
-        rospy.init_node("cookstate", argv=["cookstate", *ros_argv])
+        try:
+            rospy.init_node("cookstate", argv=["cookstate", *ros_argv])  # waits for the master
+        except rospy.ROSInitException:
+            if rospy.is_shutdown():  # SIGINT/SIGTERM while waiting for roscore: end quietly
+                raise KeyboardInterrupt from None
+            raise
+        signal.signal(signal.SIGHUP, lambda *_: rospy.signal_shutdown("SIGHUP"))  # rospy handles INT and TERM
         if not recognizers and not regions and not prompts and rospy.has_param("~recognizers"):
             regions = regions_from_param(rospy.get_param("~regions", {}))
             recognizers = recognizers_from_param(rospy.get_param("~recognizers"), regions)
         self.monitor = Monitor(model, recognizers, regions, self.prompts, rate_hz=rate_hz, window=window)
         self._publish_params()
-        self._positives = {}
-        self._pending = None  # the newest kept frame: (t, stamp_ns, message type, message)
+        self._pending = None  # the newest kept frame: (Ticket, message)
         self._wake = threading.Condition()
         self._last_frame = time.monotonic()
         self._warned_stall = False
-        self._warned_zero_stamp = False
+        self._clock_notes = (None, 0, 0)  # what was last said about the stamps: clock, zero stamps, restarts
         self._region_subscribers = {}
 
         image_topic = rospy.resolve_name("image")
@@ -182,7 +188,7 @@ class CookstateNode:
         recognizers = recognizers_from_param(rospy.get_param("~recognizers", []), regions)
         self.monitor.configure(recognizers, regions, self.prompts)  # new sentences: the text tower embeds them
         self._subscribe_regions()
-        self.monitor.armed = True
+        self._publish_params()
         return f"reloaded {len(recognizers)} recognizers on {len(self.monitor.regions)} regions; armed"
 
     def _publish_params(self) -> None:
@@ -205,6 +211,7 @@ class CookstateNode:
             if box.w <= 0 or box.h <= 0:
                 raise CookstateError(f"region {name!r} re-aimed to an empty box {box.box}")
             self.monitor.reaim(name, box)
+            self._publish_params()
             self.rospy.loginfo(f"cookstate: region {name} re-aimed to {box.box}")
         except CookstateError as exc:
             self.rospy.logwarn(f"cookstate: {exc}")
@@ -212,19 +219,27 @@ class CookstateNode:
     # -- frames ------------------------------------------------------------------------------------
     def _on_image(self, message) -> None:
         """Subscriber thread: the tick rule on the stamp, before any decode; the newest kept frame waits."""
-        stamp = stamp_ns(message.header)
-        if stamp == 0:
-            if not self._warned_zero_stamp:
-                self._warned_zero_stamp = True
-                self.rospy.logwarn(f"cookstate: {self.image_topic} sends zero header stamps; using arrival time")
-            stamp = self.rospy.Time.now().to_nsec()
-        t = self.monitor.offer(stamp)
         self._last_frame = time.monotonic()
-        if t is None:
+        ticket = self.monitor.offer(stamp_ns(message.header), self.rospy.Time.now().to_nsec())
+        self._say_what_the_clock_did()
+        if ticket is None:
             return
         with self._wake:
-            self._pending = (t, stamp, message)
+            self._pending = (ticket, message)
             self._wake.notify()
+
+    def _say_what_the_clock_did(self) -> None:
+        clock = self.monitor.clock
+        notes = (clock.clock, clock.zero_stamps > 0, clock.restarts)
+        if notes == self._clock_notes:
+            return
+        said, self._clock_notes = self._clock_notes, notes
+        if clock.clock == "receive time" and said[0] != "receive time":
+            self.rospy.logwarn(f"cookstate: {self.image_topic} sends zero header stamps; using arrival times")
+        if notes[1] and not said[1]:
+            self.rospy.logwarn(f"cookstate: {self.image_topic}: dropping frames with zero stamps on a stamped topic")
+        if clock.restarts > said[2]:
+            self.rospy.logwarn(f"cookstate: {self.image_topic}: stamps jumped back (a replay?); t restarts at 0")
 
     def spin(self) -> None:
         """Main thread: score the newest kept frame, publish; until SIGINT/SIGTERM (rospy's handlers)."""
@@ -241,29 +256,21 @@ class CookstateNode:
                     rospy.logwarn(f"cookstate: no frames on {self.image_topic} for {stall_s:.0f} s")
                 continue
             self._warned_stall = False
-            t, stamp, message = pending
+            ticket, message = pending
+            stamp = ticket.stamp_ns / 1e9
             try:
                 frame = to_bgr(self._type, message, self.image_topic)
-                sample = self.monitor.feed(t, frame, stamp)
+                sample = self.monitor.feed(ticket, frame)
+                if sample is not None:  # None: re-armed or paused since the frame came
+                    self._publish(sample, frame)
             except CookstateError as exc:  # a bad frame is skipped; the node goes on
-                rospy.logwarn(f"cookstate: skipped the frame stamped {stamp / 1e9:.3f}: {exc}")
-                continue
+                rospy.logwarn(f"cookstate: skipped the frame stamped {stamp:.3f}: {exc}")
             except Exception as exc:
-                rospy.logerr(f"cookstate: skipped the frame stamped {stamp / 1e9:.3f}: {type(exc).__name__}: {exc}")
-                continue
-            self._publish(sample, frame)
-
-    def _positive(self, recognizer: Recognizer) -> str:
-        if recognizer.positive is not None:
-            return recognizer.positive
-        return self.model.prompt_sentences(recognizer.prompt).positive
+                rospy.logerr(f"cookstate: skipped the frame stamped {stamp:.3f}: {type(exc).__name__}: {exc}")
 
     def _publish(self, sample: Sample, frame) -> None:
         for event in sample.events:
-            recognizer = next(
-                r for r in self.monitor.recognizers if (r.region, r.prompt) == (event.region, event.prompt)
-            )
-            positive = self._positive(recognizer)
+            positive = event.positive
             self.state.publish(self.ros.String(data=positive))
             record = {
                 "t": event.t,
@@ -292,19 +299,7 @@ class CookstateNode:
         return array
 
     def _debug_image(self, sample: Sample, frame):
-        scores = sample.scores
-        keyed = lambda values: {  # noqa: E731
-            (r, p): float(values[i, j]) for i, r in enumerate(scores.regions) for j, p in enumerate(scores.prompts)
-        }
-        image = draw_overlay(
-            frame,
-            sample.t,
-            self.monitor.regions,
-            self.monitor.recognizers,
-            keyed(scores.p_pos),
-            keyed(sample.sma),
-            self.model.semantic,
-        )
+        image = draw_overlay(frame, sample.t, sample.watcher, sample.sma)
         height, width = image.shape[:2]
         message = self.ros.Image(height=height, width=width, encoding="bgr8", step=width * 3)
         message.header.stamp = self.rospy.Time(sample.stamp_ns // 1_000_000_000, sample.stamp_ns % 1_000_000_000)

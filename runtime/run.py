@@ -10,11 +10,13 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
+import numpy as np
+
 from .errors import CookstateError
 from .manifest import RANDOM_WEIGHTS_WARNING
 from .model import Model
 from .outfolder import claim_output
-from .overlay import OverlayVideo, draw_overlay
+from .overlay import OverlayVideo, check_overlay_path, draw_overlay
 from .preprocess import Region, full_region
 from .prompts import PromptPair, prompt_label
 from .recognizer import Event, Recognizer, Watcher
@@ -96,6 +98,8 @@ def record_series(
     total = source.expected_samples()
     started = time.monotonic()
     drawn = None
+    if overlay is not None:
+        check_overlay_path(overlay, overwrite)
     # claimed only now, so bad regions or prompts (above) cost nothing and leave no folder
     with claim_output(out_dir, overwrite), SeriesWriter(out_dir / SERIES) as writer:
         try:
@@ -116,17 +120,10 @@ def record_series(
                         rows.append((sample.t, region, label, value, means[(region, label)].add(value)))
                 writer.write_frame(rows)
                 if drawn is not None:
-                    drawn.write(
-                        draw_overlay(
-                            sample.image,
-                            sample.t,
-                            watch.regions,
-                            watch.recognizers,
-                            {(region, label): p_pos for _, region, label, p_pos, _ in rows},
-                            {(region, label): sma for _, region, label, _, sma in rows},
-                            model.semantic,
-                        )
+                    sma = np.array(
+                        [[row[4] for row in rows[k : k + len(labels)]] for k in range(0, len(rows), len(labels))]
                     )
+                    drawn.write(draw_overlay(sample.image, sample.t, watch, sma))
                 result.samples += 1
                 if source.live and time.monotonic() - taken > tick_s:
                     model.late_sample()  # this sample made the next tick wait; "auto" re-checks threads
@@ -164,6 +161,9 @@ def record_series(
         except CookstateError as exc:
             hold_signals()
             result.status, result.error = "error", str(exc)
+        except OSError as exc:  # a full disk, a vanished folder: the rows written so far stay valid
+            hold_signals()
+            result.status, result.error = "error", f"writing {out_dir} failed: {exc}"
         except Exception as exc:  # recorded, then raised: run.json must not keep saying "running"
             hold_signals()
             result.status, result.error = "error", f"{type(exc).__name__}: {exc}"
@@ -173,9 +173,13 @@ def record_series(
             def finish() -> None:
                 if result.status == "running":  # a signal cut the except clause short
                     result.status = "interrupted"
-                writer.close()
+                try:
+                    writer.close()  # flushes: on a full disk this fails too, and run.json still tells why
+                except OSError as exc:
+                    result.status, result.error = "error", result.error or f"cannot finish {writer.path}: {exc}"
                 if drawn is not None:
                     drawn.close()
+                meta.update(source.describe())  # a bag adds what it dropped on the way
                 meta.update(
                     status=result.status,
                     samples=result.samples,

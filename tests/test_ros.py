@@ -164,12 +164,11 @@ def test_frames_give_scores_sma_and_the_labs_state_message(ros, tiny_folder, ima
 
 def test_params_and_services_from_debians_tools_rearm_and_change_sentences(ros, tiny_folder, images):
     node = Node(ros, tiny_folder, "--prompt", "melting:b", "--region", ENTIRE, "image:=/pot2/image", name="chef")
-    state = Inbox("/state", String)
+    state, scores = Inbox("/state", String), Inbox("/chef/scores", Float32MultiArray)
     publisher = rospy.Publisher("/pot2/image", Image, queue_size=100)
-    _connected(publisher, state)
+    _connected(publisher, state, scores)
     _publish(publisher, images[:3])
-    time.sleep(0.5)
-    assert state.messages == []  # prompts without recognisers only score
+    assert len(scores.wait(3)) == 3 and state.messages == []  # prompts without recognisers only score
 
     sentences = {"positive": "Melted liquid butter", "negative": "Unmelted solid butter"}
     param = json.dumps([{**sentences, "threshold": 0.0, "region": "pot"}])
@@ -194,16 +193,19 @@ def test_params_and_services_from_debians_tools_rearm_and_change_sentences(ros, 
         _rostool(ros, "rosparam", "set", "/chef/recognizers", json.dumps(bad))
         reply = _rostool(ros, "rosservice", "call", "/chef/reload")
         assert "success: False" in reply and words in reply, reply
+    assert "success: True" in _rostool(ros, "rosservice", "call", "/chef/start")  # armed: would fire at once
     assert "success: True" in _rostool(ros, "rosservice", "call", "/chef/stop")
-    _publish(publisher, images[:2], start=4000.0)
-    time.sleep(0.3)
-    assert len(state.messages) == 2  # paused, and the failed reloads kept the working configuration
+    scored = len(scores.messages)
+    _publish(publisher, images[:3], start=4000.0)
+    time.sleep(0.5)
+    assert len(state.messages) == 2 and len(scores.messages) == scored  # paused: nothing scored
     assert "success: True" in _rostool(ros, "rosservice", "call", "/chef/start")
     _publish(publisher, images[:1], start=5000.0)
-    assert len(state.wait(3)) == 3
+    assert [m.data for m in state.wait(3)] == ["Melted liquid butter"] * 3  # the failed reloads changed nothing
     code, output = node.stop()
     assert code == 0 and "Traceback" not in output, output
     state.close()
+    scores.close()
 
 
 def test_a_region_reaimed_on_its_topic_changes_the_crop_and_bad_frames_are_skipped(ros, tiny_folder, images):
@@ -219,14 +221,19 @@ def test_a_region_reaimed_on_its_topic_changes_the_crop_and_bad_frames_are_skipp
     scores.wait(1)
     aim.publish(RegionOfInterest(x_offset=100, y_offset=70, width=120, height=100))
     time.sleep(0.5)
+    assert rospy.get_param("/aim/regions") == {"entire": [100, 70, 120, 100]}  # what a robot program reads back
+    aim.publish(RegionOfInterest(x_offset=300, y_offset=200, width=120, height=100))  # outside 320x240: refused
+    time.sleep(0.5)
     bad = _raw(frame, 10.2, encoding="bayer_rggb8")
     publisher.publish(bad)
+    time.sleep(0.3)  # the node keeps only the newest frame: give it time to try this one
     short = _raw(frame, 10.3)
     short.data = short.data[:100]
     publisher.publish(short)
     time.sleep(0.3)
     _publish(publisher, [frame], start=10.4)
     scores.wait(2)
+    time.sleep(3.0)  # the camera stops: one warning
     code, output = node.stop()
     assert code == 0 and "Traceback" not in output, output
     before = float(model.score(frame, [Region.parse(ENTIRE)], ["melting:b"]).p_pos[0, 0])
@@ -234,6 +241,9 @@ def test_a_region_reaimed_on_its_topic_changes_the_crop_and_bad_frames_are_skipp
     assert abs(before - after) > 1e-4
     assert [m.data[0] for m in scores.messages] == pytest.approx([before, after], abs=1e-6)
     assert "bayer_rggb8" in output and "cannot hold" in output  # logged and skipped, the node lives on
+    assert "lies outside" in output
+    after_last_frames = output.rsplit("re-aimed", 1)[1]
+    assert after_last_frames.count("no frames on /pot3/image") == 1
     assert debug.messages and debug.messages[0].encoding == "bgr8"
     assert (debug.messages[0].height, debug.messages[0].width) == frame.shape[:2]
     scores.close()
