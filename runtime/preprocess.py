@@ -91,16 +91,9 @@ class Preprocessor:
     """BGR frame + regions -> a reusable float32 batch (N, 3, S, S), as open_clip's transform makes it."""
 
     def __init__(self, preprocess: dict):
+        """`preprocess`: the manifest's entry, which read_manifest has checked (square size, known modes)."""
         size = preprocess["size"]
-        if isinstance(size, (list, tuple)):
-            if len(size) != 2 or size[0] != size[1]:
-                raise CookstateError(f"image size {size} is not square; cookstate supports square inputs only")
-            size = size[0]
-        if preprocess["resize_mode"] not in RESIZE_MODES:
-            raise CookstateError(f"resize mode {preprocess['resize_mode']!r} is not supported (only {RESIZE_MODES})")
-        if preprocess["interpolation"] not in _PIL_FILTERS:
-            raise CookstateError(f"interpolation {preprocess['interpolation']!r} is not supported")
-        self.size = int(size)
+        self.size = int(size[0] if isinstance(size, (list, tuple)) else size)
         self.resize_mode = preprocess["resize_mode"]
         self.resample = _PIL_FILTERS[preprocess["interpolation"]]
         mean = np.asarray(preprocess["mean"], dtype=np.float32)

@@ -9,6 +9,7 @@ from typing import Sequence
 import numpy as np
 
 from .errors import CookstateError
+from .files import check_text
 from .manifest import verify_files
 from .session import make_session
 from .tokenizer import ClipTokenizer, vocab_sha256
@@ -36,8 +37,7 @@ class TextEncoder:
     def __call__(self, sentences: Sequence[str]) -> np.ndarray:
         """L2-normalised embeddings (N, D) of the sentences, as open_clip's encode_text gives them."""
         for sentence in sentences:
-            if not isinstance(sentence, str) or not sentence.strip():
-                raise CookstateError(f"a prompt sentence must be non-empty text, got {sentence!r}")
+            check_text(sentence, "a prompt sentence")
         tokens, lengths = self.tokenizer.tokenize(list(sentences))
         context = self.tokenizer.context_length
         for sentence, length in zip(sentences, lengths):
