@@ -23,6 +23,7 @@ from cookstate.runtime.session import (
     LATE_SAMPLES_TO_RETUNE,
     LATE_WINDOW_S,
     RETUNE_COOLDOWN_S,
+    SLOWDOWN_TO_RETUNE,
     WITHIN_FASTEST,
     EncoderSession,
     Timing,
@@ -147,6 +148,28 @@ def test_late_samples_make_a_recheck_due_only_when_they_pile_up_and_not_too_ofte
     for _ in range(10 * LATE_SAMPLES_TO_RETUNE):
         fixed.late_sample()
     assert fixed.retunes == 0 and fixed.threads == 2 and fixed.timings == ()
+
+
+def test_encodes_that_slow_down_make_a_recheck_due(tiny_folder):
+    """The median of the last 10 encodes over the median of the first 5 after a tune (fed the wall times
+    the session's runs would have taken, so the test does not depend on this machine's speed)."""
+    clock = FakeClock()
+    model = Model(tiny_folder, threads=1)
+    encoder_file = (
+        tiny_folder / json.loads((tiny_folder / "manifest.json").read_text())["image_encoder"]["fp32"]["file"]
+    )
+    probe = np.zeros((1, 3, model.preprocess.size, model.preprocess.size), np.float32)
+    sessions = EncoderSession(encoder_file, "auto", probe, clock=clock)
+    clock.now += RETUNE_COOLDOWN_S + 1
+    for wall_s in [0.02] * 5 + [0.02 * SLOWDOWN_TO_RETUNE * 0.9] * 10:  # slower, but not by the factor
+        sessions._watch(wall_s)
+    assert sessions.retunes == 0
+    for _ in range(6):  # now the median of the last 10 is past the factor
+        sessions._watch(0.02 * SLOWDOWN_TO_RETUNE * 1.1)
+    assert sessions.retunes == 1
+    for _ in range(20):  # a new baseline after the re-check, and the cooldown
+        sessions._watch(0.5)
+    assert sessions.retunes == 1
 
 
 timings_ms = st.floats(min_value=0.1, max_value=1e4, allow_nan=False)
