@@ -23,7 +23,7 @@ from .preprocess import Region
 from .prompts import PromptPair
 from .recognizer import Event, Recognizer, Watcher
 from .sampling import DEFAULT_RATE_HZ, StampClock, check_rate
-from .series import DEFAULT_WINDOW, RollingMean, check_window
+from .series import DEFAULT_WINDOW, check_window
 
 RESTART_AFTER_S = 1.0  # stamps that jump back further than this restart t (a recording played again)
 
@@ -70,7 +70,7 @@ class Monitor:
         self, recognizers: Sequence[Recognizer], regions: Sequence[Region], prompts: Sequence[str | PromptPair] = ()
     ) -> None:
         """Replace what is watched, and arm; on any error the previous configuration stays."""
-        watcher = Watcher(self.model, recognizers, regions, prompts)  # validates names, prompts, models
+        watcher = Watcher(self.model, recognizers, regions, prompts, self.window)  # checks names, prompts, models
         with self._lock:
             if self._frame_size is not None:
                 for region in watcher.regions:
@@ -103,10 +103,8 @@ class Monitor:
                     recognizer.box = moved.box
 
     def _arm(self) -> None:
-        for recognizer in self.watcher.recognizers:
-            recognizer.reset()
+        self.watcher.reset()
         self.clock = StampClock(self.rate_hz, restart_after_s=RESTART_AFTER_S)
-        self._means = [[RollingMean(self.window) for _ in self.watcher.prompts] for _ in self.watcher.regions]
         self._generation += 1
         self.armed = True
 
@@ -126,11 +124,8 @@ class Monitor:
                 return None
             events = self.watcher.feed(ticket.t, frame_bgr)
             self._frame_size = (frame_bgr.shape[1], frame_bgr.shape[0])
-            scores = self.watcher.last_scores
-            sma = np.array(
-                [[m.add(float(v)) for m, v in zip(row, values)] for row, values in zip(self._means, scores.p_pos)]
-            )
-            return Sample(ticket.t, ticket.stamp_ns, scores, sma, self.watcher, events)
+            watcher = self.watcher
+            return Sample(ticket.t, ticket.stamp_ns, watcher.last_scores, watcher.last_sma, watcher, events)
 
     @property
     def regions(self) -> list[Region]:

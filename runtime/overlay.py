@@ -16,10 +16,9 @@ from .recognizer import Watcher
 _BOX, _FIRED, _TEXT = (255, 200, 0), (0, 0, 255), (255, 255, 255)
 
 
-def draw_overlay(frame_bgr: np.ndarray, t: float, watcher: Watcher, sma: np.ndarray) -> np.ndarray:
+def draw_overlay(frame_bgr: np.ndarray, t: float, watcher: Watcher) -> np.ndarray:
     """A copy of the frame with the drawing of the watcher's last frame: each recogniser's P(positive) and its own
-    SMA (raw value if discrete) beside its threshold; without recognisers, every prompt's P(positive) and `sma`
-    ([region, prompt], the run's window)."""
+    SMA (raw value if discrete) beside its threshold; without recognisers, every prompt's P(positive) and SMA."""
     image = frame_bgr.copy()
     scores = watcher.last_scores
     fired = {r.region for r in watcher.recognizers if r.detected_at is not None}
@@ -38,9 +37,8 @@ def draw_overlay(frame_bgr: np.ndarray, t: float, watcher: Watcher, sma: np.ndar
         lines.append(line)
     if not watcher.recognizers:
         for r, region in enumerate(scores.regions):
-            lines += [
-                f"{p}@{region}: p={scores.p_pos[r, k]:.3f} sma={sma[r, k]:.3f}" for k, p in enumerate(scores.prompts)
-            ]
+            for k, prompt in enumerate(scores.prompts):
+                lines.append(f"{prompt}@{region}: p={scores.p_pos[r, k]:.3f} sma={watcher.last_sma[r, k]:.3f}")
     for number, line in enumerate(lines):
         origin = (8, 20 + 18 * number)
         cv2.putText(image, line, origin, cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3)

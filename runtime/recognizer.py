@@ -182,7 +182,8 @@ def calibrate(
 class Watcher:
     """Scores every frame once for all its regions and prompts, and feeds the recognisers from those scores.
 
-    `prompts` may add prompts to score beside the recognisers' own (e.g. to record them in a series).
+    `prompts` may add prompts to score beside the recognisers' own (e.g. to record them in a series); every
+    (region, prompt) also gets its trailing mean over `window` samples (`last_sma`), as series.csv records it.
     """
 
     def __init__(
@@ -191,8 +192,10 @@ class Watcher:
         recognizers: Sequence[Recognizer] = (),
         regions: Sequence[Region] = (),
         prompts: Sequence[str | PromptPair] = (),
+        window: int = DEFAULT_WINDOW,
     ):
         self.model = model
+        self.window = check_window(window)
         self.recognizers = list(recognizers)
         names = [r.name for r in regions]
         if len(set(names)) != len(names):
@@ -216,10 +219,21 @@ class Watcher:
         ]
         self.last_scores = None
         self.last_values: list[float] = []  # each recogniser's own SMA (raw value if discrete) at the last frame
+        self.reset()
+
+    def reset(self) -> None:
+        """Clear every SMA and detection: the next frame starts afresh."""
+        for recognizer in self.recognizers:
+            recognizer.reset()
+        self._means = [[RollingMean(self.window) for _ in self.prompts] for _ in self.regions]
+        self.last_sma: np.ndarray | None = None  # [region, prompt] at the last frame
 
     def feed(self, t: float, frame_bgr: np.ndarray) -> list[Event]:
         scores = self.model.score(frame_bgr, self.regions, self.prompts)
         self.last_scores = scores
+        self.last_sma = np.array(
+            [[mean.add(float(v)) for mean, v in zip(row, values)] for row, values in zip(self._means, scores.p_pos)]
+        )
         events, self.last_values = [], []
         for recognizer, (r, p), positive in zip(self.recognizers, self._index, self._positives):
             value, event = recognizer.update(t, float(scores.p_pos[r, p]))

@@ -10,17 +10,15 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
-import numpy as np
-
 from .errors import CookstateError
 from .manifest import RANDOM_WEIGHTS_WARNING
 from .model import Model
 from .outfolder import claim_output
 from .overlay import OverlayVideo, check_overlay_path, draw_overlay
 from .preprocess import Region, full_region
-from .prompts import PromptPair, prompt_label
+from .prompts import PromptPair
 from .recognizer import Event, Recognizer, Watcher
-from .series import DEFAULT_WINDOW, RollingMean
+from .series import DEFAULT_WINDOW
 from .seriesfile import SERIES, SeriesWriter, write_run_meta
 from .signals import hold_signals, run_to_end
 from .sources import VideoSource
@@ -67,11 +65,9 @@ def record_series(
     out_dir = Path(out_dir)
     if not regions and not recognizers:
         regions = [full_region(source.width, source.height)]
-    watch = Watcher(model, recognizers, regions, prompts)  # checks names, prompts and models up front
+    watch = Watcher(model, recognizers, regions, prompts, window)  # checks names, prompts and models up front
     for region in watch.regions:  # before any work, so a wrong box costs nothing
         region.check_inside(source.width, source.height, where=f"the video {source.source}")
-    labels = [prompt_label(p) for p in watch.prompts]
-    means = {(r.name, label): RollingMean(window) for r in watch.regions for label in labels}
     meta = {
         **source.describe(),  # video, live; a bag adds its topic, message type and first stamp (robot time)
         "rate_hz": source.rate_hz,
@@ -117,13 +113,10 @@ def record_series(
                 for r, region in enumerate(scores.regions):
                     for p, label in enumerate(scores.prompts):
                         value = float(scores.p_pos[r, p])
-                        rows.append((sample.t, region, label, value, means[(region, label)].add(value)))
+                        rows.append((sample.t, region, label, value, float(watch.last_sma[r, p])))
                 writer.write_frame(rows)
                 if drawn is not None:
-                    sma = np.array(
-                        [[row[4] for row in rows[k : k + len(labels)]] for k in range(0, len(rows), len(labels))]
-                    )
-                    drawn.write(draw_overlay(sample.image, sample.t, watch, sma))
+                    drawn.write(draw_overlay(sample.image, sample.t, watch))
                 result.samples += 1
                 if source.live and time.monotonic() - taken > tick_s:
                     model.late_sample()  # this sample made the next tick wait; "auto" re-checks threads
