@@ -27,8 +27,8 @@ AUTO = "auto"
 DEFAULT_THREADS = AUTO
 AUTO_CANDIDATES = (1, 2)
 UNMEASURED_AUTO_THREADS = 2
-# The fewest threads whose encode is within this factor of the fastest: a second thread costs 15-55 % more
-# CPU per encode (measured here), so it must buy more than 10 % of speed; this is also the bound.
+# The fewest threads whose encode is within this factor of the fastest: a second thread costs 20-55 % more
+# CPU (per encode and per sample, measured here), so it must buy more than 10 % of speed (the bound).
 WITHIN_FASTEST = 1.10
 TIMED_RUNS = 3  # per candidate, after one warm-up run (the first run of a session allocates)
 LATE_SAMPLES_TO_RETUNE = 3  # late samples within LATE_WINDOW_S that make a re-check due ...
@@ -89,9 +89,9 @@ def make_session(path: str | Path, threads: int | str = DEFAULT_THREADS) -> ort.
     # Spin between the operators of one run (measured here: int8, two crops, 35 -> 27 ms), but stop the
     # moment the run returns, so at 10 Hz the idle pool takes no CPU from planning and control (CPU per
     # frame stayed at ~52 ms; spinning without the stop costs ~76 ms). While another process keeps a core
-    # busy, the spinning worker takes CPU from it during each run (int8, batch 2: 40 -> 60-70 CPU-ms per
-    # encode, and slower than 1 thread); "auto" then measures 1 thread faster, and 1 thread has no worker
-    # to spin. Spinning off does not pay on an idle machine (22 -> 30 ms for the same CPU).
+    # busy, the spinning worker takes CPU from it during each run (int8, batch 2: ~35 CPU-ms per encode with
+    # 1 thread, 50-65 with 2 spinning, and slower); "auto" then measures 1 thread faster, and 1 thread has no
+    # worker to spin. Spinning off was no better than 1 thread under load and 35 % slower idle (22 -> 30 ms).
     options.add_session_config_entry("session.intra_op.allow_spinning", "1")
     options.add_session_config_entry("session.force_spinning_stop", "1")
     options.log_severity_level = 3
