@@ -152,7 +152,9 @@ class Recognizer:
         if missing:
             raise CookstateError(f"recognizer {path} lacks {', '.join(missing)}")
         if isinstance(data.get("model_dir"), str) and not Path(data["model_dir"]).is_absolute():
-            data["model_dir"] = str(Path(path).parent / data["model_dir"])  # relative to the file, not the cwd
+            data["model_dir"] = str(
+                (Path(path).parent / data["model_dir"]).resolve()
+            )  # relative to the file, not the cwd
         try:
             return cls(**data)
         except CookstateError as exc:

@@ -258,11 +258,14 @@ class CookstateNode:
             self._warned_stall = False
             ticket, message = pending
             stamp = ticket.stamp_ns / 1e9
+            taken = time.monotonic()
             try:
                 frame = to_bgr(self._type, message, self.image_topic)
                 sample = self.monitor.feed(ticket, frame)
                 if sample is not None:  # None: re-armed or paused since the frame came
                     self._publish(sample, frame)
+                if time.monotonic() - taken > 1.0 / self.monitor.rate_hz:
+                    self.model.late_sample()  # the next tick had to wait; with --threads auto, re-check threads
             except CookstateError as exc:  # a bad frame is skipped; the node goes on
                 rospy.logwarn(f"cookstate: skipped the frame stamped {stamp:.3f}: {exc}")
             except Exception as exc:
