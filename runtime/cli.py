@@ -8,13 +8,12 @@ import re
 import sys
 from pathlib import Path
 
+# Only light modules here: main() installs the SIGTERM/SIGHUP handlers, so the heavy ones (numpy, OpenCV,
+# onnxruntime: ~0.2 s) are imported after it, where a signal already ends the command quietly.
 from .errors import CookstateError
 from .files import check_writable_output
-from .preprocess import Region
-from .series import DEFAULT_WINDOW
-from .session import AUTO, DEFAULT_THREADS
+from .sampling import DEFAULT_RATE_HZ
 from .signals import interrupt_on_termination
-from .sources import DEFAULT_RATE_HZ
 
 
 def _number_type(rule: str, integer: bool = False, minimum: float | None = None, positive: bool = False):
@@ -47,7 +46,16 @@ _THREAD_COUNT = _number_type("a whole number ≥ 1 or 'auto'", integer=True, min
 
 def THREADS(text: str):  # noqa: N802 (an argparse type, named like the others)
     """--threads: a whole number ≥ 1, or "auto" (measured at start-up, see session.EncoderSession)."""
+    from .session import AUTO
+
     return AUTO if text == AUTO else _THREAD_COUNT(text)
+
+
+def _regions(texts) -> list:
+    """`--region NAME=x,y,w,h` arguments as Regions."""
+    from .preprocess import Region
+
+    return [Region.parse(text) for text in texts or []]
 
 
 def _model(args):
@@ -66,6 +74,8 @@ def _prompts(args, model) -> list:
 
 
 def _add_model_args(p, prompts: bool = True) -> None:
+    from .session import DEFAULT_THREADS
+
     p.add_argument("--int8", action="store_true", help="use the int8 image encoder (export with --quantize int8)")
     p.add_argument(
         "--threads",
@@ -117,7 +127,7 @@ def cmd_score(args) -> int:
 
     model = _model(args)
     prompts = _prompts(args, model)
-    regions = [Region.parse(r) for r in args.region] if args.region else None
+    regions = _regions(args.region) or None
     failures = 0
     for path, scores, error in score_images(model, args.images, regions, prompts):
         if error is not None:
@@ -169,7 +179,7 @@ def cmd_run(args) -> int:
     recognizers = [Recognizer.load(r) for r in args.recognizer or []]
     if not prompts and not recognizers:
         raise CookstateError("run needs --prompt CHANGE:STYLE (or --positive/--negative, or --recognizer)")
-    regions = [Region.parse(r) for r in args.region or []]
+    regions = _regions(args.region)
     with _source(args) as source:
         result = record_series(
             model,
@@ -213,7 +223,7 @@ def cmd_select(args) -> int:
             result = record_series(
                 model,
                 source,
-                [Region.parse(r) for r in args.region or []],
+                _regions(args.region),
                 prompts,
                 args.out,
                 progress=sys.stderr.isatty(),
@@ -269,7 +279,7 @@ def cmd_detect(args) -> int:
     if args.ignore_first is not None:
         recognizer.ignore_first = args.ignore_first
     if args.region:
-        region = Region.parse(args.region)
+        (region,) = _regions([args.region])
         recognizer.region, recognizer.box = region.name, region.box
     source_path = Path(str(args.input))
     if not args.live and not is_bag(source_path) and (source_path.suffix.lower() == ".csv" or source_path.is_dir()):
@@ -347,7 +357,7 @@ def cmd_ros(args) -> int:
     node = CookstateNode(
         model,
         recognizers=[Recognizer.load(r) for r in args.recognizer or []],
-        regions=[Region.parse(r) for r in args.region or []],
+        regions=_regions(args.region),
         prompts=_prompts(args, model),
         rate_hz=args.rate,
         window=args.window,
@@ -380,6 +390,9 @@ def cmd_demo(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .series import DEFAULT_WINDOW
+    from .session import DEFAULT_THREADS
+
     parser = argparse.ArgumentParser(prog="cookstate", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
