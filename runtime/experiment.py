@@ -144,9 +144,8 @@ class EvaluationPlan:
 
         regions = []
         for name, box in check_dict(data["regions"], key("regions")).items():
-            values = check_list(box, key(f"regions.{name}"), length=4)
             check_text(name, f"{path}: region name")  # as Region checks it, but naming the plan
-            regions.append(Region(name, *(check_int(v, key(f"regions.{name}"), minimum=0) for v in values)))
+            regions.append(Region.from_box(name, box, key(f"regions.{name}")))
         prompts = [check_text(p, f"{path}: prompt name") for p in check_list(data["prompts"], key("prompts"))]
         if not regions or not prompts:
             raise CookstateError(f"{path}: name at least one region and one prompt")

@@ -14,7 +14,7 @@ import numpy as np
 from PIL import Image
 
 from .errors import CookstateError
-from .files import check_text
+from .files import check_int, check_text
 
 _PIL_FILTERS = {"bicubic": Image.Resampling.BICUBIC, "bilinear": Image.Resampling.BILINEAR}
 INTERPOLATIONS = tuple(_PIL_FILTERS)
@@ -36,6 +36,14 @@ class Region:
 
     def __post_init__(self) -> None:
         check_text(self.name, "region name")  # the name goes into series.csv, run.json and recognizers
+
+    @classmethod
+    def from_box(cls, name: str, box, what: str) -> "Region":
+        """A region from `[x, y, w, h]` as files and params hold it: four whole numbers ≥ 0, else an error
+        naming `what` (the file and key, or the param)."""
+        if not isinstance(box, (list, tuple)) or len(box) != 4:
+            raise CookstateError(f"{what} must be [x, y, w, h] in whole pixels, got {box!r}")
+        return cls(name, *(check_int(value, f"{what} [x, y, w, h]", minimum=0) for value in box))
 
     @classmethod
     def parse(cls, text: str) -> "Region":

@@ -17,7 +17,7 @@ from typing import Sequence
 import numpy as np
 
 from .errors import CookstateError
-from .files import check_bool, check_int, check_known_keys, check_number, check_str, check_text, read_json, write_json
+from .files import check_bool, check_known_keys, check_number, check_str, check_text, read_json, write_json
 from .preprocess import Region
 from .prompts import PromptPair, prompt_label
 from .series import DEFAULT_WINDOW, RollingMean, check_window, first_crossing, smoothed, threshold_at
@@ -81,10 +81,7 @@ class Recognizer:
         if self.semantic is not None:
             check_bool(self.semantic, "'semantic'")
         if self.box is not None:
-            if not isinstance(self.box, list) or len(self.box) != 4:
-                raise CookstateError(f"'box' must be [x, y, w, h] in whole pixels, got {self.box!r}")
-            for value in self.box:
-                check_int(value, "'box' [x, y, w, h]", minimum=0)
+            self.box = Region.from_box(self.region, self.box, "'box'").box
         self._mean = RollingMean(1 if self.discrete else self.window)
 
     def check_model(self, model_id: str | None, where: str) -> None:

@@ -17,7 +17,7 @@ from types import SimpleNamespace
 from typing import Sequence
 
 from .errors import CookstateError
-from .files import check_int, check_known_keys, json_text
+from .files import check_known_keys, json_text
 from .monitor import Monitor, Sample
 from .overlay import draw_overlay
 from .preprocess import Region
@@ -63,13 +63,7 @@ def regions_from_param(value) -> list[Region]:
     """`~regions`: {name: [x, y, w, h]}."""
     if not isinstance(value, dict):
         raise CookstateError(f"~regions must map region names to [x, y, w, h], got {value!r}")
-    regions = []
-    for name, box in value.items():
-        if not isinstance(box, (list, tuple)) or len(box) != 4:
-            raise CookstateError(f"~regions/{name} must be [x, y, w, h] in whole pixels, got {box!r}")
-        x, y, w, h = (check_int(v, f"~regions/{name}", minimum=0) for v in box)
-        regions.append(Region(name, x, y, w, h))
-    return regions
+    return [Region.from_box(name, box, f"~regions/{name}") for name, box in value.items()]
 
 
 def recognizers_from_param(value, regions: Sequence[Region]) -> list[Recognizer]:
