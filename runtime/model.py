@@ -18,7 +18,7 @@ from .errors import CookstateError
 from .manifest import RANDOM_WEIGHTS_WARNING, read_manifest, verify_files
 from .preprocess import Preprocessor, Region, full_region
 from .prompts import PromptPair, prompt_label, split_name
-from .session import DEFAULT_THREADS, EncoderSession, check_threads
+from .session import DEFAULT_THREADS, EncoderSession, Pace, check_threads
 
 PRECISIONS = ("fp32", "int8")
 _warned_random: set[str] = set()
@@ -97,6 +97,12 @@ class Model:
         """With threads="auto": measures 1 and 2 threads again on the last frame's batch and keeps the
         faster by session.pick_threads (0.3-2 s); the count in use. Fixed counts: nothing changes."""
         return self._encoder.retune()
+
+    def pace(self, rate_hz: float | None, crops: int = 1) -> int:
+        """For a live loop: samples come `rate_hz` times a second (None: as fast as they can), each scoring
+        `crops` regions. With "auto", it keeps the fewest threads that encode a sample in half a tick
+        (session.pick_threads); the count in use. Fixed counts: nothing changes."""
+        return self._encoder.pace(None if rate_hz is None else Pace(float(rate_hz), int(crops)))
 
     def late_sample(self) -> None:
         """For a live loop: this sample took longer than its tick. With "auto", enough of them re-check threads."""

@@ -76,6 +76,7 @@ class Monitor:
                 for region in watcher.regions:
                     region.check_inside(*self._frame_size)
             self.watcher = watcher
+            self.model.pace(self.rate_hz, len(watcher.regions))  # frames come at most once a tick
             self._arm()
 
     def arm(self) -> None:

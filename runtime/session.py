@@ -2,7 +2,9 @@
 
 A thread count is a whole number ≥ 1 or "auto" (the default). `EncoderSession` measures "auto" at start-up
 and again when the frame path falls behind; sessions that are not measured (the text tower, run once per
-new sentence) take `UNMEASURED_AUTO_THREADS`.
+new sentence) take `UNMEASURED_AUTO_THREADS`. A paced source (a live camera, the ROS node) says how often it
+samples and how many crops each sample encodes (`pace`): "auto" then keeps the fewest threads that encode a
+sample in at most PACE_SHARE of a tick, since a second thread only buys latency there, and costs CPU.
 """
 
 from __future__ import annotations
@@ -35,6 +37,10 @@ LATE_SAMPLES_TO_RETUNE = 3  # late samples within LATE_WINDOW_S that make a re-c
 LATE_WINDOW_S = 10.0
 RETUNE_COOLDOWN_S = 30.0  # ... at most this often: a re-check stalls the frame path for 0.3-2 s
 SLOWDOWN_TO_RETUNE = 1.5  # median of the last encodes over the median of the first ones after a tune
+# Paced at a rate, a count keeps up when its encodes of one sample take at most this share of a tick: the
+# rest is for decoding, preprocessing and a machine that gets busier (late samples then re-check). Measured
+# here, int8, two crops, paced at 10 Hz: 1 thread 46 CPU-ms per sample, 2 threads 59, both every tick.
+PACE_SHARE = 0.5
 
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc mallopt parameters
@@ -109,10 +115,28 @@ class Timing:
     threads: int
     wall_ms: float
     cpu_ms: float
+    crops: int = 1  # the batch timed
 
 
-def pick_threads(timings: Sequence[Timing]) -> int:
-    """The fewest threads whose encode is within WITHIN_FASTEST of the fastest measured."""
+@dataclass(frozen=True)
+class Pace:
+    """How a paced source samples: `rate_hz` samples a second, each encoding `crops` crops in one batch."""
+
+    rate_hz: float
+    crops: int
+
+    def budget_ms(self) -> float:
+        return PACE_SHARE * 1e3 / self.rate_hz
+
+
+def pick_threads(timings: Sequence[Timing], pace: Pace | None = None) -> int:
+    """Paced: the fewest threads whose encodes of one sample fit the pace's budget (a crop's time in the
+    timed batch, times the sample's crops). Unpaced, or where none fits: the fewest threads whose encode is
+    within WITHIN_FASTEST of the fastest measured."""
+    if pace is not None:
+        fitting = [t.threads for t in timings if t.wall_ms / t.crops * pace.crops <= pace.budget_ms()]
+        if fitting:
+            return min(fitting)
     fastest = min(t.wall_ms for t in timings)
     return min(t.threads for t in timings if t.wall_ms <= fastest * WITHIN_FASTEST)
 
@@ -120,10 +144,11 @@ def pick_threads(timings: Sequence[Timing]) -> int:
 class EncoderSession:
     """An image encoder's session at a fixed thread count, or at the count "auto" measures.
 
-    "auto" times a few encodes at 1 and at 2 threads, in turns, and keeps pick_threads' choice. It measures
-    again (`retune`) when the frame path falls behind: LATE_SAMPLES_TO_RETUNE late samples within
-    LATE_WINDOW_S (`late_sample`, called by the run loop), or encodes SLOWDOWN_TO_RETUNE times slower than
-    just after the last tune; never more often than every RETUNE_COOLDOWN_S. A fixed count is never measured.
+    "auto" times a few encodes at 1 and at 2 threads, in turns, and keeps pick_threads' choice for the pace
+    set by `pace` (none: as fast as it goes). It measures again (`retune`) when the frame path falls behind:
+    LATE_SAMPLES_TO_RETUNE late samples within LATE_WINDOW_S (`late_sample`, called by the run loop), or
+    encodes SLOWDOWN_TO_RETUNE times slower than just after the last tune; never more often than every
+    RETUNE_COOLDOWN_S. A fixed count is never measured.
     """
 
     def __init__(
@@ -141,6 +166,7 @@ class EncoderSession:
         self._baseline: float | None = None
         self._last_batch = probe
         self._tuned_at = -float("inf")
+        self._pace: Pace | None = None
         self.session: ort.InferenceSession | None = None
         self.threads = 0
         if self.auto:
@@ -163,6 +189,18 @@ class EncoderSession:
         if self.auto:
             self.retunes += 1
             self._tune(self._last_batch)
+        return self.threads
+
+    def pace(self, pace: Pace | None) -> int:
+        """Samples now come at this pace (None: unpaced); with "auto", the count pick_threads keeps for it
+        from the last timings, switching sessions (one session build, no re-measuring) where it differs."""
+        self._pace = pace
+        if self.auto and self.timings:
+            chosen = pick_threads(self.timings, pace)
+            if chosen != self.threads:
+                self.session, self.threads = make_session(self.path, chosen), chosen
+                self._recent.clear()
+                self._baseline = None
         return self.threads
 
     def late_sample(self) -> None:
@@ -199,7 +237,7 @@ class EncoderSession:
             if threads not in sessions:
                 sessions[threads] = make_session(self.path, threads)
         timings = _time_encodes(sessions, batch) if len(candidates) > 1 else []
-        self.threads = pick_threads(timings) if timings else candidates[0]
+        self.threads = pick_threads(timings, self._pace) if timings else candidates[0]
         self.session, self.timings = sessions[self.threads], tuple(timings)
         sessions.clear()  # the others go now
         self.tune_s += time.perf_counter() - started
@@ -212,6 +250,7 @@ class EncoderSession:
 def _time_encodes(sessions: dict[int, ort.InferenceSession], batch: np.ndarray) -> list[Timing]:
     """Median wall and process CPU per encode of each session, timed in turns so drift hits all alike."""
     feeds = {n: {session.get_inputs()[0].name: batch} for n, session in sessions.items()}
+    crops = int(batch.shape[0])
     for n, session in sessions.items():
         session.run(None, feeds[n])  # warm-up: a session's first run allocates
     walls: dict[int, list[float]] = {n: [] for n in sessions}
@@ -223,6 +262,6 @@ def _time_encodes(sessions: dict[int, ort.InferenceSession], batch: np.ndarray) 
             walls[n].append(time.perf_counter() - wall)
             cpus[n].append(time.process_time() - cpu)
     return [
-        Timing(n, round(statistics.median(walls[n]) * 1e3, 2), round(statistics.median(cpus[n]) * 1e3, 2))
+        Timing(n, round(statistics.median(walls[n]) * 1e3, 2), round(statistics.median(cpus[n]) * 1e3, 2), crops)
         for n in sorted(sessions)
     ]

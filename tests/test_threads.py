@@ -2,7 +2,8 @@
 
 No timings are asserted: what "auto" picks depends on the machine at that moment. What is asserted: it picks a
 count it may pick, records it, gives the scores a fixed count gives, switches sessions without changing them,
-re-checks only when late samples pile up, and refuses a bad value with exit 2.
+keeps the fewest threads that fit a paced source's ticks, re-checks only when late samples pile up, and refuses
+a bad value with exit 2.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from cookstate.runtime.session import (
     SLOWDOWN_TO_RETUNE,
     WITHIN_FASTEST,
     EncoderSession,
+    Pace,
     Timing,
     pick_threads,
 )
@@ -89,7 +91,7 @@ def test_retune_switches_sessions_without_changing_results(tiny_folder, monkeypa
     before = model.score(_frame(), REGIONS, ["melting:b"])
     for _ in range(2):  # 1 -> 2 -> 1 or 2 -> 1 -> 2: the rule is made to pick the count not in use
         in_use, session = model.threads, model._encoder.session
-        monkeypatch.setattr(session_module, "pick_threads", lambda timings, other=3 - in_use: other)
+        monkeypatch.setattr(session_module, "pick_threads", lambda timings, pace=None, other=3 - in_use: other)
         assert model.retune() == 3 - in_use == model.threads
         assert model._encoder.session is not session and {t.threads for t in model._encoder.timings} == {1, 2}
         after = model.score(_frame(), REGIONS, ["melting:b"])
@@ -183,6 +185,70 @@ def test_the_rule_takes_the_fewest_threads_within_ten_percent_of_the_fastest(one
     walls = {1: one, 2: two}
     assert walls[chosen] <= fastest * WITHIN_FASTEST  # never more than 10 % slower than the best
     assert chosen == (1 if one <= fastest * WITHIN_FASTEST else 2)  # the extra thread must buy > 10 %
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    one=timings_ms,
+    two=timings_ms,
+    timed_crops=st.integers(1, 4),
+    crops=st.integers(1, 8),
+    rate_hz=st.floats(min_value=0.1, max_value=100, allow_nan=False),
+)
+def test_paced_the_rule_takes_the_fewest_threads_that_fit_half_a_tick(one, two, timed_crops, crops, rate_hz):
+    timings = [Timing(1, one, one, timed_crops), Timing(2, two, 2 * two, timed_crops)]
+    pace = Pace(rate_hz, crops)
+    chosen = pick_threads(timings, pace)
+    sample_ms = {1: one / timed_crops * crops, 2: two / timed_crops * crops}
+    budget = 0.5 * 1000 / rate_hz
+    fitting = [n for n in (1, 2) if sample_ms[n] <= budget]
+    if fitting:
+        assert chosen == min(fitting)  # fewer threads whenever they keep up: a light guest
+    else:
+        assert chosen == pick_threads(timings)  # none keeps up: as fast as it goes
+
+
+def test_pace_switches_to_the_count_that_fits_and_back(tiny_folder):
+    """Fed timings of a machine where 1 thread encodes a crop in 30 ms and 2 threads in 18 ms: paced at
+    10 Hz one crop fits 1 thread (30 <= 50 ms), two crops only fit 2 (36 ms); unpaced, 2 is > 10 % faster."""
+    model = Model(tiny_folder, threads="auto")
+    before = model.score(_frame(), REGIONS, ["melting:b"]).p_pos
+    encoder = model._encoder
+    encoder.timings = (Timing(1, 30.0, 30.0, 1), Timing(2, 18.0, 36.0, 1))
+    seen = set()
+    for rate_hz, crops, expected in ((10, 1, 1), (10, 2, 2), (10, 1, 1), (None, 1, 2), (5, 4, 2), (5, 3, 1)):
+        assert model.pace(rate_hz, crops) == expected == model.threads
+        seen.add(id(encoder.session))
+        np.testing.assert_array_equal(model.score(_frame(), REGIONS, ["melting:b"]).p_pos, before)
+    assert len(seen) >= 2  # the session really changed
+    fixed = Model(tiny_folder, threads=2)
+    assert fixed.pace(10, 1) == 2  # a fixed count stays
+
+
+def test_a_live_run_and_the_monitor_tell_the_model_their_pace(tiny_folder, tmp_path):
+    from cookstate.runtime.monitor import Monitor
+    from cookstate.runtime.run import record_series
+    from cookstate.runtime.sources import VideoSource
+
+    class PacedModel(Model):
+        paces: list = []
+
+        def pace(self, rate_hz, crops=1):
+            PacedModel.paces.append((rate_hz, crops))
+            return super().pace(rate_hz, crops)
+
+    model = PacedModel(tiny_folder, threads="auto")
+    with MjpegServer(pot_frames(320, 240, count=10), fps=30) as camera:
+        with VideoSource(camera.url, rate_hz=7, live=True) as source:
+            record_series(model, source, REGIONS, ["melting:b"], tmp_path / "live", timeout_s=0.5)
+    assert PacedModel.paces == [(7, 2)]
+    video = make_video(tmp_path / "clip.avi", seconds=0.5)
+    with VideoSource(video, rate_hz=7) as source:  # a file is not paced
+        record_series(model, source, REGIONS[:1], ["melting:b"], tmp_path / "file")
+    assert PacedModel.paces == [(7, 2)]
+    monitor = Monitor(model, regions=REGIONS[:1], prompts=["melting:b"], rate_hz=4)
+    monitor.configure([], REGIONS, ["melting:b"])
+    assert PacedModel.paces[1:] == [(4, 1), (4, 2)]
 
 
 def test_a_live_run_reports_its_late_samples_to_the_model(tiny_folder, tmp_path):
