@@ -6,6 +6,11 @@
   (a) with capture.read() of every frame, the tick rule deciding afterwards (cookstate before the
   grab/retrieve split), and (b) with VideoSource, which grabs every frame and converts to BGR only the
   kept ones. Rounds alternate a/b so machine drift hits both; medians of wall ms and CPU ms per kept sample.
+- live decode: the drawn pot served as a 640x480 MJPEG camera at 30 fps (benchmarks/mjpeg.py, in this
+  process) and read for a few seconds at 10 Hz by a child process, (a) with capture.read() of every frame,
+  the tick rule deciding afterwards (cookstate's grabber before it applied the tick rule), and (b) with a live
+  VideoSource, whose grabber decodes only kept frames (JPEG packets from FFmpeg's raw mode, cv2.imdecode).
+  CPU ms of the child per kept sample, from its first frame on; rounds alternate.
 - preprocess: the two regions of the benchmark frame (entire pot 480x360, contents 340x220), per region:
   the Preprocessor (open_clip's tensor bit for bit), and PIL's bicubic resize alone, which is the floor for
   an exact result (the rest is crop, channel split and the normalisation table).
@@ -76,6 +81,63 @@ def decode_gain(video: Path, rounds: int, rate_hz: float = 10.0) -> dict:
     return summary
 
 
+LIVE_MODES = {"read": "read() every frame", "grabber": "VideoSource live (decodes kept frames only)"}
+
+
+def _live_child(url: str, mode: str, seconds: float) -> int:
+    """Reads the camera at 10 Hz for `seconds` and prints {samples, cpu_ms_per_sample} as JSON."""
+    import cv2
+
+    from cookstate.runtime.sampling import TickRule
+    from cookstate.runtime.sources import VideoSource
+
+    samples, first, started = 0, None, time.monotonic()
+    if mode == "read":
+        capture, ticks = cv2.VideoCapture(url), TickRule(10.0)
+        while time.monotonic() - started < seconds:
+            ok, image = capture.read()
+            if not ok:
+                break
+            if ticks.keep(time.monotonic() - started):
+                samples += 1
+                first = first if first is not None else (_cpu_s(), samples)
+        capture.release()
+    else:
+        with VideoSource(url, rate_hz=10.0, live=True) as source:
+            for _ in source.frames(until=started + seconds):
+                samples += 1
+                first = first if first is not None else (_cpu_s(), samples)
+    cpu_ms = 1000 * (_cpu_s() - first[0]) / (samples - first[1]) if first and samples > first[1] else None
+    print(json.dumps({"samples": samples, "cpu_ms_per_sample": cpu_ms}))
+    return 0
+
+
+def live_decode_gain(rounds: int, seconds: float = 4.0) -> dict:
+    import subprocess
+
+    from .mjpeg import MjpegServer, pot_frames
+
+    results: dict[str, list[float]] = {mode: [] for mode in LIVE_MODES}
+    with MjpegServer(pot_frames(640, 480), fps=30) as camera:
+        for _ in range(rounds):  # alternated, so load changes touch both alike
+            for mode in LIVE_MODES:
+                out = subprocess.run(
+                    [sys.executable, "-m", "benchmarks.decode", "--live-child", camera.url, mode, str(seconds)],
+                    capture_output=True,
+                    text=True,
+                    check=True,
+                    cwd=Path(__file__).resolve().parent.parent,
+                ).stdout
+                results[mode].append(json.loads(out.strip().splitlines()[-1])["cpu_ms_per_sample"])
+    summary = {
+        label: {"cpu_ms_per_sample": round(statistics.median(results[mode]), 3)} for mode, label in LIVE_MODES.items()
+    }
+    before, after = (summary[label]["cpu_ms_per_sample"] for label in LIVE_MODES.values())
+    summary["cpu_saved_ms_per_sample"] = round(before - after, 3)
+    summary["cpu_saved_percent"] = round(100 * (1 - after / before), 1)
+    return summary
+
+
 def preprocess_cost(rounds: int) -> dict:
     import numpy as np
     from PIL import Image
@@ -115,7 +177,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--rounds", type=int, default=7, help="passes over the file per variant (default 7)")
     parser.add_argument("--json", type=Path, help="also write the results here")
+    parser.add_argument("--live-child", nargs=3, metavar=("URL", "MODE", "SECONDS"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args.live_child:
+        url, mode, seconds = args.live_child
+        return _live_child(url, mode, float(seconds))
 
     from cookstate.runtime.sample import make_sample_video
 
@@ -124,6 +190,7 @@ def main(argv: list[str] | None = None) -> int:
         video = Path(scratch) / "pot-640x480-30fps.avi"
         make_sample_video(video, seconds=12.0, fps=30)
         report["decode (30 fps MJPG file at 10 Hz)"] = decode_gain(video, args.rounds)
+    report["decode (30 fps MJPEG camera over HTTP at 10 Hz)"] = live_decode_gain(max(3, args.rounds // 2))
     report["preprocess per region"] = preprocess_cost(args.rounds * 30)
     report["loadavg_end"] = os.getloadavg()
     print(json.dumps(report, indent=2))

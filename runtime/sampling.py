@@ -28,9 +28,13 @@ class TickRule:
         self.rate_hz = check_rate(rate_hz)
         self._next_tick = 0
 
+    def due(self, t: float) -> bool:
+        """Whether keep(t) would keep a frame at `t`, without taking the tick (a frame may yet fail to decode)."""
+        return t + _EPS >= self._next_tick / self.rate_hz
+
     def keep(self, t: float) -> bool:
         """True when a frame at `t` seconds is to be scored (and then waits for the following tick)."""
-        if t + _EPS < self._next_tick / self.rate_hz:
+        if not self.due(t):
             return False
         self._next_tick = math.floor((t + _EPS) * self.rate_hz) + 1  # the same tolerance as the test above
         return True

@@ -56,39 +56,57 @@ GRABBER_JOIN_S = 0.25  # close() waits this long for the grabber; a read blocked
 
 
 class _NewestFrame:
-    """Reads a live source in its own thread and keeps only the newest frame, stamped when it was grabbed.
+    """Reads a live source in its own thread and keeps only the newest kept frame, stamped when it was grabbed.
 
     A slow consumer so always gets the freshest frame rather than the oldest one in OpenCV's and the network's
     buffers (latency does not build up), and it can stop waiting at a deadline even while OpenCV blocks in a
-    read of a stalled stream (OpenCV's own stream timeout is 30 s).
+    read of a stalled stream (OpenCV's own stream timeout is 30 s). Every frame is grabbed, but only those the
+    tick rule keeps are decoded (`retrieve`): the others cost a demux (MJPEG) or a decode without the colour
+    conversion (other codecs). A due frame that cannot be decoded is skipped (the next frame may take its tick),
+    counted and warned about once.
     """
 
-    def __init__(self, read: Callable[[], tuple[bool, np.ndarray | None]], release: Callable[[], None], name: str):
-        self._read = read
-        self._release = release
+    def __init__(
+        self,
+        grab: Callable[[], bool],
+        retrieve: Callable[[], np.ndarray | None],
+        ticks: TickRule,
+        release: Callable[[], None],
+        name: str,
+    ):
+        self._grab, self._retrieve, self._ticks, self._release = grab, retrieve, ticks, release
+        self._name = name
         self._changed = threading.Condition()
         self._newest: tuple[int, float, np.ndarray] | None = None  # (frame number, t, image)
         self._stopping = False
         self.ended = False
         self.error: str | None = None
+        self.undecodable = 0
         self.started = time.monotonic()
         self.last_grab = self.started
         self._thread = threading.Thread(target=self._grab_forever, name=f"cookstate grabber {name}", daemon=True)
         self._thread.start()
 
     def _grab_forever(self) -> None:
-        number = 0
+        number = -1
         try:
             while not self._stopping:
-                ok, image = self._read()
-                grabbed = time.monotonic()
-                if not ok or image is None:
+                if not self._grab():
                     break
-                with self._changed:
-                    self._newest = (number, grabbed - self.started, image)
-                    self.last_grab = grabbed
-                    self._changed.notify_all()
+                grabbed = time.monotonic()
                 number += 1
+                self.last_grab = grabbed
+                t = grabbed - self.started
+                if not self._ticks.due(t):
+                    continue
+                image = self._retrieve()
+                if image is None:  # the tick stays open for the next frame
+                    self._skip_undecodable(number)
+                    continue
+                self._ticks.keep(t)
+                with self._changed:
+                    self._newest = (number, t, image)
+                    self._changed.notify_all()
         except Exception as exc:  # handed to the consumer, which raises it as the run's error
             self.error = f"{type(exc).__name__}: {exc}"
         finally:
@@ -96,6 +114,16 @@ class _NewestFrame:
             with self._changed:
                 self.ended = True
                 self._changed.notify_all()
+
+    def _skip_undecodable(self, number: int) -> None:
+        self.undecodable += 1
+        if self.undecodable == 1:
+            print(
+                f"cookstate: warning: live source {self._name}: frame {number} cannot be decoded; skipped "
+                "(run.json counts such frames)",
+                file=sys.stderr,
+                flush=True,
+            )
 
     def newer_than(self, seen: int, until: float | None, on_silence: Callable[[float], None]):
         """The newest frame after frame number `seen`, or None when the source ended or `until` (a
@@ -132,8 +160,11 @@ class VideoSource:
     A frame is kept when its timestamp reaches the next sampling instant k / rate_hz (sampling.TickRule), so
     a 30 fps file at 10 Hz keeps every third frame and a variable-rate stream keeps the frame nearest after
     each tick. A file's frames are all grabbed but only kept ones are converted to BGR. A live source is read
-    in a grabber thread from the moment it is opened; its frames are stamped when grabbed, and the consumer
-    always gets the newest one.
+    in a grabber thread from the moment it is opened; its frames are stamped when grabbed, only kept ones are
+    decoded, and the consumer always gets the newest one. A live MJPEG stream read by FFmpeg hands over its
+    JPEG packets undecoded (OpenCV's raw mode), and kept ones are decoded by cv2.imdecode: the decoder that
+    bags' CompressedImage and JPEG stills use. FFmpeg's own MJPEG decoding differs from it by up to ~20 grey
+    levels at sharp colour edges (chroma upsampling; mean 0.7), so a video file keeps FFmpeg's decoding.
     """
 
     def __init__(self, source: str | int | Path, rate_hz: float = DEFAULT_RATE_HZ, live: bool = False):
@@ -158,7 +189,19 @@ class VideoSource:
         self.ended_early = False  # the decoder stopped before the container's frame count
         self.timed_out = False  # a live source was still waiting for a frame at the deadline
         self._closed = False
-        self._grabber = _NewestFrame(self._read, self._capture.release, str(source)) if live else None
+        self._grabber = None
+        if live:
+            self._jpeg_packets = self._hand_over_jpeg_packets()
+            self._grabber = _NewestFrame(
+                self._grab, self._retrieve, TickRule(self.rate_hz), self._capture.release, str(source)
+            )
+
+    def _hand_over_jpeg_packets(self) -> bool:
+        """Asks FFmpeg for a live MJPEG stream's packets undecoded; True where it agreed."""
+        fourcc = int(self._capture.get(cv2.CAP_PROP_FOURCC) or 0).to_bytes(4, "little")
+        if self._capture.getBackendName() != "FFMPEG" or fourcc.upper() != b"MJPG":
+            return False
+        return bool(self._capture.set(cv2.CAP_PROP_FORMAT, -1)) and self._capture.get(cv2.CAP_PROP_FORMAT) == -1
 
     def _refuse_unsampleable(self, path: str) -> None:
         """A still image, or a file whose frames cannot be placed in time, is refused before any work."""
@@ -181,7 +224,10 @@ class VideoSource:
 
     def describe(self) -> dict:
         """What run.json records about the source."""
-        return {"video": str(self.source), "live": self.live}
+        facts = {"video": str(self.source), "live": self.live}
+        if self._grabber is not None and self._grabber.undecodable:
+            facts["undecodable"] = self._grabber.undecodable
+        return facts
 
     def expected_samples(self) -> int | None:
         if self.frame_count is None or self.fps <= 0:
@@ -200,9 +246,18 @@ class VideoSource:
             seconds = index / self.fps
         return seconds
 
-    def _read(self) -> tuple[bool, np.ndarray | None]:
-        """One decoded BGR frame of a live source (called in the grabber thread)."""
-        return self._capture.read()
+    def _grab(self) -> bool:
+        """The next frame of a live source, grabbed, not yet decoded (called in the grabber thread)."""
+        return self._capture.grab()
+
+    def _retrieve(self) -> np.ndarray | None:
+        """The BGR image of the live frame just grabbed, or None (called in the grabber thread)."""
+        ok, image = self._capture.retrieve()
+        if not ok or image is None:
+            return None
+        if self._jpeg_packets:
+            return cv2.imdecode(image.reshape(-1), cv2.IMREAD_COLOR) if image.size else None
+        return image
 
     def _file_frames(self) -> Iterator[tuple[int, float, None]]:
         index = -1
@@ -234,8 +289,12 @@ class VideoSource:
     def frames(self, until: float | None = None) -> Iterator[SampledFrame]:
         """The sampled frames; a live source waiting for a frame stops at `until` (a time.monotonic()
         deadline) and sets `timed_out`."""
+        if self.live:  # the grabber kept only frames on the ticks
+            for index, t, image in self._live_frames(until):
+                yield SampledFrame(t=round(t, 6), index=index, image=image)
+            return
         ticks = TickRule(self.rate_hz)
-        for index, t, image in self._live_frames(until) if self.live else self._file_frames():
+        for index, t, image in self._file_frames():
             if not ticks.keep(t):
                 continue
             if image is None:  # a file frame grabbed but not yet converted: only kept ones pay for it

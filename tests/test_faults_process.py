@@ -37,8 +37,8 @@ def videos(tmp_path_factory):
 CAMERA_SPEED = """
 import time
 from cookstate.runtime.sources import VideoSource
-_read = VideoSource._read
-VideoSource._read = lambda self: (time.sleep(1 / 30), _read(self))[1]
+_grab = VideoSource._grab
+VideoSource._grab = lambda self: (time.sleep(1 / 30), _grab(self))[1]
 """
 
 

@@ -6,6 +6,7 @@ frames at 30 fps, each carrying its frame number, so a test knows which frame it
 
 from __future__ import annotations
 
+import csv
 import json
 import random
 import time
@@ -134,6 +135,76 @@ def test_closing_a_source_blocked_on_a_stalled_stream_returns_at_once(frames):
         started = time.monotonic()
         source.close()
         assert time.monotonic() - started < 0.5
+
+
+class GarbledCamera(MjpegServer):
+    """Every `every`-th frame after the first few is not a JPEG (a camera's glitch, a torn packet)."""
+
+    def __init__(self, *args, every: int = 2, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.every = every
+
+    def _jpeg(self, number: int) -> bytes:
+        if number >= 10 and number % self.every == 0:
+            return b"\xff\xd8 not a JPEG at all \xff\xd9"
+        return super()._jpeg(number)
+
+
+def test_a_live_mjpeg_stream_decodes_only_kept_frames_from_their_jpeg_bytes(frames, monkeypatch):
+    """FFmpeg hands over the JPEG packets undecoded; only frames on the ticks are decoded, by cv2.imdecode, so
+    a sample equals the JPEG the camera sent decoded as a still (or a bag's CompressedImage) is."""
+    import cv2
+    import numpy as np
+
+    decodes = []
+    imdecode = cv2.imdecode
+    monkeypatch.setattr(cv2, "imdecode", lambda data, flags: decodes.append(len(data)) or imdecode(data, flags))
+    with MjpegServer(frames, fps=30) as camera:
+        with VideoSource(camera.url, rate_hz=5, live=True) as source:
+            assert source._jpeg_packets
+            samples = []
+            for sample in source.frames(until=time.monotonic() + 5):
+                samples.append(sample)
+                if len(samples) == 8:
+                    break
+            grabbed = source.frames_read
+    assert len(samples) == 8
+    for sample in samples:
+        sent = np.frombuffer(camera._jpeg(read_frame_number(sample.image)), np.uint8)
+        np.testing.assert_array_equal(sample.image, imdecode(sent, cv2.IMREAD_COLOR))
+    assert len(decodes) <= len(samples) + 1  # the grabber may have decoded the next one already
+    assert grabbed >= 4 * (len(samples) - 1)  # 30 fps at 5 Hz: about six frames grabbed per decode
+
+
+def test_undecodable_live_frames_are_skipped_counted_and_warned_about_once(tiny_folder, frames, tmp_path, capsys):
+    from cookstate.runtime.cli import main
+
+    out = tmp_path / "run"
+    with GarbledCamera(frames, fps=30, every=2) as camera:
+        code = main(
+            ["run", str(tiny_folder), camera.url, "--live", "--timeout", "2.5", "--prompt", "melting:b", "--out", str(out)]
+        )
+    assert code == 0  # a run that times out ends normally; the garbled frames did not end it
+    err = capsys.readouterr().err
+    assert err.count("cannot be decoded; skipped") == 1, err
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["status"] == "timeout" and meta["undecodable"] >= 2
+    # A garbled frame on a tick leaves the tick to the next good frame (a frame later), so no tick goes
+    # without a sample: the gaps stay near 0.1 s (0.13 after a skip), never the 0.2 s of a lost tick.
+    with open(out / "series.csv", newline="") as handle:
+        times = sorted({float(row["t"]) for row in csv.DictReader(handle)})
+    gaps = [b - a for a, b in zip(times, times[1:])]
+    assert len(times) == meta["samples"] and max(gaps) < 0.185, gaps
+
+
+def test_a_live_source_that_is_not_mjpeg_is_decoded_by_opencv(tmp_path):
+    from conftest import make_video
+
+    video = make_video(tmp_path / "v.mp4", seconds=1.0, fourcc="mp4v")
+    with VideoSource(video, rate_hz=10, live=True) as source:
+        assert not source._jpeg_packets
+        sample = next(iter(source.frames(until=time.monotonic() + 3)))
+    assert sample.image.shape == (240, 320, 3)
 
 
 # -- extreme shapes: preprocessing is bounded by the crop, not by the aspect ratio ---------------------

@@ -303,13 +303,13 @@ def camera_speed(monkeypatch):
     """A video file opened with --live, delivered at 30 frames/s like a camera (timestamps are wall-clock)."""
     from cookstate.runtime.sources import VideoSource
 
-    read = VideoSource._read
+    grab = VideoSource._grab
 
     def paced(self):
         time.sleep(1 / 30)
-        return read(self)
+        return grab(self)
 
-    monkeypatch.setattr(VideoSource, "_read", paced)
+    monkeypatch.setattr(VideoSource, "_grab", paced)
 
 
 def test_detect_live_prints_the_event_and_exits(ref_run, videos, tmp_path, camera_speed, capsys):
