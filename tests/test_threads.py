@@ -9,6 +9,7 @@ a bad value with exit 2.
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -252,7 +253,8 @@ def test_a_live_run_and_the_monitor_tell_the_model_their_pace(tiny_folder, tmp_p
 
 
 def test_a_live_run_reports_its_late_samples_to_the_model(tiny_folder, tmp_path):
-    """At 1000 Hz every sample takes longer than its 1 ms tick, so the run loop reports each one late."""
+    """At 1000 Hz every sample (made to take 3 ms or more) takes longer than its 1 ms tick, so the run loop
+    reports each one late."""
     from cookstate.runtime.run import record_series
     from cookstate.runtime.sources import VideoSource
 
@@ -262,6 +264,10 @@ def test_a_live_run_reports_its_late_samples_to_the_model(tiny_folder, tmp_path)
         def late_sample(self) -> None:
             CountingModel.late += 1
             super().late_sample()
+
+        def score(self, *args, **kwargs):
+            time.sleep(0.003)  # the tiny model alone may score a frame within the tick
+            return super().score(*args, **kwargs)
 
     model = CountingModel(tiny_folder, threads="auto")
     with MjpegServer(pot_frames(320, 240, count=10), fps=30) as camera:
