@@ -127,6 +127,9 @@ def live_decode_gain(rounds: int, seconds: float = 4.0) -> dict:
                     text=True,
                     check=True,
                     cwd=Path(__file__).resolve().parent.parent,
+                    # numpy's OpenBLAS workers spin for a while after import (measured up to ~1 ms per frame
+                    # in such a short child), which would count as decoding in both modes
+                    env={**os.environ, "OPENBLAS_NUM_THREADS": "1"},
                 ).stdout
                 results[mode].append(json.loads(out.strip().splitlines()[-1])["cpu_ms_per_sample"])
     summary = {
