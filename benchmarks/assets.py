@@ -46,6 +46,10 @@ def model_folder_problem(folder: Path) -> str | None:
         missing = [p for p in ("fp32", "int8") if p not in manifest.get("image_encoder", {})]
         if missing:
             return f"no {'/'.join(missing)} image encoder"
+        from cookstate.export.exporter import INT8_RECIPE
+
+        if manifest["image_encoder"]["int8"].get("recipe") != INT8_RECIPE:
+            return "its int8 encoder was made by an older recipe"
         changes = {name.split(":")[0] for name in PROMPTS}
         if not changes <= set(manifest.get("prompt_sets", {})):
             return "prompt sets missing"

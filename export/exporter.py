@@ -244,19 +244,93 @@ def _check_parity(what: str, path: Path, torch_fn, inputs: np.ndarray) -> float:
     return worst
 
 
-def quantize_int8(fp32_path: Path, int8_path: Path) -> None:
+# What the int8 encoder is; the manifest records it, so a cache made by another recipe can be told apart.
+INT8_RECIPE = "dynamic, QInt8 weights, MatMul/Gemm, a ViT's patch embedding as MatMul"
+
+
+def patch_embedding_as_matmul(model) -> bool:
+    """Rewrites a ViT's patch embedding, a Conv on the image input whose stride equals its kernel, as the
+    same product written as reshape/transpose + MatMul (+ Add for a bias), in place; False where the graph
+    has no such Conv. Dynamic int8 then quantises it: onnxruntime's int8 convolution is 5-10x slower than
+    fp32, its int8 MatMul is not (ViT-B-32, two crops, 1 thread, measured in one run: 29.2 -> 27.7 ms)."""
+    from onnx import helper, numpy_helper
+
+    graph = model.graph
+    image = graph.input[0]
+    dims = [d.dim_value for d in image.type.tensor_type.shape.dim[1:]]
+    weights = {t.name: t for t in graph.initializer}
+    for index, node in enumerate(graph.node):
+        if node.op_type != "Conv" or node.input[0] != image.name or node.input[1] not in weights:
+            continue
+        attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}
+        weight = numpy_helper.to_array(weights[node.input[1]])  # (D, C, P, P)
+        out_dim, channels, patch, patch_w = weight.shape
+        if (
+            len(dims) != 3
+            or dims[0] != channels
+            or patch != patch_w
+            or list(attrs.get("kernel_shape", [patch, patch])) != [patch, patch]
+            or list(attrs.get("strides", [1, 1])) != [patch, patch]
+            or any(attrs.get("pads", [0, 0, 0, 0]))
+            or list(attrs.get("dilations", [1, 1])) != [1, 1]
+            or attrs.get("group", 1) != 1
+            or any(d <= 0 or d % patch for d in dims[1:])
+        ):
+            return False
+        rows, cols = dims[1] // patch, dims[2] // patch
+        name = node.name or "patch_embedding"
+        constants = {
+            f"{name}/patches_shape": np.array([-1, channels, rows, patch, cols, patch], np.int64),
+            f"{name}/flat_shape": np.array([-1, rows * cols, channels * patch * patch], np.int64),
+            f"{name}/weight": np.ascontiguousarray(weight.reshape(out_dim, -1).T),
+            f"{name}/grid_shape": np.array([-1, out_dim, rows, cols], np.int64),
+        }
+        product = f"{name}/product"
+        nodes = [
+            helper.make_node("Reshape", [image.name, f"{name}/patches_shape"], [f"{name}/patches"]),
+            helper.make_node("Transpose", [f"{name}/patches"], [f"{name}/patches_t"], perm=[0, 2, 4, 1, 3, 5]),
+            helper.make_node("Reshape", [f"{name}/patches_t", f"{name}/flat_shape"], [f"{name}/flat"]),
+            helper.make_node("MatMul", [f"{name}/flat", f"{name}/weight"], [product]),
+        ]
+        if len(node.input) > 2 and node.input[2]:
+            nodes.append(helper.make_node("Add", [product, node.input[2]], [f"{name}/biased"]))
+            product = f"{name}/biased"
+        nodes += [
+            helper.make_node("Transpose", [product], [f"{name}/channels_first"], perm=[0, 2, 1]),
+            helper.make_node("Reshape", [f"{name}/channels_first", f"{name}/grid_shape"], [node.output[0]]),
+        ]
+        del graph.node[index]
+        for offset, new_node in enumerate(nodes):
+            graph.node.insert(index + offset, new_node)
+        graph.initializer.extend(numpy_helper.from_array(value, key) for key, value in constants.items())
+        if not any(n.input[1] == node.input[1] for n in graph.node if len(n.input) > 1):
+            graph.initializer.remove(weights[node.input[1]])
+        return True
+    return False
+
+
+def quantize_int8(fp32_path: Path, int8_path: Path) -> bool:
+    """The int8 encoder by INT8_RECIPE; True where the patch embedding was quantised too."""
+    import onnx
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
+    model = onnx.load(str(fp32_path))
+    patched = patch_embedding_as_matmul(model)
+    source = int8_path.with_name(int8_path.name + ".in.onnx")
+    onnx.save(model, str(source))
+    del model
     # MatMul/Gemm only, signed weights: int8 convolutions and unsigned weights are slower on CPUs here.
     root = logging.getLogger()
     level = root.level
     root.setLevel(logging.ERROR)  # it advises pre-processing on the root logger; measured unnecessary here
     try:
         quantize_dynamic(
-            str(fp32_path), str(int8_path), op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8
+            str(source), str(int8_path), op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8
         )
     finally:
         root.setLevel(level)
+        source.unlink(missing_ok=True)
+    return patched
 
 
 def _text_tower_facts(model, tokenizer) -> dict | None:
@@ -353,12 +427,18 @@ def export_model(
 
         if quantize == "int8":
             log("quantising the image tower to int8 (dynamic, signed, MatMul/Gemm weights) ...")
-            quantize_int8(work / IMAGE_FP32, work / IMAGE_INT8)
+            patched = quantize_int8(work / IMAGE_FP32, work / IMAGE_INT8)
             fp32 = _onnx_run(work / IMAGE_FP32, inputs)
             int8 = _onnx_run(work / IMAGE_INT8, inputs)
             cosine = float(np.min(np.sum(fp32 * int8, axis=1) / np.linalg.norm(int8, axis=1)))
             log(f"  int8 vs fp32 embedding cosine (min over check images): {cosine:.5f}")
-            image_encoders["int8"] = {"file": IMAGE_INT8, "input": "image", "min_cosine_vs_fp32": cosine}
+            image_encoders["int8"] = {
+                "file": IMAGE_INT8,
+                "input": "image",
+                "min_cosine_vs_fp32": cosine,
+                "recipe": INT8_RECIPE,
+                "patch_embedding_int8": patched,
+            }
 
         sentences = [
             getattr(pair, role) for styles in prompt_sets.values() for pair in styles.values() for role in ROLES

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import time
 
+import pytest
+
 from conftest import cli
 
 
@@ -68,3 +70,72 @@ def test_prompt_names_cannot_escape_the_model_folder(tiny_config, tmp_path):
     (tmp_path / "file").write_text("x")
     result = cli("export", "--model-config", tiny_config, "--pretrained", "none", "--out", tmp_path / "file")
     assert result.returncode == 2 and "is a file" in result.stderr
+
+
+def _conv_graph(channels: int, size: int, patch: int, stride: int, bias: bool, seed: int = 0):
+    """A one-Conv ONNX model on an `image` input, with a batch axis, as the patch embedding of a ViT is."""
+    import numpy as np
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(seed)
+    weight = rng.standard_normal((8, channels, patch, patch)).astype(np.float32)
+    inputs, initializers = ["image", "w"], [numpy_helper.from_array(weight, "w")]
+    if bias:
+        inputs.append("b")
+        initializers.append(numpy_helper.from_array(rng.standard_normal(8).astype(np.float32), "b"))
+    conv = helper.make_node("Conv", inputs, ["grid"], kernel_shape=[patch, patch], strides=[stride, stride])
+    relu = helper.make_node("Relu", ["grid"], ["out"])  # something after it that reads the Conv's output
+    graph = helper.make_graph(
+        [conv, relu],
+        "patchify",
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, ["batch", channels, size, size])],
+        [helper.make_tensor_value_info("out", TensorProto.FLOAT, None)],
+        initializers,
+    )
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+
+
+def _run(model, array):
+    import onnxruntime as ort
+
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    return session.run(None, {"image": array})[0]
+
+
+@pytest.mark.parametrize("channels,size,patch,bias", [(3, 32, 8, False), (3, 24, 4, True), (1, 16, 16, False)])
+def test_the_patch_embedding_written_as_matmul_computes_the_same(channels, size, patch, bias):
+    import numpy as np
+
+    from cookstate.export.exporter import patch_embedding_as_matmul
+
+    model = _conv_graph(channels, size, patch, patch, bias)
+    rewritten = _conv_graph(channels, size, patch, patch, bias)
+    assert patch_embedding_as_matmul(rewritten)
+    assert [n.op_type for n in rewritten.graph.node if n.op_type in ("Conv", "MatMul")] == ["MatMul"]
+    rng = np.random.default_rng(1)
+    for batch in (1, 2, 3):
+        image = rng.standard_normal((batch, channels, size, size)).astype(np.float32)
+        expected, got = _run(model, image), _run(rewritten, image)
+        assert got.shape == expected.shape
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)
+
+
+def test_a_convolution_that_is_not_a_patch_embedding_is_left_alone():
+    from cookstate.export.exporter import patch_embedding_as_matmul
+
+    for model in (_conv_graph(3, 32, 3, 1, False), _conv_graph(3, 30, 8, 8, False)):  # overlapping; 30 % 8
+        before = model.SerializeToString()
+        assert not patch_embedding_as_matmul(model)
+        assert model.SerializeToString() == before
+
+
+def test_the_int8_encoder_quantises_the_patch_embedding_and_records_its_recipe(tiny_folder):
+    import onnx
+
+    from cookstate.export.exporter import INT8_RECIPE
+
+    entry = json.loads((tiny_folder / "manifest.json").read_text())["image_encoder"]["int8"]
+    assert entry["recipe"] == INT8_RECIPE and entry["patch_embedding_int8"] is True
+    assert entry["min_cosine_vs_fp32"] >= 0.999
+    ops = {n.op_type for n in onnx.load(str(tiny_folder / entry["file"])).graph.node}
+    assert not ops & {"Conv", "ConvInteger"}, ops
