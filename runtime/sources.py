@@ -51,6 +51,7 @@ class SampledFrame:
     image: np.ndarray
 
 
+UNDECODABLE_BEFORE_GIVING_UP = 30  # due frames in a row that cannot be decoded, none decoded before: an error
 SILENCE_WARNING_S = 3.0  # a live source silent this long gets one warning per silent spell; it may resume
 GRABBER_JOIN_S = 0.25  # close() waits this long for the grabber; a read blocked on a stalled stream ends alone
 
@@ -63,7 +64,7 @@ class _NewestFrame:
     read of a stalled stream (OpenCV's own stream timeout is 30 s). Every frame is grabbed, but only those the
     tick rule keeps are decoded (`retrieve`): the others cost a demux (MJPEG) or a decode without the colour
     conversion (other codecs). A due frame that cannot be decoded is skipped (the next frame may take its tick),
-    counted and warned about once.
+    counted and warned about once; a source none of whose first frames decode is an error, not a silent wait.
     """
 
     def __init__(
@@ -82,6 +83,7 @@ class _NewestFrame:
         self.ended = False
         self.error: str | None = None
         self.undecodable = 0
+        self.decoded = 0
         self.started = time.monotonic()
         self.last_grab = self.started
         self._thread = threading.Thread(target=self._grab_forever, name=f"cookstate grabber {name}", daemon=True)
@@ -102,7 +104,11 @@ class _NewestFrame:
                 image = self._retrieve()
                 if image is None:  # the tick stays open for the next frame
                     self._skip_undecodable(number)
+                    if not self.decoded and self.undecodable >= UNDECODABLE_BEFORE_GIVING_UP:
+                        self.error = f"none of its first {self.undecodable} frames could be decoded"
+                        break
                     continue
+                self.decoded += 1
                 self._ticks.keep(t)
                 with self._changed:
                     self._newest = (number, t, image)

@@ -138,14 +138,14 @@ def test_closing_a_source_blocked_on_a_stalled_stream_returns_at_once(frames):
 
 
 class GarbledCamera(MjpegServer):
-    """Every `every`-th frame after the first few is not a JPEG (a camera's glitch, a torn packet)."""
+    """Every `every`-th frame after the first `good` is not a JPEG (a camera's glitch, a torn packet)."""
 
-    def __init__(self, *args, every: int = 2, **kwargs):
+    def __init__(self, *args, every: int = 2, good: int = 10, **kwargs):
         super().__init__(*args, **kwargs)
-        self.every = every
+        self.every, self.good = every, good
 
     def _jpeg(self, number: int) -> bytes:
-        if number >= 10 and number % self.every == 0:
+        if number >= self.good and number % self.every == 0:
             return b"\xff\xd8 not a JPEG at all \xff\xd9"
         return super()._jpeg(number)
 
@@ -195,6 +195,19 @@ def test_undecodable_live_frames_are_skipped_counted_and_warned_about_once(tiny_
         times = sorted({float(row["t"]) for row in csv.DictReader(handle)})
     gaps = [b - a for a, b in zip(times, times[1:])]
     assert len(times) == meta["samples"] and max(gaps) < 0.185, gaps
+
+
+def test_a_live_source_whose_frames_never_decode_is_an_error_not_a_silent_wait(frames):
+    from cookstate.runtime.errors import CookstateError
+    from cookstate.runtime.sources import UNDECODABLE_BEFORE_GIVING_UP
+
+    with GarbledCamera(frames, fps=60, every=1, good=0) as camera:  # not one JPEG: OpenCV opens it all the same
+        with VideoSource(camera.url, rate_hz=100, live=True) as source:
+            started = time.monotonic()
+            with pytest.raises(CookstateError, match=r"live source .* failed: none of its first \d+ frames"):
+                list(source.frames(until=started + 10))
+            assert time.monotonic() - started < 5
+            assert source._grabber.undecodable == UNDECODABLE_BEFORE_GIVING_UP
 
 
 def test_a_live_source_that_is_not_mjpeg_is_decoded_by_opencv(tmp_path):
