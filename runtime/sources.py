@@ -51,20 +51,22 @@ class SampledFrame:
     image: np.ndarray
 
 
-UNDECODABLE_BEFORE_GIVING_UP = 30  # due frames in a row that cannot be decoded, none decoded before: an error
+UNDECODABLE_IN_A_ROW = 30  # due frames in a row that cannot be decoded end the run with an error (~1 s at 30 fps)
 SILENCE_WARNING_S = 3.0  # a live source silent this long gets one warning per silent spell; it may resume
 GRABBER_JOIN_S = 0.25  # close() waits this long for the grabber; a read blocked on a stalled stream ends alone
 
 
 class _NewestFrame:
-    """Reads a live source in its own thread and keeps only the newest kept frame, stamped when it was grabbed.
+    """Reads a live source in its own thread and hands the consumer the newest frame, stamped when grabbed.
 
-    A slow consumer so always gets the freshest frame rather than the oldest one in OpenCV's and the network's
-    buffers (latency does not build up), and it can stop waiting at a deadline even while OpenCV blocks in a
-    read of a stalled stream (OpenCV's own stream timeout is 30 s). Every frame is grabbed, but only those the
-    tick rule keeps are decoded (`retrieve`): the others cost a demux (MJPEG) or a decode without the colour
-    conversion (other codecs). A due frame that cannot be decoded is skipped (the next frame may take its tick),
-    counted and warned about once; a source none of whose first frames decode is an error, not a silent wait.
+    Every frame is grabbed, so OpenCV's and the network's buffers never hold old frames (latency does not
+    build up), but a frame is decoded (`retrieve`) only while the consumer waits for one and the tick rule
+    says it is due: the others cost a demux (MJPEG) or a decode without the colour conversion (other
+    codecs), and the frame the consumer gets is at most one camera frame older than the moment it asked.
+    The consumer can stop waiting at a deadline even while OpenCV blocks in a read of a stalled stream
+    (OpenCV's own stream timeout is 30 s). A due frame that cannot be decoded is skipped, leaving its tick
+    to the next frame, counted and warned about once; UNDECODABLE_IN_A_ROW of them end the stream with an
+    error rather than a silent wait.
     """
 
     def __init__(
@@ -79,11 +81,12 @@ class _NewestFrame:
         self._name = name
         self._changed = threading.Condition()
         self._newest: tuple[int, float, np.ndarray] | None = None  # (frame number, t, image)
+        self._waiting = False  # the consumer waits for a frame newer than the last one it got
         self._stopping = False
         self.ended = False
         self.error: str | None = None
         self.undecodable = 0
-        self.decoded = 0
+        self._undecodable_in_a_row = 0
         self.started = time.monotonic()
         self.last_grab = self.started
         self._thread = threading.Thread(target=self._grab_forever, name=f"cookstate grabber {name}", daemon=True)
@@ -99,19 +102,20 @@ class _NewestFrame:
                 number += 1
                 self.last_grab = grabbed
                 t = grabbed - self.started
-                if not self._ticks.due(t):
+                if not self._waiting or not self._ticks.due(t):
                     continue
                 image = self._retrieve()
                 if image is None:  # the tick stays open for the next frame
                     self._skip_undecodable(number)
-                    if not self.decoded and self.undecodable >= UNDECODABLE_BEFORE_GIVING_UP:
-                        self.error = f"none of its first {self.undecodable} frames could be decoded"
+                    if self._undecodable_in_a_row >= UNDECODABLE_IN_A_ROW:
+                        self.error = f"its last {self._undecodable_in_a_row} frames in a row could not be decoded"
                         break
                     continue
-                self.decoded += 1
+                self._undecodable_in_a_row = 0
                 self._ticks.keep(t)
                 with self._changed:
                     self._newest = (number, t, image)
+                    self._waiting = False
                     self._changed.notify_all()
         except Exception as exc:  # handed to the consumer, which raises it as the run's error
             self.error = f"{type(exc).__name__}: {exc}"
@@ -123,6 +127,7 @@ class _NewestFrame:
 
     def _skip_undecodable(self, number: int) -> None:
         self.undecodable += 1
+        self._undecodable_in_a_row += 1
         if self.undecodable == 1:
             print(
                 f"cookstate: warning: live source {self._name}: frame {number} cannot be decoded; skipped "
@@ -138,11 +143,14 @@ class _NewestFrame:
         with self._changed:
             while True:
                 if self._newest is not None and self._newest[0] > seen:
+                    self._waiting = False
                     return self._newest
                 if self.ended:
                     return None
+                self._waiting = True
                 now = time.monotonic()
                 if until is not None and now >= until:
+                    self._waiting = False
                     return None
                 silent = now - self.last_grab
                 if not warned and silent >= SILENCE_WARNING_S:

@@ -150,9 +150,12 @@ class GarbledCamera(MjpegServer):
         return super()._jpeg(number)
 
 
-def test_a_live_mjpeg_stream_decodes_only_kept_frames_from_their_jpeg_bytes(frames, monkeypatch):
-    """FFmpeg hands over the JPEG packets undecoded; only frames on the ticks are decoded, by cv2.imdecode, so
-    a sample equals the JPEG the camera sent decoded as a still (or a bag's CompressedImage) is."""
+@pytest.mark.parametrize("busy_s", [0.0, 0.25])
+def test_a_live_mjpeg_stream_decodes_only_the_frames_it_hands_over_from_their_jpeg_bytes(frames, monkeypatch, busy_s):
+    """FFmpeg hands over the JPEG packets undecoded; only a frame the consumer waits for and the tick rule keeps
+    is decoded, by cv2.imdecode, so a sample equals the JPEG the camera sent decoded as a still (or a bag's
+    CompressedImage) is. A consumer busier than a tick (0.25 s at 5 Hz) costs no extra decodes, and still
+    gets a frame grabbed after it asked, not one decoded while it was busy."""
     import cv2
     import numpy as np
 
@@ -162,18 +165,21 @@ def test_a_live_mjpeg_stream_decodes_only_kept_frames_from_their_jpeg_bytes(fram
     with MjpegServer(frames, fps=30) as camera:
         with VideoSource(camera.url, rate_hz=5, live=True) as source:
             assert source._jpeg_packets
-            samples = []
-            for sample in source.frames(until=time.monotonic() + 5):
+            samples, delays = [], []
+            for sample in source.frames(until=time.monotonic() + 8):
+                delays.append(time.monotonic() - camera.sent_at[read_frame_number(sample.image)])
                 samples.append(sample)
                 if len(samples) == 8:
                     break
+                time.sleep(busy_s)
             grabbed = source.frames_read
     assert len(samples) == 8
     for sample in samples:
         sent = np.frombuffer(camera._jpeg(read_frame_number(sample.image)), np.uint8)
         np.testing.assert_array_equal(sample.image, imdecode(sent, cv2.IMREAD_COLOR))
-    assert len(decodes) <= len(samples) + 1  # the grabber may have decoded the next one already
-    assert grabbed >= 4 * (len(samples) - 1)  # 30 fps at 5 Hz: about six frames grabbed per decode
+    assert len(decodes) == len(samples)  # nothing decoded that was not handed over
+    assert grabbed >= 4 * (len(samples) - 1)  # 30 fps at 5 Hz or slower: most frames only grabbed
+    assert max(delays) < 0.08, delays  # a frame sent about when the consumer asked (a tick is 0.2 s)
 
 
 def test_undecodable_live_frames_are_skipped_counted_and_warned_about_once(tiny_folder, frames, tmp_path, capsys):
@@ -197,17 +203,20 @@ def test_undecodable_live_frames_are_skipped_counted_and_warned_about_once(tiny_
     assert len(times) == meta["samples"] and max(gaps) < 0.185, gaps
 
 
-def test_a_live_source_whose_frames_never_decode_is_an_error_not_a_silent_wait(frames):
+@pytest.mark.parametrize("good", [0, 15])
+def test_a_live_source_whose_frames_stop_decoding_is_an_error_not_a_silent_wait(frames, good):
     from cookstate.runtime.errors import CookstateError
-    from cookstate.runtime.sources import UNDECODABLE_BEFORE_GIVING_UP
+    from cookstate.runtime.sources import UNDECODABLE_IN_A_ROW
 
-    with GarbledCamera(frames, fps=60, every=1, good=0) as camera:  # not one JPEG: OpenCV opens it all the same
+    with GarbledCamera(frames, fps=60, every=1, good=good) as camera:  # OpenCV opens it even with no JPEG at all
         with VideoSource(camera.url, rate_hz=100, live=True) as source:
-            started = time.monotonic()
-            with pytest.raises(CookstateError, match=r"live source .* failed: none of its first \d+ frames"):
-                list(source.frames(until=started + 10))
+            started, samples = time.monotonic(), []
+            with pytest.raises(CookstateError, match=rf"live source .* failed: its last {UNDECODABLE_IN_A_ROW} frames"):
+                for sample in source.frames(until=started + 10):
+                    samples.append(sample)
             assert time.monotonic() - started < 5
-            assert source._grabber.undecodable == UNDECODABLE_BEFORE_GIVING_UP
+            assert source._grabber.undecodable == UNDECODABLE_IN_A_ROW
+    assert (len(samples) > 0) == (good > 0)  # the frames before it went bad were scored
 
 
 def test_a_live_source_that_is_not_mjpeg_is_decoded_by_opencv(tmp_path):
