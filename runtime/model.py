@@ -15,9 +15,11 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from .errors import CookstateError
+from .files import check_int
 from .manifest import RANDOM_WEIGHTS_WARNING, read_manifest, verify_files
 from .preprocess import Preprocessor, Region, full_region
 from .prompts import PromptPair, prompt_label, split_name
+from .sampling import check_rate
 from .session import DEFAULT_THREADS, EncoderSession, Pace, check_threads
 
 PRECISIONS = ("fp32", "int8")
@@ -102,7 +104,9 @@ class Model:
         """For a live loop: samples come `rate_hz` times a second (None: as fast as they can), each scoring
         `crops` regions. With "auto", it keeps the fewest threads that encode a sample in half a tick
         (session.pick_threads); the count in use. Fixed counts: nothing changes."""
-        return self._encoder.pace(None if rate_hz is None else Pace(float(rate_hz), int(crops)))
+        if rate_hz is None:
+            return self._encoder.pace(None)
+        return self._encoder.pace(Pace(check_rate(rate_hz, "the pace's rate"), check_int(crops, "crops", minimum=1)))
 
     def late_sample(self) -> None:
         """For a live loop: this sample took longer than its tick. With "auto", enough of them re-check threads."""

@@ -75,8 +75,8 @@ class Monitor:
             if self._frame_size is not None:
                 for region in watcher.regions:
                     region.check_inside(*self._frame_size)
-            self.watcher = watcher
             self.model.pace(self.rate_hz, len(watcher.regions))  # frames come at most once a tick
+            self.watcher = watcher
             self._arm()
 
     def arm(self) -> None:

@@ -68,8 +68,9 @@ def record_series(
     watch = Watcher(model, recognizers, regions, prompts, window)  # checks names, prompts and models up front
     for region in watch.regions:  # before any work, so a wrong box costs nothing
         region.check_inside(source.width, source.height, where=f"the video {source.source}")
-    if source.live:  # a file or bag goes as fast as it can; a camera only as fast as its ticks
-        model.pace(source.rate_hz, len(watch.regions))
+    # a camera comes only as fast as its ticks; a file or bag goes as fast as it can (a pace left by an
+    # earlier live run on this model is cleared)
+    model.pace(source.rate_hz if source.live else None, len(watch.regions))
     meta = {
         **source.describe(),  # video, live; a bag adds its topic, message type and first stamp (robot time)
         "rate_hz": source.rate_hz,

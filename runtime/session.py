@@ -13,6 +13,7 @@ import ctypes
 import os
 import statistics
 import sys
+import threading
 import time
 from collections import deque
 from contextlib import contextmanager
@@ -167,6 +168,8 @@ class EncoderSession:
         self._last_batch = probe
         self._tuned_at = -float("inf")
         self._pace: Pace | None = None
+        # pace() comes from a control thread (the node's ~reload), re-checks from the frame thread
+        self._switching = threading.RLock()
         self.session: ort.InferenceSession | None = None
         self.threads = 0
         if self.auto:
@@ -187,21 +190,25 @@ class EncoderSession:
     def retune(self) -> int:
         """Measures the candidates again on the last batch encoded and keeps the choice; the count in use."""
         if self.auto:
-            self.retunes += 1
-            self._tune(self._last_batch)
+            with self._switching:
+                self.retunes += 1
+                self._tune(self._last_batch)
         return self.threads
 
     def pace(self, pace: Pace | None) -> int:
         """Samples now come at this pace (None: unpaced); with "auto", the count pick_threads keeps for it
         from the last timings, switching sessions (one session build, no re-measuring) where it differs."""
-        self._pace = pace
-        if self.auto and self.timings:
-            chosen = pick_threads(self.timings, pace)
-            if chosen != self.threads:
-                self.session, self.threads = make_session(self.path, chosen), chosen
-                self._recent.clear()
-                self._baseline = None
-        return self.threads
+        with self._switching:
+            self._pace = pace
+            if self.auto and self.timings:
+                chosen = pick_threads(self.timings, pace)
+                if chosen != self.threads:
+                    session = make_session(self.path, chosen)
+                    session.run(None, {self.input_name: self._last_batch})  # a session's first run allocates
+                    self.session, self.threads = session, chosen
+                    self._recent.clear()
+                    self._baseline = None
+            return self.threads
 
     def late_sample(self) -> None:
         """The run loop's report that a sample took longer than its tick; re-checks when they pile up."""

@@ -244,12 +244,19 @@ def test_a_live_run_and_the_monitor_tell_the_model_their_pace(tiny_folder, tmp_p
             record_series(model, source, REGIONS, ["melting:b"], tmp_path / "live", timeout_s=0.5)
     assert PacedModel.paces == [(7, 2)]
     video = make_video(tmp_path / "clip.avi", seconds=0.5)
-    with VideoSource(video, rate_hz=7) as source:  # a file is not paced
+    with VideoSource(video, rate_hz=7) as source:  # a file is not paced: the live run's pace is cleared
         record_series(model, source, REGIONS[:1], ["melting:b"], tmp_path / "file")
-    assert PacedModel.paces == [(7, 2)]
+    assert PacedModel.paces == [(7, 2), (None, 1)] and model._encoder._pace is None
     monitor = Monitor(model, regions=REGIONS[:1], prompts=["melting:b"], rate_hz=4)
     monitor.configure([], REGIONS, ["melting:b"])
-    assert PacedModel.paces[1:] == [(4, 1), (4, 2)]
+    assert PacedModel.paces[2:] == [(4, 1), (4, 2)]
+
+
+@pytest.mark.parametrize("rate_hz,crops", [(0, 1), (float("nan"), 1), (-5, 2), (10, 0), (10, 1.5), (True, 1)])
+def test_a_senseless_pace_is_refused_naming_it(tiny_folder, rate_hz, crops):
+    model = Model(tiny_folder, threads="auto")
+    with pytest.raises(CookstateError, match="pace's rate|crops"):
+        model.pace(rate_hz, crops)
 
 
 def test_a_live_run_reports_its_late_samples_to_the_model(tiny_folder, tmp_path):
