@@ -264,6 +264,8 @@ def patch_embedding_as_matmul(model) -> bool:
             continue
         attrs = {a.name: helper.get_attribute_value(a) for a in node.attribute}
         weight = numpy_helper.to_array(weights[node.input[1]])  # (D, C, P, P)
+        if weight.ndim != 4:
+            return False
         out_dim, channels, patch, patch_w = weight.shape
         if (
             len(dims) != 3
@@ -278,7 +280,10 @@ def patch_embedding_as_matmul(model) -> bool:
         ):
             return False
         rows, cols = dims[1] // patch, dims[2] // patch
-        name = node.name or "patch_embedding"
+        name = f"{node.name or 'conv'}/as_matmul"
+        taken = {t.name for t in graph.initializer} | {o for n in graph.node for o in n.output}
+        if any(t.startswith(name + "/") for t in taken):
+            return False  # the names this rewrite would add are in use
         constants = {
             f"{name}/patches_shape": np.array([-1, channels, rows, patch, cols, patch], np.int64),
             f"{name}/flat_shape": np.array([-1, rows * cols, channels * patch * patch], np.int64),
@@ -303,7 +308,10 @@ def patch_embedding_as_matmul(model) -> bool:
         for offset, new_node in enumerate(nodes):
             graph.node.insert(index + offset, new_node)
         graph.initializer.extend(numpy_helper.from_array(value, key) for key, value in constants.items())
-        if not any(n.input[1] == node.input[1] for n in graph.node if len(n.input) > 1):
+        still_read = any(node.input[1] in n.input for n in graph.node) or node.input[1] in {
+            v.name for v in (*graph.input, *graph.output)
+        }
+        if not still_read:
             graph.initializer.remove(weights[node.input[1]])
         return True
     return False

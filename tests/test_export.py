@@ -72,8 +72,9 @@ def test_prompt_names_cannot_escape_the_model_folder(tiny_config, tmp_path):
     assert result.returncode == 2 and "is a file" in result.stderr
 
 
-def _conv_graph(channels: int, size: int, patch: int, stride: int, bias: bool, seed: int = 0):
-    """A one-Conv ONNX model on an `image` input, with a batch axis, as the patch embedding of a ViT is."""
+def _conv_graph(channels: int, size: int, patch: int, stride: int, bias: bool, seed: int = 0, shared=False):
+    """A one-Conv ONNX model on an `image` input, with a batch axis, as the patch embedding of a ViT is;
+    `shared`: another node reads the Conv's weight too."""
     import numpy as np
     from onnx import TensorProto, helper, numpy_helper
 
@@ -85,11 +86,15 @@ def _conv_graph(channels: int, size: int, patch: int, stride: int, bias: bool, s
         initializers.append(numpy_helper.from_array(rng.standard_normal(8).astype(np.float32), "b"))
     conv = helper.make_node("Conv", inputs, ["grid"], kernel_shape=[patch, patch], strides=[stride, stride])
     relu = helper.make_node("Relu", ["grid"], ["out"])  # something after it that reads the Conv's output
+    nodes, outputs = [conv, relu], [helper.make_tensor_value_info("out", TensorProto.FLOAT, None)]
+    if shared:
+        nodes.append(helper.make_node("Shape", ["w"], ["weight_shape"]))
+        outputs.append(helper.make_tensor_value_info("weight_shape", TensorProto.INT64, None))
     graph = helper.make_graph(
-        [conv, relu],
+        nodes,
         "patchify",
         [helper.make_tensor_value_info("image", TensorProto.FLOAT, ["batch", channels, size, size])],
-        [helper.make_tensor_value_info("out", TensorProto.FLOAT, None)],
+        outputs,
         initializers,
     )
     return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
@@ -102,14 +107,17 @@ def _run(model, array):
     return session.run(None, {"image": array})[0]
 
 
-@pytest.mark.parametrize("channels,size,patch,bias", [(3, 32, 8, False), (3, 24, 4, True), (1, 16, 16, False)])
-def test_the_patch_embedding_written_as_matmul_computes_the_same(channels, size, patch, bias):
+@pytest.mark.parametrize(
+    "channels,size,patch,bias,shared",
+    [(3, 32, 8, False, False), (3, 24, 4, True, False), (1, 16, 16, False, False), (3, 32, 8, True, True)],
+)
+def test_the_patch_embedding_written_as_matmul_computes_the_same(channels, size, patch, bias, shared):
     import numpy as np
 
     from cookstate.export.exporter import patch_embedding_as_matmul
 
-    model = _conv_graph(channels, size, patch, patch, bias)
-    rewritten = _conv_graph(channels, size, patch, patch, bias)
+    model = _conv_graph(channels, size, patch, patch, bias, shared=shared)
+    rewritten = _conv_graph(channels, size, patch, patch, bias, shared=shared)
     assert patch_embedding_as_matmul(rewritten)
     assert [n.op_type for n in rewritten.graph.node if n.op_type in ("Conv", "MatMul")] == ["MatMul"]
     rng = np.random.default_rng(1)
