@@ -131,7 +131,10 @@ def live_decode_gain(rounds: int, seconds: float = 4.0) -> dict:
                     # in such a short child), which would count as decoding in both modes
                     env={**os.environ, "OPENBLAS_NUM_THREADS": "1"},
                 ).stdout
-                results[mode].append(json.loads(out.strip().splitlines()[-1])["cpu_ms_per_sample"])
+                cpu_ms = json.loads(out.strip().splitlines()[-1])["cpu_ms_per_sample"]
+                if cpu_ms is None:
+                    raise RuntimeError(f"the {mode} child got fewer than two samples from {camera.url}")
+                results[mode].append(cpu_ms)
     summary = {
         label: {"cpu_ms_per_sample": round(statistics.median(results[mode]), 3)} for mode, label in LIVE_MODES.items()
     }
