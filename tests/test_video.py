@@ -352,10 +352,15 @@ def test_detect_live_times_out_with_a_nonzero_exit(ref_run, videos, tmp_path, ca
     assert 1.5 <= time.monotonic() - started < 20
 
 
-def test_a_live_stream_that_stops_is_an_error_with_the_csv_kept(tiny_folder, videos, tmp_path):
-    result = cli("run", tiny_folder, videos["ref"], "--live", "--prompt", "melting:b", "--out", tmp_path / "s")
-    assert result.returncode == 1 and "stopped delivering frames" in result.stderr
-    assert read_series(tmp_path / "s" / "series.csv")
+def test_a_live_stream_that_stops_is_an_error_with_the_csv_kept(tiny_folder, videos, tmp_path, camera_speed, capsys):
+    """A 4 s clip delivered at 30 frames/s like a camera, then nothing: the run scored it at 10 Hz while it
+    came (a live source decodes only the frames its scorer waits for, so frames must arrive over time)."""
+    from cookstate.runtime.cli import main
+
+    code = main(["run", str(tiny_folder), str(videos["ref"]), "--live", "--prompt", "melting:b", "--out", str(tmp_path / "s")])
+    assert code == 1 and "stopped delivering frames" in capsys.readouterr().err
+    table = read_series(tmp_path / "s" / "series.csv")
+    assert 30 <= len(next(iter(table.series.values())).t) <= 41
 
 
 def test_select_scores_a_video_directly(tiny_folder, videos, tmp_path, ref_run):
