@@ -178,7 +178,8 @@ class VideoSource:
     decoded, and the consumer always gets the newest one. A live MJPEG stream read by FFmpeg hands over its
     JPEG packets undecoded (OpenCV's raw mode), and kept ones are decoded by cv2.imdecode: the decoder that
     bags' CompressedImage and JPEG stills use. FFmpeg's own MJPEG decoding differs from it by up to ~20 grey
-    levels at sharp colour edges (chroma upsampling; mean 0.7), so a video file keeps FFmpeg's decoding.
+    levels at sharp colour edges (chroma upsampling; mean 0.7), so a video file read as a file (not live)
+    keeps FFmpeg's decoding.
     """
 
     def __init__(self, source: str | int | Path, rate_hz: float = DEFAULT_RATE_HZ, live: bool = False):
@@ -203,9 +204,9 @@ class VideoSource:
         self.ended_early = False  # the decoder stopped before the container's frame count
         self.timed_out = False  # a live source was still waiting for a frame at the deadline
         self._closed = False
+        self._jpeg_packets = live and self._hand_over_jpeg_packets()
         self._grabber = None
         if live:
-            self._jpeg_packets = self._hand_over_jpeg_packets()
             self._grabber = _NewestFrame(
                 self._grab, self._retrieve, TickRule(self.rate_hz), self._capture.release, str(source)
             )
@@ -273,12 +274,13 @@ class VideoSource:
             return cv2.imdecode(image.reshape(-1), cv2.IMREAD_COLOR) if image.size else None
         return image
 
-    def _file_frames(self) -> Iterator[tuple[int, float, None]]:
+    def _file_frames(self) -> Iterator[tuple[int, float]]:
+        """(index, t) of each frame of a file, grabbed but not yet converted to BGR."""
         index = -1
         while self._capture.grab():
             index += 1
             self.frames_read = index + 1
-            yield index, self._file_timestamp(index), None
+            yield index, self._file_timestamp(index)
 
     def _live_frames(self, until: float | None) -> Iterator[tuple[int, float, np.ndarray]]:
         seen = -1
@@ -308,13 +310,12 @@ class VideoSource:
                 yield SampledFrame(t=round(t, 6), index=index, image=image)
             return
         ticks = TickRule(self.rate_hz)
-        for index, t, image in self._file_frames():
+        for index, t in self._file_frames():
             if not ticks.keep(t):
                 continue
-            if image is None:  # a file frame grabbed but not yet converted: only kept ones pay for it
-                ok, image = self._capture.retrieve()
-                if not ok or image is None:
-                    break
+            ok, image = self._capture.retrieve()  # only kept frames pay for the conversion
+            if not ok or image is None:
+                break
             yield SampledFrame(t=round(t, 6), index=index, image=image)
         if self.frame_count is not None and self.frames_read < self.frame_count - 1:
             self.ended_early = True
