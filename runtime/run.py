@@ -20,7 +20,7 @@ from .prompts import PromptPair
 from .recognizer import Event, Recognizer, Watcher
 from .series import DEFAULT_WINDOW
 from .seriesfile import SERIES, SeriesWriter, write_run_meta
-from .signals import hold_signals, run_to_end
+from .signals import hold_signals, run_to_end, uninterrupted
 from .sources import VideoSource
 
 
@@ -117,10 +117,11 @@ def record_series(
                     for p, label in enumerate(scores.prompts):
                         value = float(scores.p_pos[r, p])
                         rows.append((sample.t, region, label, value, float(watch.last_sma[r, p])))
-                writer.write_frame(rows)
-                if drawn is not None:
-                    drawn.write(draw_overlay(sample.image, sample.t, watch))
-                result.samples += 1
+                with uninterrupted():  # run.json's count of samples is the count of frames in series.csv
+                    writer.write_frame(rows)
+                    if drawn is not None:
+                        drawn.write(draw_overlay(sample.image, sample.t, watch))
+                    result.samples += 1
                 if source.live and time.monotonic() - taken > tick_s:
                     model.late_sample()  # this sample made the next tick wait; "auto" re-checks threads
                 for event in events:

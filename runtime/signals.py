@@ -54,6 +54,27 @@ def interrupt_on_termination() -> Iterator[None]:
         _State.holding = _State.held = False
 
 
+@contextmanager
+def uninterrupted() -> Iterator[None]:
+    """Work that must not be cut in two, such as a frame written and counted: a signal that comes within
+    the block is held and raised as KeyboardInterrupt when the block ends. If the block raises, a held
+    signal stays for the clean-up's `run_to_end` to report. Inside a clean-up it changes nothing."""
+    if _State.holding:
+        yield
+        return
+    _State.holding = True
+    finished = False
+    try:
+        yield
+        finished = True
+    finally:
+        if not _State.held:
+            _State.holding = False
+        elif finished:  # the held signal becomes the interrupt on its way; signals stay held behind it
+            _State.held = False
+            raise KeyboardInterrupt("a signal held until the work in hand was done")
+
+
 def hold_signals() -> None:
     """From here until `run_to_end` finishes, signals are held: call it on each path into a clean-up."""
     _State.holding = True

@@ -381,3 +381,37 @@ def test_an_implausible_frame_rate_without_timestamps_is_refused(tiny_folder, vi
     assert "fast.avi has no usable frame timestamps" in error and "3e+06 fps" in error and not out.exists()
     assert main(["run", str(tiny_folder), str(videos["short"]), "--prompt", "melting:b", "--out", str(out)]) == 0
     assert run_meta(out)["samples"] == 20
+
+
+def test_a_signal_inside_uninterrupted_work_waits_for_its_end():
+    """The run loop writes a frame and counts it inside `uninterrupted()`: a SIGTERM that lands between the
+    two (seen once in CI: run.json said 10 samples, series.csv held 11 frames) is raised after both."""
+    import os
+
+    from cookstate.runtime.signals import interrupt_on_termination, run_to_end, uninterrupted
+
+    done = []
+    with interrupt_on_termination():
+        with pytest.raises(KeyboardInterrupt):
+            with uninterrupted():
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(0.05)  # the handler runs here, and holds the signal
+                done.append("written")
+                done.append("counted")
+        assert done == ["written", "counted"]
+        assert run_to_end(lambda: done.append("cleaned up")) is False  # it was raised, not left held
+
+        with uninterrupted():  # no signal: nothing is raised, and signals are live again after
+            done.append("quiet")
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.05)
+        run_to_end(lambda: None)
+
+        with pytest.raises(ValueError):  # the work fails with a signal held: the clean-up reports it
+            with uninterrupted():
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(0.05)
+                raise ValueError("disk full")
+        assert run_to_end(lambda: done.append("cleaned up after the failure")) is True
+    assert done[-1] == "cleaned up after the failure"
