@@ -39,6 +39,21 @@ def prompt_label(prompt: "str | PromptPair") -> str:
     return prompt if isinstance(prompt, str) else prompt.name
 
 
+SHOWN_SENTENCE_CHARS = 40  # an ad-hoc prompt's sentence is cut to this on pictures and in log lines
+
+
+def shown_prompt(name: str, positive: str | None = None, limit: int = SHOWN_SENTENCE_CHARS) -> str:
+    """What a person reads for a prompt: a set's CHANGE:STYLE, or, for sentences given directly, the positive
+    sentence in quotes (cut to `limit` characters with "..."; ASCII, so OpenCV's fonts draw it). Machine-readable
+    labels keep the stable name (adhoc:<hash>)."""
+    if not name.startswith(ADHOC) or not positive:
+        return name
+    text = " ".join(positive.split())
+    if len(text) > limit:
+        text = text[: max(1, limit - 3)].rstrip() + "..."
+    return f"'{text}'"
+
+
 def split_name(name: str) -> tuple[str, str]:
     change, sep, style = check_text(name, "prompt name").partition(":")
     if not sep or not change or not style:
