@@ -129,7 +129,8 @@ def run(small_s: float, large_s: float, log=lambda m: print(m, file=sys.stderr, 
         from cookstate.runtime.recognizer import Recognizer
 
         recognizer = Path(scratch) / "fires.json"
-        Recognizer(threshold=0.0, region="pot", prompt="vaporization:b").save(recognizer)
+        # fires on the first sample after each arming (full_window off: not only once a window is full)
+        Recognizer(threshold=0.0, full_window=False, region="pot", prompt="vaporization:b").save(recognizer)
         with private_roscore(Path(scratch)) as env:
             rospy.init_node("cookstate_bench", anonymous=True, disable_signals=True)
             results = {}

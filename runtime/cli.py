@@ -180,8 +180,10 @@ def _source(args):
 
 
 def _print_event(event) -> None:
+    from .prompts import shown_prompt
+
     print(
-        f"event: {event.prompt} in {event.region} changed at t={event.t:.2f} s "
+        f"event: {shown_prompt(event.prompt, event.positive)} in {event.region} changed at t={event.t:.2f} s "
         f"(value {event.value:.4f} >= threshold {event.threshold:.4f})",
         flush=True,
     )
@@ -259,19 +261,24 @@ def _say_text_tower(text) -> None:
         )
 
 
-def _print_ranking(rows: list[dict], semantic, runs: int) -> None:
+def _print_ranking(rows: list[dict], semantic, runs: int, sentences: dict[str, str]) -> None:
+    """`sentences`: each prompt's positive sentence, shown for sentences given directly (not adhoc:<hash>)."""
+    from .prompts import shown_prompt
+
     if semantic is False:
         print("# random weights: slopes prove the machinery, not which prompt recognises the change")
+    shown = {r["prompt"]: shown_prompt(r["prompt"], sentences.get(r["prompt"])) for r in rows}
+    width = max([22, *(len(s) for s in shown.values())])
     if runs > 1:
         print(f"# {runs} references: ranked by the worst slope across them; the mean beside it")
-        print(f"{'region':<12} {'prompt':<22} {'worst slope':>12} {'mean slope':>12}")
+        print(f"{'region':<12} {'prompt':<{width}} {'worst slope':>12} {'mean slope':>12}")
         for r in rows:
             best = "  <- best" if r["best"] else ""
-            print(f"{r['region']:<12} {r['prompt']:<22} {r['slope']:>12.6f} {r['mean_slope']:>12.6f}{best}")
+            print(f"{r['region']:<12} {shown[r['prompt']]:<{width}} {r['slope']:>12.6f} {r['mean_slope']:>12.6f}{best}")
         return
-    print(f"{'region':<12} {'prompt':<22} {'LA slope':>12}")
+    print(f"{'region':<12} {'prompt':<{width}} {'LA slope':>12}")
     for r in rows:
-        print(f"{r['region']:<12} {r['prompt']:<22} {r['slope']:>12.6f}{'  <- best' if r['best'] else ''}")
+        print(f"{r['region']:<12} {shown[r['prompt']]:<{width}} {r['slope']:>12.6f}{'  <- best' if r['best'] else ''}")
 
 
 def cmd_select(args) -> int:
@@ -312,10 +319,12 @@ def cmd_select(args) -> int:
         rows = rank_candidates(runs, text, prompts)
         _say_text_tower(text)
         semantic = text.semantic
+        sentences = {p.name: p.positive for p in prompts if not isinstance(p, str)}
     else:
         table = _table(inputs[0])
         rows = rank_prompts(table)
         semantic = table.meta.get("semantic")
+        sentences = {name: pair.get("positive") for name, pair in table.meta.get("prompts", {}).items()}
     if args.json:
         across = ("mean_slope", "slopes") if len(inputs) > 1 else ()  # one reference: its slope is the slope
         _print_json(
@@ -325,7 +334,7 @@ def cmd_select(args) -> int:
             ]
         )
     else:
-        _print_ranking(rows, semantic, len(inputs))
+        _print_ranking(rows, semantic, len(inputs), sentences)
     return 0
 
 
@@ -346,11 +355,15 @@ def cmd_rescore(args) -> int:
 
 def cmd_calibrate(args) -> int:
     from .experiment import recognizer_from_table
+    from .recognizer import annotated_before_full_window
 
-    recognizer = recognizer_from_table(
-        _table(args.series), args.at, args.region, args.prompt, args.window, args.discrete
-    )
+    table = _table(args.series)
+    recognizer = recognizer_from_table(table, args.at, args.region, args.prompt, args.window, args.discrete)
     recognizer.ignore_first = args.ignore_first
+    recognizer.full_window = args.full_window
+    early = annotated_before_full_window(recognizer, table.get(recognizer.region, recognizer.prompt).t)
+    if early:
+        print(f"cookstate: WARNING: {early}", file=sys.stderr)
     if recognizer.semantic is False:
         print(
             "cookstate: WARNING: the series was scored with random weights: this threshold proves the machinery, "
@@ -381,6 +394,8 @@ def cmd_detect(args) -> int:
         recognizer = Recognizer(**{**recognizer.to_json(), "positive": args.positive, "negative": args.negative})
     if args.ignore_first is not None:
         recognizer.ignore_first = args.ignore_first
+    if args.full_window is not None:
+        recognizer.full_window = args.full_window
     if args.region:
         (region,) = _regions([args.region])
         recognizer.region, recognizer.box = region.name, region.box
@@ -425,11 +440,9 @@ def cmd_detect(args) -> int:
     if semantic is not True and source_is_series:  # a model loaded for a video has warned already
         said = "random weights" if semantic is False else "which weights scored it is unknown (no run.json beside it)"
         print(f"cookstate: note: {said}: not a recognition result", file=sys.stderr)
-    if args.json:
-        pass
-    elif detected is None:
+    if not args.json and detected is None:
         print(f"not detected ({status})")
-    elif status != "stopped":  # on video the event line has been printed already
+    elif not args.json and status != "stopped":  # on video the event line has been printed already
         print(f"detected at t={detected:.2f} s")
     if detected is not None:
         return 0
@@ -562,6 +575,12 @@ def cmd_ros(args) -> int:
 
     import_ros()  # without rospy: exit 2 naming the Debian packages, before the model loads
     model = _model(args)
+    given = [
+        *(f"--recognizer {r}" for r in args.recognizer or []),
+        *(f"--region {r}" for r in args.region or []),
+        *(f"--prompt {p}" for p in args.prompt or []),
+        *(["--positive/--negative"] if args.positive else []),
+    ]
     node = CookstateNode(
         model,
         recognizers=[Recognizer.load(r) for r in args.recognizer or []],
@@ -571,6 +590,7 @@ def cmd_ros(args) -> int:
         window=args.window,
         transport=args.transport,
         ros_argv=args.ros_arguments,
+        origin="the command line (" + " ".join(given) + ")",
     )
     node.spin()
     return 0
@@ -706,6 +726,15 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model_args(p)
     p.set_defaults(func=cmd_rescore, writes=("out", "folder"))
 
+    def full_window_arg(p, default: bool | None) -> None:
+        p.add_argument(
+            "--full-window",
+            action=argparse.BooleanOptionalAction,
+            default=default,
+            help="a detection needs a full window of samples (the default; a recognizer file's full_window); "
+            "--no-full-window lets the mean of the first few samples fire, as cookstate 0.1 did",
+        )
+
     p = sub.add_parser("calibrate", help="threshold = SMA at the annotated time -> recognizer.json")
     p.add_argument("series", metavar="SERIES_CSV")
     p.add_argument("--at", type=FINITE, required=True, metavar="SECONDS", help="annotated change time")
@@ -714,6 +743,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--window", type=WINDOW, default=DEFAULT_WINDOW)
     p.add_argument("--discrete", action="store_true", help="snapshot data: no SMA")
     p.add_argument("--ignore-first", type=NON_NEGATIVE, default=0.0, metavar="SECONDS")
+    full_window_arg(p, default=True)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_calibrate, writes=("out", "file"))
 
@@ -723,6 +753,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", metavar="MODEL_DIR", help="default: the folder the recognizer was calibrated with")
     p.add_argument("--json", action="store_true")
     p.add_argument("--ignore-first", type=NON_NEGATIVE, metavar="SECONDS")
+    full_window_arg(p, default=None)
     p.add_argument("--region", metavar="NAME=x,y,w,h", help="where the recognizer's region is in this video")
     p.add_argument("--rate", type=RATE, help="samples per second (default: the rate it was calibrated at, or 10)")
     p.add_argument("--live", action="store_true")

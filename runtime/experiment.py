@@ -92,6 +92,7 @@ PLAN_KEYS = (
     "window",
     "discrete",
     "ignore_first",
+    "full_window",
     "topic",
     "regions",
     "reference",
@@ -114,6 +115,7 @@ class EvaluationPlan:
     discrete: bool = False
     model_dir: Path | None = None
     ignore_first: float = 0.0
+    full_window: bool = True  # a detection needs a full window of samples (series.first_full_sample)
 
     @classmethod
     def load(cls, path: str | Path) -> "EvaluationPlan":
@@ -171,6 +173,7 @@ class EvaluationPlan:
             window=check_window(data.get("window", DEFAULT_WINDOW), key("window")),
             discrete=check_bool(data.get("discrete", False), key("discrete")),
             ignore_first=check_number(data.get("ignore_first", 0.0), key("ignore_first"), minimum=0),
+            full_window=check_bool(data.get("full_window", True), key("full_window")),
             model_dir=base / check_str(data["model"], key("model")) if "model" in data else None,
         )
 
@@ -373,6 +376,7 @@ def evaluate(
         table = read_series(out_dir / f"unknown-{number}")
         for recognizer in recognizers:
             recognizer.ignore_first = plan.ignore_first
+            recognizer.full_window = plan.full_window
             series = table.get(recognizer.region, recognizer.prompt)
             detected = recognizer.detect(series.t, series.p_pos)
             rows.append(

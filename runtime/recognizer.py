@@ -21,7 +21,16 @@ from .files import check_bool, check_known_keys, check_number, check_str, check_
 from .preprocess import Region
 from .prompts import PromptPair, prompt_label
 from .sampling import check_rate
-from .series import DEFAULT_WINDOW, FloatSeries, RollingMean, check_window, first_crossing, smoothed, threshold_at
+from .series import (
+    DEFAULT_WINDOW,
+    FloatSeries,
+    RollingMean,
+    check_window,
+    first_crossing,
+    first_full_sample,
+    smoothed,
+    threshold_at,
+)
 from .seriesfile import Series
 
 if TYPE_CHECKING:
@@ -51,6 +60,7 @@ class Recognizer:
     discrete: bool = False
     model: str | None = None  # model_id of the model folder it was calibrated with
     ignore_first: float = 0.0
+    full_window: bool = True  # a detection needs `window` samples (False: the mean of the first few may fire)
     box: list[int] | None = None  # x, y, w, h of the region, where known
     positive: str | None = None  # sentences of an ad-hoc prompt
     negative: str | None = None
@@ -74,6 +84,7 @@ class Recognizer:
         self.threshold = check_number(self.threshold, "'threshold'")  # NaN would never fire, -inf at once
         self.ignore_first = check_number(self.ignore_first, "'ignore_first' (seconds)", minimum=0)
         check_bool(self.discrete, "'discrete'")
+        check_bool(self.full_window, "'full_window'")
         if self.rate_hz is not None:
             self.rate_hz = check_rate(self.rate_hz, "'rate_hz'")
         if self.annotated is not None:
@@ -100,7 +111,8 @@ class Recognizer:
     def update(self, t: float, p_pos: float) -> tuple[float, Event | None]:
         """Add one sample; returns the current SMA and the event the first time it reaches the threshold."""
         value = self._mean.add(p_pos)
-        if self.detected_at is None and t >= self.ignore_first and value >= self.threshold:
+        may_fire = self._mean.full or not self.full_window  # discrete: a window of one, full at once
+        if self.detected_at is None and may_fire and t >= self.ignore_first and value >= self.threshold:
             self.detected_at = float(t)
             return value, Event(float(t), self.region, self.prompt, value, self.threshold)
         return value, None
@@ -111,7 +123,13 @@ class Recognizer:
 
     # -- offline -----------------------------------------------------------------------------------
     def detect(self, t: FloatSeries, p_pos: FloatSeries) -> float | None:
-        return first_crossing(t, smoothed(p_pos, self.window, self.discrete), self.threshold, self.ignore_first)
+        return first_crossing(
+            t,
+            smoothed(p_pos, self.window, self.discrete),
+            self.threshold,
+            self.ignore_first,
+            first_full_sample(self.window, self.discrete, self.full_window),
+        )
 
     @property
     def prompt_pair(self) -> str | PromptPair:
@@ -180,6 +198,23 @@ def calibrate(
         discrete=discrete,
         annotated=float(annotated),
         **recognizer_fields,
+    )
+
+
+def annotated_before_full_window(recognizer: Recognizer, t: FloatSeries) -> str | None:
+    """A warning where the reference's annotated time falls before its first full window: the threshold
+    is then the mean of fewer than `window` samples, which a detection (needing a full window) never sees."""
+    first = first_full_sample(recognizer.window, recognizer.discrete, recognizer.full_window)
+    if recognizer.annotated is None or first == 0 or len(t) == 0:
+        return None
+    index = int(np.searchsorted(np.asarray(t, dtype=np.float64), recognizer.annotated, side="right")) - 1
+    if index >= first:
+        return None
+    full_at = f"t={float(t[first]):.2f} s" if first < len(t) else "a time the reference does not reach"
+    return (
+        f"the annotated time {recognizer.annotated:g} s falls before the reference's first full window of "
+        f"{recognizer.window} samples ({full_at}): the threshold is the mean of only {index + 1} samples, and a "
+        "detection needs a full window; annotate a later change, shorten --window, or pass --no-full-window"
     )
 
 

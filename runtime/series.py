@@ -4,8 +4,9 @@ Definitions (the README states the same):
 - SMA: trailing mean of the last `window` samples; before `window` samples exist, of those so far.
 - LA slope: least-squares slope of P(positive) against time in seconds, over the whole series.
 - Threshold: the smoothed value at the last sample whose time is <= the annotated change time.
-- Detection: the time of the first sample (at or after `ignore_first` seconds) whose smoothed value
-  is >= the threshold; None when there is none.
+- Detection: the time of the first sample (at or after `ignore_first` seconds, and, by default, from the
+  `window`-th sample on: a full window, so the mean of a series' first few samples cannot fire) whose
+  smoothed value is >= the threshold; None when there is none.
 - Discrete mode (snapshot data): no smoothing, raw values are compared with the threshold.
 Window means use math.fsum, which is exactly rounded, so a batch computation, the online recognizer
 and an independent check agree to the last bit and ties at the threshold are decided the same way.
@@ -47,6 +48,11 @@ class RollingMean:
         self._recent.append(float(value))
         return window_mean(self._recent)
 
+    @property
+    def full(self) -> bool:
+        """A whole window of samples is in (the mean is no longer of fewer)."""
+        return len(self._recent) == self._recent.maxlen
+
     def clear(self) -> None:
         self._recent.clear()
 
@@ -85,10 +91,15 @@ def threshold_at(t: FloatSeries, smoothed_values: FloatSeries, annotated: float)
     return float(smoothed_values[index])
 
 
+def first_full_sample(window: int, discrete: bool = False, full_window: bool = True) -> int:
+    """Index of the first sample that may fire: the `window`-th where a detection needs a full window."""
+    return check_window(window) - 1 if full_window and not discrete else 0
+
+
 def first_crossing(
-    t: FloatSeries, smoothed_values: FloatSeries, threshold: float, ignore_first: float = 0.0
+    t: FloatSeries, smoothed_values: FloatSeries, threshold: float, ignore_first: float = 0.0, from_sample: int = 0
 ) -> float | None:
-    for time_s, value in zip(t, smoothed_values):
-        if time_s >= ignore_first and value >= threshold:
+    for index, (time_s, value) in enumerate(zip(t, smoothed_values)):
+        if index >= from_sample and time_s >= ignore_first and value >= threshold:
             return float(time_s)
     return None

@@ -433,7 +433,8 @@ def test_what_detect_reports_is_what_the_files_say_whatever_instant_a_signal_com
     assert (
         cli("calibrate", short, "--at", "0", "--region", "a", "--prompt", "melting:b", "--out", at_once).returncode == 0
     )
-    at_once.write_text(json.dumps(dict(json.loads(at_once.read_text()), threshold=0.0)))  # fires on a first sample
+    # fires on a first sample (full_window off: by default it would wait for a window of 10)
+    at_once.write_text(json.dumps(dict(json.loads(at_once.read_text()), threshold=0.0, full_window=False)))
 
     feed = Watcher.feed
 

@@ -29,8 +29,14 @@ def model(tiny_folder):
 
 
 def monitor_with(model, threshold=0.0, ignore_first=0.0):
+    """full_window off: a threshold of 0 fires on the first sample, which these tests of arming rely on."""
     recognizer = Recognizer(
-        threshold=threshold, region="pot", prompt="melting:b", box=[10, 10, 200, 150], ignore_first=ignore_first
+        threshold=threshold,
+        region="pot",
+        prompt="melting:b",
+        box=[10, 10, 200, 150],
+        ignore_first=ignore_first,
+        full_window=False,
     )
     return Monitor(model, [recognizer], [], ["vaporization:b"], rate_hz=10, window=10)
 

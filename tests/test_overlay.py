@@ -26,7 +26,8 @@ def test_overlay_writes_every_sample_with_boxes_and_the_event(tiny_folder, tmp_p
     video = make_video(tmp_path / "pot.avi", seconds=2.0, fps=30, seed=5)
     box = Region("entire", 20, 10, 280, 220)
     recognizer = tmp_path / "r.json"
-    Recognizer(threshold=0.0, region="entire", prompt="melting:b", box=box.box).save(recognizer)  # fires at once
+    at_once = dict(threshold=0.0, full_window=False)  # fires at once, not only after a full window
+    Recognizer(**at_once, region="entire", prompt="melting:b", box=box.box).save(recognizer)
     out = tmp_path / "drawn.avi"
     result = cli("run", tiny_folder, video, "--recognizer", recognizer, "--overlay", out, "--out", tmp_path / "r")
     assert result.returncode == 0, result.stderr

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from cookstate.runtime.errors import CookstateError
 from cookstate.runtime.recognizer import Recognizer, calibrate
@@ -101,6 +105,41 @@ def test_online_recognizer_equals_the_batch_computation_bit_for_bit():
     assert events[0].t == recognizer.detect(t, values)
 
 
+def test_a_series_that_starts_high_fires_only_once_a_full_window_is_in():
+    """Random weights (or any series that starts high) used to fire at t = 0 on the mean of one sample."""
+    t = np.round(np.arange(0, 3, 0.1), 6)
+    values = np.r_[[0.9] * 3, [0.2] * 27]  # high for three samples, then low: the SMA falls below 0.5 at 0.5 s
+    full, early = Recognizer(threshold=0.5, window=10), Recognizer(threshold=0.5, window=10, full_window=False)
+    assert early.detect(t, values) == 0.0  # the old behaviour, one option away
+    assert full.detect(t, values) is None  # the first full window's mean (0.41) never reaches 0.5
+    rising = np.r_[[0.9] * 30]
+    assert full.detect(t, rising) == t[9]  # the 10th sample: the first whose SMA is of 10 samples
+    assert Recognizer(threshold=0.5, window=10, discrete=True).detect(t, values) == 0.0  # snapshots: no window
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    values=st.lists(st.floats(0, 1, allow_nan=False), min_size=1, max_size=40),
+    window=st.integers(1, 12),
+    threshold=st.floats(0, 1, allow_nan=False),
+    full_window=st.booleans(),
+    discrete=st.booleans(),
+)
+def test_online_and_offline_detection_agree_with_a_plain_oracle(values, window, threshold, full_window, discrete):
+    t = [i / 10 for i in range(len(values))]
+    recognizer = Recognizer(threshold=threshold, window=window, full_window=full_window, discrete=discrete)
+    online = next((e.t for tt, v in zip(t, values) if (e := recognizer.update(tt, v)[1])), None)
+    # oracle: a plain loop that slices each window itself (exactly rounded means, as the definition says)
+    span = 1 if discrete else window
+    oracle = None
+    for i, tt in enumerate(t):
+        chunk = values[max(0, i - span + 1) : i + 1]
+        if (len(chunk) == span or not full_window) and math.fsum(chunk) / len(chunk) >= threshold:
+            oracle = tt
+            break
+    assert online == recognizer.detect(t, values) == oracle
+
+
 def test_recognizer_json_round_trip(tmp_path):
     recognizer = Recognizer(
         threshold=0.61, region="entire", prompt="melting:b", window=7, discrete=False, model="abc", box=[1, 2, 3, 4]
@@ -177,3 +216,24 @@ def test_a_last_frame_cut_short_is_dropped_like_a_cut_last_line(tmp_path, capsys
     table = read_series(path)
     assert [len(s.t) for s in table.series.values()] == [3, 3]
     assert "incomplete last frame" in capsys.readouterr().err
+
+
+def test_calibrate_warns_when_the_annotation_falls_before_a_full_window_and_detect_can_undo_it(tmp_path):
+    from conftest import cli
+
+    series = _series_file(tmp_path / "series.csv", [round(0.1 * i, 6) for i in range(40)], pairs=(("pot", "p"),))
+    early = cli("calibrate", series, "--at", "0.4", "--region", "pot", "--out", tmp_path / "early.json")
+    assert early.returncode == 0, early.stderr
+    assert "falls before the reference's first full window of 10 samples (t=0.90 s)" in early.stderr
+    assert "only 5 samples" in early.stderr
+    late = cli("calibrate", series, "--at", "2.0", "--region", "pot", "--out", tmp_path / "late.json")
+    assert late.returncode == 0 and "full window" not in late.stderr
+    # the series rises from the first sample, so the early threshold (mean of 5) is reached only at the 10th
+    # sample with a full window, and at the 5th without
+    full = cli("detect", tmp_path / "early.json", series, "--json")
+    partial = cli("detect", tmp_path / "early.json", series, "--json", "--no-full-window")
+    assert full.returncode == 0 and partial.returncode == 0, full.stderr + partial.stderr
+    import json
+
+    assert json.loads(full.stdout)["t"] == 0.9
+    assert json.loads(partial.stdout)["t"] == 0.4

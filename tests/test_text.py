@@ -317,8 +317,9 @@ def test_recognizer_with_sentences_in_the_python_api(tiny_folder, photos):
     model = Model(tiny_folder)
     frame = read_image(photos[0])
     region = Region("pot", 0, 0, 300, 300)
-    adhoc = Recognizer(threshold=0.0, region="pot", positive="Melted liquid butter", negative="Unmelted solid butter")
-    stored = Recognizer(threshold=0.0, region="pot", prompt="melting:b")
+    at_once = dict(threshold=0.0, full_window=False)  # fire on the first frame
+    adhoc = Recognizer(**at_once, region="pot", positive="Melted liquid butter", negative="Unmelted solid butter")
+    stored = Recognizer(**at_once, region="pot", prompt="melting:b")
     assert adhoc.prompt.startswith("adhoc:")
     watcher = Watcher(model, [adhoc, stored], [region])
     events = watcher.feed(0.0, frame)
@@ -343,6 +344,7 @@ def test_detect_with_sentences_instead_of_the_recognizers_prompt(tiny_folder, tm
                 "window": 10,
                 "threshold": 0.0,
                 "discrete": False,
+                "full_window": False,
                 "box": [0, 0, 320, 240],
             }
         )
@@ -395,3 +397,20 @@ print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024)
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
     assert float(result.stdout) < 120, f"peak RSS grew {result.stdout.strip()} MB"
+
+
+def test_select_shows_sentences_given_directly_and_json_keeps_their_stable_names(tiny_folder, tmp_path):
+    from conftest import make_video
+
+    video = make_video(tmp_path / "v.avi", seconds=1.0)
+    sentence = "A pot of water boiling hard, with big bubbles breaking the surface everywhere"
+    out = tmp_path / "run"
+    ran = cli(
+        "run", tiny_folder, video, "--positive", sentence, "--negative", "Still water", "--out", out, torch_free=True
+    )
+    assert ran.returncode == 0, ran.stderr
+    shown = cli("select", out, torch_free=True)
+    assert shown.returncode == 0, shown.stderr
+    assert "'A pot of water boiling hard, with big...'" in shown.stdout and "adhoc:" not in shown.stdout, shown.stdout
+    as_json = cli("select", out, "--json", torch_free=True)
+    assert json.loads(as_json.stdout)[0]["prompt"].startswith("adhoc:")

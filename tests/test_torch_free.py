@@ -24,7 +24,8 @@ frame = read_image({str(photos[0])!r})
 scores = model.score(frame, [Region("entire", 0, 0, 400, 400), Region("contents", 100, 100, 200, 200)],
                      ["vaporization:b", "melting:b"])
 assert scores.p_pos.shape == (2, 2) and np.all((scores.p_pos > 0) & (scores.p_pos < 1))
-watch = Watcher(model, [Recognizer(threshold=0.0, region="entire", prompt="vaporization:b", box=[0, 0, 400, 400])])
+at_once = Recognizer(threshold=0.0, full_window=False, region="entire", prompt="vaporization:b", box=[0, 0, 400, 400])
+watch = Watcher(model, [at_once])
 events = watch.feed(0.0, frame)
 assert [(e.region, e.prompt, e.t) for e in events] == [("entire", "vaporization:b", 0.0)], events
 assert watch.done and watch.last_scores.p_pos.shape == (1, 1)

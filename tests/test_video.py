@@ -194,7 +194,8 @@ def test_calibrate_detect_agree_with_the_definitions(ref_run, videos, tiny_folde
         10,
         False,
     )
-    expected = next((tt for tt, s in zip(t, loop_sma) if s >= recognizer["threshold"]), None)
+    # a detection needs a full window: from the 10th sample on
+    expected = next((tt for i, (tt, s) in enumerate(zip(t, loop_sma)) if i >= 9 and s >= recognizer["threshold"]), None)
 
     from_csv = cli("detect", recognizer_path, ref_run / "series.csv", "--json")
     assert from_csv.returncode == 0, from_csv.stderr
@@ -274,7 +275,8 @@ annotated = 3.0
         folder = "unknown-1" if row["video"] == "same power" else "unknown-2"
         unknown = read_series(tmp_path / "eval" / folder / "series.csv").get(row["region"], row["prompt"])
         sma = exact_sma(list(unknown.p_pos))
-        detected = next((tt for tt, s in zip(unknown.t, sma) if s >= row["threshold"]), None)
+        # a detection needs a full window: from the 10th sample on
+        detected = next((tt for i, (tt, s) in enumerate(zip(unknown.t, sma)) if i >= 9 and s >= row["threshold"]), None)
         assert row["detected"] == pytest.approx(detected) if detected is not None else row["detected"] is None
         if detected is not None:
             assert row["diff"] == pytest.approx(abs(detected - row["annotated"]))
