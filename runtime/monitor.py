@@ -78,13 +78,12 @@ class Monitor:
     def configure(
         self, recognizers: Sequence[Recognizer], regions: Sequence[Region], prompts: Sequence[str | PromptPair] = ()
     ) -> None:
-        """Replace what is watched, and arm; on any error the previous configuration stays."""
+        """Replace what is watched, and arm; on any error the previous configuration stays. Boxes are checked
+        for their shape here, and against each frame as it comes (regions for a camera that has not sent a
+        frame yet can be set up ahead of it; a frame a box does not fit is not scored: RegionOutsideFrame)."""
         watcher = Watcher(self.model, recognizers, regions, prompts, self.window)  # checks names, prompts, models
-        with self._lock:
-            frame_size = self._frame_size
-        if frame_size is not None:
-            for region in watcher.regions:
-                region.check_inside(*frame_size)
+        for region in watcher.regions:
+            region.check_inside(region.x + region.w, region.y + region.h)  # shape only: the frames judge the rest
         self.model.pace(self.rate_hz, len(watcher.regions))  # frames come at most once a tick (may build a session)
         with self._lock:
             self.watcher = watcher

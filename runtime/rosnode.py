@@ -24,8 +24,8 @@ from .errors import CookstateError, NodeFailed
 from .files import check_known_keys, json_text
 from .monitor import Monitor, Sample, Ticket
 from .overlay import draw_overlay
-from .preprocess import Region
-from .prompts import PromptPair, prompt_label
+from .preprocess import Region, RegionOutsideFrame
+from .prompts import PromptPair, prompt_label, shown_prompt
 from .recognizer import Recognizer
 from .rosimage import COMPRESSED_TYPE, RAW_TYPE, UndecodableImage, stamp_ns, to_bgr
 from .sampling import UNDECODABLE_IN_A_ROW, UndecodableFrames
@@ -37,7 +37,18 @@ ROS_PACKAGES = (
 RECEIVE_BUFFER = 2 * 1920 * 1080 * 4  # two 1080p BGRA frames: rospy's default (64 KiB) makes a backlog
 FAILURES_TO_END = UNDECODABLE_IN_A_ROW  # frames in a row that fail (not decode failures: those too) end the node
 LOG_THROTTLE_S = 10.0  # a message that repeats is logged at most this often
-PARAM_KEYS = ("prompt", "positive", "negative", "threshold", "region", "window", "discrete", "ignore_first", "model")
+PARAM_KEYS = (
+    "prompt",
+    "positive",
+    "negative",
+    "threshold",
+    "region",
+    "window",
+    "discrete",
+    "ignore_first",
+    "full_window",
+    "model",
+)
 
 
 def import_ros() -> SimpleNamespace:
@@ -67,10 +78,24 @@ def import_ros() -> SimpleNamespace:
 
 
 def regions_from_param(value) -> list[Region]:
-    """`~regions`: {name: [x, y, w, h]}."""
-    if not isinstance(value, dict):
-        raise CookstateError(f"~regions must map region names to [x, y, w, h], got {value!r}")
-    return [Region.from_box(name, box, f"~regions/{name}") for name, box in value.items()]
+    """`~regions`: a list of {name: NAME, box: [x, y, w, h]}, which `rosparam set` replaces as a whole; or the
+    older {name: [x, y, w, h]}, which `rosparam set` merges into what is there (names not given stay)."""
+    if isinstance(value, dict):
+        return [Region.from_box(name, box, f"~regions/{name}") for name, box in value.items()]
+    if not isinstance(value, list):
+        raise CookstateError(f"~regions must be a list of {{name: NAME, box: [x, y, w, h]}}, got {value!r}")
+    regions = []
+    for number, item in enumerate(value):
+        where = f"~regions[{number}]"
+        if not isinstance(item, dict) or set(item) != {"name", "box"} or not isinstance(item["name"], str):
+            raise CookstateError(f"{where} must be {{name: NAME, box: [x, y, w, h]}}, got {item!r}")
+        regions.append(Region.from_box(item["name"], item["box"], where))
+    return regions
+
+
+def regions_param(regions: Sequence[Region]) -> list[dict]:
+    """What the node writes to `~regions`: the list form, so writing it replaces every region."""
+    return [{"name": r.name, "box": list(r.box)} for r in regions]
 
 
 def recognizers_from_param(value, regions: Sequence[Region]) -> list[Recognizer]:
@@ -112,7 +137,11 @@ class CookstateNode:
         window: int,
         transport: str,
         ros_argv: Sequence[str] = (),
+        origin: str = "arguments",
     ):
+        """`origin`: where the recognisers, regions and prompts given came from (logged at start: the CLI says
+        which files and flags); given none, the node takes `~regions` and `~recognizers` from the parameter
+        server."""
         self.ros = ros = import_ros()
         self.rospy = rospy = ros.rospy
         self.model = model
@@ -126,14 +155,21 @@ class CookstateNode:
         signal.signal(signal.SIGHUP, lambda *_: rospy.signal_shutdown("SIGHUP"))  # rospy handles INT and TERM
         from_params = not recognizers and not regions and not prompts and rospy.has_param("~recognizers")
         if from_params:
-            regions = regions_from_param(rospy.get_param("~regions", {}))
+            origin = (
+                f"the parameter server ({rospy.resolve_name('~regions')}, {rospy.resolve_name('~recognizers')}: "
+                "set by a launch file or a robot program, or left on roscore by an earlier run; "
+                f"`rosparam delete {rospy.get_name()}` clears them)"
+            )
+            regions = regions_from_param(rospy.get_param("~regions", []))
             recognizers = recognizers_from_param(rospy.get_param("~recognizers"), regions)
         self.monitor = Monitor(model, recognizers, regions, self.prompts, rate_hz=rate_hz, window=window)
+        self._sentences: dict[str, str] = {}  # prompt label -> positive sentence, for what a person reads
+        self._learn_sentences()
         if not from_params:  # configured by flags: `rosparam get` shows it and a robot program edits it
             self._publish_params()
         self._pending: tuple[Ticket, Any] | None = None  # the newest kept frame: (Ticket, message)
         self._wake = threading.Condition()
-        self._last_frame = time.monotonic()
+        self._last_frame: float | None = None  # monotonic time of the last image message; None before the first
         self._warned_stall = False
         # what was last said about the stamps: clock, zero stamps, restarts
         self._clock_notes: tuple[str | None, bool, int] = (None, False, 0)
@@ -159,13 +195,7 @@ class CookstateNode:
         self._subscribe_regions()
         # queue of one + a receive buffer for whole frames: the newest frame wins, no backlog builds up
         rospy.Subscriber(image_topic, message_class, self._on_image, queue_size=1, buff_size=RECEIVE_BUFFER)
-        watched = [f"{r.prompt}@{r.region} >= {r.threshold:g}" for r in self.monitor.recognizers]
-        scored = [prompt_label(p) for p in self.monitor.watcher.prompts]
-        region_names = [r.name for r in self.monitor.regions]
-        rospy.loginfo(
-            f"cookstate: {image_topic} at {rate_hz:g} Hz; recognizers: {', '.join(watched) or 'none'}; "
-            f"scoring {', '.join(scored)} on {', '.join(region_names)}"
-        )
+        rospy.loginfo(f"cookstate: {image_topic} at {rate_hz:g} Hz; configured from {origin}: {self._configuration()}")
         if not model.semantic:
             rospy.logwarn("cookstate: the model has random weights: its state messages are not recognition")
 
@@ -191,18 +221,45 @@ class CookstateNode:
 
     def _reload(self) -> str:
         rospy = self.rospy
-        regions = regions_from_param(rospy.get_param("~regions", {}))
-        recognizers = recognizers_from_param(rospy.get_param("~recognizers", []), regions)
-        self.monitor.configure(recognizers, regions, self.prompts)  # new sentences: the text tower embeds them
+        try:
+            regions = regions_from_param(rospy.get_param("~regions", []))
+            recognizers = recognizers_from_param(rospy.get_param("~recognizers", []), regions)
+            self.monitor.configure(recognizers, regions, self.prompts)  # new sentences: the text tower embeds them
+        except CookstateError as exc:  # refused: the server shows again what runs, so `rosparam get` tells the truth
+            self._publish_params()
+            raise CookstateError(f"{exc}; the running configuration stays, and the parameters show it again") from None
+        self._learn_sentences()
         self._subscribe_regions()  # the parameters stay as the robot program wrote them
+        rospy.loginfo(f"cookstate: reloaded from the parameter server: {self._configuration()}")
         return f"reloaded {len(recognizers)} recognizers on {len(self.monitor.regions)} regions; armed"
+
+    def _learn_sentences(self) -> None:
+        """Each prompt's positive sentence, so logs and labels show `'water boiling'`, not `adhoc:1f2e3d4c`."""
+        for prompt in self.monitor.watcher.prompts:
+            pair = prompt if isinstance(prompt, PromptPair) else self.model.prompt_sentences(prompt)
+            self._sentences[pair.name] = pair.positive
+
+    def _shown(self, label: str) -> str:
+        return shown_prompt(label, self._sentences.get(label))
+
+    def _configuration(self) -> str:
+        """What runs, as a person reads it: recognisers, what is scored beside them, regions and boxes."""
+        watched = [
+            f"{self._shown(r.prompt)}@{r.region} >= {r.threshold:g} (window {r.window})"
+            for r in self.monitor.recognizers
+        ]
+        scored = [self._shown(prompt_label(p)) for p in self.monitor.watcher.prompts]
+        regions = [f"{r.name} {list(r.box)}" for r in self.monitor.regions]
+        return (
+            f"recognizers: {', '.join(watched) or 'none'}; scoring {', '.join(scored)}; regions: {', '.join(regions)}"
+        )
 
     def _stats(self) -> str:
         return json_text(self.monitor.stats, "~stats")
 
     def _publish_params(self) -> None:
         """The configuration the flags gave, so `rosparam get` shows it and a robot program edits it for ~reload."""
-        self.rospy.set_param("~regions", {r.name: r.box for r in self.monitor.regions})
+        self.rospy.set_param("~regions", regions_param(self.monitor.regions))
         self.rospy.set_param("~recognizers", [recognizer_param(r) for r in self.monitor.recognizers])
 
     def _subscribe_regions(self) -> None:
@@ -227,6 +284,8 @@ class CookstateNode:
     # -- frames ------------------------------------------------------------------------------------
     def _on_image(self, message) -> None:
         """Subscriber thread: the tick rule on the stamp, before any decode; the newest kept frame waits."""
+        if self._last_frame is None:
+            self.rospy.loginfo(f"cookstate: first frame on {self.image_topic}")
         self._last_frame = time.monotonic()
         ticket = self.monitor.offer(stamp_ns(message.header), self.rospy.Time.now().to_nsec())
         self._say_what_the_clock_did()
@@ -255,15 +314,18 @@ class CookstateNode:
         """Main thread: score the newest kept frame, publish; until SIGINT/SIGTERM (rospy's handlers)."""
         rospy = self.rospy
         stall_s = max(2.0, 10.0 / self.monitor.rate_hz)
+        rospy.loginfo(f"cookstate: waiting for the first frame on {self.image_topic}")
         while not rospy.is_shutdown():
             with self._wake:
                 if self._pending is None:
                     self._wake.wait(timeout=0.25)
                 pending, self._pending = self._pending, None
             if pending is None:
-                if self.monitor.armed and time.monotonic() - self._last_frame > stall_s and not self._warned_stall:
+                last = self._last_frame  # None: no frame yet, which the start-up line has said
+                stalled = last is not None and time.monotonic() - last > stall_s
+                if self.monitor.armed and stalled and not self._warned_stall:
                     self._warned_stall = True
-                    rospy.logwarn(f"cookstate: no frames on {self.image_topic} for {stall_s:.0f} s")
+                    rospy.logwarn(f"cookstate: frames on {self.image_topic} stopped: none for {stall_s:.0f} s")
                 continue
             self._warned_stall = False
             try:
@@ -294,6 +356,10 @@ class CookstateNode:
             sample = self.monitor.feed(ticket, frame)
             if sample is not None:  # None: re-armed or paused since the frame came (counted by the monitor)
                 self._publish(sample, frame)
+        except RegionOutsideFrame as exc:  # a box set up for another camera: this frame's, not the node's, fault
+            self.monitor.drop("a region lies outside the frame")
+            self.rospy.logwarn_throttle(LOG_THROTTLE_S, f"cookstate: skipped frames stamped from {stamp:.3f}: {exc}")
+            return
         except Exception as exc:
             name = "" if isinstance(exc, CookstateError) else f"{type(exc).__name__}: "
             self._failed(f"skipped the frame stamped {stamp:.3f}: {name}{exc}")
@@ -323,7 +389,7 @@ class CookstateNode:
                 "threshold": event.threshold,
             }
             self.event.publish(self.ros.String(data=json_text(record, "the event")))
-            self.rospy.loginfo(f"cookstate: {positive!r} ({event.prompt}@{event.region}) at t={event.t:.2f} s")
+            self.rospy.loginfo(f"cookstate: {positive!r} on {event.region} at t={event.t:.2f} s ({event.prompt})")
         self.scores.publish(self._array(sample.scores.p_pos, sample))
         self.sma.publish(self._array(sample.sma, sample))
         if self.debug.get_num_connections() > 0:
@@ -334,7 +400,11 @@ class CookstateNode:
         regions, prompts = list(sample.scores.regions), list(sample.scores.prompts)
         array.layout.dim = [
             dimension(label=json.dumps({"region": regions}), size=len(regions), stride=len(regions) * len(prompts)),
-            dimension(label=json.dumps({"prompt": prompts}), size=len(prompts), stride=len(prompts)),
+            dimension(  # stable labels for programs, the sentences beside them for people
+                label=json.dumps({"prompt": prompts, "positive": [self._sentences.get(p) for p in prompts]}),
+                size=len(prompts),
+                stride=len(prompts),
+            ),
         ]
         array.data = [float(v) for v in values.ravel()]
         return array

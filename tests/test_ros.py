@@ -137,7 +137,7 @@ def test_frames_give_scores_sma_and_the_labs_state_message(ros, tiny_folder, ima
     offline = [float(model.score(image, [region], ["melting:b"]).p_pos[0, 0]) for image in images]
     sma = [np.mean(offline[max(0, k - 9) : k + 1]) for k in range(len(offline))]
     threshold = float(sorted(sma)[len(sma) // 2])  # fires part-way through
-    expected_t = next(k for k, v in enumerate(sma) if v >= threshold) / 10
+    expected_t = next(k for k, v in enumerate(sma) if k >= 9 and v >= threshold) / 10  # a full window of 10
     recognizer = tmp_path / "melt.json"
     Recognizer(threshold=threshold, region="entire", prompt="melting:b", box=region.box).save(recognizer)
 
@@ -162,7 +162,8 @@ def test_frames_give_scores_sma_and_the_labs_state_message(ros, tiny_folder, ima
     assert [m.data[0] for m in smas.messages] == pytest.approx(sma, abs=1e-6)
     layout = scores.messages[0].layout.dim
     assert json.loads(layout[0].label) == {"region": ["entire"]} and layout[0].size == 1
-    assert json.loads(layout[1].label) == {"prompt": ["melting:b"]} and layout[1].size == 1
+    positive = model.prompt_sentences("melting:b").positive  # the sentence beside the stable label, for people
+    assert json.loads(layout[1].label) == {"prompt": ["melting:b"], "positive": [positive]} and layout[1].size == 1
     for inbox in (state, event, scores, smas):
         inbox.close()
 
@@ -176,7 +177,8 @@ def test_params_and_services_from_debians_tools_rearm_and_change_sentences(ros, 
     assert len(scores.messages) == 3 and state.messages == []  # prompts without recognisers only score
 
     sentences = {"positive": "Melted liquid butter", "negative": "Unmelted solid butter"}
-    param = json.dumps([{**sentences, "threshold": 0.0, "region": "pot"}])
+    # full_window false: threshold 0 fires on the first sample (by default it waits for a window of 10)
+    param = json.dumps([{**sentences, "threshold": 0.0, "region": "pot", "full_window": False}])
     _rostool(ros, "rosparam", "set", "/chef/regions", json.dumps({"pot": [30, 20, 200, 150]}))
     _rostool(ros, "rosparam", "set", "/chef/recognizers", param)
     reply = _rostool(ros, "rosservice", "call", "/chef/reload")
@@ -198,6 +200,15 @@ def test_params_and_services_from_debians_tools_rearm_and_change_sentences(ros, 
         _rostool(ros, "rosparam", "set", "/chef/recognizers", json.dumps(bad))
         reply = _rostool(ros, "rosservice", "call", "/chef/reload")
         assert "success: False" in reply and words in reply, reply
+    # a refused reload leaves the server showing what runs, not the values it refused
+    assert rospy.get_param("/chef/regions") == [{"name": "pot", "box": [30, 20, 200, 150]}]
+    (running,) = rospy.get_param("/chef/recognizers")
+    assert (running["positive"], running["threshold"], running["region"], running["full_window"]) == (
+        "Melted liquid butter",
+        0.0,
+        "pot",
+        False,
+    )
     assert "success: True" in _rostool(ros, "rosservice", "call", "/chef/start")  # armed: would fire at once
     assert "success: True" in _rostool(ros, "rosservice", "call", "/chef/stop")
     scored = len(scores.messages)
@@ -226,7 +237,7 @@ def test_a_region_reaimed_on_its_topic_changes_the_crop_and_bad_frames_are_skipp
     scores.wait(1)
     aim.publish(RegionOfInterest(x_offset=100, y_offset=70, width=120, height=100))
     time.sleep(0.5)
-    assert rospy.get_param("/aim/regions") == {"entire": [20, 10, 280, 220]}  # the robot program's, not the ROI
+    assert rospy.get_param("/aim/regions") == [{"name": "entire", "box": [20, 10, 280, 220]}]  # not the ROI
     aim.publish(RegionOfInterest(x_offset=300, y_offset=200, width=120, height=100))  # outside 320x240: refused
     time.sleep(0.5)
     bad = _raw(frame, 10.2, encoding="bayer_rggb8")
@@ -248,7 +259,7 @@ def test_a_region_reaimed_on_its_topic_changes_the_crop_and_bad_frames_are_skipp
     assert "bayer_rggb8" in output and "cannot hold" in output  # logged and skipped, the node lives on
     assert "lies outside" in output
     after_last_frames = output.rsplit("re-aimed", 1)[1]
-    assert after_last_frames.count("no frames on /pot3/image") == 1
+    assert after_last_frames.count("frames on /pot3/image stopped") == 1
     assert debug.messages and debug.messages[0].encoding == "bgr8"
     assert (debug.messages[0].height, debug.messages[0].width) == frame.shape[:2]
     scores.close()
@@ -309,15 +320,87 @@ def test_control_calls_during_a_stream_answer_at_once_and_leave_the_robot_progra
     debug.close()
 
 
-@pytest.mark.parametrize("fault", ["frames that do not decode", "frames smaller than the region"])
+def test_a_node_on_stale_parameters_says_where_its_configuration_came_from_and_the_documented_set_replaces_it(
+    ros, tiny_folder, images
+):
+    """A node started without flags takes ~regions/~recognizers from roscore (here: an earlier run's, for a
+    bigger camera). It says so at start, waits for the first frame without calling it a stall, skips frames
+    the box does not fit with one throttled warning (counted in ~stats), and the README's list form of
+    `rosparam set` replaces the regions, where a dict would have been merged into them."""
+    sentences = {"positive": "Melted liquid butter in the pan", "negative": "Unmelted solid butter"}
+    _rostool(ros, "rosparam", "set", "/stale/regions", json.dumps({"pan": [120, 80, 400, 300], "lid": [0, 0, 50, 50]}))
+    _rostool(
+        ros, "rosparam", "set", "/stale/recognizers", json.dumps([{**sentences, "threshold": 2.0, "region": "pan"}])
+    )
+    node = Node(ros, tiny_folder, "image:=/stale/image", name="stale")
+    scores = Inbox("/stale/scores", Float32MultiArray)
+    publisher = rospy.Publisher("/stale/image", Image, queue_size=100)
+    _connected(publisher, scores)
+    time.sleep(3.0)  # longer than the stall warning's 2 s at 10 Hz, before any frame
+    stats = rospy.ServiceProxy("/stale/stats", Trigger)
+    _publish(publisher, images[:12], start=700.0)
+    deadline = time.monotonic() + 30
+    while json.loads(stats().message)["dropped"].get("a region lies outside the frame", 0) < 12:
+        assert time.monotonic() < deadline, stats().message
+        time.sleep(0.1)
+    assert scores.messages == []  # nothing scored on a frame the box does not fit
+
+    # the README's way: a list replaces every region (a dict would merge: "lid" would stay)
+    _rostool(ros, "rosparam", "set", "/stale/regions", json.dumps([{"name": "pan", "box": [20, 10, 280, 220]}]))
+    assert "success: True" in _rostool(ros, "rosservice", "call", "/stale/reload")
+    _publish(publisher, images[:3], start=800.0, answered=scores)
+    assert len(scores.wait(3)) == 3
+    final = json.loads(stats().message)
+    code, output = node.stop()
+    assert code == 0 and "Traceback" not in output, output
+    assert rospy.get_param("/stale/regions") == [{"name": "pan", "box": [20, 10, 280, 220]}]
+    assert final["scored"] == 3 and final["dropped"]["a region lies outside the frame"] == 12, final
+
+    lines = output.splitlines()
+    (started,) = [line for line in lines if "configured from the parameter server" in line]
+    assert "'Melted liquid butter in the pan'@pan >= 2" in started and "pan [120, 80, 400, 300]" in started
+    assert "lid [0, 0, 50, 50]" in started and "adhoc:" not in started  # the sentence, not its hash
+    assert sum("waiting for the first frame on /stale/image" in line for line in lines) == 1
+    first = next(i for i, line in enumerate(lines) if "first frame on /stale/image" in line and "waiting" not in line)
+    assert not any("stopped" in line for line in lines[:first]), output  # no stall before any frame came
+    outside = [line for line in lines if "lies outside" in line]
+    assert len(outside) == 1 and "'pan' (120,80,400,300)" in outside[0] and "320x240" in outside[0], output
+    (reloaded,) = [line for line in lines if "reloaded from the parameter server" in line]
+    assert "pan [20, 10, 280, 220]" in reloaded and "lid" not in reloaded
+    assert json.loads(scores.messages[0].layout.dim[1].label)["positive"] == [sentences["positive"]]
+    scores.close()
+
+
+def test_the_shipped_node_script_says_how_to_point_it_at_cookstate(tmp_path):
+    script = REPO / "ros" / "cookstate_ros" / "scripts" / "cookstate_node"
+    bare = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}  # a shell where the venv is not active
+    missing = subprocess.run([str(script), "--help"], env=bare, capture_output=True, text=True, timeout=60)
+    assert missing.returncode == 127 and "COOKSTATE=" in missing.stderr, missing.stderr
+    assert "activate" in missing.stderr
+    pointed = subprocess.run(
+        [str(script), "--help"],
+        env={**bare, "COOKSTATE": str(Path(sys.executable).parent / "cookstate"), **_python_path()},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert pointed.returncode == 0 and "usage: cookstate ros" in pointed.stdout, pointed.stderr
+
+
+def _python_path() -> dict:
+    return {"PYTHONPATH": os.environ["PYTHONPATH"]} if "PYTHONPATH" in os.environ else {}
+
+
+@pytest.mark.parametrize("fault", ["frames that do not decode", "frames in an encoding it cannot read"])
 def test_a_failure_that_persists_is_logged_once_and_ends_the_node_for_respawn(ros, tiny_folder, images, fault):
     name = "failing" + str(len(fault))
     node = Node(ros, tiny_folder, "--prompt", "melting:b", "--region", ENTIRE, f"image:=/{name}/image", name=name)
     publisher = rospy.Publisher(f"/{name}/image", Image, queue_size=100)
     _connected(publisher)
     for k in range(120):  # 10 Hz of stamps, sent at 20 Hz: the node keeps up, each frame a tick
-        message = _raw(images[0] if fault.startswith("frames that") else images[0][:80, :100], 50.0 + k / 10)
-        if fault.startswith("frames that"):
+        undecodable = fault.startswith("frames that")
+        message = _raw(images[0], 50.0 + k / 10, encoding="bgr8" if undecodable else "bayer_rggb8")
+        if undecodable:
             message.data = message.data[:100]
         publisher.publish(message)
         time.sleep(0.05)
