@@ -226,7 +226,10 @@ class CookstateNode:
             recognizers = recognizers_from_param(rospy.get_param("~recognizers", []), regions)
             self.monitor.configure(recognizers, regions, self.prompts)  # new sentences: the text tower embeds them
         except CookstateError as exc:  # refused: the server shows again what runs, so `rosparam get` tells the truth
-            self._publish_params()
+            try:
+                self._publish_params()
+            except Exception as unwritten:  # the master went away: the refusal is still the answer
+                raise CookstateError(f"{exc}; the running configuration stays ({unwritten})") from None
             raise CookstateError(f"{exc}; the running configuration stays, and the parameters show it again") from None
         self._learn_sentences()
         self._subscribe_regions()  # the parameters stay as the robot program wrote them
