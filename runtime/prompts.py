@@ -44,8 +44,8 @@ SHOWN_SENTENCE_CHARS = 40  # an ad-hoc prompt's sentence is cut to this on pictu
 
 def shown_prompt(name: str, positive: str | None = None, limit: int = SHOWN_SENTENCE_CHARS) -> str:
     """What a person reads for a prompt: a set's CHANGE:STYLE, or, for sentences given directly, the positive
-    sentence in quotes (cut to `limit` characters with "..."; ASCII, so OpenCV's fonts draw it). Machine-readable
-    labels keep the stable name (adhoc:<hash>)."""
+    sentence in quotes (cut to `limit` characters with "...": ASCII marks, which OpenCV's fonts draw too).
+    Machine-readable labels keep the stable name (adhoc:<hash>)."""
     if not name.startswith(ADHOC) or not positive:
         return name
     text = " ".join(positive.split())
