@@ -57,10 +57,37 @@ class RollingMean:
         self._recent.clear()
 
 
+def _lowest_bit(values: np.ndarray) -> np.ndarray:
+    """The value of each float's lowest set bit (inf for 0): every value is a whole multiple of it."""
+    mantissa, exponent = np.frexp(np.abs(values))  # |v| = m * 2**e, m in [0.5, 1): m * 2**53 is a whole number
+    whole = (mantissa * 2.0**53).astype(np.int64)
+    lowest = np.ldexp((whole & -whole).astype(np.float64), exponent - 53)
+    lowest[values == 0] = np.inf
+    return lowest
+
+
 def sma(values: FloatSeries, window: int = DEFAULT_WINDOW) -> np.ndarray:
+    """Every sample's window mean, bit for bit the fsum of RollingMean, computed in bulk: a window whose
+    values are whole multiples of a quantum q with sum(|v|) < 2**52 q has every partial sum exactly
+    representable, so numpy's sum is the exact sum, which fsum rounds to itself (P(positive) of float32
+    scores is such a window unless a value is below ~1e-8). Any other window is summed by fsum."""
     window = check_window(window)
-    floats = [float(v) for v in values]
-    return np.array([window_mean(floats[max(0, i - window + 1) : i + 1]) for i in range(len(floats))])
+    floats = np.asarray([float(v) for v in values], dtype=np.float64)
+    if floats.size == 0:
+        return np.empty(0)
+    padded = np.concatenate([np.zeros(min(window, floats.size) - 1), floats])  # zeros: the windows not yet full
+    span = min(window, floats.size)
+    with np.errstate(over="ignore", invalid="ignore"):  # such windows fail `exact` and go to fsum below
+        sums = np.lib.stride_tricks.sliding_window_view(padded, span).sum(axis=-1)
+        magnitude = np.lib.stride_tricks.sliding_window_view(np.abs(padded), span).sum(axis=-1)
+        quantum = np.lib.stride_tricks.sliding_window_view(_lowest_bit(padded), span).min(axis=-1)
+    counts = np.minimum(np.arange(1, floats.size + 1), window).astype(np.float64)
+    means = sums / counts
+    # inside the exact range, with a factor 2 to spare for magnitude's own rounding (NaN and inf fail it)
+    exact = magnitude < quantum * 2.0**52
+    for i in np.flatnonzero(~exact):
+        means[i] = window_mean(floats[max(0, i - window + 1) : i + 1].tolist())
+    return means
 
 
 def smoothed(values: FloatSeries, window: int = DEFAULT_WINDOW, discrete: bool = False) -> np.ndarray:

@@ -32,6 +32,25 @@ def test_sma_matches_a_plain_loop(window):
     assert np.allclose(sma(values, window), loop_sma(list(values), window), rtol=0, atol=1e-12)
 
 
+@settings(max_examples=400, deadline=None)
+@given(
+    values=st.lists(
+        st.one_of(
+            st.floats(0, 1, width=32),  # what P(positive) of float32 scores is
+            st.floats(-1e300, 1e300, allow_nan=False),
+            st.sampled_from([0.0, -0.0, 5e-324, 1e-310, 2.0**-30, 1.0]),
+        ),
+        max_size=40,
+    ),
+    window=st.integers(1, 14),
+)
+def test_the_bulk_sma_is_the_fsum_of_each_window_bit_for_bit(values, window):
+    """sma() sums windows in bulk where that is exact and with fsum elsewhere; either way, each mean is
+    the exactly rounded one RollingMean gives, to the last bit and sign (the CSV's repr shows both)."""
+    expected = [math.fsum(values[max(0, i - window + 1) : i + 1]) / min(i + 1, window) for i in range(len(values))]
+    assert [v.hex() for v in sma(values, window).tolist()] == [v.hex() for v in expected]
+
+
 def test_sma_before_the_window_is_full_averages_what_there_is():
     assert list(sma([1.0, 3.0, 5.0, 7.0], 3)) == [1.0, 2.0, 3.0, 5.0]
 
