@@ -189,39 +189,59 @@ def read_series(path: str | Path) -> SeriesTable:
     # The csv module splits the rows (str.splitlines would also split at \v, \x85, U+2028 and the like, where
     # csv quoting protects only \n and \r); names never hold any of them (check_text, shared with the writer).
     reader = csv.reader(io.StringIO(text, newline=""))
-    columns: dict[tuple[str, str], list[list[float]]] = {}
-    lines: dict[tuple[str, str], list[int]] = {}  # the line of every row, for the order checks below
+    numbers: list[float] = []  # t, p_pos, sma of every row, flat: one numpy conversion for the whole file
+    row_keys: list[int] = []  # each row's (region, prompt), as an index into `keys`
+    row_lines: list[int] = []  # each row's line, for the checks below
+    keys: dict[tuple[str, str], int] = {}
     try:
         header = next(reader, None)
         if header is None or tuple(header) != COLUMNS:
             raise CookstateError(f"{path} is not a cookstate series: its header must be {','.join(COLUMNS)}")
-        for row in reader:
-            line = f"{path}, line {reader.line_num}"
+        for row in reader:  # the lightest loop that keeps every row's line: a stored hour is 100,000s of rows
             try:
                 t, region, prompt, p_pos, sma_value = row
-                values = [float(t), float(p_pos), float(sma_value)]
+                numbers += (float(t), float(p_pos), float(sma_value))
             except ValueError:
-                raise CookstateError(f"{line}: expected {','.join(COLUMNS)}, got {row!r}") from None
-            for column, value in zip(("t", "p_pos", "sma"), values):
-                if not math.isfinite(value):
-                    raise CookstateError(f"{line}: {column} is {value!r}; every number must be finite")
-            key = (region, prompt)
-            if key not in columns:
-                check_text(region, f"{line}: region name")
-                check_text(prompt, f"{line}: prompt name")
-                columns[key], lines[key] = [], []
-            columns[key].append(values)
-            lines[key].append(reader.line_num)
+                raise CookstateError(
+                    f"{path}, line {reader.line_num}: expected {','.join(COLUMNS)}, got {row!r}"
+                ) from None
+            index = keys.get((region, prompt))
+            if index is None:
+                check_text(region, f"{path}, line {reader.line_num}: region name")
+                check_text(prompt, f"{path}, line {reader.line_num}: prompt name")
+                index = keys[(region, prompt)] = len(keys)
+            row_keys.append(index)
+            row_lines.append(reader.line_num)
     except csv.Error as exc:
         raise CookstateError(f"{path}, line {reader.line_num}: not a CSV row ({exc})") from None
+    table_rows = np.array(numbers, dtype=np.float64).reshape(-1, 3)
+    of_key, at_line = np.array(row_keys, dtype=np.int64), np.array(row_lines, dtype=np.int64)
+    arrays, lines = {}, {}
+    for key, index in keys.items():
+        mine = of_key == index
+        arrays[key], lines[key] = table_rows[mine], at_line[mine].tolist()
+    _check_finite(path, arrays, lines)
     table = SeriesTable(path=path, meta=read_run_meta(path))
-    for (region, prompt), rows in columns.items():
-        array = np.array(rows, dtype=np.float64)
+    for (region, prompt), array in arrays.items():
         table.series[(region, prompt)] = Series(region, prompt, array[:, 0], array[:, 1], array[:, 2])
     if not table.series:
         raise CookstateError(f"{path} holds no samples")
     _check_sample_times(path, table, lines)
     return table
+
+
+def _check_finite(path: Path, arrays: dict[tuple[str, str], np.ndarray], lines: dict[tuple[str, str], list[int]]):
+    """No NaN or infinity anywhere; the first one in the file is named by its line and column."""
+    found = []
+    for key, array in arrays.items():
+        bad = np.argwhere(~np.isfinite(array))
+        if bad.size:
+            row, column = (int(i) for i in bad[0])
+            found.append((lines[key][row], column, float(array[row, column])))
+    if found:
+        line, column, value = min(found)
+        name = ("t", "p_pos", "sma")[column]
+        raise CookstateError(f"{path}, line {line}: {name} is {value!r}; every number must be finite")
 
 
 def _check_sample_times(path: Path, table: SeriesTable, lines: dict[tuple[str, str], list[int]]) -> None:
