@@ -1,6 +1,6 @@
 """The frame path: crop -> open_clip preprocessing -> one batched ONNX encode -> cosine -> softmax.
 
-model = Model("models/vit-b-32", precision="int8")  # threads="auto": measured at start-up
+model = Model("models/vit-b-32", precision="int8")  # threads="auto": measured at start-up, judged when paced
 scores = model.score(frame_bgr, regions=[Region("entire", 80, 40, 400, 360)], prompts=["vaporization:b"])
 scores.p_pos[region_index, prompt_index]
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import threading
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -19,7 +19,7 @@ from .manifest import read_manifest, verify_files
 from .preprocess import Preprocessor, Region, full_region
 from .prompts import PromptPair
 from .sampling import check_rate
-from .session import DEFAULT_THREADS, EncoderSession, Pace, check_threads
+from .session import DEFAULT_THREADS, EncoderSession, Pace, ThreadSwitch, check_threads
 from .textside import FrameScores, TextSide, degree_of_change  # noqa: F401 (degree_of_change: public here too)
 
 PRECISIONS = ("fp32", "int8")
@@ -63,22 +63,39 @@ class Model:
     def thread_setting(self) -> int | str:
         return self._encoder.setting
 
+    @property
+    def threads_reason(self) -> str:
+        """Why the image encoder runs at its count now (run.json's threads_reason)."""
+        return self._encoder.reason
+
+    def thread_record(self) -> dict:
+        """threads, threads_reason and thread_switches, as run.json holds them."""
+        return {
+            "threads": self.threads,
+            "threads_reason": self.threads_reason,
+            "thread_switches": [switch.record() for switch in self._encoder.switches],
+        }
+
     def retune(self) -> int:
         """With threads="auto": measures 1 and 2 threads again on the last frame's batch and keeps the
-        faster by session.pick_threads (0.3-2 s); the count in use. Fixed counts: nothing changes."""
+        faster by session.pick_threads (blocking, 0.3-2 s); the count in use. Fixed counts: nothing changes."""
         return self._encoder.retune()
 
     def pace(self, rate_hz: float | None, crops: int = 1) -> int:
         """For a live loop: samples come `rate_hz` times a second (None: as fast as they can), each scoring
-        `crops` regions. With "auto", it keeps the fewest threads that encode a sample in half a tick
-        (session.pick_threads); the count in use. Fixed counts: nothing changes."""
+        `crops` regions. With "auto", it starts with the fewest threads whose start-up timings look able to
+        hold the pace, and `sample_took` judges them on the real samples (session.PacedJudge); the count in
+        use. Fixed counts: nothing changes."""
         if rate_hz is None:
             return self._encoder.pace(None)
         return self._encoder.pace(Pace(check_rate(rate_hz, "the pace's rate"), check_int(crops, "crops", minimum=1)))
 
-    def late_sample(self) -> None:
-        """For a live loop: this sample took longer than its tick. With "auto", enough of them re-check threads."""
-        self._encoder.late_sample()
+    def sample_took(self, seconds: float, say: Callable[[str], None] | None = None) -> ThreadSwitch | None:
+        """For a paced loop, after each sample: its work (frame in, results out) took `seconds`; longer than a
+        tick is late. With "auto" this judges the thread count, may time the other count once in what is left
+        of the tick, and says a switch through `say` (default: stderr). The switch made, if any."""
+        with self._encoding:  # a trial encode reads the batch the last encode left in the preprocessor
+            return self._encoder.sample_took(seconds, say)
 
     @property
     def _session(self):  # the benchmarks' stage breakdown times the raw session

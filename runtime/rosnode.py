@@ -299,8 +299,8 @@ class CookstateNode:
             self._failed(f"skipped the frame stamped {stamp:.3f}: {name}{exc}")
             return
         self._failing = 0
-        if time.monotonic() - taken > 1.0 / self.monitor.rate_hz:
-            self.model.late_sample()  # the next tick had to wait; with --threads auto, re-check threads
+        # with --threads auto: judged on the samples, another count tried in a tick's idle time, switches logged
+        self.model.sample_took(time.monotonic() - taken, say=lambda line: self.rospy.loginfo(f"cookstate: {line}"))
 
     def _failed(self, message: str) -> None:
         self.monitor.drop("failed")

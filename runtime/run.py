@@ -85,7 +85,7 @@ def record_series(
         "model": model.model_id,
         "model_name": model.manifest["model"],
         "precision": model.precision,
-        "threads": model.threads,  # what --threads auto chose (updated at the end: a re-check may change it)
+        **model.thread_record(),  # what --threads auto chose and why (updated at the end: it may switch)
         "thread_setting": model.thread_setting,
         "semantic": model.semantic,
         "regions": {r.name: r.box for r in watch.regions},
@@ -126,7 +126,6 @@ def record_series(
                 drawn = OverlayVideo(overlay, source.rate_hz, source.width, source.height)
             # A live source waits for frames, so it watches the deadline itself while it waits.
             deadline = None if timeout_s is None else started + timeout_s
-            tick_s = 1.0 / source.rate_hz
             for sample in source.frames(until=deadline) if source.live else source:
                 taken = time.monotonic()
                 try:
@@ -153,8 +152,8 @@ def record_series(
                         result.events.append(event)
                         if on_event is not None:
                             on_event(event)
-                if source.live and time.monotonic() - taken > tick_s:
-                    model.late_sample()  # this sample made the next tick wait; "auto" re-checks threads
+                if source.live:  # "auto" judges its thread count on the samples, trying another in idle time
+                    model.sample_took(time.monotonic() - taken)
                 if progress:
                     _progress(result.samples, total)
                 if stop_when_detected and watch.done:
@@ -211,7 +210,7 @@ def record_series(
                 meta.update(
                     status=result.status,
                     samples=result.samples,
-                    threads=model.threads,
+                    **model.thread_record(),
                     error=result.error,
                     finished=datetime.now(timezone.utc).isoformat(timespec="seconds"),
                     events=[e.__dict__ for e in result.events],

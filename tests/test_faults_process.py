@@ -417,12 +417,12 @@ def test_a_signal_inside_uninterrupted_work_waits_for_its_end():
     assert done[-1] == "cleaned up after the failure"
 
 
-@pytest.mark.parametrize("instant", ["after the crossing is scored", "while late_sample re-tunes"])
+@pytest.mark.parametrize("instant", ["after the crossing is scored", "while sample_took judges threads"])
 def test_what_detect_reports_is_what_the_files_say_whatever_instant_a_signal_comes(
     tiny_folder, videos, tmp_path, monkeypatch, capsys, instant
 ):
     """A signal (a KeyboardInterrupt raised where its handler would) between the sample that crosses the
-    threshold and its record, or in the late-sample re-tune just after it: detect's answer and run.json's
+    threshold and its record, or in the thread judging just after it (sample_took): detect's answer and run.json's
     events name the same samples, and series.csv holds the crossing frame exactly when an event names it."""
     from cookstate.runtime.model import Model
     from cookstate.runtime.recognizer import Watcher
@@ -445,7 +445,7 @@ def test_what_detect_reports_is_what_the_files_say_whatever_instant_a_signal_com
             time.sleep(0.15)  # this sample is late (a tick is 0.1 s): the run loop reports it
         return events
 
-    def late_sample(self):
+    def sample_took(self, seconds, say=None):
         raise KeyboardInterrupt("SIGTERM")
 
     from cookstate.runtime.sources import VideoSource
@@ -453,9 +453,9 @@ def test_what_detect_reports_is_what_the_files_say_whatever_instant_a_signal_com
     grab = VideoSource._grab
     monkeypatch.setattr(VideoSource, "_grab", lambda self: (time.sleep(1 / 30), grab(self))[1])  # camera speed
     monkeypatch.setattr(Watcher, "feed", feed_then)
-    monkeypatch.setattr(Model, "late_sample", late_sample)
+    monkeypatch.setattr(Model, "sample_took", sample_took)
     out = tmp_path / "detect"
-    live = ["--live"] if instant == "while late_sample re-tunes" else []  # only live runs report late samples
+    live = ["--live"] if instant == "while sample_took judges threads" else []  # only live runs report samples
     code = main(["detect", str(at_once), str(videos["short"]), *live, "--out", str(out), "--json"])
     reported = json.loads(capsys.readouterr().out)
     meta = run_meta(out)

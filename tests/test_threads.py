@@ -1,14 +1,17 @@
-"""--threads auto (the default): a measured thread count, recorded, re-checked when the frame path falls behind.
+"""--threads auto (the default): a measured thread count, recorded, and for a paced source judged on its samples.
 
-No timings are asserted: what "auto" picks depends on the machine at that moment. What is asserted: it picks a
-count it may pick, records it, gives the scores a fixed count gives, switches sessions without changing them,
-keeps the fewest threads that fit a paced source's ticks, re-checks only when late samples pile up, and refuses
-a bad value with exit 2.
+No timings of this machine are asserted: what "auto" picks depends on the machine at that moment. The paced
+judge (session.PacedJudge) is driven with timings the tests choose, on a clock of their own. What is asserted:
+it picks a count it may pick, records it and why, gives the scores a fixed count gives, switches sessions
+without changing them, starts a paced source with the fewest threads that look able to hold the pace, keeps
+them while samples are on time, tries another count one encode at a time in a tick's idle time with a session
+built beside the stream (never a stall), logs and records each switch, and refuses a bad value with exit 2.
 """
 
 from __future__ import annotations
 
 import json
+import threading
 import time
 
 import numpy as np
@@ -17,13 +20,12 @@ from conftest import cli, make_video
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import cookstate.runtime.session as session
 from benchmarks.mjpeg import MjpegServer, pot_frames
 from cookstate.runtime.errors import CookstateError
 from cookstate.runtime.model import Model
 from cookstate.runtime.preprocess import Region
 from cookstate.runtime.session import (
-    LATE_SAMPLES_TO_RETUNE,
-    LATE_WINDOW_S,
     RETUNE_COOLDOWN_S,
     SLOWDOWN_TO_RETUNE,
     WITHIN_FASTEST,
@@ -55,6 +57,18 @@ def test_auto_picks_a_count_it_measured_and_run_json_records_it(tiny_folder, tmp
         meta = json.loads((out / "run.json").read_text())
         assert meta["thread_setting"] == setting and meta["status"] == "complete"
         assert meta["threads"] in ((1, 2) if setting == "auto" else (1,))
+        assert meta["thread_switches"] == []  # a file is unpaced: measured once, at start-up
+        expected = "unpaced: the fewest threads within 10 % of the fastest" if setting == "auto" else "fixed at 1"
+        assert meta["threads_reason"].startswith(expected), meta["threads_reason"]
+
+    with MjpegServer(pot_frames(320, 240, count=10), fps=30) as camera:  # a live source is paced: judged
+        out = tmp_path / "live"
+        result = cli("run", tiny_folder, camera.url, "--live", "--prompt", "melting:b", "--timeout", "2", "--out", out)
+    assert result.returncode == 0, result.stderr
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["status"] == "timeout" and meta["samples"] > 0 and meta["threads"] in (1, 2)
+    assert meta["threads_reason"].startswith("paced at 10 Hz, 1 crop"), meta["threads_reason"]
+    assert isinstance(meta["thread_switches"], list)
 
 
 @pytest.mark.parametrize("int8", [False, True], ids=["fp32", "int8"])
@@ -117,44 +131,12 @@ class FakeClock:
         return self.now
 
 
-def test_late_samples_make_a_recheck_due_only_when_they_pile_up_and_not_too_often(tiny_folder):
-    clock = FakeClock()
-    manifest = json.loads((tiny_folder / "manifest.json").read_text())
-    encoder_file = tiny_folder / manifest["image_encoder"]["fp32"]["file"]
-    side = Model(tiny_folder, threads=1).preprocess.size
-    probe = np.zeros((1, 3, side, side), np.float32)
-    sessions = EncoderSession(encoder_file, "auto", probe, clock=clock)
-
-    clock.now += RETUNE_COOLDOWN_S + 1
-    for _ in range(LATE_SAMPLES_TO_RETUNE - 1):  # too few
-        sessions.late_sample()
-    assert sessions.retunes == 0
-    clock.now += LATE_WINDOW_S + 1  # those fall out of the window
-    sessions.late_sample()
-    assert sessions.retunes == 0
-    for _ in range(LATE_SAMPLES_TO_RETUNE - 1):  # now enough within the window
-        sessions.late_sample()
-    assert sessions.retunes == 1 and sessions.threads in (1, 2)
-
-    for _ in range(3 * LATE_SAMPLES_TO_RETUNE):  # within the cooldown: no second re-check
-        sessions.late_sample()
-    clock.now += RETUNE_COOLDOWN_S / 2
-    for _ in range(LATE_SAMPLES_TO_RETUNE):
-        sessions.late_sample()
-    assert sessions.retunes == 1
-    clock.now += RETUNE_COOLDOWN_S / 2 + 1
-    for _ in range(LATE_SAMPLES_TO_RETUNE):
-        sessions.late_sample()
-    assert sessions.retunes == 2
-
-    fixed = EncoderSession(encoder_file, 2, probe, clock=clock)
-    for _ in range(10 * LATE_SAMPLES_TO_RETUNE):
-        fixed.late_sample()
-    assert fixed.retunes == 0 and fixed.threads == 2 and fixed.timings == ()
+def _encoder_file(folder):
+    return folder / json.loads((folder / "manifest.json").read_text())["image_encoder"]["fp32"]["file"]
 
 
-def test_encodes_that_slow_down_make_a_recheck_due(tiny_folder):
-    """The median of the last 10 encodes over the median of the first 5 after a tune (fed the wall times
+def test_unpaced_encodes_that_slow_down_make_a_recheck_due(tiny_folder):
+    """Unpaced (a file: no stream to stall), the median of the last 10 encodes over the median of the first 5 after a tune (fed the wall times
     the session's runs would have taken, so the test does not depend on this machine's speed)."""
     clock = FakeClock()
     model = Model(tiny_folder, threads=1)
@@ -176,7 +158,7 @@ def test_encodes_that_slow_down_make_a_recheck_due(tiny_folder):
 
 
 def test_a_reload_that_adds_regions_is_not_taken_for_a_slowdown(tiny_folder):
-    """Encodes of 4 crops take 4 times those of 1 (here an encoder that takes 10 ms a crop): per crop that
+    """Unpaced, encodes of 4 crops take 4 times those of 1 (here an encoder that takes 10 ms a crop): per crop that
     is no slowdown, and re-tuning for it would stall the frame path for 0.3-2 s."""
 
     class TenMsACrop:  # in place of the onnxruntime session, so the times do not depend on this machine
@@ -229,39 +211,61 @@ def test_the_rule_takes_the_fewest_threads_within_ten_percent_of_the_fastest(one
     crops=st.integers(1, 8),
     rate_hz=st.floats(min_value=0.1, max_value=100, allow_nan=False),
 )
-def test_paced_the_rule_takes_the_fewest_threads_that_fit_half_a_tick(one, two, timed_crops, crops, rate_hz):
+def test_paced_the_rule_starts_with_the_fewest_threads_that_fit_the_budget(one, two, timed_crops, crops, rate_hz):
     timings = [Timing(1, one, one, timed_crops), Timing(2, two, 2 * two, timed_crops)]
     pace = Pace(rate_hz, crops)
     chosen = pick_threads(timings, pace)
     sample_ms = {1: one / timed_crops * crops, 2: two / timed_crops * crops}
-    budget = 0.5 * 1000 / rate_hz
+    budget = session.HOLD_SHARE * 1000 / rate_hz
     fitting = [n for n in (1, 2) if sample_ms[n] <= budget]
     if fitting:
-        assert chosen == min(fitting)  # fewer threads whenever they keep up: a light guest
+        assert chosen == min(fitting)  # fewer threads whenever they look able to keep up: a light guest
     else:
-        assert chosen == pick_threads(timings)  # none keeps up: as fast as it goes
+        assert chosen == pick_threads(timings)  # none looks able: as fast as it goes
 
 
-def test_pace_switches_to_the_count_that_fits_and_back(tiny_folder):
+def test_a_paced_start_takes_one_thread_where_start_up_made_it_look_slower_than_half_a_tick():
+    """Issue 22, item 6: at start-up the camera and its grabber compete for the cores, so one thread timed
+    31 ms a crop (62 ms for the two crops of a sample, more than half of a 100 ms tick) where it then kept
+    every sample at 10 Hz. The old rule (half a tick) started with 2; the start now allows HOLD_SHARE of a
+    tick, and the samples judge the rest."""
+    timings = [Timing(1, 31.0, 31.0, 1), Timing(2, 19.0, 36.0, 1)]
+    assert pick_threads(timings, Pace(10, 2)) == 1
+    assert pick_threads(timings, Pace(10, 3)) == 2  # 93 ms: one thread cannot look able to hold a 100 ms tick
+    assert pick_threads(timings) == 2  # unpaced: as before, 2 threads are > 10 % faster
+
+
+def test_the_first_pace_starts_at_the_count_that_fits_and_a_repace_keeps_it_without_a_build(tiny_folder):
     """Fed timings of a machine where 1 thread encodes a crop in 30 ms and 2 threads in 18 ms: paced at
-    10 Hz one crop fits 1 thread (30 <= 50 ms), two crops only fit 2 (36 ms); unpaced, 2 is > 10 % faster."""
-    model = Model(tiny_folder, threads="auto")
-    before = model.score(_frame(), REGIONS, ["melting:b"]).p_pos
-    encoder = model._encoder
-    encoder.timings = (Timing(1, 30.0, 30.0, 1), Timing(2, 18.0, 36.0, 1))
-    seen = set()
-    for rate_hz, crops, expected in ((10, 1, 1), (10, 2, 2), (10, 1, 1), (None, 1, 2), (5, 4, 2), (5, 3, 1)):
-        assert model.pace(rate_hz, crops) == expected == model.threads
-        seen.add(id(encoder.session))
+    10 Hz, one or two crops fit 1 thread (30, 60 <= 80 ms), three only 2 (90 ms); unpaced, 2 is > 10 % faster.
+    The first pace picks between the sessions start-up kept (no build); a later pace (the node's ~reload)
+    keeps the count and leaves it to the samples, so a running stream never waits for a session build."""
+    before = Model(tiny_folder, threads=1).score(_frame(), REGIONS, ["melting:b"]).p_pos
+    for crops, expected in ((1, 1), (2, 1), (3, 2)):
+        model = Model(tiny_folder, threads="auto")
+        encoder = model._encoder
+        encoder.timings = (Timing(1, 30.0, 30.0, 1), Timing(2, 18.0, 36.0, 1))
+        builds = []
+        build = encoder._build
+        encoder._build = lambda path, threads: builds.append(threads) or build(path, threads)
+        assert model.pace(10, crops) == expected == model.threads and builds == []
+        assert model.threads_reason.startswith(f"paced at 10 Hz, {crops} crop")
+        assert "look able to hold it (1 thread 30, 2 threads 18 ms per sample" in model.threads_reason or crops > 1
         np.testing.assert_array_equal(model.score(_frame(), REGIONS, ["melting:b"]).p_pos, before)
-    assert len(seen) >= 2  # the session really changed
+        session_in_use = encoder.session
+        for rate_hz, more_crops in ((10, 4), (5, 1), (30, 2)):  # re-paced: same count, same session, no build
+            assert model.pace(rate_hz, more_crops) == expected and encoder.session is session_in_use
+        assert builds == [] and encoder._judge.pace == Pace(30.0, 2)
+        assert model.pace(None) == 2  # unpaced: the fastest within 10 %, built here (no stream to stall)
+        assert builds == ([2] if expected == 1 else [])
+        assert model.threads_reason.startswith("unpaced")
     fixed = Model(tiny_folder, threads=2)
-    assert fixed.pace(10, 1) == 2  # a fixed count stays
+    assert fixed.pace(10, 1) == 2 and fixed.threads_reason == "fixed at 2 (not measured)"
 
 
 def test_a_live_run_and_the_monitor_tell_the_model_their_pace(tiny_folder, tmp_path):
     """What the pace does, not that it was asked: the encoder is paced at the source's rate and crops and
-    runs the count pick_threads keeps for that pace from its timings."""
+    starts at the count pick_threads keeps for that pace from its timings."""
     from cookstate.runtime.monitor import Monitor
     from cookstate.runtime.run import record_series
     from cookstate.runtime.sources import VideoSource
@@ -283,8 +287,9 @@ def test_a_live_run_and_the_monitor_tell_the_model_their_pace(tiny_folder, tmp_p
     paced_at(None)
     monitor = Monitor(model, regions=REGIONS[:1], prompts=["melting:b"], rate_hz=4)
     paced_at(Pace(4.0, 1))
-    monitor.configure([], REGIONS, ["melting:b"])
-    paced_at(Pace(4.0, 2))
+    in_use = model.threads
+    monitor.configure([], REGIONS, ["melting:b"])  # the node's ~reload: judged afresh at the count in use
+    assert encoder._pace == encoder._judge.pace == Pace(4.0, 2) and model.threads == in_use
 
 
 @pytest.mark.parametrize("rate_hz,crops", [(0, 1), (float("nan"), 1), (-5, 2), (10, 0), (10, 1.5), (True, 1)])
@@ -294,29 +299,33 @@ def test_a_senseless_pace_is_refused_naming_it(tiny_folder, rate_hz, crops):
         model.pace(rate_hz, crops)
 
 
-def test_a_live_run_reports_its_late_samples_to_the_model(tiny_folder, tmp_path):
-    """At 1000 Hz every sample (made to take 3 ms or more) takes longer than its 1 ms tick, so the run loop
-    reports each one late."""
+def test_a_live_run_reports_each_sample_and_its_seconds_to_the_model(tiny_folder, tmp_path):
+    """Every sample (made to take 3 ms or more) is reported with the seconds it took; at 1000 Hz each is
+    longer than its 1 ms tick, so the judge counts it late."""
     from cookstate.runtime.run import record_series
     from cookstate.runtime.sources import VideoSource
 
     class CountingModel(Model):
-        late = 0
+        took: list[float] = []
 
-        def late_sample(self) -> None:
-            CountingModel.late += 1
-            super().late_sample()
+        def sample_took(self, seconds, say=None):
+            CountingModel.took.append(seconds)
+            return super().sample_took(seconds, say)
 
         def encode(self, *args, **kwargs):  # what the run's Watcher calls for each frame
             time.sleep(0.003)  # the tiny model alone may score a frame within the tick
             return super().encode(*args, **kwargs)
 
     model = CountingModel(tiny_folder, threads="auto")
+    builds = []
+    build = model._encoder._build
+    model._encoder._build = lambda path, threads: builds.append(threads) or build(path, threads)
     with MjpegServer(pot_frames(320, 240, count=10), fps=30) as camera:
         with VideoSource(camera.url, rate_hz=1000, live=True) as source:
             result = record_series(model, source, REGIONS, ["melting:b"], tmp_path / "run", timeout_s=1.5)
     assert result.status == "timeout" and result.samples >= 5
-    assert CountingModel.late >= result.samples - 1
+    assert len(CountingModel.took) >= result.samples - 1 and min(CountingModel.took) >= 0.003
+    assert builds and set(builds) <= {1, 2}  # late samples piled up: a trial of the other count began
     assert json.loads((tmp_path / "run" / "run.json").read_text())["threads"] == model.threads
 
 
@@ -348,3 +357,281 @@ def test_one_model_scores_from_two_threads_without_mixing_their_frames(tiny_fold
         worker.join()
     for which in (0, 1):
         assert len(got[which]) == 25 and all(np.array_equal(p, expected[which]) for p in got[which])
+
+
+# -- the paced judge, driven with timings of our own --------------------------------------------------------
+
+
+class Stream:
+    """A paced source driven by hand on a clock of our own: each tick the count in use (or the trial's, where
+    the judge hands it the sample's own encode) encodes a sample in `speeds[threads]` seconds per crop, the
+    sample takes `seconds`, and the judge's steps are done as EncoderSession does them (a trial's session is
+    ready at once unless `builds` is False)."""
+
+    def __init__(self, threads: int, speeds: dict[int, float], rate_hz: float = 10, crops: int = 2):
+        self.now = 1000.0
+        self.speeds = speeds
+        self.judge = session.PacedJudge(Pace(rate_hz, crops), threads, (1, 2), self.now, "started")
+        self.built: int | None = None
+        self.builds = True
+        self.trial_encodes: list[int] = []  # per tick: encodes of the trial's count beside the sample's own
+        self.steps: list = []
+
+    def tick(self, seconds: float, count: int = 1) -> None:
+        judge = self.judge
+        for _ in range(count):
+            self.now += 1.0 / judge.pace.rate_hz
+            threads = judge.threads
+            if judge.own_encode_next and judge.trial is not None and self.built == judge.trial.threads:
+                threads, judge.own_encode_next = judge.trial.threads, False
+            judge.encoded(threads, self.speeds[threads])
+            ready = judge.trial is not None and self.built == judge.trial.threads
+            step = judge.sampled(seconds, self.now, ready)
+            extra = 0
+            if step.build is not None and self.builds:
+                self.built = step.build
+            if step.trial_encode:
+                judge.encoded(judge.trial.threads, self.speeds[judge.trial.threads])
+                extra = 1
+            if step.switch is not None or step.drop:
+                self.built = None
+            self.trial_encodes.append(extra)
+            self.steps.append(step)
+
+
+def test_a_count_that_holds_the_pace_is_kept_and_costs_no_trials():
+    """Issue 22, item 6: one thread, 2 crops in 60 ms (a 65 ms sample) at 10 Hz holds the pace; 2 threads
+    would be faster, but a paced source gains only latency from them, and pays CPU."""
+    stream = Stream(1, {1: 0.030, 2: 0.018})
+    stream.tick(0.065, count=600)  # a minute
+    assert stream.judge.threads == 1 and stream.judge.switches == []
+    assert all(step == session.Step() for step in stream.steps)  # no build, no trial encode
+    assert stream.judge.reason == (
+        "paced at 10 Hz, 2 crops: 1 thread held the pace over 30 samples (0 late; median 65 ms of a 100 ms tick)"
+    )
+
+
+def test_late_samples_try_more_threads_and_switch_only_when_they_are_faster():
+    """Issue 22, item 5: samples that run late make a trial of 2 threads due; they encode every other sample
+    (its own encode: no extra work, nothing stalls); a switch is said as `threads 1 -> 2: 90 vs 50 ms per
+    sample`."""
+    stream = Stream(1, {1: 0.045, 2: 0.025})
+    stream.tick(0.060, count=20)
+    stream.tick(0.120, count=2)  # late, but not yet piled up
+    assert stream.judge.trial is None and stream.built is None
+    stream.tick(0.120)  # the third within LATE_WINDOW_S
+    assert stream.steps[-1] == session.Step(build=2)
+    stream.tick(0.060, count=2 * session.TRIAL_ENCODES)  # 2 threads encode every other sample
+    assert stream.judge.threads == 2 and sum(stream.trial_encodes) == 0  # the samples' own: no extra encode
+    (switch,) = stream.judge.switches
+    assert str(switch).startswith("threads 1 -> 2: 90 vs 50 ms per sample (3 samples late within 10 s;")
+    assert switch.record() == {
+        "t": round(switch.t, 2),
+        "from": 1,
+        "to": 2,
+        "ms_per_sample": {"1": 90.0, "2": 50.0},
+        "reason": "3 samples late within 10 s; 2 threads faster",
+    }
+    assert stream.judge.reason.startswith("paced at 10 Hz, 2 crops: switched 1 -> 2 at t=")
+
+
+def test_more_threads_that_are_no_faster_are_not_kept_and_not_tried_again_before_the_cooldown():
+    stream = Stream(1, {1: 0.030, 2: 0.029})  # late for another reason (a busy machine): 2 threads do not help
+    stream.tick(0.130, count=3 + 2 * session.TRIAL_ENCODES + 2)
+    assert stream.judge.threads == 1 and stream.judge.switches == [] and stream.steps[-1] == session.Step()
+    assert stream.judge.reason == (
+        "paced at 10 Hz, 2 crops: kept 1 thread: 3 samples late within 10 s, but 2 threads were no faster "
+        "(58 vs 60 ms per sample)"
+    )
+    builds = sum(step.build is not None for step in stream.steps)
+    stream.tick(0.130, count=int(RETUNE_COOLDOWN_S * 10) - 20)  # still late, within the cooldown
+    assert sum(step.build is not None for step in stream.steps) == builds == 1
+    stream.tick(0.130, count=30)
+    assert sum(step.build is not None for step in stream.steps) == 2
+
+
+def test_fewer_threads_are_tried_once_the_pace_is_held_and_kept_when_they_hold_it():
+    """Started at 2 threads (start-up made 1 look too slow), the first JUDGE_SAMPLES show the pace held, so
+    1 thread is tried in the idle time; it holds the pace: `threads 2 -> 1: 20 vs 36 ms per sample`."""
+    stream = Stream(2, {1: 0.018, 2: 0.010})
+    stream.tick(0.030, count=session.JUDGE_SAMPLES - 1)
+    assert stream.built is None
+    stream.tick(0.030)
+    assert stream.steps[-1] == session.Step(build=1)
+    stream.tick(0.030, count=session.TRIAL_ENCODES + 1)
+    (switch,) = stream.judge.switches
+    assert str(switch) == "threads 2 -> 1: 20 vs 36 ms per sample (1 thread holds the pace: ~46 ms of a 100 ms tick)"
+    assert stream.judge.threads == 1 and max(stream.trial_encodes) == 1 and sum(stream.trial_encodes) == 5
+    stream.tick(0.046, count=600)  # at the fewest: nothing more to try while the pace is held
+    assert stream.judge.switches == [switch] and stream.built is None
+
+
+def test_fewer_threads_that_would_not_hold_the_pace_are_not_kept_and_tried_again_only_later():
+    """Samples of 44 ms, of which 2 threads' encodes take 5: 1 thread's 44 ms of encodes fit the idle time
+    to be timed, but would make a sample ~83 ms of the 100 ms tick, past HOLD_SHARE."""
+    stream = Stream(2, {1: 0.022, 2: 0.0025})
+    stream.tick(0.044, count=session.JUDGE_SAMPLES)
+    assert stream.steps[-1] == session.Step(build=1)
+    stream.tick(0.044, count=session.TRIAL_ENCODES + 1)
+    assert stream.judge.threads == 2 and stream.judge.switches == [] and stream.steps[-1].drop
+    assert sum(stream.trial_encodes) == session.TRIAL_ENCODES and max(stream.trial_encodes) == 1
+    assert stream.judge.reason == (
+        "paced at 10 Hz, 2 crops: kept 2 threads: 1 thread would not hold the pace: ~83 ms of a 100 ms tick "
+        "(44 vs 5 ms per sample)"
+    )
+    stream.tick(0.044, count=int(session.FEWER_RETRY_S * 10) - 10)
+    assert sum(step.build is not None for step in stream.steps) == 1
+    stream.tick(0.044, count=20)
+    assert sum(step.build is not None for step in stream.steps) == 2
+
+
+def test_a_trial_encode_runs_only_in_a_tick_with_room_for_it_and_waits_for_its_session():
+    """Never more than one encode of the other count a tick, and only where TRIAL_ROOM times its expected
+    length is left: samples of 85 ms in a 100 ms tick leave no room for 1 thread's ~40 ms (twice 2 threads'
+    20), so the trial of fewer threads gives up after TRIAL_PATIENCE_S without a switch."""
+    stream = Stream(2, {1: 0.020, 2: 0.010})
+    stream.builds = False  # its session is still being built: nothing to time yet
+    stream.tick(0.050, count=session.JUDGE_SAMPLES + 10)
+    assert stream.judge.trial is not None and sum(stream.trial_encodes) == 0
+    stream.builds = True
+    stream.built = 1
+    stream.tick(0.085, count=int(session.TRIAL_PATIENCE_S * 10) - 15)
+    assert sum(stream.trial_encodes) == 0 and stream.judge.threads == 2
+    stream.tick(0.085, count=10)
+    assert stream.judge.trial is None and stream.judge.switches == []
+    assert "1 thread found no idle time in the ticks to be timed" in stream.judge.reason
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    seconds=st.lists(st.floats(min_value=0.001, max_value=0.3), min_size=50, max_size=400),
+    speeds=st.tuples(st.floats(min_value=0.001, max_value=0.08), st.floats(min_value=0.001, max_value=0.08)),
+    start=st.sampled_from([1, 2]),
+)
+def test_whatever_the_timings_a_trial_encode_only_runs_where_the_tick_has_room(seconds, speeds, start):
+    stream = Stream(start, {1: speeds[0], 2: speeds[1]})
+    for sample in seconds:
+        trial = stream.judge.trial
+        expected = None
+        if trial is not None:
+            timed, in_use = list(trial.timed), list(stream.judge._encodes)
+            expected = (
+                float(np.median(timed))
+                if timed
+                else float(np.median(in_use)) * max(1.0, stream.judge.threads / trial.threads)
+            )
+        stream.tick(sample)
+        if stream.trial_encodes[-1]:
+            assert sample + session.TRIAL_ROOM * expected * 2 <= 0.1 + 1e-12
+    assert set(stream.trial_encodes) <= {0, 1}
+    assert all(s.before != s.after and {s.before, s.after} == {1, 2} for s in stream.judge.switches)
+
+
+# -- the encoder's side: sessions built beside the stream, one trial encode a tick ----------------------------
+
+
+def test_a_trial_never_stalls_the_frame_path_its_session_is_built_beside_it(tiny_folder):
+    """Issue 22, item 5: a re-check used to stall the frame path for 0.9-1.7 s (two session builds and
+    eight encodes). Now the trial's session is built in a thread of its own while the frame path goes on:
+    here its build is held until the test lets it go, and samples keep being encoded and judged meanwhile."""
+    clock = FakeClock()
+    model = Model(tiny_folder, threads=1)
+    side = model.preprocess.size
+    batch = np.zeros((2, 3, side, side), np.float32)
+    paced, gate, builders = threading.Event(), threading.Event(), []
+
+    def held_build(path, threads):  # start-up's builds go through; a trial's waits for the gate
+        if paced.is_set():
+            builders.append(threading.current_thread())
+            assert gate.wait(timeout=60)
+        return session.make_session(path, threads)
+
+    encoder = EncoderSession(_encoder_file(tiny_folder), "auto", batch[:1], clock=clock, build=held_build)
+    encoder.timings = (Timing(1, 90.0, 90.0, 1), Timing(2, 30.0, 60.0, 1))  # start-up made 1 look slow
+    encoder.pace(Pace(10, 2))
+    paced.set()
+    assert encoder.threads == 2
+    said: list[str] = []
+    for _ in range(session.JUDGE_SAMPLES):  # the pace is held: fewer threads are tried
+        clock.now += 0.1
+        encoder.run(batch)
+        assert encoder.sample_took(0.005, said.append) is None
+    assert len(builders) == 1 and builders[0] is not threading.current_thread()
+    for _ in range(20):  # the build is held: the stream goes on at 2 threads, nothing timed
+        clock.now += 0.1
+        encoder.run(batch)
+        encoder.sample_took(0.005, said.append)
+    assert encoder.threads == 2 and encoder.trial_encodes == 0 and said == []
+    gate.set()
+    deadline = time.monotonic() + 60
+    while encoder._trial_session is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    per_tick = []
+    for _ in range(session.TRIAL_ENCODES + 1):
+        clock.now += 0.1
+        encoder.run(batch)
+        before = encoder.trial_encodes
+        encoder.sample_took(0.005, said.append)
+        per_tick.append(encoder.trial_encodes - before)
+    assert per_tick == [1] * session.TRIAL_ENCODES + [0]  # one trial encode a tick, then the decision
+    assert encoder.threads == 1 and len(said) == 1 and said[0].startswith("threads 2 -> 1: ")
+    assert " ms per sample (1 thread holds the pace: ~" in said[0]
+    assert [s.record()["to"] for s in encoder.switches] == [1] and encoder._trial_session is None
+    single = Model(tiny_folder, threads=1)
+    np.testing.assert_array_equal(encoder.run(batch), single._encoder.run(batch))  # same results at 1 thread
+
+
+def test_the_node_path_reaims_and_reloads_without_a_build_or_a_trial(tiny_folder):
+    """Issue 22, item 5: samples were lost right after a ~region re-aim. What the node does (monitor.feed,
+    then model.sample_took) through re-aims and a ~reload that adds a region: no session is built and
+    nothing is timed on the frame path; the reload restarts the judging at the count in use."""
+    from cookstate.runtime.monitor import Monitor
+
+    model = Model(tiny_folder, threads="auto")
+    encoder = model._encoder
+    builds = []
+    build = encoder._build
+    encoder._build = lambda path, threads: builds.append(threads) or build(path, threads)
+    monitor = Monitor(model, regions=REGIONS[:1], prompts=["melting:b"], rate_hz=10)
+    in_use = model.threads
+    frame = _frame()
+    stamp = 1_000_000_000
+    for number in range(40):
+        stamp += 100_000_000
+        if number in (10, 11, 12):
+            monitor.reaim("entire", Region("entire", 20 + number, 15, 180, 170))
+        if number == 20:
+            monitor.configure([], REGIONS, ["melting:b"])  # ~reload: two regions now
+        ticket = monitor.offer(stamp, stamp)
+        started = time.monotonic()
+        assert monitor.feed(ticket, frame) is not None
+        model.sample_took(min(time.monotonic() - started, 0.05))  # on time, as the node measures it
+    assert builds == [] and encoder.trial_encodes == 0 and model.threads == in_use
+    assert encoder._judge.pace == Pace(10.0, 2) and monitor.stats["scored"] == 40
+
+
+def test_a_live_run_logs_and_records_each_switch_and_why_it_ends_at_its_count(
+    tiny_folder, tmp_path, monkeypatch, capsys
+):
+    """`cookstate run --live` on a loopback MJPEG camera, with start-up timings (a function of our own)
+    that make one thread look too slow, as a busy start-up does: it starts at 2 threads, its samples hold
+    the pace, 1 thread is tried in idle time and kept; stderr says so and run.json records it."""
+    from cookstate.runtime.cli import main
+
+    monkeypatch.setattr(
+        session, "_time_encodes", lambda sessions, batch: [Timing(1, 90.0, 90.0, 1), Timing(2, 30.0, 60.0, 1)]
+    )
+    out = tmp_path / "live"
+    regions = [f"--region={r.name}={r.x},{r.y},{r.w},{r.h}" for r in REGIONS]
+    with MjpegServer(pot_frames(320, 240, count=10), fps=30) as camera:
+        args = ["run", str(tiny_folder), camera.url, "--live", *regions, "--prompt", "melting:b"]
+        assert main([*args, "--timeout", "8", "--out", str(out)]) == 0
+    said = [line for line in capsys.readouterr().err.splitlines() if "threads 2 -> 1" in line]
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["status"] == "timeout" and meta["samples"] > session.JUDGE_SAMPLES + session.TRIAL_ENCODES
+    (switch,) = meta["thread_switches"]
+    assert switch["from"] == 2 and switch["to"] == 1 and set(switch["ms_per_sample"]) == {"1", "2"}
+    assert switch["reason"].startswith("1 thread holds the pace: ~") and 2.5 < switch["t"] < 8
+    assert len(said) == 1 and said[0].startswith("cookstate: threads 2 -> 1: ")
+    assert said[0].endswith(f"ms per sample ({switch['reason']})")
+    assert meta["threads"] == 1 and meta["threads_reason"].startswith("paced at 10 Hz, 2 crops: ")
