@@ -90,6 +90,9 @@ def _child(engine: str, threads: str, url: str, model_dir: str, seconds: float, 
         samples = result.samples
         extra = {
             "threads_chosen": model.threads,
+            "threads_reason": model.threads_reason,
+            "thread_switches": model.thread_record()["thread_switches"],
+            "trial_encodes": model._encoder.trial_encodes,
             "retunes": model._encoder.retunes,
             "auto_timings": [t.__dict__ for t in model._encoder.timings],
             "tune_s": round(model._encoder.tune_s, 3),
@@ -153,6 +156,8 @@ def measure(name: str, url: str, model_dir: Path, seconds: float) -> dict:
             raise RuntimeError(f"the guest run {name} ended with exit {child.returncode}; see its stderr above")
         row = json.loads(report.read_text())
     row["cpu_s_whole_process"] = round(usage.ru_utime + usage.ru_stime, 2)
+    if row["samples"]:  # start-up included: interpreter, imports, model load and, for auto, its measuring
+        row["cpu_ms_per_sample_with_startup"] = round(1e3 * (usage.ru_utime + usage.ru_stime) / row["samples"], 1)
     if before and after and after[1] > before[1]:
         hz = os.sysconf("SC_CLK_TCK")
         others = (after[0] - before[0]) - (usage.ru_utime + usage.ru_stime) * hz
@@ -161,7 +166,11 @@ def measure(name: str, url: str, model_dir: Path, seconds: float) -> dict:
 
 
 def guest(
-    seconds: float, model_dir: Path, configs=tuple(CONFIGS), log=lambda m: print(m, file=sys.stderr, flush=True)
+    seconds: float,
+    model_dir: Path,
+    configs=tuple(CONFIGS),
+    log=lambda m: print(m, file=sys.stderr, flush=True),
+    loads=LOADS,
 ) -> dict:
     from .environment import machine_info, machine_speed
     from .mjpeg import MjpegServer, pot_frames
@@ -169,7 +178,7 @@ def guest(
     rows = []
     load_start = os.getloadavg()
     with MjpegServer(pot_frames(640, 480), fps=CAMERA_FPS) as camera:
-        for load in LOADS:
+        for load in loads:
             hog = subprocess.Popen([sys.executable, "-c", BUSY_LOOP]) if load != "idle" else None
             try:
                 for name in configs:
@@ -218,8 +227,9 @@ def verdicts(rows: list[dict]) -> list[dict]:
             "met": None if kept is None else kept >= 0.98 * GOALS["kept_per_s_loaded"],
         }
     )
+    fixed_names = ("runtime-int8-1t", "runtime-int8-2t")
     for load in LOADS:
-        fixed = [get(n, load, "kept_per_s") for n in ("runtime-int8-1t", "runtime-int8-2t")]
+        fixed = [get(n, load, "kept_per_s") for n in fixed_names]
         auto = get("runtime-int8-auto", load, "kept_per_s")
         best = max((f for f in fixed if f is not None), default=None)
         ok = None if auto is None or best is None else auto >= (1 - GOALS["auto_within"]) * best
@@ -230,6 +240,21 @@ def verdicts(rows: list[dict]) -> list[dict]:
                 "met": ok,
             }
         )
+        # CPU: the best fixed count among those that kept the pace (within 2 % of the most samples kept)
+        keeping = [n for n, k in zip(fixed_names, fixed) if k is not None and best and k >= 0.98 * best]
+        for key, what in (("cpu_ms_per_sample", "start-up excluded"), ("cpu_ms_per_sample_with_startup", "included")):
+            cpus = [(get(n, load, key), n) for n in keeping if get(n, load, key) is not None]
+            cpu_auto = get("runtime-int8-auto", load, key)
+            if not cpus or cpu_auto is None:
+                continue
+            cheapest, name = min(cpus)
+            out.append(
+                {
+                    "goal": f"auto within 10 % of the best fixed count, CPU-ms per sample, start-up {what} ({load})",
+                    "measured": f"{cpu_auto} vs {cheapest} ({LABELS[name].split(', ')[1]})",
+                    "met": cpu_auto <= (1 + GOALS["auto_within"]) * cheapest,
+                }
+            )
     return out
 
 
@@ -248,23 +273,29 @@ def markdown(result: dict) -> str:
         f"- source: the drawn pot, 640x480 MJPEG at {result['camera']['fps']:g} fps over loopback HTTP, sampled at "
         f"{result['rate_hz']:g} Hz; work: {result['work']}; competitor: {result['competitor']}",
         "- CPU per sample: the child's user+sys CPU from its first sample to its end over the samples (the "
-        "grabber takes every camera frame and decodes the kept ones; start-up excluded). Machine: one-core fp32 "
+        "grabber takes every camera frame and decodes the kept ones; start-up excluded); with start-up: the whole "
+        "child process (interpreter, imports, model load, auto's measuring) over the samples. Machine: one-core fp32 "
         "matmul GFLOP/s just before the run. Others: share of all cores other processes used during the run "
         "(the competitor, the camera server, anything else).",
         "",
-        "| configuration | load | samples/s | ticks missed | CPU-ms/sample | threads | start-up s | machine GFLOP/s "
-        "| others % |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| configuration | load | samples/s | ticks missed | CPU-ms/sample | with start-up | threads | start-up s "
+        "| machine GFLOP/s | others % |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for row in result["rows"]:
         threads = row.get("threads_chosen", CONFIGS[row["config"]][1])
         if row["config"].endswith("auto"):
-            threads = f"auto → {threads}" + (f" ({row['retunes']} re-checks)" if row.get("retunes") else "")
+            switches = " ".join(f"{s['from']}→{s['to']} at {s['t']} s" for s in row.get("thread_switches", []))
+            threads = f"auto → {threads}" + (f" ({switches})" if switches else "")
         lines.append(
             f"| {row['label']} | {row['load']} | {_cell(row.get('kept_per_s'))} | {_cell(row.get('ticks_missed'))} "
-            f"| {_cell(row.get('cpu_ms_per_sample'))} | {threads} | {_cell(row.get('startup_s'))} "
+            f"| {_cell(row.get('cpu_ms_per_sample'))} | {_cell(row.get('cpu_ms_per_sample_with_startup'))} "
+            f"| {threads} | {_cell(row.get('startup_s'))} "
             f"| {_cell(row.get('machine_gflops'))} | {_cell(row.get('others_busy_pct'))} |"
         )
+    for row in result["rows"]:
+        if row.get("threads_reason") and row["config"].endswith("auto"):
+            lines.append(f"\n- auto ({row['load']}): {row['threads_reason']}")
     lines += ["", "| goal | measured | met |", "|---|---|---|"]
     for row in result["verdicts"]:
         met = {True: "yes", False: "**no**", None: "–"}[row["met"]]
@@ -283,6 +314,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ci", action="store_true", help="short form: 5 s per run")
     parser.add_argument("--seconds", type=float, help="seconds per configuration and load (default 30; --ci 5)")
     parser.add_argument("--config", action="append", choices=list(CONFIGS), help="only these (repeatable)")
+    parser.add_argument("--load", action="append", choices=list(LOADS), help="only these loads (repeatable)")
     parser.add_argument("--model", type=Path, help="a model folder (default: the benchmarks' cached ViT-B-32)")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"result JSON (default {DEFAULT_OUT})")
     args = parser.parse_args(argv)
@@ -293,7 +325,7 @@ def main(argv: list[str] | None = None) -> int:
         from .assets import ensure_model
 
         args.model, _ = ensure_model()
-    result = guest(seconds, args.model, tuple(args.config or CONFIGS))
+    result = guest(seconds, args.model, tuple(args.config or CONFIGS), loads=tuple(args.load or LOADS))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     args.out.with_suffix(".md").write_text(markdown(result))

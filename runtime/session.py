@@ -172,8 +172,8 @@ def _paced(pace: Pace) -> str:
 
 @dataclass(frozen=True)
 class ThreadSwitch:
-    """A paced "auto" changing its count: when (seconds since the source was paced), from, to, each count's
-    encode of one sample as the trial timed them (milliseconds), and why."""
+    """A paced "auto" changing its count: when (seconds since the source was last paced: a run's start),
+    from, to, each count's encode of one sample as the trial timed them (milliseconds), and why."""
 
     t: float
     before: int
@@ -205,7 +205,8 @@ class Trial:
     and the samples' own seconds meanwhile."""
 
     threads: int
-    fewer: bool  # fewer threads than in use: tried only in a tick's idle time
+    fewer: bool  # fewer threads than in use
+    in_turns: bool  # samples ran late: the trial takes the samples' own encodes in turns, not idle time
     why: str
     began: float
     timed: list[float] = field(default_factory=list)
@@ -236,13 +237,13 @@ class PacedJudge:
     - the pace is held at more than the fewest threads: after the first JUDGE_SAMPLES at a count, then at
       most every FEWER_RETRY_S while no sample is late: fewer threads.
     A trial times TRIAL_ENCODES encodes of the other count, one a tick at most, and never stalls a sample:
-    - more threads (tried when samples run late, so ticks have little idle time) take the samples' own
-      encodes, in turns with the count in use: the same results, no extra work;
-    - fewer threads (slower, cheaper) get an encode of their own in a tick's idle time, only where TRIAL_ROOM
-      times its expected length is left of the tick.
-    It switches to more threads when they encode a sample more than WITHIN_FASTEST faster, to fewer when the
-    sample would still fit the pace's budget or they are no slower; otherwise it keeps the count. `reason`
-    says why the count in use is what it is.
+    - tried because samples run late (so ticks have little idle time, and the other count is hoped faster),
+      it takes the samples' own encodes, in turns with the count in use: the same results, no extra work;
+      it switches when more threads are more than WITHIN_FASTEST faster, or fewer are no slower;
+    - tried because the pace is held (fewer threads: slower, cheaper), it gets an encode of its own in a
+      tick's idle time, only where TRIAL_ROOM times its expected length is left of the tick; it switches when
+      the sample would still fit the pace's budget, or fewer threads are no slower.
+    Otherwise it keeps the count. `reason` says why the count in use is what it is.
     """
 
     def __init__(self, pace: Pace, threads: int, candidates: Sequence[int], now: float, reason: str):
@@ -267,7 +268,7 @@ class PacedJudge:
 
     def repace(self, pace: Pace, now: float) -> None:
         """The source's pace or crops changed (the node's ~reload): the count stays, the samples judge it."""
-        self.pace, self.trial, self.own_encode_next = pace, None, False
+        self.pace, self.trial, self.own_encode_next, self.began = pace, None, False, now
         self._late.clear()
         self._restart()
         self.reason = f"{self._paced()}: kept {self.threads} {_threads(self.threads)} when re-paced; judging"
@@ -303,7 +304,7 @@ class PacedJudge:
         if len(self._late) >= LATE_SAMPLES_TO_RETUNE and now - self._last_trial >= RETUNE_COOLDOWN_S:
             other = min(more) if more else max(fewer) if fewer else None
             if other is not None:
-                return self._begin(other, f"{len(self._late)} samples late within {LATE_WINDOW_S:g} s", now)
+                return self._begin(other, f"{len(self._late)} samples late within {LATE_WINDOW_S:g} s", now, True)
         if not self._judged and len(self._window) >= JUDGE_SAMPLES:
             self._judged = True
             held = self._window_late < LATE_SAMPLES_TO_RETUNE
@@ -314,11 +315,11 @@ class PacedJudge:
                 f"{self.pace.tick_ms:.0f} ms tick)"
             )
         if self._judged and fewer and not self._late and now - self._last_trial >= FEWER_RETRY_S:
-            return self._begin(max(fewer), "the pace was held", now)
+            return self._begin(max(fewer), "the pace was held", now, False)
         return Step()
 
-    def _begin(self, threads: int, why: str, now: float) -> Step:
-        self.trial = Trial(threads, threads < self.threads, why, now)
+    def _begin(self, threads: int, why: str, now: float, in_turns: bool) -> Step:
+        self.trial = Trial(threads, threads < self.threads, in_turns, why, now)
         return Step(build=threads)
 
     def _trying(self, seconds: float, now: float, ready: bool) -> Step:
@@ -334,7 +335,7 @@ class PacedJudge:
             return self._end(now, f"{tried} found no idle time in the ticks to be timed")
         if not ready:
             return Step()
-        if not trial.fewer:  # the samples' own encodes, in turns with the count in use: no extra work
+        if trial.in_turns:  # the samples' own encodes, in turns with the count in use: no extra work
             self.own_encode_next = len(trial.timed) <= len(trial.in_use)
             return Step()
         if trial.timed:
@@ -355,7 +356,7 @@ class PacedJudge:
         in_use = trial.in_use or list(self._encodes)  # none when every sample was the trial's own encode
         in_use_ms = statistics.median(in_use) * crops * 1e3 if in_use else float("inf")
         n, old = trial.threads, self.threads
-        if trial.fewer:
+        if trial.fewer and not trial.in_turns:
             predicted = statistics.median(trial.samples) * 1e3 - in_use_ms + tried_ms
             if predicted <= self.pace.budget_ms():
                 holds = "holds" if n == 1 else "hold"
@@ -370,7 +371,7 @@ class PacedJudge:
                     f"{n} {_threads(n)} would not hold the pace: ~{predicted:.0f} ms of a "
                     f"{self.pace.tick_ms:.0f} ms tick ({tried_ms:.0f} vs {in_use_ms:.0f} ms per sample)",
                 )
-        elif tried_ms * WITHIN_FASTEST < in_use_ms:
+        elif tried_ms * (1.0 if trial.fewer else WITHIN_FASTEST) < in_use_ms:
             verdict = f"{trial.why}; {n} {_threads(n)} faster"
         else:
             return self._end(
@@ -425,8 +426,8 @@ class EncoderSession:
         self.timings: tuple[Timing, ...] = ()  # of the last tune
         self.tune_s = 0.0  # wall seconds spent measuring at start-up and in unpaced re-measurements
         self.retunes = 0
-        self.trial_encodes = 0  # encodes run for paced trials, beside the samples' own
-        self.switches: list[ThreadSwitch] = []  # every paced switch since the model loaded
+        self.trial_encodes = 0  # encodes by a paced trial's session (a sample's own, or one in a tick's idle time)
+        self.switches: list[ThreadSwitch] = []  # paced switches since the last pace() (a run's start)
         self._clock = clock
         self._build = build
         self._recent: deque[float] = deque(maxlen=10)
@@ -441,6 +442,7 @@ class EncoderSession:
         self._reason = ""
         # pace() comes from a control thread (the node's ~reload), samples from the frame thread and trial
         # builds from their own: each holds this only for bookkeeping, never through a build or an encode
+        # (retune aside: it blocks by design, for unpaced runs and callers that ask for it)
         self._switching = threading.RLock()
         self.threads = 0  # none yet: the first _tune has no session to keep
         if isinstance(self.setting, int):
@@ -503,9 +505,11 @@ class EncoderSession:
             if not self.auto:
                 return self.threads
             self._end_trial()
+            self.switches = []  # a run's run.json holds its own
             judge = self._judge
             if pace is not None and judge is not None:
                 judge.repace(pace, self._clock())
+                judge.switches = self.switches
                 self._spare = {}
                 return self.threads
             self._judge = None
@@ -531,7 +535,7 @@ class EncoderSession:
         candidates = [n for n in AUTO_CANDIDATES if n <= usable_cores()] or [1]
         reason = f"{_paced(pace)}: {how}" + (timed if self.timings else "")
         self._judge = PacedJudge(pace, self.threads, candidates, self._clock(), reason)
-        self._judge.switches = self.switches  # one list over the model's life, whatever re-paces it
+        self._judge.switches = self.switches  # the judge appends, the run reads
 
     def _unpaced_reason(self) -> str:
         if not self.timings:

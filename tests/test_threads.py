@@ -450,6 +450,16 @@ def test_more_threads_that_are_no_faster_are_not_kept_and_not_tried_again_before
     assert sum(step.build is not None for step in stream.steps) == 2
 
 
+def test_late_samples_at_the_most_threads_try_fewer_which_a_busy_machine_can_make_faster():
+    """Issue 22, item 5's line: on a busy machine a spinning second thread waits for the core another process
+    holds, so 1 thread encodes faster; late samples at 2 threads try 1 on the samples' own encodes."""
+    stream = Stream(2, {1: 0.014, 2: 0.0205})
+    stream.tick(0.110, count=3 + 2 * session.TRIAL_ENCODES)
+    (switch,) = stream.judge.switches
+    assert str(switch) == "threads 2 -> 1: 41 vs 28 ms per sample (3 samples late within 10 s; 1 thread faster)"
+    assert sum(stream.trial_encodes) == 0 and stream.judge.threads == 1
+
+
 def test_fewer_threads_are_tried_once_the_pace_is_held_and_kept_when_they_hold_it():
     """Started at 2 threads (start-up made 1 look too slow), the first JUDGE_SAMPLES show the pace held, so
     1 thread is tried in the idle time; it holds the pace: `threads 2 -> 1: 20 vs 36 ms per sample`."""
