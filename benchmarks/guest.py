@@ -15,9 +15,10 @@ The benchmark serves the drawn pot itself as a loopback MJPEG camera (benchmarks
 Each configuration runs idle and again while a competing process keeps one core busy (a Python busy loop).
 Per run: samples kept per second (10 is every tick), ticks missed, CPU per sample (the child's user+sys
 CPU from its first sample to its end, divided by the samples; grabbing all 30 frames/s and decoding the kept
-ones included, start-up not), start-up (model load, and for auto its measuring), the count auto chose, and
-beside each run the machine's speed at that moment (benchmarks.environment.machine_speed: one-core fp32
-matmul GFLOP/s, read just before the run) and the share of the machine other processes used during it.
+ones included, start-up not; and the whole child's CPU over the samples, start-up included), start-up
+(model load, and for auto its measuring), the count auto ended at, its switches and why, and beside each
+run the machine's speed at that moment (benchmarks.environment.machine_speed: one-core fp32 matmul GFLOP/s,
+read just before the run) and the share of the machine other processes used during it.
 Compare rows within one run: these shared machines swing by 2-3x within an hour. Weights are random: speed
 is real, recognition is not measured.
 """

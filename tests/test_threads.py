@@ -587,6 +587,8 @@ def test_a_trial_never_stalls_the_frame_path_its_session_is_built_beside_it(tiny
     assert encoder.threads == 1 and len(said) == 1 and said[0].startswith("threads 2 -> 1: ")
     assert " ms per sample (1 thread holds the pace: ~" in said[0]
     assert [s.record()["to"] for s in encoder.switches] == [1] and encoder._trial_session is None
+    encoder.pace(Pace(10, 2))  # the next run on this model: its run.json holds only its own switches
+    assert encoder.switches == [] and encoder.threads == 1
     single = Model(tiny_folder, threads=1)
     np.testing.assert_array_equal(encoder.run(batch), single._encoder.run(batch))  # same results at 1 thread
 
