@@ -258,6 +258,7 @@ class PacedJudge:
         self._late: deque[float] = deque()
         self._encodes: deque[float] = deque(maxlen=JUDGE_SAMPLES)  # seconds per crop at the count in use
         self._last_trial = -float("inf")
+        self._outcome = ""  # how the last trial at this count ended, kept in `reason` by later judgements
         self._restart()
 
     def _restart(self) -> None:
@@ -269,6 +270,7 @@ class PacedJudge:
     def repace(self, pace: Pace, now: float) -> None:
         """The source's pace or crops changed (the node's ~reload): the count stays, the samples judge it."""
         self.pace, self.trial, self.own_encode_next, self.began = pace, None, False, now
+        self._outcome = ""
         self._late.clear()
         self._restart()
         self.reason = f"{self._paced()}: kept {self.threads} {_threads(self.threads)} when re-paced; judging"
@@ -312,7 +314,7 @@ class PacedJudge:
                 f"{self._paced()}: {self.threads} {_threads(self.threads)} "
                 f"{'held' if held else 'did not hold'} the pace over {len(self._window)} samples "
                 f"({self._window_late} late; median {statistics.median(self._window) * 1e3:.0f} ms of a "
-                f"{self.pace.tick_ms:.0f} ms tick)"
+                f"{self.pace.tick_ms:.0f} ms tick)" + (f"; {self._outcome}" if self._outcome else "")
             )
         if self._judged and fewer and not self._late and now - self._last_trial >= FEWER_RETRY_S:
             return self._begin(max(fewer), "the pace was held", now, False)
@@ -384,14 +386,16 @@ class PacedJudge:
         self._late.clear()
         self._encodes.clear()
         self._restart()
-        self.reason = f"{self._paced()}: switched {old} -> {n} at t={switch.t:.1f} s: {verdict}"
+        self._outcome = f"switched {old} -> {n} at t={switch.t:.1f} s: {verdict}"
+        self.reason = f"{self._paced()}: {self._outcome}"
         return Step(switch=switch)
 
     def _end(self, now: float, why: str) -> Step:
         """A trial that ends without a switch."""
         self.trial, self.own_encode_next, self._last_trial = None, False, now
         self._late.clear()
-        self.reason = f"{self._paced()}: kept {self.threads} {_threads(self.threads)}: {why}"
+        self._outcome = f"kept {self.threads} {_threads(self.threads)}: {why}"
+        self.reason = f"{self._paced()}: {self._outcome}"
         return Step(drop=True)
 
 

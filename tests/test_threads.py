@@ -474,6 +474,10 @@ def test_fewer_threads_are_tried_once_the_pace_is_held_and_kept_when_they_hold_i
     assert stream.judge.threads == 1 and max(stream.trial_encodes) == 1 and sum(stream.trial_encodes) == 5
     stream.tick(0.046, count=600)  # at the fewest: nothing more to try while the pace is held
     assert stream.judge.switches == [switch] and stream.built is None
+    assert stream.judge.reason == (  # the count's own judgement, and how it came to be used
+        "paced at 10 Hz, 2 crops: 1 thread held the pace over 30 samples (0 late; median 46 ms of a 100 ms tick); "
+        f"switched 2 -> 1 at t={switch.t:.1f} s: 1 thread holds the pace: ~46 ms of a 100 ms tick"
+    )
 
 
 def test_fewer_threads_that_would_not_hold_the_pace_are_not_kept_and_tried_again_only_later():
