@@ -243,7 +243,7 @@ def verdicts(rows: list[dict]) -> list[dict]:
         )
         # CPU: the best fixed count among those that kept the pace (within 2 % of the most samples kept)
         keeping = [n for n, k in zip(fixed_names, fixed) if k is not None and best and k >= 0.98 * best]
-        for key, what in (("cpu_ms_per_sample", "start-up excluded"), ("cpu_ms_per_sample_with_startup", "included")):
+        for key, what in (("cpu_ms_per_sample", "excluded"), ("cpu_ms_per_sample_with_startup", "included")):
             cpus = [(get(n, load, key), n) for n in keeping if get(n, load, key) is not None]
             cpu_auto = get("runtime-int8-auto", load, key)
             if not cpus or cpu_auto is None:
