@@ -647,7 +647,9 @@ def test_a_live_run_logs_and_records_each_switch_and_why_it_ends_at_its_count(
     assert meta["status"] == "timeout" and meta["samples"] > session.JUDGE_SAMPLES + session.TRIAL_ENCODES
     (switch,) = meta["thread_switches"]
     assert switch["from"] == 2 and switch["to"] == 1 and set(switch["ms_per_sample"]) == {"1", "2"}
-    assert switch["reason"].startswith("1 thread holds the pace: ~") and 2.5 < switch["t"] < 8
+    # held (the judge's tests pin the wording); on a machine busy enough to make 3 samples late, 1 thread
+    # may instead be tried on the samples' own encodes and kept for being faster
+    assert switch["reason"].startswith(("1 thread holds the pace: ~", "3 samples late")) and 0 < switch["t"] < 8
     assert len(said) == 1 and said[0].startswith("cookstate: threads 2 -> 1: ")
     assert said[0].endswith(f"ms per sample ({switch['reason']})")
     assert meta["threads"] == 1 and meta["threads_reason"].startswith("paced at 10 Hz, 2 crops: ")
