@@ -90,7 +90,8 @@ def _add_model_args(p, prompts: bool = True) -> None:
         "--threads",
         type=THREADS,
         default=DEFAULT_THREADS,
-        help="onnxruntime threads: a whole number, or auto (default: measures 1 and 2 at start-up; on a live source or the node, the fewest that keep the pace, judged on the real samples and re-tried beside the stream)",
+        help="onnxruntime threads: a whole number, or auto (default: measures 1 and 2 at start-up; on a live "
+        "source or the node, the fewest that keep the pace, judged on the real samples and re-tried beside the stream)",
     )
     p.add_argument(
         "--max-pixels",
