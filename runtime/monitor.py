@@ -23,7 +23,7 @@ import numpy as np
 
 from .errors import CookstateError
 from .model import FrameScores
-from .overlay import Drawing
+from .overlay import Drawing, DrawingHistory
 from .preprocess import Region
 from .prompts import PromptPair
 from .recognizer import Event, Recognizer, Watcher
@@ -69,6 +69,7 @@ class Monitor:
         self._generation = 0
         self._frame_size: tuple[int, int] | None = None
         self._reset_due = False  # armed since the last frame: the frame thread clears the watcher first
+        self._history = DrawingHistory(self.rate_hz)  # the debug view's curves; the frame thread's alone
         # every tick is scored or dropped, with why
         self._ticks = self._scored = 0
         self._dropped: dict[str, int] = {}
@@ -150,9 +151,10 @@ class Monitor:
             watcher = self.watcher
             if self._reset_due:
                 watcher.reset()
+                self._history.clear()
                 self._reset_due = False
         events = watcher.feed(ticket.t, frame_bgr)  # the encode, with no lock held
-        drawing = Drawing.of(watcher)
+        drawing = self._history.add(ticket.t, watcher)
         with self._lock:
             if ticket.generation != self._generation:
                 self._drop_unlocked("re-armed, paused or reloaded while it was scored")

@@ -340,7 +340,7 @@ class CookstateNode:
         return array
 
     def _debug_image(self, sample: Sample, frame):
-        image = draw_overlay(frame, sample.t, sample.drawing)
+        image = draw_overlay(frame, sample.drawing)
         height, width = image.shape[:2]
         message = self.ros.Image(height=height, width=width, encoding="bgr8", step=width * 3)
         message.header.stamp = self.rospy.Time(sample.stamp_ns // 1_000_000_000, sample.stamp_ns % 1_000_000_000)

@@ -14,7 +14,7 @@ from .errors import CookstateError
 from .manifest import RANDOM_WEIGHTS_WARNING
 from .model import Model
 from .outfolder import claim_output
-from .overlay import OverlayVideo, check_overlay_path, draw_overlay
+from .overlay import DrawingHistory, OverlayVideo, check_overlay_path, draw_overlay
 from .preprocess import Region, RegionOutsideFrame, full_region
 from .prompts import PromptPair
 from .recognizer import Event, Recognizer, Watcher
@@ -123,7 +123,7 @@ def record_series(
             if store_embeddings:
                 stored = EmbeddingsWriter(out_dir / EMBEDDINGS, len(watch.regions), model.manifest["embed_dim"])
             if overlay is not None:
-                drawn = OverlayVideo(overlay, source.rate_hz, source.width, source.height)
+                drawn, history = OverlayVideo(overlay, source.rate_hz), DrawingHistory(source.rate_hz)
             # A live source waits for frames, so it watches the deadline itself while it waits.
             deadline = None if timeout_s is None else started + timeout_s
             tick_s = 1.0 / source.rate_hz
@@ -147,7 +147,7 @@ def record_series(
                         stored.write(watch.last_frame_embeddings())
                     writer.write_frame(rows)
                     if drawn is not None:
-                        drawn.write(draw_overlay(sample.image, sample.t, watch))
+                        drawn.write(draw_overlay(sample.image, history.add(sample.t, watch)))
                     result.samples += 1
                     for event in events:
                         result.events.append(event)

@@ -107,10 +107,10 @@ def test_a_sample_keeps_what_it_was_scored_with_when_start_comes_before_it_is_dr
     for recognizers in ([], [Recognizer(threshold=0.0, region="pot", prompt="melting:b", box=[10, 10, 200, 150])]):
         monitor = Monitor(model, recognizers, [Region("pot", 10, 10, 200, 150)], ["vaporization:b"], rate_hz=10)
         sample = monitor.feed(monitor.offer(EPOCH, 0), FRAME)
-        drawn, sma = draw_overlay(FRAME, sample.t, sample.drawing), sample.sma.copy()
+        drawn, sma = draw_overlay(FRAME, sample.drawing), sample.sma.copy()
         monitor.arm()
         monitor.feed(monitor.offer(EPOCH + 10**8, 0), FRAME[::-1].copy())
-        assert np.array_equal(draw_overlay(FRAME, sample.t, sample.drawing), drawn)
+        assert np.array_equal(draw_overlay(FRAME, sample.drawing), drawn)
         assert np.array_equal(sample.sma, sma)
 
 

@@ -1,15 +1,43 @@
-"""`run --overlay`: the sampled frames with what the recogniser saw, the drawing the ROS node's ~debug_image uses."""
+"""The debug view (`run --overlay`, the ROS node's ~debug_image): the frame, and under it the numbers and the
+curves of each series, laid out for any frame size. The README's three pictures are made here, from bags."""
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
-from conftest import cli, make_video
+import pytest
+import skimage.data
+from bagmaker import EPOCH_NS, write_bag
+from conftest import _write_checkpoint, cli, make_video
 
+from cookstate.runtime import run as run_module
+from cookstate.runtime.model import Model
+from cookstate.runtime.overlay import (
+    PANEL,
+    RANDOM_WEIGHTS_LABEL,
+    WARNING,
+    Drawing,
+    DrawingHistory,
+    draw_overlay,
+    layout,
+    picture_scale,
+)
 from cookstate.runtime.preprocess import Region
-from cookstate.runtime.recognizer import Recognizer
+from cookstate.runtime.prompts import PromptPair
+from cookstate.runtime.recognizer import Recognizer, Watcher, calibrate
+from cookstate.runtime.run import record_series
+from cookstate.runtime.series import smoothed
+from cookstate.runtime.seriesfile import read_series
+from cookstate.runtime.sources import open_source
+
+REPO = Path(__file__).resolve().parents[1]
+DOCS = REPO / "docs" / "debug-view"
+SIZES = ((176, 144), (640, 480), (1920, 1080))
+RATE_HZ, SECONDS = 10.0, 32.0  # longer than the strip's 30 s: the view has scrolled
+BUTTER = PromptPair.adhoc("Melted liquid butter", "Unmelted solid butter")
 
 
 def _frames(path):
@@ -22,24 +50,291 @@ def _frames(path):
         frames.append(image)
 
 
-def test_overlay_writes_every_sample_with_boxes_and_the_event(tiny_folder, tmp_path):
-    video = make_video(tmp_path / "pot.avi", seconds=2.0, fps=30, seed=5)
-    box = Region("entire", 20, 10, 280, 220)
-    recognizer = tmp_path / "r.json"
-    Recognizer(threshold=0.0, region="entire", prompt="melting:b", box=box.box).save(recognizer)  # fires at once
-    out = tmp_path / "drawn.avi"
-    result = cli("run", tiny_folder, video, "--recognizer", recognizer, "--overlay", out, "--out", tmp_path / "r")
+def _photo(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
+    """A photograph cropped to the aspect of width x height about its centre, then resized: BGR."""
+    h, w = rgb.shape[:2]
+    if w / h > width / height:
+        keep = int(round(h * width / height))
+        rgb = rgb[:, (w - keep) // 2 : (w - keep) // 2 + keep]
+    else:
+        keep = int(round(w * height / width))
+        rgb = rgb[(h - keep) // 2 : (h - keep) // 2 + keep]
+    return cv2.cvtColor(cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA), cv2.COLOR_RGB2BGR)
+
+
+def _bag(path: Path, width: int, height: int, still: bool = False) -> Path:
+    """A ROS 1 bag of JPEG frames at 10 Hz for SECONDS: the coffee photograph as the light comes up, from dark
+    to over-exposed (the random model's scores move with it), or, `still`, one exposure throughout (flat)."""
+    coffee = _photo(skimage.data.coffee(), width, height)
+    count = int(SECONDS * RATE_HZ)
+    frames = []
+    for number in range(count):
+        gain = 0.75 if still else 0.3 + 0.9 * number / (count - 1)
+        frames.append((EPOCH_NS + number * 100_000_000, cv2.convertScaleAbs(coffee, alpha=gain)))
+    return write_bag(path, frames, compressed="jpeg")
+
+
+def _pot(width: int, height: int) -> Region:
+    return Region("pot", int(width * 0.2), int(height * 0.1), int(width * 0.55), int(height * 0.75))
+
+
+@pytest.fixture(scope="module")
+def random_folder(tmp_path_factory, tiny_config):
+    """The tiny model with untrained weights (CLIP's initial logit scale): the exporter marks it not semantic,
+    so every view made with it carries the random-weights warning, and its scores are not saturated."""
+    folder = tmp_path_factory.mktemp("random")
+    checkpoint = _write_checkpoint("cookstate-tiny", folder / "untrained.safetensors", seed=4)
+    out = folder / "model"
+    result = cli("export", "--model-config", tiny_config, "--checkpoint", checkpoint, "--out", out)
     assert result.returncode == 0, result.stderr
-    samples = json.loads((tmp_path / "r" / "run.json").read_text())["samples"]
-    drawn, original = _frames(out), _frames(video)[::3]
-    assert len(drawn) == samples == 20
-    assert drawn[0].shape == original[0].shape
-    # the box of a region that fired is red (BGR 0,0,255) on its left edge, where the video has none
-    edge = drawn[5][box.y + 20 : box.y + box.h - 20, box.x].astype(int)
-    assert (edge[:, 2] > 150).all() and (edge[:, 0] < 100).all()
-    assert (
-        np.abs(drawn[5][100:200, 150:250].astype(int) - original[5][100:200, 150:250]).mean() < 12
-    )  # inside: the frame
+    return out
+
+
+class _Drawn:
+    """Every draw_overlay call record_series makes, keeping the last (frame, drawing, canvas)."""
+
+    def __init__(self):
+        self.count = 0
+        self.last: tuple[np.ndarray, Drawing, np.ndarray] | None = None
+
+    def __call__(self, frame, drawing):
+        canvas = draw_overlay(frame, drawing)
+        self.count += 1
+        self.last = (frame, drawing, canvas)
+        return canvas
+
+
+def _record_view(model: Model, bag: Path, out: Path, recognizers, regions) -> tuple[_Drawn, Path, dict]:
+    drawn = _Drawn()
+    with pytest.MonkeyPatch.context() as patch, open_source(bag, rate_hz=RATE_HZ) as source:
+        patch.setattr(run_module, "draw_overlay", drawn)
+        result = record_series(
+            model, source, regions, [], out, recognizers=recognizers, overlay=out.parent / f"{out.name}.avi"
+        )
+    assert result.status == "complete", result.error
+    return drawn, out.parent / f"{out.name}.avi", json.loads((out / "run.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def views(random_folder, tmp_path_factory):
+    """For each size: the debug view of a recorded bag, as `run --overlay` draws it, with two recognisers — the
+    ad-hoc sentence on the pot, calibrated at 20 s (so it fires), and the full frame's vaporization:b with a
+    threshold over its highest SMA (so it does not). Writes the README's pictures (the last frame)."""
+    model = Model(random_folder)
+    folder = tmp_path_factory.mktemp("views")
+    made = {}
+    for width, height in SIZES:
+        bag = _bag(folder / f"{width}x{height}.bag", width, height)
+        pot, full = _pot(width, height), Region("full", 0, 0, width, height)
+        with open_source(bag, rate_hz=RATE_HZ) as source:
+            record_series(model, source, [pot, full], [BUTTER, "vaporization:b"], folder / f"first-{width}")
+        table = read_series(folder / f"first-{width}")
+        boiling = calibrate(
+            table.get("pot", BUTTER.name), 20.0, box=pot.box, positive=BUTTER.positive, negative=BUTTER.negative
+        )
+        highest = float(smoothed(table.get("full", "vaporization:b").p_pos, 10).max())
+        never = Recognizer(threshold=highest + 0.05, region="full", prompt="vaporization:b", box=full.box)
+        drawn, video, meta = _record_view(model, bag, folder / f"view-{width}", [boiling, never], [pot, full])
+        frame, drawing, canvas = drawn.last
+        DOCS.mkdir(parents=True, exist_ok=True)
+        assert cv2.imwrite(str(DOCS / f"{width}x{height}.png"), canvas, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+        made[(width, height)] = {"drawn": drawn, "video": video, "meta": meta, "boiling": boiling, "never": never}
+    return made
+
+
+def _boxes_overlap(a, b) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def test_every_text_fits_the_canvas_and_covers_neither_other_text_nor_the_picture_nor_the_curves(views, size):
+    frame, drawing, canvas = views[size]["drawn"].last
+    plan = layout(frame.shape[1], frame.shape[0], drawing)
+    width, height = plan.size
+    assert canvas.shape[:2] == (height, width) and width >= 640
+    texts = plan.texts
+    for number, text in enumerate(texts):
+        x0, y0, x1, y1 = text.box
+        assert 0 <= x0 and 0 <= y0 and x1 <= width and y1 <= height, text
+        assert not _boxes_overlap(text.box, plan.picture), text
+        assert not _boxes_overlap(text.box, plan.plot), text
+        for other in texts[number + 1 :]:
+            assert not _boxes_overlap(text.box, other.box), (text, other)
+    for box, _ in plan.swatches:
+        assert not _boxes_overlap(box, plan.picture) and all(not _boxes_overlap(box, t.box) for t in texts)
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def test_text_is_drawn_at_least_11_pixels_high(views, size):
+    """Measured in ink, not from getTextSize: a capital H drawn with the view's font, scale and thickness."""
+    frame, drawing, _ = views[size]["drawn"].last
+    plan = layout(frame.shape[1], frame.shape[0], drawing)
+    ink = np.zeros((400, 400), np.uint8)
+    cv2.putText(ink, "H", (10, 300), cv2.FONT_HERSHEY_SIMPLEX, plan.font_scale, 255, plan.thickness)
+    rows = np.flatnonzero(ink.max(axis=1) > 128)
+    assert rows[-1] - rows[0] + 1 >= 11 * (plan.size[0] / 640) - 1
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def test_the_picture_is_the_frame_wherever_no_box_is_drawn(views, size):
+    """Nothing is written over the frame: outside the box outlines, the picture is the frame (scaled up)."""
+    frame, drawing, canvas = views[size]["drawn"].last
+    plan = layout(frame.shape[1], frame.shape[0], drawing)
+    x0, y0, x1, y1 = plan.picture
+    expected = cv2.resize(frame, (x1 - x0, y1 - y0), interpolation=cv2.INTER_NEAREST)
+    picture = canvas[y0:y1, x0:x1]
+    outlines = np.zeros(picture.shape[:2], bool)
+    band = int(np.ceil(2 * plan.unit)) * 4 + 2  # nested outlines of every series of a box, fired ones doubled
+    for region in drawing.regions:
+        s = plan.frame_scale
+        bx0, by0 = int(round(region.x * s)), int(round(region.y * s))
+        bx1, by1 = int(round((region.x + region.w) * s)), int(round((region.y + region.h) * s))
+        this = np.zeros_like(outlines)
+        this[by0:by1, bx0:bx1] = True
+        this[by0 + band : by1 - band, bx0 + band : bx1 - band] = False
+        outlines |= this
+    assert outlines.mean() < 0.25
+    assert np.array_equal(picture[~outlines], expected[~outlines])
+    assert not np.array_equal(picture[outlines], expected[outlines])  # the boxes are drawn
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def test_each_legend_key_has_the_colour_of_its_box_outline(views, size):
+    frame, drawing, canvas = views[size]["drawn"].last
+    plan = layout(frame.shape[1], frame.shape[0], drawing)
+    assert len(set(plan.colours)) == len(drawing.series) == 2
+    for item, (box, colour) in zip(drawing.series, plan.swatches):
+        key = canvas[(box[1] + box[3]) // 2, (box[0] + box[2]) // 2]
+        region = next(r for r in drawing.regions if r.name == item.region)
+        s = plan.frame_scale
+        left = canvas[int(round((region.y + region.h / 2) * s)), int(round(region.x * s))]  # its outline's left edge
+        assert tuple(key) == tuple(left) == colour
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def test_random_weights_are_said_on_the_view(views, size):
+    frame, drawing, canvas = views[size]["drawn"].last
+    assert drawing.semantic is False
+    plan = layout(frame.shape[1], frame.shape[0], drawing)
+    (warning,) = [t for t in plan.texts if t.text == RANDOM_WEIGHTS_LABEL]
+    x0, y0, x1, y1 = warning.box
+    inked = canvas[y0:y1, x0:x1].reshape(-1, 3)
+    assert (inked == WARNING).all(axis=1).sum() > 20 * plan.unit  # drawn, in the warning's colour
+    assert (inked == PANEL).all(axis=1).mean() > 0.4  # on the solid panel, no outline around it
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def test_the_sentence_is_shown_not_its_hash(views, size):
+    frame, drawing, _ = views[size]["drawn"].last
+    plan = layout(frame.shape[1], frame.shape[0], drawing)
+    shown = [t.text for t in plan.texts]
+    assert not any("adhoc:" in text for text in shown)
+    assert any(text.startswith("'Melted liquid") and text.endswith("@pot") for text in shown), shown
+    assert "vaporization:b@full" in shown
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def test_every_number_is_in_the_table(views, size):
+    frame, drawing, _ = views[size]["drawn"].last
+    boiling, never = views[size]["boiling"], views[size]["never"]
+    shown = {t.text for t in layout(frame.shape[1], frame.shape[0], drawing).texts}
+    assert f"t={drawing.t:.2f} s" in shown and drawing.t == pytest.approx(SECONDS - 0.1)
+    for item in drawing.series:
+        assert {f"{item.p_pos:.3f}", f"{item.value:.3f}", f"{item.threshold:.3f}"} <= shown
+    assert boiling.detected_at is not None and f"{boiling.detected_at:.2f} s" in shown
+    assert never.detected_at is None and "-" in shown
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def test_the_curves_threshold_and_event_are_where_their_values_map(views, size):
+    frame, drawing, canvas = views[size]["drawn"].last
+    plan = layout(frame.shape[1], frame.shape[0], drawing)
+    x0, _, x1, _ = plan.plot
+    boiling, never = drawing.series
+    fired_colour, top_colour = plan.colours
+    # the strip holds the last 30 s: the recording's first 2 s have scrolled out
+    assert len(never.history) == 301 and never.history[0, 0] == pytest.approx(drawing.t - 30.0)
+    assert plan.t_range == pytest.approx((drawing.t - 30.0, drawing.t))
+    # the last series is drawn on top: its thick SMA line passes through every sample's point
+    for t, _, value in never.history:
+        pixel = canvas[plan.y_of(value), plan.x_of(t)].astype(int)
+        assert np.abs(pixel - top_colour).max() <= 40, (t, value, pixel)
+    # a threshold is a dashed line at its y, in its series' colour
+    row = canvas[plan.y_of(never.threshold), x0:x1]
+    assert 0.4 < (row == top_colour).all(axis=1).mean() < 0.9
+    # the event: a bar at its time, over the strip's height
+    assert boiling.detected_at is not None
+    column = canvas[plan.plot[1] : plan.plot[3], plan.x_of(boiling.detected_at)]
+    assert (column == fired_colour).all(axis=1).mean() > 0.8
+
+
+def test_the_strip_follows_the_scores_flat_for_a_still_pot_moving_for_a_changing_one(views, random_folder, tmp_path):
+    model = Model(random_folder)
+    pot = _pot(176, 144)
+    still = _bag(tmp_path / "still.bag", 176, 144, still=True)
+    recognizer = Recognizer(
+        threshold=0.5, region="pot", box=pot.box, positive=BUTTER.positive, negative=BUTTER.negative
+    )
+    drawn, _, _ = _record_view(model, still, tmp_path / "still", [recognizer], [pot])
+    frame, drawing, canvas = drawn.last
+    plan = layout(frame.shape[1], frame.shape[0], drawing)
+    (series,) = drawing.series
+    assert np.ptp(series.history[:, 2]) < 1e-6  # the same frame throughout: one SMA
+    flat_rows = {plan.y_of(v) for v in series.history[:, 2]}
+    moving = views[(176, 144)]["drawn"].last[1].series[0]
+    moving_rows = {plan.y_of(v) for v in moving.history[:, 2]}
+    assert len(flat_rows) == 1 and len(moving_rows) >= 5
+    strip = canvas[plan.plot[1] : plan.plot[3], plan.plot[0] : plan.plot[2]]
+    painted_rows = np.flatnonzero((strip == plan.colours[0]).all(axis=2).sum(axis=1) > 0.3 * len(series.history))
+    assert set(painted_rows + plan.plot[1]) & flat_rows  # the flat SMA is one horizontal line
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def test_the_overlay_video_has_the_canvas_size_and_every_sample(views, size):
+    drawn, video, meta = views[size]["drawn"], views[size]["video"], views[size]["meta"]
+    frames = _frames(video)
+    canvas = drawn.last[2]
+    assert len(frames) == drawn.count == meta["samples"] == SECONDS * RATE_HZ
+    assert frames[-1].shape == canvas.shape
+    assert np.abs(frames[-1].astype(int) - canvas).mean() < 6  # the drawn canvas, through the codec
+
+
+def test_a_small_frame_is_drawn_larger_and_the_video_of_run_overlay_is_the_canvas(random_folder, tmp_path):
+    """Through the CLI, from a 176x144 bag: a 640-wide view whose picture is the frame scaled 3.33 times."""
+    bag = _bag(tmp_path / "small.bag", 176, 144)
+    out = tmp_path / "drawn.avi"
+    result = cli(
+        "run", random_folder, bag, "--prompt", "melting:b", "--region", "pot=35,14,96,108", "--overlay", out,
+        "--out", tmp_path / "r",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    frames = _frames(out)
+    assert len(frames) == json.loads((tmp_path / "r" / "run.json").read_text())["samples"] == SECONDS * RATE_HZ
+    scale = picture_scale(176, 144)
+    assert scale == pytest.approx(480 / 144)
+    assert frames[0].shape[1] == 640 and frames[0].shape[0] > round(144 * scale)  # the panel under the picture
+    # the picture: the frame's pixels, grown; under it the solid panel
+    below = frames[0][int(round(144 * scale)) + 4 :, :, :].reshape(-1, 3).astype(int)
+    assert (np.abs(below - PANEL).max(axis=1) < 12).mean() > 0.6
+
+
+def test_the_history_is_bounded_cleared_on_t_going_back_and_a_snapshot(random_folder):
+    model = Model(random_folder)
+    frame = _photo(skimage.data.coffee(), 176, 144)
+    watcher = Watcher(model, regions=[Region("full", 0, 0, 176, 144)], prompts=["melting:b"])
+    history = DrawingHistory(rate_hz=10.0, span_s=2.0)
+    drawings = []
+    for number in range(50):  # 5 s at 10 Hz into a 2 s history
+        watcher.feed(number / 10, frame)
+        drawings.append(history.add(number / 10, watcher))
+    assert history.capacity == 21
+    held = drawings[-1].series[0].history
+    assert len(held) == 21 and held[0, 0] == pytest.approx(2.9) and held[-1, 0] == pytest.approx(4.9)
+    assert len(drawings[5].series[0].history) == 6  # an earlier snapshot keeps what it held
+    with pytest.raises(ValueError):
+        held[0, 0] = 0.0  # read-only
+    watcher.feed(0.0, frame)  # a replay: t starts again
+    assert len(history.add(0.0, watcher).series[0].history) == 1
 
 
 def test_an_overlay_under_a_file_is_refused_before_work(tiny_folder, tmp_path):
