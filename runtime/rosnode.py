@@ -293,7 +293,7 @@ class CookstateNode:
         try:
             sample = self.monitor.feed(ticket, frame)
             if sample is not None:  # None: re-armed or paused since the frame came (counted by the monitor)
-                self._publish(sample, frame)
+                self._publish(sample, frame, message.header)
         except Exception as exc:
             name = "" if isinstance(exc, CookstateError) else f"{type(exc).__name__}: "
             self._failed(f"skipped the frame stamped {stamp:.3f}: {name}{exc}")
@@ -309,7 +309,7 @@ class CookstateNode:
         if self._failing >= FAILURES_TO_END:
             raise NodeFailed(f"cookstate ros: its last {self._failing} frames in a row failed; the last: {message}")
 
-    def _publish(self, sample: Sample, frame) -> None:
+    def _publish(self, sample: Sample, frame, header) -> None:
         for event in sample.events:
             positive = event.positive
             self.state.publish(self.ros.String(data=positive))
@@ -327,7 +327,7 @@ class CookstateNode:
         self.scores.publish(self._array(sample.scores.p_pos, sample))
         self.sma.publish(self._array(sample.sma, sample))
         if self.debug.get_num_connections() > 0:
-            self.debug.publish(self._debug_image(sample, frame))
+            self.debug.publish(self._debug_image(sample, frame, header))
 
     def _array(self, values, sample: Sample):
         dimension, array = self.ros.MultiArrayDimension, self.ros.Float32MultiArray()
@@ -339,10 +339,12 @@ class CookstateNode:
         array.data = [float(v) for v in values.ravel()]
         return array
 
-    def _debug_image(self, sample: Sample, frame):
+    def _debug_image(self, sample: Sample, frame, header):
+        """The drawing, stamped with the input frame's header (stamp and frame_id), as image pipelines expect."""
         image = draw_overlay(frame, sample.drawing)
         height, width = image.shape[:2]
         message = self.ros.Image(height=height, width=width, encoding="bgr8", step=width * 3)
-        message.header.stamp = self.rospy.Time(sample.stamp_ns // 1_000_000_000, sample.stamp_ns % 1_000_000_000)
+        message.header.stamp = header.stamp
+        message.header.frame_id = header.frame_id
         message.data = image.tobytes()
         return message

@@ -250,7 +250,38 @@ def test_a_region_reaimed_on_its_topic_changes_the_crop_and_bad_frames_are_skipp
     after_last_frames = output.rsplit("re-aimed", 1)[1]
     assert after_last_frames.count("no frames on /pot3/image") == 1
     assert debug.messages and debug.messages[0].encoding == "bgr8"
-    assert (debug.messages[0].height, debug.messages[0].width) == frame.shape[:2]
+    assert debug.messages[0].width == 640  # the 320x240 frame, drawn twice as large (test_overlay.py)
+    scores.close()
+    debug.close()
+
+
+def test_the_debug_image_carries_the_input_header_and_shows_the_frame_on_a_larger_canvas(ros, tiny_folder, images):
+    """Image pipelines pair an output image with its camera frame by header: stamp and frame_id as the input had
+    them (frame_id used to be empty). A 320x240 frame is drawn twice as large, the panel under it."""
+    camera = "head_mount_kinect_rgb_optical_frame"
+    node = Node(ros, tiny_folder, "--prompt", "melting:b", "--region", ENTIRE, "image:=/kinect/image", name="view")
+    scores, debug = Inbox("/view/scores", Float32MultiArray), Inbox("/view/debug_image", Image)
+    publisher = rospy.Publisher("/kinect/image", Image, queue_size=100)
+    _connected(publisher, scores, debug)
+    sent = []
+    for number, image in enumerate(images[:5]):
+        message = _raw(image, 500.0 + number * 0.1)
+        message.header.frame_id = camera
+        sent.append(message.header.stamp)
+        scored = len(scores.messages)
+        publisher.publish(message)
+        time.sleep(0.1)
+        scores.wait(scored + 1, timeout=10.0)
+    debug.wait(len(sent))
+    code, output = node.stop()
+    assert code == 0 and "Traceback" not in output, output
+    assert [m.header.frame_id for m in debug.messages] == [camera] * len(sent)
+    assert [m.header.stamp for m in debug.messages] == sent
+    last = debug.messages[-1]
+    assert last.encoding == "bgr8" and last.width == 640 and last.height > 480
+    canvas = np.frombuffer(last.data, np.uint8).reshape(last.height, last.width, 3)
+    inside_the_box = images[4][100:140, 140:180]
+    assert np.array_equal(canvas[200:280, 280:360], inside_the_box.repeat(2, axis=0).repeat(2, axis=1))
     scores.close()
     debug.close()
 
