@@ -346,7 +346,7 @@ def layout(frame_width: int, frame_height: int, drawing: Drawing) -> Layout:
     height = int(math.ceil(time_row + line + margin * 0.5))
     return Layout(
         size=(width, height),
-        picture=(0, 0, pw, ph),
+        picture=((width - pw) // 2, 0, (width - pw) // 2 + pw, ph),
         frame_scale=scale,
         unit=unit,
         font_scale=font_scale,

@@ -138,7 +138,10 @@ def views(random_folder, tmp_path_factory):
         frame, drawing, canvas = drawn.last
         DOCS.mkdir(parents=True, exist_ok=True)
         assert cv2.imwrite(str(DOCS / f"{width}x{height}.png"), canvas, [cv2.IMWRITE_PNG_COMPRESSION, 9])
-        made[(width, height)] = {"drawn": drawn, "video": video, "meta": meta, "boiling": boiling, "never": never}
+        made[(width, height)] = {
+            "drawn": drawn, "video": video, "meta": meta, "boiling": boiling, "never": never,
+            "run": folder / f"view-{width}",
+        }  # fmt: skip
     return made
 
 
@@ -207,7 +210,10 @@ def test_each_legend_key_has_the_colour_of_its_box_outline(views, size):
         key = canvas[(box[1] + box[3]) // 2, (box[0] + box[2]) // 2]
         region = next(r for r in drawing.regions if r.name == item.region)
         s = plan.frame_scale
-        left = canvas[int(round((region.y + region.h / 2) * s)), int(round(region.x * s))]  # its outline's left edge
+        x0, y0 = plan.picture[:2]
+        left = canvas[
+            y0 + int(round((region.y + region.h / 2) * s)), x0 + int(round(region.x * s))
+        ]  # outline's left edge
         assert tuple(key) == tuple(left) == colour
 
 
