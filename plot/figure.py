@@ -11,6 +11,7 @@ import numpy as np
 
 from cookstate.runtime.errors import CookstateError
 from cookstate.runtime.manifest import RANDOM_WEIGHTS_WARNING
+from cookstate.runtime.prompts import shown_prompt
 from cookstate.runtime.recognizer import Recognizer
 from cookstate.runtime.series import smoothed
 from cookstate.runtime.seriesfile import read_series
@@ -28,6 +29,11 @@ def frame_at(video: str | Path, t: float) -> np.ndarray | None:
     finally:
         capture.release()
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB) if ok else None
+
+
+def _shown(prompt: str, meta: dict) -> str:
+    """The prompt as the debug view and the logs show it: CHANGE:STYLE, or an ad-hoc prompt's sentence."""
+    return shown_prompt(prompt, meta.get("prompts", {}).get(prompt, {}).get("positive"))
 
 
 def _candidates(table, region: str) -> list[dict]:
@@ -80,7 +86,9 @@ def plot_series(
             row = next(r for r in ranked if r["prompt"] == prompt)
             sentence = meta.get("prompts", {}).get(prompt, {}).get("positive", "")
             shown_text = sentence if len(sentence) <= 40 else sentence[:39] + "…"
-            label = f"{'BEST ' if row['best'] else ''}{prompt} “{shown_text}” slope {row['slope']:.4f}"
+            name = _shown(prompt, meta)  # an ad-hoc prompt's name is its sentence already
+            sentence_shown = f" “{shown_text}”" if name == prompt else ""
+            label = f"{'BEST ' if row['best'] else ''}{name}{sentence_shown} slope {row['slope']:.4f}"
             axis.plot(s.t, smoothed(s.p_pos, window, discrete), lw=3 if row["best"] else 1.2, label=label)
             continue
         (line,) = axis.plot(s.t, s.p_pos, lw=0.8, alpha=0.45, marker="o" if discrete else None, ms=3)
@@ -90,10 +98,10 @@ def plot_series(
                 smoothed(s.p_pos, window),
                 lw=2,
                 color=line.get_color(),
-                label=f"{prompt} @ {region_name} (SMA {window})",
+                label=f"{_shown(prompt, meta)} @ {region_name} (SMA {window})",
             )
         else:
-            line.set_label(f"{prompt} @ {region_name} (raw)")
+            line.set_label(f"{_shown(prompt, meta)} @ {region_name} (raw)")
     if rec is not None:
         axis.axhline(rec.threshold, color="k", ls="--", lw=1, label=f"threshold {rec.threshold:.4f}")
     for label, t in marks:

@@ -4,6 +4,7 @@ curves of each series, laid out for any frame size. The README's three pictures 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -272,6 +273,41 @@ def test_the_curves_threshold_and_event_are_where_their_values_map(views, size):
     assert boiling.detected_at is not None
     column = canvas[plan.plot[1] : plan.plot[3], plan.x_of(boiling.detected_at)]
     assert (column == fired_colour).all(axis=1).mean() > 0.8
+
+
+def test_the_strip_draws_what_cookstate_plot_draws(views):
+    """One set of definitions: the strip's P(positive) and SMA are series.csv's P(positive) and its SMA as
+    plot/figure.py computes it (series.smoothed over the recogniser's window), and its event is the one
+    Recognizer.detect (plot's "detected") finds in series.csv."""
+    view = views[(640, 480)]
+    boiling, (drawn_boiling, _) = view["boiling"], view["drawn"].last[1].series
+    series = read_series(view["run"]).get("pot", BUTTER.name)
+    t, p_pos = np.asarray(series.t), np.asarray(series.p_pos)
+    shown = t >= drawn_boiling.history[0, 0] - 1e-6
+    assert shown.sum() == len(drawn_boiling.history) == 301
+    assert np.array_equal(drawn_boiling.history[:, 0], t[shown])
+    assert np.allclose(drawn_boiling.history[:, 1], p_pos[shown], rtol=0, atol=1e-7)
+    assert np.allclose(drawn_boiling.history[:, 2], smoothed(p_pos, boiling.window)[shown], rtol=0, atol=1e-7)
+    assert boiling.detect(t, p_pos) == drawn_boiling.detected_at == boiling.detected_at
+
+
+def test_plot_names_an_adhoc_prompt_by_its_sentence_as_the_view_does(views, tmp_path, monkeypatch):
+    from cookstate.plot import figure
+
+    legends: list[str] = []
+    close = figure.plt.close
+
+    def keep_legend(drawn):
+        legends.extend(text.get_text() for text in drawn.axes[0].get_legend().get_texts())
+        close(drawn)
+
+    monkeypatch.setattr(figure.plt, "close", keep_legend)
+    figure.plot_series(views[(640, 480)]["run"] / "series.csv", tmp_path / "all.png")
+    figure.plot_series(views[(640, 480)]["run"] / "series.csv", tmp_path / "pot.png", region="pot")
+    assert not any("adhoc:" in label for label in legends), legends
+    assert "'Melted liquid butter' @ pot (SMA 10)" in legends
+    assert any(re.fullmatch(r"(BEST )?'Melted liquid butter' slope -?[0-9.]+", label) for label in legends), legends
+    assert "vaporization:b @ full (SMA 10)" in legends
 
 
 def test_the_strip_follows_the_scores_flat_for_a_still_pot_moving_for_a_changing_one(views, random_folder, tmp_path):
