@@ -16,6 +16,7 @@ from conftest import _write_checkpoint, cli, make_video
 
 from cookstate.runtime import run as run_module
 from cookstate.runtime.model import Model
+from cookstate.runtime.monitor import Monitor
 from cookstate.runtime.overlay import (
     PANEL,
     RANDOM_WEIGHTS_LABEL,
@@ -377,6 +378,30 @@ def test_the_history_is_bounded_cleared_on_t_going_back_and_a_snapshot(random_fo
         held[0, 0] = 0.0  # read-only
     watcher.feed(0.0, frame)  # a replay: t starts again
     assert len(history.add(0.0, watcher).series[0].history) == 1
+
+
+def test_start_clears_the_curve_and_a_drawing_taken_before_it_keeps_its_own(random_folder):
+    """The node's ~start (Monitor.arm, from a service thread) between frames: the next sample's strip starts
+    afresh, and the drawing of the sample before, still to be published, is unchanged."""
+    model = Model(random_folder)
+    frame = _photo(skimage.data.coffee(), 320, 240)
+    monitor = Monitor(model, regions=[Region("full", 0, 0, 320, 240)], prompts=["melting:b"], rate_hz=10)
+    samples = [monitor.feed(monitor.offer(EPOCH_NS + k * 100_000_000, 0), frame) for k in range(5)]
+    before = samples[-1].drawing
+    drawn = draw_overlay(frame, before)
+    assert len(before.series[0].history) == 5
+    monitor.arm()
+    after = monitor.feed(monitor.offer(EPOCH_NS + 10 * 100_000_000, 0), frame)
+    assert len(after.drawing.series[0].history) == 1 and after.t == 0.0
+    assert len(before.series[0].history) == 5 and np.array_equal(draw_overlay(frame, before), drawn)
+
+
+def test_the_readme_shows_the_views_the_suite_draws(views):
+    readme = (REPO / "README.md").read_text()
+    for width, height in SIZES:
+        path = DOCS / f"{width}x{height}.png"
+        assert f"]({path.relative_to(REPO).as_posix()})" in readme
+        assert cv2.imread(str(path)).shape[1] == max(640, width)
 
 
 def test_an_overlay_under_a_file_is_refused_before_work(tiny_folder, tmp_path):
