@@ -299,8 +299,8 @@ def layout(frame_width: int, frame_height: int, drawing: Drawing) -> Layout:
         right -= column_width + gap
     swatch = int(round(line * 0.6))
     name_x = margin + swatch + margin
-    name_width = int(right + gap - name_x - gap)
-    put("series (colour of its box)", name_x, top, MUTED) if name_width > 0 else None
+    name_width = int(right - name_x)
+    put("series (colour of its box)", name_x, top, MUTED)
     for column_right, header_text, _ in starts:
         put(header_text, column_right, top, MUTED, align="right")
     swatches = []
@@ -332,13 +332,13 @@ def layout(frame_width: int, frame_height: int, drawing: Drawing) -> Layout:
         put(label, plot[0] - margin, y - line / 2, MUTED, align="right")
     hi = max(drawing.t, drawing.span_s)
     lo = hi - drawing.span_s
-    label_width = _text_size(f"{hi:.0f} s", font_scale, thickness)[0]
+    label_width = _text_size(f"{hi:.1f} s", font_scale, thickness)[0]  # the widest a tick label gets
     step = _time_step(drawing.span_s, label_width, plot[2] - plot[0])
     tick = math.ceil(lo / step) * step
     time_row = plot[3] + margin * 0.25
     while tick <= hi + 1e-9:
         x = plot[0] + (tick - lo) / (hi - lo) * (plot[2] - 1 - plot[0])
-        text = f"{tick:g} s"
+        text = f"{tick:.0f} s" if step >= 1 else f"{tick:.1f} s"  # never 1e+06: a week is 604800 s
         w = _text_size(text, font_scale, thickness)[0]
         left = min(max(x - w / 2, plot[0]), plot[2] - w)
         put(text, left, time_row, MUTED)
@@ -357,10 +357,6 @@ def layout(frame_width: int, frame_height: int, drawing: Drawing) -> Layout:
         t_range=(lo, hi),
         colours=colours,
     )
-
-
-def canvas_size(frame_width: int, frame_height: int, drawing: Drawing) -> tuple[int, int]:
-    return layout(frame_width, frame_height, drawing).size
 
 
 # -- drawing ---------------------------------------------------------------------------------------

@@ -151,12 +151,9 @@ def _boxes_overlap(a, b) -> bool:
     return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
 
-@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
-def test_every_text_fits_the_canvas_and_covers_neither_other_text_nor_the_picture_nor_the_curves(views, size):
-    frame, drawing, canvas = views[size]["drawn"].last
-    plan = layout(frame.shape[1], frame.shape[0], drawing)
+def _assert_laid_out(plan) -> None:
+    """Every text inside the canvas, over neither the picture, the curves nor another text; keys likewise."""
     width, height = plan.size
-    assert canvas.shape[:2] == (height, width) and width >= 640
     texts = plan.texts
     for number, text in enumerate(texts):
         x0, y0, x1, y1 = text.box
@@ -167,6 +164,40 @@ def test_every_text_fits_the_canvas_and_covers_neither_other_text_nor_the_pictur
             assert not _boxes_overlap(text.box, other.box), (text, other)
     for box, _ in plan.swatches:
         assert not _boxes_overlap(box, plan.picture) and all(not _boxes_overlap(box, t.box) for t in texts)
+
+
+@pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def test_every_text_fits_the_canvas_and_covers_neither_other_text_nor_the_picture_nor_the_curves(views, size):
+    frame, drawing, canvas = views[size]["drawn"].last
+    plan = layout(frame.shape[1], frame.shape[0], drawing)
+    assert canvas.shape[:2] == (plan.size[1], plan.size[0]) and plan.size[0] >= 640
+    _assert_laid_out(plan)
+
+
+@pytest.mark.parametrize("size", [(176, 144), (1920, 1080)], ids=lambda s: f"{s[0]}x{s[1]}")
+def test_many_series_long_sentences_and_an_unwatched_region_still_fit(random_folder, size):
+    """Without recognisers every region x prompt is a row: 3 regions x 3 prompts, one a 150-character sentence
+    (shortened, its region kept); and with a recogniser, a region it does not watch is listed as a grey box."""
+    width, height = size
+    model = Model(random_folder)
+    frame = _photo(skimage.data.coffee(), width, height)
+    regions = [_pot(width, height), Region("full", 0, 0, width, height), Region("lid", 0, 0, width // 2, height // 2)]
+    long = PromptPair.adhoc("Boiling and bubbling water with large bubbles breaking the surface " * 2, "Still water")
+    watcher = Watcher(model, regions=regions, prompts=[long, "vaporization:b", "melting:b"])
+    watcher.feed(3.0, frame)
+    drawing = DrawingHistory(10.0).add(3.0, watcher)
+    plan = layout(width, height, drawing)
+    _assert_laid_out(plan)
+    names = [t.text for t in plan.texts if t.text.startswith("'Boiling")]
+    assert len(names) == 3 and all("...'" in name for name in names)
+    assert [name.rpartition("@")[2] for name in names] == ["pot", "full", "lid"]
+    assert len(drawing.series) == 9 and "thr" not in {t.text for t in plan.texts}  # no recognisers: no thresholds
+    watched = Recognizer(threshold=0.5, region="pot", prompt="melting:b", box=regions[0].box)
+    watcher = Watcher(model, [watched], regions=regions)
+    watcher.feed(3.0, frame)
+    plan = layout(width, height, DrawingHistory(10.0).add(3.0, watcher))
+    _assert_laid_out(plan)
+    assert "grey boxes: full, lid" in {t.text for t in plan.texts}
 
 
 @pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
