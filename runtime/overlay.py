@@ -450,6 +450,14 @@ def check_overlay_path(path: str | Path, overwrite: bool) -> None:
         raise CookstateError(f"--overlay {path}: name a video file ending in {', '.join(FOURCC)}")
     if path.exists() and not overwrite:
         raise CookstateError(f"--overlay {path} exists already; pass --overwrite to replace it")
+    if path.parent.is_dir():  # the video opens at the first frame (its size is the first canvas's): try it now
+        probe = path.with_name(f".{path.stem}.cookstate-probe{path.suffix}")
+        writer = cv2.VideoWriter(str(probe), cv2.VideoWriter.fourcc(*FOURCC[path.suffix.lower()]), 10.0, (64, 64))
+        opened = writer.isOpened()
+        writer.release()
+        probe.unlink(missing_ok=True)
+        if not opened:
+            raise CookstateError(f"--overlay {path}: OpenCV cannot write a video there (use .mp4 or .avi)")
 
 
 class OverlayVideo:

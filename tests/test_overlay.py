@@ -443,3 +443,21 @@ def test_an_overlay_under_a_file_is_refused_before_work(tiny_folder, tmp_path):
         "run", tiny_folder, video, "--prompt", "melting:b", "--overlay", blocker / "o.avi", "--out", tmp_path / "r"
     )
     assert result.returncode == 2 and "--overlay" in result.stderr and not (tmp_path / "r").exists()
+
+
+def test_an_overlay_opencv_cannot_write_is_refused_before_work(tiny_folder, tmp_path):
+    """The video opens at the first frame (its size is the first canvas's), so record_series tries the writer
+    up front: a place OpenCV cannot write (/proc, even for root) costs no work and leaves no run folder."""
+    from cookstate.runtime.errors import CookstateError
+    from cookstate.runtime.model import Model
+    from cookstate.runtime.run import record_series
+    from cookstate.runtime.sources import open_source
+
+    video = make_video(tmp_path / "pot.avi", seconds=1.0, fps=30)
+    with open_source(video) as source, pytest.raises(CookstateError, match="OpenCV cannot write a video there"):
+        record_series(Model(tiny_folder), source, [], ["melting:b"], tmp_path / "r", overlay="/proc/o.avi")
+    assert not (tmp_path / "r").exists()
+    fine = tmp_path / "o.avi"
+    with open_source(video) as source:
+        record_series(Model(tiny_folder), source, [], ["melting:b"], tmp_path / "r2", overlay=fine)
+    assert fine.is_file() and [p.name for p in tmp_path.glob(".*")] == []  # the probe leaves nothing behind
