@@ -8,12 +8,17 @@ rule is applied to that time before a message is decoded, so frames that are not
 from __future__ import annotations
 
 import sys
+from functools import partial
 from pathlib import Path
 from typing import Iterator
 
-from .errors import CookstateError
-from .rosimage import IMAGE_TYPES, UndecodableImage, normalise_type, stamp_ns, to_bgr
-from .sampling import DEFAULT_RATE_HZ, UNDECODABLE_IN_A_ROW, StampClock, TickRule, UndecodableFrames
+import numpy as np
+
+from .errors import CookstateError, UndecodableImage
+from .framesource import FrameSource, SampledFrame
+from .rosimage import IMAGE_TYPES, normalise_type, stamp_ns, to_bgr
+from .sampling import DEFAULT_RATE_HZ, UNDECODABLE_IN_A_ROW, Sampler, StampClock, TickRule, UndecodableFrames
+from .storedrun import source_identity
 
 INSTALL_HINT = 'pip install "cookstate[ros]"'
 
@@ -41,15 +46,12 @@ def _open_reader(path: Path):
     return reader, standard
 
 
-class BagSource:
-    """Frames of one image topic of a bag, sampled at `rate_hz` by header stamp; same shape as VideoSource."""
-
-    live = False
-    fps = 0.0
-    frame_count = None
+class BagSource(FrameSource):
+    """Frames of one image topic of a bag, sampled at `rate_hz` by header stamp."""
 
     def __init__(self, path: str | Path, topic: str | None = None, rate_hz: float = DEFAULT_RATE_HZ):
         self.source = Path(path)
+        self.name = str(self.source)
         self.rate_hz = TickRule(rate_hz).rate_hz
         if not self.source.exists():
             raise CookstateError(f"bag {self.source} does not exist")
@@ -69,8 +71,7 @@ class BagSource:
             self.close()
             raise
         self.frames_read = 0
-        self.ended_early = False
-        self.used_receive_time = False
+        self._sampler = self._new_sampler()
 
     # -- topics ------------------------------------------------------------------------------------
     def image_topics(self) -> dict[str, tuple[str, int]]:
@@ -153,39 +154,54 @@ class BagSource:
         header_ns, receive_ns = first
         self.clock = "header.stamp" if header_ns != 0 else "receive time"
         self.first_stamp_ns = header_ns if header_ns != 0 else receive_ns
-        self.dropped: dict[str, int] = {}
-        self.undecodable = 0
 
     def describe(self) -> dict:
-        """What run.json records so that an event maps back to robot time."""
+        """What run.json records so that an event maps back to robot time (expected_samples: None, as stamps,
+        not a frame rate, decide)."""
         return {
-            "video": str(self.source),
-            "live": False,
-            "bag": str(self.source),
+            **super().describe(),
+            "bag": self.name,
             "topic": self.topic,
             "message_type": self.message_type,
             "clock": self.clock,
             "first_stamp_ns": self.first_stamp_ns,
             "first_stamp": self.first_stamp_ns / 1e9,
-            **({"dropped": self.dropped} if self.dropped else {}),
-            **({"undecodable": self.undecodable} if self.undecodable else {}),
+            "source_file": source_identity(self.name),  # what a stored run's cache is keyed by
         }
 
-    def expected_samples(self) -> int | None:
-        return None  # stamps, not a frame rate, decide: unknown until read
+    def stats(self) -> dict:
+        dropped = self._dropped()
+        undecodable = self._sampler.undecodable.count
+        return {**({"dropped": dropped} if dropped else {}), **({"undecodable": undecodable} if undecodable else {})}
+
+    def _new_sampler(self) -> Sampler:
+        """The tick rule on header stamps and the bad-frame policy for one pass over the topic."""
+        self._stamps = StampClock(self.rate_hz)
+        return Sampler(self._stamps, UndecodableFrames(f"bag {self.source}, topic {self.topic}"))
+
+    def _dropped(self) -> dict[str, int]:
+        counts = {"zero_stamps": self._stamps.zero_stamps, "backwards": self._stamps.backwards}
+        return {what: count for what, count in counts.items() if count}
+
+    def _image(self, message, index: int, t: float) -> np.ndarray:
+        """The message's image; an encoding cookstate cannot read ends the run, naming the message."""
+        try:
+            return to_bgr(self.message_type, message, self.topic)
+        except UndecodableImage:  # one bad frame: the bad-frame policy's
+            raise
+        except CookstateError as exc:
+            raise CookstateError(f"bag {self.source}, message {index} (t={t:.3f} s): {exc}") from None
 
     # -- frames ------------------------------------------------------------------------------------
-    def __iter__(self):
-        from .sources import SampledFrame
-
+    def frames(self, until: float | None = None) -> Iterator[SampledFrame]:
+        """The sampled frames (a bag does not wait: `until` does not apply)."""
         if self.clock == "receive time":
             print(
                 f"cookstate: warning: bag {self.source}, topic {self.topic}: header stamps are zero; "
                 "using the bag's receive times",
                 file=sys.stderr,
             )
-        clock = StampClock(self.rate_hz)
-        undecodable = UndecodableFrames(f"bag {self.source}, topic {self.topic}")
+        sampler = self._sampler = self._new_sampler()
         index = -1
         messages = self._raw_messages()
         try:
@@ -195,7 +211,6 @@ class BagSource:
                 except StopIteration:
                     break
                 except Exception as exc:  # a truncated or corrupt bag: what was read so far stays valid
-                    self.ended_early = True
                     raise CookstateError(
                         f"bag {self.source} is damaged after {self.frames_read} messages on {self.topic}: {exc}"
                     ) from None
@@ -203,29 +218,22 @@ class BagSource:
                 self.frames_read = index + 1
                 try:
                     message = self._deserialized(connection, raw)
-                    # the tick rule before decoding: unkept frames cost none; the tick is taken once it decoded
-                    t = clock.offer(stamp_ns(message.header), receive_ns, take=False)
-                    if t is None:
-                        continue
-                    image = to_bgr(self.message_type, message, self.topic)
-                except UndecodableImage as exc:
-                    undecodable.skip(str(index), str(exc))
+                except UndecodableImage as exc:  # it has no stamp to be placed by, and is a bad frame all the same
+                    sampler.undecodable.skip(str(index), str(exc))
                     continue
-                except CookstateError as exc:
-                    raise CookstateError(f"bag {self.source}, message {index} (t={t:.3f} s): {exc}") from None
-                finally:
-                    self.undecodable = undecodable.count
-                clock.take()
-                undecodable.decoded()
-                yield SampledFrame(t=t, index=index, image=image)
+                t = self._stamps.time_of(stamp_ns(message.header), receive_ns)
+                if t is None:
+                    continue
+                image = sampler.sample(t, str(index), partial(self._image, message, index, t))
+                if image is not None:
+                    yield SampledFrame(t=round(t, 6), index=index, image=image)
         finally:
-            counts = {"zero_stamps": clock.zero_stamps, "backwards": clock.backwards}
-            self.dropped = {what: count for what, count in counts.items() if count}
-            if self.dropped:
+            dropped = self._dropped()
+            if dropped:
                 said = {"zero_stamps": "with a zero header stamp", "backwards": "stamped before the frame kept last"}
                 print(
                     f"cookstate: warning: bag {self.source}, topic {self.topic}: dropped messages: "
-                    + ", ".join(f"{count} {said[what]}" for what, count in self.dropped.items()),
+                    + ", ".join(f"{count} {said[what]}" for what, count in dropped.items()),
                     file=sys.stderr,
                 )
 

@@ -123,9 +123,9 @@ class _CountingSource:
     def __getattr__(self, name):
         return getattr(self._source, name)
 
-    def __iter__(self):
+    def frames(self, until=None):
         last = time.monotonic()
-        for sample in self._source:
+        for sample in self._source.frames(until):
             self.count += 1
             if time.monotonic() - last >= REPORT_EVERY_S:
                 last = time.monotonic()

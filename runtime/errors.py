@@ -7,6 +7,11 @@ class CookstateError(Exception):
     exit_code = 2
 
 
+class UndecodableImage(CookstateError):
+    """One frame whose data is not an image (a corrupt JPEG, a message cut short), unlike an encoding that
+    cannot be read at all: skipped by the bad-frame policy of every source (sampling.UndecodableFrames)."""
+
+
 class SourceTimedOut(CookstateError):
     """A live source that did not open within --timeout: a timeout, as `detect --live` reports one."""
 

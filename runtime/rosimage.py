@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from .decode import decode_frame
-from .errors import CookstateError
+from .errors import CookstateError, UndecodableImage
 
 RAW_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_TYPE = "sensor_msgs/msg/CompressedImage"
@@ -25,11 +25,6 @@ RAW_ENCODINGS = {
     "mono8": (1, cv2.COLOR_GRAY2BGR),
 }
 COMPRESSIONS = ("jpeg", "png")
-
-
-class UndecodableImage(CookstateError):
-    """A message of a supported type and encoding whose data is not an image (corrupt or cut short): one bad
-    frame, skipped by the source's policy (sampling.UndecodableFrames), unlike an encoding it cannot read."""
 
 
 def normalise_type(msgtype: str) -> str:

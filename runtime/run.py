@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 from .errors import CookstateError
+from .framesource import FrameSource, SampledFrame
 from .manifest import RANDOM_WEIGHTS_WARNING
 from .model import Model
 from .outfolder import claim_output
@@ -22,8 +23,7 @@ from .sampling import UndecodableFrames
 from .series import DEFAULT_WINDOW
 from .seriesfile import SERIES, SeriesWriter, write_run_meta
 from .signals import hold_signals, run_to_end, uninterrupted
-from .sources import VideoSource
-from .storedrun import EMBEDDINGS, EmbeddingsWriter, embeddings_record, source_identity
+from .storedrun import EMBEDDINGS, EmbeddingsWriter, embeddings_record
 
 RUN_META_RESERVE = 64 * 1024  # bytes held for the final run.json (a run.json is a few KB)
 
@@ -48,7 +48,7 @@ def _progress(done: int, total: int | None) -> None:
 
 def record_series(
     model: Model,
-    source: VideoSource,
+    source: FrameSource,
     regions: Sequence[Region],
     prompts: Sequence[str | PromptPair],
     out_dir: str | Path,
@@ -69,116 +69,58 @@ def record_series(
     drawn on them (the ROS node's ~debug_image drawing). `store_embeddings`: keep every sample's image
     embeddings in out_dir/embeddings.f32 (storedrun.py), so new sentences can be scored without the video."""
     out_dir = Path(out_dir)
-    if not regions and not recognizers:
-        regions = [full_region(source.width, source.height)]
-    watch = Watcher(model, recognizers, regions, prompts, window)  # checks names, prompts and models up front
-    for region in watch.regions:  # before any work, so a wrong box costs nothing
-        region.check_inside(source.width, source.height, where=f"the video {source.source}")
+    watch = _watcher(model, source, regions, prompts, window, recognizers)  # checked before any work
     # a camera comes only as fast as its ticks; a file or bag goes as fast as it can (a pace left by an
     # earlier live run on this model is cleared)
-    model.pace(source.rate_hz if source.live else None, len(watch.regions))
-    meta = {
-        **source.describe(),  # video, live; a bag adds its topic, message type and first stamp (robot time)
-        "rate_hz": source.rate_hz,
-        "window": window,
-        "model_dir": str(model.folder.absolute()),  # calibrate may run from another directory
-        "model": model.model_id,
-        "model_name": model.manifest["model"],
-        "precision": model.precision,
-        "threads": model.threads,  # what --threads auto chose (updated at the end: a re-check may change it)
-        "thread_setting": model.thread_setting,
-        "semantic": model.semantic,
-        "regions": {r.name: r.box for r in watch.regions},
-        "prompts": {
-            pair.name: {"positive": pair.positive, "negative": pair.negative}
-            for pair in (p if isinstance(p, PromptPair) else model.prompt_sentences(p) for p in watch.prompts)
-        },
-        **({} if source.live else {"source_file": source_identity(str(source.source))}),  # what a cache is keyed by
-        **(
-            {"embeddings": embeddings_record([r.name for r in watch.regions], model.manifest["embed_dim"])}
-            if store_embeddings
-            else {}
-        ),
-        "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "status": "running",
-        "samples": 0,
-    }
-    if not model.semantic:
-        meta["warning"] = RANDOM_WEIGHTS_WARNING
+    model.pace(source.rate_hz if source.paced else None, len(watch.regions))
+    meta = _run_meta(model, source, watch, window, store_embeddings)
     result = RunResult(series_path=out_dir / SERIES, samples=0, status="running")
-    unscorable = UndecodableFrames(f"{source.source}", problem="be scored")  # a box that does not fit a frame
+    unscorable = UndecodableFrames(source.name, problem="be scored")  # a box that does not fit a frame
     total = source.expected_samples()
-    started = source.opening_began if source.live else time.monotonic()  # a live source's open counts
-    drawn = None
+    started = time.monotonic() if source.timeout_counts_from is None else source.timeout_counts_from
+    # A source that waits for frames (a camera) watches the deadline itself while it waits.
+    deadline = None if timeout_s is None else started + timeout_s
+    tick_s = 1.0 / source.rate_hz
     if overlay is not None:
         check_overlay_path(overlay, overwrite)
     # claimed only now, so bad regions or prompts (above) cost nothing and leave no folder
-    stored = None
-    reserve = out_dir / ".run.json.reserve"
     with claim_output(out_dir, overwrite), SeriesWriter(out_dir / SERIES) as writer:
+        folder = _RunFolder(out_dir, writer)
         try:
-            write_run_meta(out_dir, meta)
-            # room for the final run.json kept aside: on a disk the run fills, freeing it lets run.json say so
-            reserve.write_bytes(bytes(RUN_META_RESERVE))
-            if store_embeddings:
-                stored = EmbeddingsWriter(out_dir / EMBEDDINGS, len(watch.regions), model.manifest["embed_dim"])
-            if overlay is not None:
-                drawn = OverlayVideo(overlay, source.rate_hz, source.width, source.height)
-            # A live source waits for frames, so it watches the deadline itself while it waits.
-            deadline = None if timeout_s is None else started + timeout_s
-            tick_s = 1.0 / source.rate_hz
-            for sample in source.frames(until=deadline) if source.live else source:
+            folder.open(meta, source, watch, store_embeddings, overlay)
+            for sample in source.frames(until=deadline):
                 taken = time.monotonic()
-                try:
+                try:  # the regions' crops, encoded and scored against every prompt; SMAs; recognisers
                     events = watch.feed(sample.t, sample.image)
                 except RegionOutsideFrame as exc:  # a recording whose frame size changed: that frame's fault
                     unscorable.skip(f"at t={sample.t:.3f} s", str(exc))
                     continue
                 unscorable.decoded()
-                scores, sma = watch.last_frame()
-                rows = []
-                for r, region_name in enumerate(scores.regions):
-                    for p, label in enumerate(scores.prompts):
-                        value = float(scores.p_pos[r, p])
-                        rows.append((sample.t, region_name, label, value, float(sma[r, p])))
+                rows = _rows(sample.t, watch)
                 # run.json's samples and events are the frames and crossings in series.csv, whenever a signal comes
                 with uninterrupted():
-                    if stored is not None:  # first: the embeddings never hold fewer samples than series.csv
-                        stored.write(watch.last_frame_embeddings())
-                    writer.write_frame(rows)
-                    if drawn is not None:
-                        drawn.write(draw_overlay(sample.image, sample.t, watch))
+                    folder.write(sample, rows, watch)
                     result.samples += 1
                     for event in events:
                         result.events.append(event)
                         if on_event is not None:
                             on_event(event)
-                if source.live and time.monotonic() - taken > tick_s:
+                if source.paced and time.monotonic() - taken > tick_s:
                     model.late_sample()  # this sample made the next tick wait; "auto" re-checks threads
                 if progress:
                     _progress(result.samples, total)
                 if stop_when_detected and watch.done:
                     result.status = "stopped"
                     break
-                if timeout_s is not None and time.monotonic() - started > timeout_s:
+                if deadline is not None and time.monotonic() > deadline:
                     result.status = "timeout"
                     break
-            else:
-                result.status = "complete"
-                if source.live and source.timed_out:
-                    result.status = "timeout"
-                elif source.live:  # a camera or stream does not end by itself
-                    result.status = "error"
+            else:  # the frames ran out: the source says how
+                result.status = source.ending.status
+                if source.ending.error is not None:
                     result.error = (
-                        f"live source {source.source} stopped delivering frames after "
-                        f"{result.samples} samples; {out_dir / SERIES} holds them"
+                        f"{source.ending.error}; {result.series_path} holds the {result.samples} samples read"
                     )
-            if source.ended_early:
-                result.status = "error"
-                result.error = (
-                    f"video {source.source} ended after {source.frames_read} of its {source.frame_count} frames: "
-                    f"the file is truncated or damaged; {out_dir / SERIES} holds the {result.samples} samples read"
-                )
             hold_signals()  # every way into the clean-up holds signals first (see signals.py)
         except KeyboardInterrupt:
             result.status = "interrupted"
@@ -197,27 +139,8 @@ def record_series(
             def finish() -> None:
                 if result.status == "running":  # a signal cut the except clause short
                     result.status = "interrupted"
-                try:
-                    writer.close()  # flushes: on a full disk this fails too, and run.json still tells why
-                except OSError as exc:
-                    result.status, result.error = "error", result.error or f"cannot finish {writer.path}: {exc}"
-                if drawn is not None:
-                    drawn.close()
-                if stored is not None:
-                    stored.close()
-                meta.update(source.describe())  # a bag adds what it dropped on the way
-                if unscorable.count:
-                    meta["outside_regions"] = unscorable.count  # frames skipped: a box did not fit them
-                meta.update(
-                    status=result.status,
-                    samples=result.samples,
-                    threads=model.threads,
-                    error=result.error,
-                    finished=datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                    events=[e.__dict__ for e in result.events],
-                )
-                reserve.unlink(missing_ok=True)
-                write_run_meta(out_dir, meta)
+                folder.close(result)
+                folder.write_run_json(_final_meta(meta, result, source, unscorable, model))
                 if progress:
                     sys.stderr.write("\n")
 
@@ -226,10 +149,123 @@ def record_series(
     return result
 
 
+def _watcher(model, source: FrameSource, regions, prompts, window: int, recognizers) -> Watcher:
+    """The watcher of the run (the whole frame where neither regions nor recognisers are given): its names,
+    prompts, models and boxes checked against the source's frames before any work, so a mistake costs nothing."""
+    if not regions and not recognizers:
+        regions = [full_region(source.width, source.height)]
+    watch = Watcher(model, recognizers, regions, prompts, window)
+    for region in watch.regions:
+        region.check_inside(source.width, source.height, where=f"the video {source.name}")
+    return watch
+
+
+def _run_meta(model: Model, source: FrameSource, watch: Watcher, window: int, store_embeddings: bool) -> dict:
+    """run.json as it is while the run goes on (status "running")."""
+    meta = {
+        **source.describe(),  # video, live; a file's identity; a bag adds its topic and first stamp (robot time)
+        "rate_hz": source.rate_hz,
+        "window": window,
+        "model_dir": str(model.folder.absolute()),  # calibrate may run from another directory
+        "model": model.model_id,
+        "model_name": model.manifest["model"],
+        "precision": model.precision,
+        "threads": model.threads,  # what --threads auto chose (updated at the end: a re-check may change it)
+        "thread_setting": model.thread_setting,
+        "semantic": model.semantic,
+        "regions": {r.name: r.box for r in watch.regions},
+        "prompts": {
+            pair.name: {"positive": pair.positive, "negative": pair.negative}
+            for pair in (p if isinstance(p, PromptPair) else model.prompt_sentences(p) for p in watch.prompts)
+        },
+        **(
+            {"embeddings": embeddings_record([r.name for r in watch.regions], model.manifest["embed_dim"])}
+            if store_embeddings
+            else {}
+        ),
+        "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "status": "running",
+        "samples": 0,
+    }
+    if not model.semantic:
+        meta["warning"] = RANDOM_WEIGHTS_WARNING
+    return meta
+
+
+def _rows(t: float, watch: Watcher) -> list[tuple[float, str, str, float, float]]:
+    """series.csv's rows of the sample just fed: one per region and prompt, its P(positive) and SMA."""
+    scores, sma = watch.last_frame()
+    return [
+        (t, region_name, label, float(scores.p_pos[r, p]), float(sma[r, p]))
+        for r, region_name in enumerate(scores.regions)
+        for p, label in enumerate(scores.prompts)
+    ]
+
+
+def _final_meta(meta: dict, result: RunResult, source: FrameSource, unscorable: UndecodableFrames, model) -> dict:
+    """run.json once the run has ended: how, with how many samples, and what the source skipped."""
+    return {
+        **meta,
+        **source.stats(),  # frames skipped (undecodable, dropped) and when a live run's t = 0 was
+        **({"outside_regions": unscorable.count} if unscorable.count else {}),  # a box did not fit them
+        "status": result.status,
+        "samples": result.samples,
+        "threads": model.threads,
+        "error": result.error,
+        "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "events": [e.__dict__ for e in result.events],
+    }
+
+
+class _RunFolder:
+    """The files a run writes besides series.csv: run.json, the room kept aside for its last version,
+    embeddings.f32 and the overlay video."""
+
+    def __init__(self, out_dir: Path, series: SeriesWriter):
+        self.out_dir, self.series = out_dir, series
+        self.reserve = out_dir / ".run.json.reserve"
+        self.stored: EmbeddingsWriter | None = None
+        self.drawn: OverlayVideo | None = None
+
+    def open(self, meta: dict, source: FrameSource, watch: Watcher, store_embeddings: bool, overlay) -> None:
+        write_run_meta(self.out_dir, meta)
+        # room for the final run.json kept aside: on a disk the run fills, freeing it lets run.json say so
+        self.reserve.write_bytes(bytes(RUN_META_RESERVE))
+        if store_embeddings:
+            self.stored = EmbeddingsWriter(
+                self.out_dir / EMBEDDINGS, len(watch.regions), watch.model.manifest["embed_dim"]
+            )
+        if overlay is not None:
+            self.drawn = OverlayVideo(overlay, source.rate_hz, source.width, source.height)
+
+    def write(self, sample: SampledFrame, rows: list, watch: Watcher) -> None:
+        """One sample, in every file (called uninterrupted)."""
+        if self.stored is not None:  # first: the embeddings never hold fewer samples than series.csv
+            self.stored.write(watch.last_frame_embeddings())
+        self.series.write_frame(rows)
+        if self.drawn is not None:
+            self.drawn.write(draw_overlay(sample.image, sample.t, watch))
+
+    def close(self, result: RunResult) -> None:
+        """Closes the files (again, harmlessly, where a signal restarted the clean-up)."""
+        try:
+            self.series.close()  # flushes: on a full disk this fails too, and run.json still tells why
+        except OSError as exc:
+            result.status, result.error = "error", result.error or f"cannot finish {self.series.path}: {exc}"
+        if self.drawn is not None:
+            self.drawn.close()
+        if self.stored is not None:
+            self.stored.close()
+
+    def write_run_json(self, meta: dict) -> None:
+        self.reserve.unlink(missing_ok=True)
+        write_run_meta(self.out_dir, meta)
+
+
 def detect_in_video(
     model: Model,
     recognizer: Recognizer,
-    source: VideoSource,
+    source: FrameSource,
     out_dir: str | Path | None = None,
     timeout_s: float | None = None,
     on_event: Callable[[Event], None] | None = None,

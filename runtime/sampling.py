@@ -14,10 +14,13 @@ from __future__ import annotations
 
 import math
 import sys
-from typing import Callable
+from typing import TYPE_CHECKING, Callable, Protocol
 
-from .errors import CookstateError
+from .errors import CookstateError, UndecodableImage
 from .limits import MAX_RATE_HZ
+
+if TYPE_CHECKING:
+    import numpy as np
 
 DEFAULT_RATE_HZ = 10.0
 # Clocks of video containers, coarsest first: a file's resolution is the coarsest one that every frame time
@@ -132,11 +135,11 @@ class StampClock:
         self.restarts = 0
         self._ticks = TickRule(rate_hz, ROS_STAMP_RESOLUTION_S)
         self._last_kept_ns: int | None = None
-        self._offered: tuple[int, float] | None = None  # (moment, t) of the frame offered last
+        self._timed: int | None = None  # the moment (ns) of the frame timed last
 
-    def offer(self, stamp_ns: int, received_ns: int, take: bool = True) -> float | None:
-        """t (rounded to the microsecond) when this frame is to be scored, else None. With `take=False` the
-        tick stays open until `take()` (called once the frame has decoded), for the next frame otherwise."""
+    def time_of(self, stamp_ns: int, received_ns: int) -> float | None:
+        """t of this frame in seconds since the first (not rounded), or None where it is dropped (and counted);
+        `due` and `keep` then apply the tick rule to it."""
         if self.clock is None:
             self.clock = "header.stamp" if stamp_ns != 0 else "receive time"
         if self.clock == "receive time":
@@ -156,18 +159,56 @@ class StampClock:
             else:
                 self.backwards += 1
                 return None
-        t = (moment - self.first_ns) / 1e9
-        self._offered = (moment, t)
-        if not self._ticks.due(t):
+        self._timed = moment
+        return (moment - self.first_ns) / 1e9
+
+    def due(self, t: float) -> bool:
+        return self._ticks.due(t)
+
+    def keep(self, t: float) -> None:
+        """Takes the tick of the frame timed last (`time_of`): it is to be scored."""
+        if self._timed is None:
+            raise CookstateError("StampClock.keep() before a frame was timed")
+        self._last_kept_ns = self._timed
+        self._ticks.keep(t)
+
+    def offer(self, stamp_ns: int, received_ns: int) -> float | None:
+        """t (rounded to the microsecond) when this frame is to be scored, its tick taken at once (the
+        Monitor's frames are decoded later, on another thread); else None."""
+        t = self.time_of(stamp_ns, received_ns)
+        if t is None or not self.due(t):
             return None
-        if take:
-            self.take()
+        self.keep(t)
         return round(t, 6)
 
-    def take(self) -> None:
-        """Takes the tick of the frame offered last (with take=False): it was scored."""
-        if self._offered is None:
-            raise CookstateError("StampClock.take() before a frame was offered")
-        moment, t = self._offered
-        self._ticks.keep(t)
-        self._last_kept_ns = moment
+
+class Ticks(Protocol):
+    """A tick rule: TickRule on a source's own times, StampClock on header stamps."""
+
+    def due(self, t: float) -> bool: ...
+
+    def keep(self, t: float) -> object: ...
+
+
+class Sampler:
+    """How every source picks and decodes its frames, in this order: the tick rule on a frame's time, before
+    the frame is decoded (unkept frames cost no decode); then the bad-frame policy on the decode; the tick is
+    taken only by a frame that decoded, so a bad frame leaves its tick to the next one."""
+
+    def __init__(self, ticks: Ticks, undecodable: UndecodableFrames):
+        self.ticks = ticks
+        self.undecodable = undecodable
+
+    def sample(self, t: float, frame: str, decode: Callable[[], np.ndarray]) -> np.ndarray | None:
+        """The image of frame `frame` (its number, for messages) at `t` when it is on a tick and decodes;
+        None otherwise. `decode` raises UndecodableImage for a frame that is not an image."""
+        if not self.ticks.due(t):
+            return None
+        try:
+            image = decode()
+        except UndecodableImage as exc:
+            self.undecodable.skip(frame, str(exc))
+            return None
+        self.undecodable.decoded()
+        self.ticks.keep(t)
+        return image

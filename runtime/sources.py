@@ -1,11 +1,11 @@
-"""Where frames come from: image files, video files sampled by timestamp, live cameras and streams."""
+"""Where frames come from: image files, video files sampled by timestamp, live cameras and streams; and
+`open_source`, which opens whichever of those or a bag (bags.py) a VIDEO argument names."""
 
 from __future__ import annotations
 
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Iterator
@@ -13,9 +13,19 @@ from typing import Callable, Iterator
 import cv2
 import numpy as np
 
+from .bags import BagSource, is_bag
 from .decode import decode_frame, decode_still
-from .errors import CookstateError, SourceTimedOut
-from .sampling import DEFAULT_RATE_HZ, MONOTONIC_RESOLUTION_S, UNDECODABLE_IN_A_ROW, TickRule, UndecodableFrames
+from .errors import CookstateError, SourceTimedOut, UndecodableImage
+from .framesource import COMPLETE, TIMED_OUT, FrameSource, SampledFrame, failed
+from .sampling import (
+    DEFAULT_RATE_HZ,
+    MONOTONIC_RESOLUTION_S,
+    UNDECODABLE_IN_A_ROW,
+    Sampler,
+    TickRule,
+    UndecodableFrames,
+)
+from .storedrun import source_identity
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -44,13 +54,6 @@ def _first_timestamps(path: str, count: int = 2) -> list[float]:
         capture.release()
 
 
-@dataclass
-class SampledFrame:
-    t: float  # seconds since the start of the video (file), the first message (bag) or the first sample (live)
-    index: int  # frame number in the source
-    image: np.ndarray
-
-
 __all__ = ["UNDECODABLE_IN_A_ROW", "SampledFrame", "VideoSource", "open_source", "read_image"]
 SILENCE_WARNING_S = 3.0  # a live source silent this long gets one warning per silent spell; it may resume
 GRABBER_JOIN_S = 0.25  # close() waits this long for the grabber; a read blocked on a stalled stream ends alone
@@ -66,20 +69,19 @@ class _NewestFrame:
     The source is opened in the thread too (`open`), so a consumer waiting for the open (`wait_opened`) stops
     at its deadline or at a signal even while OpenCV blocks in the open of a camera or server that accepts
     and never answers, as it can while OpenCV blocks in a read of a stalled stream (OpenCV's own stream
-    timeout is 30 s for both). A due frame that cannot be decoded is skipped by the policy of
-    every source (sampling.UndecodableFrames).
+    timeout is 30 s for both). Frames are picked and decoded by the Sampler of every source.
     """
 
     def __init__(
         self,
         open: Callable[[], None],
         grab: Callable[[], bool],
-        retrieve: Callable[[], np.ndarray | None],
-        ticks: TickRule,
+        retrieve: Callable[[], np.ndarray],
+        sampler: Sampler,
         release: Callable[[], None],
         name: str,
     ):
-        self._open, self._grab, self._retrieve, self._ticks, self._release = open, grab, retrieve, ticks, release
+        self._open, self._grab, self._retrieve, self._sampler, self._release = open, grab, retrieve, sampler, release
         self._name = name
         self.opened = False
         self._changed = threading.Condition()
@@ -88,7 +90,6 @@ class _NewestFrame:
         self._stopping = False
         self.ended = False
         self.error: CookstateError | None = None  # what ended the grabber, raised to the consumer
-        self.undecodable = UndecodableFrames(f"live source {name}")
         self.started = time.monotonic()
         self.last_grab = self.started
         # t = 0 is the first frame handed over (the first sample), as for files and bags: the open, the
@@ -114,14 +115,9 @@ class _NewestFrame:
                 if not self._waiting:
                     continue
                 t = 0.0 if self._origin is None else grabbed - self._origin
-                if not self._ticks.due(t):
+                image = self._sampler.sample(t, str(number), self._retrieve)
+                if image is None:
                     continue
-                image = self._retrieve()
-                if image is None:  # the tick stays open for the next frame
-                    self.undecodable.skip(str(number), "OpenCV cannot decode it")
-                    continue
-                self.undecodable.decoded()
-                self._ticks.keep(t)
                 if self._origin is None:
                     self._origin = grabbed
                     self.first_sample_wall = time.time() - (time.monotonic() - grabbed)
@@ -182,7 +178,7 @@ class _NewestFrame:
         self._thread.join(GRABBER_JOIN_S)
 
 
-class VideoSource:
+class VideoSource(FrameSource):
     """Frames of a video file or live source, sampled at `rate_hz` by timestamp (not by frame count).
 
     A frame is kept when its timestamp reaches the next sampling instant k / rate_hz (sampling.TickRule), so
@@ -203,19 +199,21 @@ class VideoSource:
         live: bool = False,
         open_timeout_s: float | None = None,
     ):
+        opening_began = time.monotonic()
         self.rate_hz = TickRule(rate_hz).rate_hz
         self.source = source
-        self.live = live
-        self.opening_began = time.monotonic()  # a run's --timeout counts from here: the open is part of it
+        self.name = str(source)
+        self.live = self.paced = live  # a camera's frames come at its pace
         self.frames_read = 0
-        self.ended_early = False  # the decoder stopped before the container's frame count
-        self.timed_out = False  # a live source was still waiting for a frame at the deadline
         self._closed = False
-        self._undecodable = UndecodableFrames(f"video {source}")  # a file's; a live source's grabber has its own
+        # a file's frame times are on its container's clock (learnt from them); a live frame's on time.monotonic()
+        ticks = TickRule(self.rate_hz, MONOTONIC_RESOLUTION_S if live else None)
+        self._sampler = Sampler(ticks, UndecodableFrames(f"{'live source' if live else 'video'} {source}"))
         self._capture: cv2.VideoCapture | None = None
         self._grabber: _NewestFrame | None = None
         if live:
-            self._open_live(open_timeout_s)
+            self.timeout_counts_from = opening_began  # waiting for the open is waiting for frames
+            self._open_live(opening_began, open_timeout_s)
             return
         if not Path(str(source)).is_file():  # a camera index without live=True is a missing file too
             raise CookstateError(f"video {source} does not exist")
@@ -235,7 +233,7 @@ class VideoSource:
         self.height = int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
         self._jpeg_packets = self.live and self._hand_over_jpeg_packets()
 
-    def _open_live(self, timeout_s: float | None) -> None:
+    def _open_live(self, began: float, timeout_s: float | None) -> None:
         """Opens a camera or stream in the grabber thread and waits for it: at most `timeout_s` (the run's
         --timeout), and no longer than a signal takes to come."""
         name = str(self.source)
@@ -245,11 +243,11 @@ class VideoSource:
             lambda: self._open_capture(target),
             self._grab,
             self._retrieve,
-            TickRule(self.rate_hz, MONOTONIC_RESOLUTION_S),
+            self._sampler,
             self._release_capture,
             str(self.source),
         )
-        until = None if timeout_s is None else self.opening_began + timeout_s
+        until = None if timeout_s is None else began + timeout_s
         try:
             opened = grabber.wait_opened(until)
         except BaseException:  # a signal while it opens: the grabber gives up once OpenCV returns
@@ -299,11 +297,15 @@ class VideoSource:
             raise CookstateError(problem)
 
     def describe(self) -> dict:
-        """What run.json records about the source."""
-        facts = {"video": str(self.source), "live": self.live}
-        undecodable = self._grabber.undecodable if self._grabber is not None else self._undecodable
-        if undecodable.count:
-            facts["undecodable"] = undecodable.count
+        facts = super().describe()
+        if not self.live:
+            facts["source_file"] = source_identity(self.name)  # what a stored run's cache is keyed by
+        return facts
+
+    def stats(self) -> dict:
+        facts: dict = {}
+        if self._sampler.undecodable.count:
+            facts["undecodable"] = self._sampler.undecodable.count
         if self._grabber is not None and self._grabber.first_sample_wall is not None:  # the wall time of t = 0
             moment = datetime.fromtimestamp(self._grabber.first_sample_wall, timezone.utc)
             facts["first_sample_at"] = moment.isoformat(timespec="milliseconds")
@@ -330,13 +332,14 @@ class VideoSource:
         """The next frame of a live source, grabbed, not yet decoded (called in the grabber thread)."""
         return self.capture.grab()
 
-    def _retrieve(self) -> np.ndarray | None:
-        """The BGR image of the live frame just grabbed, or None (called in the grabber thread)."""
-        ok, image = self.capture.retrieve()
-        if not ok or image is None:
-            return None
-        if self._jpeg_packets:
-            return decode_frame(image.reshape(-1), f"live source {self.source}")
+    def _retrieve(self) -> np.ndarray:
+        """The BGR image of the frame just grabbed (of a live source: called in the grabber thread)."""
+        ok, retrieved = self.capture.retrieve()
+        image: np.ndarray | None = retrieved if ok else None
+        if image is not None and self._jpeg_packets:
+            image = decode_frame(image.reshape(-1), f"live source {self.source}")
+        if image is None:
+            raise UndecodableImage("OpenCV cannot decode it")
         return image
 
     def _file_frames(self) -> Iterator[tuple[int, float]]:
@@ -354,7 +357,10 @@ class VideoSource:
             if newest is None:
                 if grabber.error is not None:
                     raise grabber.error
-                self.timed_out = not grabber.ended
+                # a camera or stream does not end by itself
+                self.ending = (
+                    failed(f"live source {self.source} stopped delivering frames") if grabber.ended else TIMED_OUT
+                )
                 return
             seen, t, image = newest
             self.frames_read = seen + 1
@@ -368,28 +374,22 @@ class VideoSource:
         )
 
     def frames(self, until: float | None = None) -> Iterator[SampledFrame]:
-        """The sampled frames; a live source waiting for a frame stops at `until` (a time.monotonic()
-        deadline) and sets `timed_out`."""
+        """The sampled frames; a live source waiting for a frame stops at `until`; a file does not wait."""
         if self._grabber is not None:  # live: the grabber kept only frames on the ticks
             for index, t, image in self._live_frames(self._grabber, until):
                 yield SampledFrame(t=round(t, 6), index=index, image=image)
             return
-        ticks = TickRule(self.rate_hz)
         for index, t in self._file_frames():
-            if not ticks.due(t):
-                continue
-            ok, image = self.capture.retrieve()  # only kept frames pay for the conversion
-            if not ok or image is None:  # the tick stays open for the next frame
-                self._undecodable.skip(str(index), "OpenCV cannot decode it")
-                continue
-            self._undecodable.decoded()
-            ticks.keep(t)
-            yield SampledFrame(t=round(t, 6), index=index, image=image)
-        if self.frame_count is not None and self.frames_read < self.frame_count - 1:
-            self.ended_early = True
-
-    def __iter__(self) -> Iterator[SampledFrame]:
-        return self.frames()
+            kept = self._sampler.sample(t, str(index), self._retrieve)  # only kept frames pay for the conversion
+            if kept is not None:
+                yield SampledFrame(t=round(t, 6), index=index, image=kept)
+        if self.frame_count is not None and self.frames_read < self.frame_count - 1:  # the decoder stopped early
+            self.ending = failed(
+                f"video {self.source} ended after {self.frames_read} of its {self.frame_count} frames: "
+                "the file is truncated or damaged"
+            )
+        else:
+            self.ending = COMPLETE
 
     def close(self) -> None:
         if self._closed:
@@ -400,24 +400,16 @@ class VideoSource:
         else:
             self._release_capture()
 
-    def __enter__(self) -> "VideoSource":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
 
 def open_source(
     source: str | int | Path,
     rate_hz: float = DEFAULT_RATE_HZ,
     live: bool = False,
-    topic=None,
+    topic: str | None = None,
     open_timeout_s: float | None = None,
-):
+) -> FrameSource:
     """The source for a VIDEO argument: a bag (ROS 1 .bag, ROS 2 folder, .mcap) or a video file or live stream;
     a live one that has not opened within `open_timeout_s` raises SourceTimedOut."""
-    from .bags import BagSource, is_bag
-
     if not live and not isinstance(source, int) and is_bag(source):
         return BagSource(source, topic=topic, rate_hz=rate_hz)
     if topic is not None:

@@ -19,6 +19,7 @@ import time
 import pytest
 
 from benchmarks.mjpeg import MjpegServer, pot_frames, read_frame_number
+from cookstate.runtime.framesource import TIMED_OUT
 from cookstate.runtime.recognizer import Recognizer
 from cookstate.runtime.sources import SILENCE_WARNING_S, VideoSource
 
@@ -138,7 +139,7 @@ def test_closing_a_source_blocked_on_a_stalled_stream_returns_at_once(frames):
     with MjpegServer(frames, fps=30, stall_after=0.5) as camera:
         source = VideoSource(camera.url, rate_hz=10, live=True)
         samples = list(source.frames(until=time.monotonic() + 1.5))
-        assert source.timed_out and len(samples) >= 3
+        assert source.ending == TIMED_OUT and len(samples) >= 3
         started = time.monotonic()
         source.close()
         assert time.monotonic() - started < 0.5
@@ -236,7 +237,7 @@ def test_a_live_source_whose_frames_stop_decoding_is_an_error_not_a_silent_wait(
                 for sample in source.frames(until=started + 10):
                     samples.append(sample)
             assert time.monotonic() - started < 5
-            assert source._grabber.undecodable.count == UNDECODABLE_IN_A_ROW
+            assert source.stats()["undecodable"] == UNDECODABLE_IN_A_ROW
     assert (len(samples) > 0) == (good > 0)  # the frames before it went bad were scored
 
 
