@@ -11,6 +11,11 @@ if ticket is not None:
 Control calls (arm, pause, reaim, configure) come from other threads and never wait for an encode: the lock
 is held for a few lines, never through the encode or a session build. Frames are fed from one thread. Every
 tick is scored or counted as dropped, with why (`stats`).
+
+Frames are offered here rather than asked for, so the Monitor is no FrameSource, but it samples by what every
+source does: the tick rule on header stamps (sampling.StampClock, as bags), taken at the offer (the frame is
+decoded later, on the frame thread, and a newer one may replace it), and the bad-frame policy
+(sampling.UndecodableFrames) for a kept frame that does not decode (`skip_undecodable`, `decoded`).
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from .overlay import Drawing
 from .preprocess import Region
 from .prompts import PromptPair
 from .recognizer import Event, Recognizer, Watcher
-from .sampling import DEFAULT_RATE_HZ, StampClock, check_rate
+from .sampling import DEFAULT_RATE_HZ, StampClock, UndecodableFrames, check_rate
 from .series import DEFAULT_WINDOW, check_window
 
 RESTART_AFTER_S = 1.0  # stamps that jump back further than this restart t (a recording played again)
@@ -61,8 +66,11 @@ class Monitor:
         prompts: Sequence[str | PromptPair] = (),
         rate_hz: float = DEFAULT_RATE_HZ,
         window: int = DEFAULT_WINDOW,
+        undecodable: UndecodableFrames | None = None,
     ):
         self.model = model
+        # the bad-frame policy for its frames: the node's names the topic and logs through rospy
+        self._undecodable = undecodable or UndecodableFrames("offered frames")
         self.rate_hz = check_rate(rate_hz)
         self.window = check_window(window)
         self._lock = threading.Lock()  # frames arrive on one thread, control calls on others
@@ -160,6 +168,16 @@ class Monitor:
             self._frame_size = (frame_bgr.shape[1], frame_bgr.shape[0])
             self._scored += 1
         return Sample(ticket.t, ticket.stamp_ns, drawing.scores, drawing.sma, drawing, events)
+
+    def skip_undecodable(self, frame: str, reason: str) -> None:
+        """A kept frame that does not decode (frame: its stamp, for messages): its tick is dropped, and the
+        bad-frame policy of every source raises CookstateError once too many came in a row."""
+        self.drop("undecodable")
+        self._undecodable.skip(frame, reason)
+
+    def decoded(self) -> None:
+        """A kept frame decoded: the bad frames in a row are over."""
+        self._undecodable.decoded()
 
     def _drop_unlocked(self, why: str) -> None:
         self._dropped[why] = self._dropped.get(why, 0) + 1

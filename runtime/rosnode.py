@@ -128,7 +128,16 @@ class CookstateNode:
         if from_params:
             regions = regions_from_param(rospy.get_param("~regions", {}))
             recognizers = recognizers_from_param(rospy.get_param("~recognizers"), regions)
-        self.monitor = Monitor(model, recognizers, regions, self.prompts, rate_hz=rate_hz, window=window)
+        image_topic = rospy.resolve_name("image")
+        if transport == "compressed":
+            image_topic, message_class, self._type = f"{image_topic}/compressed", ros.CompressedImage, COMPRESSED_TYPE
+        else:
+            message_class, self._type = ros.Image, RAW_TYPE
+        self.image_topic = image_topic
+        undecodable = UndecodableFrames(f"topic {image_topic}", warn=lambda m: rospy.logwarn(f"cookstate: {m}"))
+        self.monitor = Monitor(
+            model, recognizers, regions, self.prompts, rate_hz=rate_hz, window=window, undecodable=undecodable
+        )
         if not from_params:  # configured by flags: `rosparam get` shows it and a robot program edits it
             self._publish_params()
         self._pending: tuple[Ticket, Any] | None = None  # the newest kept frame: (Ticket, message)
@@ -140,13 +149,6 @@ class CookstateNode:
         self._region_subscribers: dict[str, Any] = {}
         self._failing = 0  # frames in a row that failed other than by not decoding
 
-        image_topic = rospy.resolve_name("image")
-        if transport == "compressed":
-            image_topic, message_class, self._type = f"{image_topic}/compressed", ros.CompressedImage, COMPRESSED_TYPE
-        else:
-            message_class, self._type = ros.Image, RAW_TYPE
-        self.image_topic = image_topic
-        self._undecodable = UndecodableFrames(f"topic {image_topic}", warn=lambda m: rospy.logwarn(f"cookstate: {m}"))
         self.state = rospy.Publisher("state", ros.String, queue_size=10)
         self.event = rospy.Publisher("~event", ros.String, queue_size=10)
         self.scores = rospy.Publisher("~scores", ros.Float32MultiArray, queue_size=1)
@@ -280,16 +282,15 @@ class CookstateNode:
         try:
             frame = to_bgr(self._type, message, self.image_topic)
         except UndecodableImage as exc:
-            self.monitor.drop("undecodable")
             try:
-                self._undecodable.skip(f"stamped {stamp:.3f}", str(exc))
+                self.monitor.skip_undecodable(f"stamped {stamp:.3f}", str(exc))
             except CookstateError as ending:
                 raise NodeFailed(f"cookstate ros: {ending}") from None
             return
         except CookstateError as exc:  # an encoding it cannot read: every frame of the topic will fail alike
             self._failed(f"skipped the frame stamped {stamp:.3f}: {exc}")
             return
-        self._undecodable.decoded()
+        self.monitor.decoded()
         try:
             sample = self.monitor.feed(ticket, frame)
             if sample is not None:  # None: re-armed or paused since the frame came (counted by the monitor)

@@ -1,4 +1,5 @@
-"""The tick rule that every source samples by: keep a frame when its time reaches the next tick k / rate.
+"""How every source samples: the tick rule (keep a frame when its time reaches the next tick k / rate) and the
+bad-frame policy (UndecodableFrames), applied in that order by a Sampler.
 
 A 30 fps file at 10 Hz keeps every third frame; a variable-rate stream keeps the first frame at or after each
 tick; a frame whose time lies before the next tick (a repeat, or a stamp that went backwards) is dropped.

@@ -203,7 +203,7 @@ class VideoSource(FrameSource):
         self.rate_hz = TickRule(rate_hz).rate_hz
         self.source = source
         self.name = str(source)
-        self.live = self.paced = live  # a camera's frames come at its pace
+        self.paced = live  # a camera's frames come at its pace
         self.frames_read = 0
         self._closed = False
         # a file's frame times are on its container's clock (learnt from them); a live frame's on time.monotonic()
@@ -231,7 +231,7 @@ class VideoSource(FrameSource):
         self.fps = float(capture.get(cv2.CAP_PROP_FPS) or 0.0)
         self.width = int(capture.get(cv2.CAP_PROP_FRAME_WIDTH))
         self.height = int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
-        self._jpeg_packets = self.live and self._hand_over_jpeg_packets()
+        self._jpeg_packets = self.paced and self._hand_over_jpeg_packets()
 
     def _open_live(self, began: float, timeout_s: float | None) -> None:
         """Opens a camera or stream in the grabber thread and waits for it: at most `timeout_s` (the run's
@@ -298,7 +298,7 @@ class VideoSource(FrameSource):
 
     def describe(self) -> dict:
         facts = super().describe()
-        if not self.live:
+        if not self.paced:
             facts["source_file"] = source_identity(self.name)  # what a stored run's cache is keyed by
         return facts
 

@@ -17,7 +17,7 @@ from cookstate.runtime.monitor import Monitor
 from cookstate.runtime.overlay import draw_overlay
 from cookstate.runtime.preprocess import Region
 from cookstate.runtime.recognizer import Recognizer
-from cookstate.runtime.sampling import StampClock
+from cookstate.runtime.sampling import UNDECODABLE_IN_A_ROW, StampClock, UndecodableFrames
 
 EPOCH = 1_765_000_000 * 10**9
 FRAME = np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8)
@@ -53,6 +53,27 @@ def test_a_frame_offered_before_start_stop_or_reload_is_not_scored_after_it(mode
     monitor.arm()
     first = monitor.feed(monitor.offer(EPOCH + 9 * 10**9, 0), FRAME)
     assert first.t == 0.0 and first.events == []  # t restarted: ignore_first holds again
+
+
+def test_frames_that_do_not_decode_meet_the_bad_frame_policy_of_every_source(model):
+    """The node's policy, handed to its Monitor: each undecodable kept frame is a dropped tick, warned about
+    once; a good frame breaks the run of bad ones; UNDECODABLE_IN_A_ROW in a row end it, naming the topic."""
+    warnings = []
+    policy = UndecodableFrames("topic /camera/image", warn=warnings.append)
+    recognizer = Recognizer(threshold=2.0, region="pot", prompt="melting:b", box=[10, 10, 200, 150])
+    monitor = Monitor(model, [recognizer], [], [], rate_hz=10, window=10, undecodable=policy)
+    stamp = EPOCH
+    for _ in range(UNDECODABLE_IN_A_ROW - 1):
+        monitor.offer(stamp, 0)
+        monitor.skip_undecodable(f"stamped {stamp / 1e9:.3f}", "not a JPEG")
+        stamp += 10**8
+    monitor.decoded()  # a frame that decoded: the bad ones in a row start again from none
+    for _ in range(UNDECODABLE_IN_A_ROW - 1):
+        monitor.skip_undecodable("x", "not a JPEG")
+    with pytest.raises(CookstateError, match=rf"topic /camera/image: its last {UNDECODABLE_IN_A_ROW} frames in a row"):
+        monitor.skip_undecodable("x", "not a JPEG")
+    assert policy.count == 2 * UNDECODABLE_IN_A_ROW - 1 == monitor.stats["dropped"]["undecodable"]
+    assert len(warnings) == 1 and warnings[0].startswith("topic /camera/image: frame stamped")
 
 
 def test_stamps_that_jump_back_restart_t_and_small_jitter_is_dropped(model):
