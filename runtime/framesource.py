@@ -6,11 +6,11 @@
         source.ending                                  # how the frames ended: COMPLETE, TIMED_OUT or failed(why)
         source.stats()                                 # what run.json counts: undecodable, dropped, first_sample_at
 
-The run loop (run.record_series, and so `detect`) reads a source through this interface only. Every source
-picks and decodes its frames with a sampling.Sampler (the tick rule, then the bad-frame policy); the ROS node,
-which is offered frames rather than asking for them, applies the same rule and policy through its Monitor.
-Both sources.py and bags.py import this module, and neither imports the other's: sources.open_source, which
-picks one, imports both.
+The run loop (run.record_series, and so `detect`) reads a source through this interface only. cookstate's
+sources pick and decode their frames with a sampling.Sampler (the tick rule, then the bad-frame policy); the
+ROS node, which is offered frames rather than asking for them, applies the same rule and policy through its
+Monitor. bags.py needs only this module, not sources.py; sources.py (VideoSource, and open_source, which
+picks a VideoSource or a BagSource) imports both.
 """
 
 from __future__ import annotations

@@ -12,7 +12,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cookstate.runtime.sampling import TickRule
+from cookstate.runtime.errors import UndecodableImage
+from cookstate.runtime.sampling import Sampler, TickRule, UndecodableFrames
 from cookstate.runtime.sources import VideoSource
 
 CLOCKS = [Fraction(1, 1000), Fraction(1, 90_000), Fraction(1, 1_000_000), Fraction(1, 1_000_000_000)]
@@ -92,3 +93,25 @@ def test_a_container_with_millisecond_clocks_keeps_every_frame_its_ticks_own(tmp
         gaps = np.round(np.diff([f.t for f in frames]) * 1000).astype(int)
         assert spacing_ms[0] <= gaps.min() and gaps.max() <= spacing_ms[1]
         assert [f.index for f in frames] == list(range(0, 100, 30 // rate))
+
+
+def test_the_sampler_decodes_only_due_frames_and_a_bad_one_leaves_its_tick_to_the_next():
+    """What every source does with its frames, in one place: the tick rule first (an unkept frame is never
+    decoded), then the bad-frame policy (a due frame that does not decode is skipped, counted, warned about
+    once, and the next frame takes its tick)."""
+    decoded, warnings = [], []
+
+    def decode(number: int):
+        def run():
+            decoded.append(number)
+            if number in (3, 4):
+                raise UndecodableImage("not a JPEG")
+            return np.full((2, 2, 3), number, np.uint8)
+
+        return run
+
+    sampler = Sampler(TickRule(10.0), UndecodableFrames("test frames", warn=warnings.append))
+    kept = {n: sampler.sample(n / 30, str(n), decode(n)) for n in range(10)}  # 30 fps at 10 Hz
+    assert [n for n, image in kept.items() if image is not None] == [0, 5, 6, 9]
+    assert decoded == [0, 3, 4, 5, 6, 9]  # frames 1, 2, 7 and 8 lie between ticks: not decoded
+    assert kept[5][0, 0, 0] == 5 and sampler.undecodable.count == 2 and len(warnings) == 1
