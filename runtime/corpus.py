@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from .errors import CookstateError
+from .framesource import FrameSource
 from .preprocess import Region
 from .prompts import PromptPair
 from .series import DEFAULT_WINDOW
@@ -114,14 +115,13 @@ def recordings_in(arguments: Sequence[str | Path], topic: str | None = None) -> 
 
 
 # -- the task -----------------------------------------------------------------------------------------------
-class _CountingSource:
+class _CountingSource(FrameSource):
     """A source that reports how many samples it has handed out (at most every REPORT_EVERY_S)."""
 
-    def __init__(self, source, report: Callable[[int], None]):
+    def __init__(self, source: FrameSource, report: Callable[[int], None]):
         self._source, self._report, self.count = source, report, 0
-
-    def __getattr__(self, name):
-        return getattr(self._source, name)
+        self.name, self.rate_hz, self.width, self.height = source.name, source.rate_hz, source.width, source.height
+        self.paced, self.timeout_counts_from = source.paced, source.timeout_counts_from
 
     def frames(self, until=None):
         last = time.monotonic()
@@ -131,6 +131,16 @@ class _CountingSource:
                 last = time.monotonic()
                 self._report(self.count)
             yield sample
+        self.ending = self._source.ending
+
+    def describe(self) -> dict:
+        return self._source.describe()
+
+    def stats(self) -> dict:
+        return self._source.stats()
+
+    def expected_samples(self) -> int | None:
+        return self._source.expected_samples()
 
 
 def encode_recording(
@@ -151,7 +161,7 @@ def encode_recording(
     try:
         with open_source(recording.path, settings.rate_hz, topic=recording.topic) as source:
             report("started", {"expected": source.expected_samples(), "pid": os.getpid()})
-            counted: Any = _CountingSource(source, lambda n: report("samples", {"samples": n}))
+            counted = _CountingSource(source, lambda n: report("samples", {"samples": n}))
             run = record_series(
                 model, counted, settings.regions, settings.prompts, folder, settings.window, overwrite=True
             )
