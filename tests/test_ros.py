@@ -42,11 +42,19 @@ def ros(tmp_path_factory):
     """A private roscore on a free port; this test process joins it as a node."""
     with private_roscore(tmp_path_factory.mktemp("ros_home")) as env:
         rospy.init_node("cookstate_test", anonymous=True, disable_signals=True)
-        yield env
+        try:
+            yield env
+        finally:  # a test that failed before its node.stop() leaves no node running after the module
+            for node in Node.started:
+                if node.process.poll() is None:
+                    node.process.kill()
+                    node.process.communicate(timeout=30)
 
 
 class Node:
     """`cookstate ros ...` in its own process; stopped with SIGTERM, as roslaunch does."""
+
+    started: list["Node"] = []
 
     def __init__(self, env, *args, name="cookstate"):
         self.name = name
@@ -57,6 +65,7 @@ class Node:
             stderr=subprocess.STDOUT,
             text=True,
         )
+        Node.started.append(self)
         try:
             rospy.wait_for_service(f"/{name}/start", timeout=60)
         except rospy.ROSException:
