@@ -11,6 +11,7 @@ import numpy as np
 
 from cookstate.runtime.errors import CookstateError
 from cookstate.runtime.manifest import RANDOM_WEIGHTS_WARNING
+from cookstate.runtime.overlay import draw_overlay, drawing_of_series
 from cookstate.runtime.prompts import shown_prompt
 from cookstate.runtime.recognizer import Recognizer
 from cookstate.runtime.series import smoothed
@@ -118,19 +119,22 @@ def plot_series(
     if meta.get("semantic") is False:
         title += "\n" + RANDOM_WEIGHTS_WARNING.split(":")[0].upper() + ": not a semantic result"
     axis.set_title(title, fontsize=9, color="tab:red" if meta.get("semantic") is False else "black")
-    box = meta.get("regions", {}).get(rec.region) if rec is not None else None
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     for row, (label, t, image) in enumerate(frames):
         ax = figure.add_subplot(grid[row, 2])
         ax.set_axis_off()
         ax.set_title(f"{label}: {t:.1f} s", fontsize=9)
-        if image is not None:
-            if box:
-                x, y, w, h = box
-                cv2.rectangle(image, (x, y), (x + w, y + h), (255, 0, 0), 2)
-            ax.imshow(image)
+        if image is not None:  # the debug view of that sample, as the run's overlay drew it; full size beside
+            view = draw_overlay(
+                cv2.cvtColor(image, cv2.COLOR_RGB2BGR), drawing_of_series(table, t, [rec] if rec else [])
+            )
+            full = out.with_name(f"{out.stem}-{label}.png")
+            if not cv2.imwrite(str(full), view):
+                raise CookstateError(f"cannot write {full}")
+            ax.set_title(f"{label}: {t:.1f} s (full size: {full.name})", fontsize=9)
+            ax.imshow(cv2.cvtColor(view, cv2.COLOR_BGR2RGB))
     figure.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(out, dpi=110)
     plt.close(figure)
     return out

@@ -2,7 +2,8 @@
 figure, live — each series' P(positive), SMA, threshold and event, as numbers and as curves over the last
 seconds, each in the colour of its box.
 
-One drawing for the ROS node's ~debug_image and `cookstate run --overlay out.mp4`:
+One drawing for the ROS node's ~debug_image, `cookstate run --overlay out.mp4` and `cookstate plot`'s frames
+(drawing_of_series: the same view made afterwards from a run's series.csv and run.json):
 
 history = DrawingHistory(rate_hz)          # on the frame thread; cleared when the watcher is re-armed
 drawing = history.add(t, watcher)          # after watcher.feed: an immutable snapshot of that sample
@@ -27,7 +28,9 @@ from .errors import CookstateError
 from .model import FrameScores
 from .preprocess import Region
 from .prompts import PromptPair, shown_prompt
-from .recognizer import Watcher
+from .recognizer import Recognizer, Watcher
+from .series import smoothed
+from .seriesfile import SeriesTable
 
 HISTORY_S = 30.0  # seconds of curve in the strip
 MIN_CANVAS = (640, 480)  # a smaller frame is scaled up to fit this; text needs ~640 px of width
@@ -168,6 +171,61 @@ class DrawingHistory:
             history.flags.writeable = False  # a Drawing is a snapshot
             views.append(replace(view, history=history))
         return Drawing(float(t), tuple(watcher.regions), scores, sma, tuple(views), watcher.model.semantic, self.span_s)
+
+
+def drawing_of_series(
+    table: SeriesTable, t: float, recognizers: Sequence[Recognizer] = (), span_s: float = HISTORY_S
+) -> Drawing:
+    """The drawing of a recorded run at its last sample at or before t, from series.csv and run.json alone:
+    what the run's own overlay drew there (each recogniser's series, or every region x prompt with the SMA
+    series.csv holds), so `plot` shows its frames as the debug view does. Unknown weights (no run.json)
+    carry the random-weights warning: nothing here claims recognition it cannot vouch for."""
+    meta = table.meta
+    times = next(iter(table.series.values())).t  # every series has the same sample times (read_series checks)
+    index = int(np.searchsorted(times, t, side="right")) - 1
+    if index < 0:
+        raise CookstateError(f"{table.path} has no sample at or before t={t:g} s")
+    at = float(times[index])
+    recent = (times >= at - span_s - 1e-6) & (times <= at)
+    sentences = {name: pair.get("positive") for name, pair in meta.get("prompts", {}).items()}
+    views = []
+    watched = [(r, (r.region, r.prompt)) for r in recognizers] or [(None, key) for key in table.series]
+    for recognizer, (region, prompt) in watched:
+        series = table.get(region, prompt)
+        if recognizer is not None:
+            values = smoothed(series.p_pos, recognizer.window, recognizer.discrete)
+            detected = recognizer.detect(series.t, series.p_pos)
+            window, discrete, threshold = recognizer.window, recognizer.discrete, recognizer.threshold
+        else:
+            values, detected = series.sma, None
+            window, discrete, threshold = int(meta.get("window", 10)), False, None
+        history = np.column_stack([series.t, series.p_pos, values])[recent]
+        history.flags.writeable = False
+        views.append(
+            SeriesView(
+                region=region,
+                shown=shown_prompt(prompt, sentences.get(prompt) or (recognizer.positive if recognizer else None)),
+                p_pos=float(series.p_pos[index]),
+                value=float(values[index]),
+                window=1 if discrete else window,
+                discrete=discrete,
+                threshold=threshold,
+                detected_at=detected if detected is not None and detected <= at else None,
+                history=history,
+            )
+        )
+    region_names = tuple(dict.fromkeys(region for region, _ in table.series))
+    prompt_names = tuple(dict.fromkeys(prompt for _, prompt in table.series))
+    p_pos, sma = (np.full((len(region_names), len(prompt_names)), np.nan) for _ in range(2))
+    for (region, prompt), series in table.series.items():
+        r, p = region_names.index(region), prompt_names.index(prompt)
+        p_pos[r, p], sma[r, p] = series.p_pos[index], series.sma[index]
+    scores = FrameScores(region_names, prompt_names, np.full_like(p_pos, np.nan), np.full_like(p_pos, np.nan), p_pos)
+    regions = tuple(
+        Region.from_box(name, box, f"{table.path}: run.json regions.{name}")
+        for name, box in meta.get("regions", {}).items()
+    )
+    return Drawing(at, regions, scores, sma, tuple(views), meta.get("semantic") is True, float(span_s))
 
 
 # -- layout ----------------------------------------------------------------------------------------

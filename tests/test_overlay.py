@@ -461,3 +461,50 @@ def test_an_overlay_opencv_cannot_write_is_refused_before_work(tiny_folder, tmp_
     with open_source(video) as source:
         record_series(Model(tiny_folder), source, [], ["melting:b"], tmp_path / "r2", overlay=fine)
     assert fine.is_file() and [p.name for p in tmp_path.glob(".*")] == []  # the probe leaves nothing behind
+
+
+def test_a_drawing_made_afterwards_from_the_files_is_the_one_the_run_drew(views):
+    """plot's frames: drawing_of_series rebuilds the last sample's view from series.csv and run.json, and
+    draws the very canvas the run's overlay drew, pixel for pixel (same rows, numbers, curves and event)."""
+    from cookstate.runtime.overlay import drawing_of_series
+
+    view = views[(640, 480)]
+    frame, drawing, canvas = view["drawn"].last
+    made = drawing_of_series(read_series(view["run"]), drawing.t + 0.04, [view["boiling"], view["never"]])
+    assert (
+        made.t == drawing.t
+        and made.semantic is False
+        and [r.box for r in made.regions] == [r.box for r in drawing.regions]
+    )
+    for rebuilt, drawn in zip(made.series, drawing.series, strict=True):
+        assert (rebuilt.shown, rebuilt.p_pos, rebuilt.value, rebuilt.detected_at) == (
+            drawn.shown,
+            drawn.p_pos,
+            drawn.value,
+            drawn.detected_at,
+        )
+        assert np.array_equal(rebuilt.history, drawn.history)
+    assert np.array_equal(draw_overlay(frame, made), canvas)
+
+
+def test_plot_writes_each_marked_frame_as_the_debug_view_beside_the_figure(random_folder, tmp_path):
+    from cookstate.plot.figure import frame_at
+    from cookstate.runtime.overlay import drawing_of_series
+
+    video = make_video(tmp_path / "pot.avi", seconds=3.0, fps=30, seed=3)
+    run = tmp_path / "run"
+    assert cli("run", random_folder, video, "--prompt", "melting:b", "--out", run).returncode == 0
+    recognizer = tmp_path / "r.json"
+    calibrated = cli("calibrate", run, "--at", "2.0", "--region", "full", "--out", recognizer)
+    assert calibrated.returncode == 0, calibrated.stderr
+    drawn = cli("plot", run / "series.csv", "--recognizer", recognizer, "--out", tmp_path / "fig.png")
+    assert drawn.returncode == 0, drawn.stderr
+    annotated = cv2.imread(str(tmp_path / "fig-annotated.png"))
+    rec = Recognizer.load(recognizer)
+    expected = draw_overlay(
+        cv2.cvtColor(frame_at(video, 2.0), cv2.COLOR_RGB2BGR), drawing_of_series(read_series(run), 2.0, [rec])
+    )
+    assert annotated is not None and annotated.shape == expected.shape and annotated.shape[1] >= 640
+    assert np.array_equal(annotated, expected)  # PNG: lossless
+    detected = rec.detect(read_series(run).get("full", rec.prompt).t, read_series(run).get("full", rec.prompt).p_pos)
+    assert (tmp_path / "fig-detected.png").is_file() == (detected is not None)
