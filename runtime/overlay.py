@@ -189,7 +189,8 @@ def drawing_of_series(
     recent = (times >= at - span_s - 1e-6) & (times <= at)
     sentences = {name: pair.get("positive") for name, pair in meta.get("prompts", {}).items()}
     views = []
-    watched = [(r, (r.region, r.prompt)) for r in recognizers] or [(None, key) for key in table.series]
+    watched: list[tuple[Recognizer | None, tuple[str, str]]] = [(r, (r.region, r.prompt)) for r in recognizers]
+    watched = watched or [(None, key) for key in table.series]
     for recognizer, (region, prompt) in watched:
         series = table.get(region, prompt)
         if recognizer is not None:
