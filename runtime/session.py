@@ -41,7 +41,8 @@ TIMED_RUNS = 3  # per candidate at start-up, after one warm-up run (the first ru
 # Unpaced: encodes this much slower (median of the last ones over the first ones after a tune, per crop)
 # make a re-measurement due, at most every RETUNE_COOLDOWN_S
 SLOWDOWN_TO_RETUNE = 1.5
-RETUNE_COOLDOWN_S = 30.0  # also the least time between two paced trials of more threads
+RETUNE_COOLDOWN_S = 30.0  # also the least time between two paced trials of more threads, at first
+MAX_MORE_COOLDOWN_S = 600.0  # each trial of more threads that fails (or is undone) doubles that, up to this
 # Paced: a count holds the pace when a sample's work takes at most this share of a tick; the rest absorbs
 # jitter. At start-up a camera and its grabber compete for the cores, so its timings only pick where to
 # start (half a tick, the old bound, made 2 threads look needed where 1 kept every sample: issue 22).
@@ -233,7 +234,9 @@ class PacedJudge:
     A trial of another count is due when:
     - samples run late (LATE_SAMPLES_TO_RETUNE longer than a tick within LATE_WINDOW_S): more threads, or,
       at the most, fewer (on a busy machine a spinning second thread can be the slower); at most every
-      RETUNE_COOLDOWN_S;
+      RETUNE_COOLDOWN_S, a wait that doubles (to MAX_MORE_COOLDOWN_S) each time more threads were no faster
+      or were undone; but at once where the count just moved up and its first samples run late: a switch up
+      that one trial's few encodes misjudged (a busy core) is undone in seconds, not after a cooldown;
     - the pace is held at more than the fewest threads: after the first JUDGE_SAMPLES at a count, then at
       most every FEWER_RETRY_S while no sample is late: fewer threads.
     A trial times TRIAL_ENCODES encodes of the other count, one a tick at most, and never stalls a sample:
@@ -258,6 +261,8 @@ class PacedJudge:
         self._late: deque[float] = deque()
         self._encodes: deque[float] = deque(maxlen=JUDGE_SAMPLES)  # seconds per crop at the count in use
         self._last_trial = -float("inf")
+        self._more_cooldown = RETUNE_COOLDOWN_S  # the least time before a trial of more threads
+        self._went_up = False  # the last switch was to more threads, and its first samples are being judged
         self._outcome = ""  # how the last trial at this count ended, kept in `reason` by later judgements
         self._restart()
 
@@ -270,7 +275,7 @@ class PacedJudge:
     def repace(self, pace: Pace, now: float) -> None:
         """The source's pace or crops changed (the node's ~reload): the count stays, the samples judge it."""
         self.pace, self.trial, self.own_encode_next, self.began = pace, None, False, now
-        self._outcome = ""
+        self._outcome, self._went_up = "", False
         self._late.clear()
         self._restart()
         self.reason = f"{self._paced()}: kept {self.threads} {_threads(self.threads)} when re-paced; judging"
@@ -303,12 +308,16 @@ class PacedJudge:
             return self._trying(seconds, now, ready)
         more = [n for n in self.candidates if n > self.threads]
         fewer = [n for n in self.candidates if n < self.threads]
-        if len(self._late) >= LATE_SAMPLES_TO_RETUNE and now - self._last_trial >= RETUNE_COOLDOWN_S:
-            other = min(more) if more else max(fewer) if fewer else None
+        undo = self._went_up and not self._judged and fewer  # late right after a switch up: go back at once
+        cooldown = self._more_cooldown if more else RETUNE_COOLDOWN_S
+        if len(self._late) >= LATE_SAMPLES_TO_RETUNE and (undo or now - self._last_trial >= cooldown):
+            other = max(fewer) if undo else min(more) if more else max(fewer) if fewer else None
             if other is not None:
-                return self._begin(other, f"{len(self._late)} samples late within {LATE_WINDOW_S:g} s", now, True)
+                why = f"{len(self._late)} samples late within {LATE_WINDOW_S:g} s"
+                return self._begin(other, why + (f" after the switch to {self.threads}" if undo else ""), now, True)
         if not self._judged and len(self._window) >= JUDGE_SAMPLES:
             self._judged = True
+            self._went_up = False
             held = self._window_late < LATE_SAMPLES_TO_RETUNE
             self.reason = (
                 f"{self._paced()}: {self.threads} {_threads(self.threads)} "
@@ -381,6 +390,9 @@ class PacedJudge:
                 f"{trial.why}, but {n} {_threads(n)} were no faster ({tried_ms:.0f} vs {in_use_ms:.0f} ms per sample)",
             )
         switch = ThreadSwitch(now - self.began, old, n, {old: in_use_ms, n: tried_ms}, verdict)
+        if self._went_up and n < old:  # the switch up is undone: more threads wait longer to be tried again
+            self._more_cooldown = min(2 * self._more_cooldown, MAX_MORE_COOLDOWN_S)
+        self._went_up = n > old
         self.switches.append(switch)
         self.trial, self.threads, self.own_encode_next, self._last_trial = None, n, False, now
         self._late.clear()
@@ -392,6 +404,8 @@ class PacedJudge:
 
     def _end(self, now: float, why: str) -> Step:
         """A trial that ends without a switch."""
+        if self.trial is not None and not self.trial.fewer:  # more threads no faster: try them less often
+            self._more_cooldown = min(2 * self._more_cooldown, MAX_MORE_COOLDOWN_S)
         self.trial, self.own_encode_next, self._last_trial = None, False, now
         self._late.clear()
         self._outcome = f"kept {self.threads} {_threads(self.threads)}: {why}"

@@ -435,6 +435,30 @@ def test_late_samples_try_more_threads_and_switch_only_when_they_are_faster():
     assert stream.judge.reason.startswith("paced at 10 Hz, 2 crops: switched 1 -> 2 at t=")
 
 
+def test_a_switch_up_that_a_busy_core_misjudged_is_undone_in_seconds_and_more_threads_wait_longer():
+    """Seen in the guest benchmark with one core busy: one trial's five encodes made 2 threads look faster,
+    the switch went up, and its samples then ran late for 31 s (67 ticks missed) until the cooldown let a trial
+    go back. Late samples right after a switch up now try the count before at once; a switch up that is
+    undone doubles the wait before more threads are tried again."""
+    stream = Stream(1, {1: 0.045, 2: 0.025})
+    stream.tick(0.060, count=20)
+    stream.tick(0.120, count=3)
+    stream.tick(0.060, count=2 * session.TRIAL_ENCODES)
+    (up,) = stream.judge.switches
+    assert (up.before, up.after) == (1, 2)
+    stream.speeds = {1: 0.035, 2: 0.070}  # the busy core: 2 threads are now the slower
+    stream.tick(0.150, count=3 + 2 * session.TRIAL_ENCODES + 2)
+    assert [(s.before, s.after) for s in stream.judge.switches] == [(1, 2), (2, 1)]
+    back = stream.judge.switches[1]
+    assert back.t - up.t < 3.0, back  # seconds, not RETUNE_COOLDOWN_S
+    assert "after the switch to 2" in back.reason
+    builds = sum(step.build is not None for step in stream.steps)
+    stream.tick(0.130, count=int(2 * RETUNE_COOLDOWN_S * 10) - 30)  # late at 1 thread: within the doubled wait
+    assert sum(step.build is not None for step in stream.steps) == builds
+    stream.tick(0.130, count=40)
+    assert sum(step.build is not None for step in stream.steps) == builds + 1
+
+
 def test_more_threads_that_are_no_faster_are_not_kept_and_not_tried_again_before_the_cooldown():
     stream = Stream(1, {1: 0.030, 2: 0.029})  # late for another reason (a busy machine): 2 threads do not help
     stream.tick(0.130, count=3 + 2 * session.TRIAL_ENCODES + 2)
@@ -444,9 +468,12 @@ def test_more_threads_that_are_no_faster_are_not_kept_and_not_tried_again_before
         "(58 vs 60 ms per sample)"
     )
     builds = sum(step.build is not None for step in stream.steps)
-    stream.tick(0.130, count=int(RETUNE_COOLDOWN_S * 10) - 20)  # still late, within the cooldown
+    # still late: more threads were no faster, so the wait before the next trial of them doubles
+    stream.tick(0.130, count=int(2 * RETUNE_COOLDOWN_S * 10) - 20)
     assert sum(step.build is not None for step in stream.steps) == builds == 1
     stream.tick(0.130, count=30)
+    assert sum(step.build is not None for step in stream.steps) == 2
+    stream.tick(0.130, count=int(4 * RETUNE_COOLDOWN_S * 10) - 20)  # no faster again: twice as long again
     assert sum(step.build is not None for step in stream.steps) == 2
 
 
