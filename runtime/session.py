@@ -48,7 +48,11 @@ MAX_MORE_COOLDOWN_S = 600.0  # each trial of more threads that fails (or is undo
 # start (half a tick, the old bound, made 2 threads look needed where 1 kept every sample: issue 22).
 HOLD_SHARE = 0.8
 JUDGE_SAMPLES = 30  # the first samples at a count (3 s at 10 Hz) judge it: did it hold the pace?
-LATE_SAMPLES_TO_RETUNE = 3  # samples longer than a tick within LATE_WINDOW_S that make a trial due
+LATE_SAMPLES_TO_RETUNE = 3  # samples longer than a tick that make a count's first samples a failure to hold the pace
+# ... and, later, that many within LATE_WINDOW_S, if they are also LATE_SHARE_TO_RETUNE of its samples, make a
+# trial of another count due: a few late samples in many (a pause of the camera server, a collection) miss
+# no tick, and on an idle machine once moved a count that held the pace up to 2 threads at 50 % more CPU
+LATE_SHARE_TO_RETUNE = 0.1
 LATE_WINDOW_S = 10.0
 FEWER_RETRY_S = 60.0  # a trial of fewer threads at most this often (the first one: after the first samples)
 TRIAL_ENCODES = 5  # timed encodes of the other count that decide a trial (after one warm-up encode)
@@ -232,7 +236,8 @@ class PacedJudge:
     the encoder feeds it the seconds each sample and each encode took, and the time, and does its Steps.
 
     A trial of another count is due when:
-    - samples run late (LATE_SAMPLES_TO_RETUNE longer than a tick within LATE_WINDOW_S): more threads, or,
+    - samples run late (LATE_SAMPLES_TO_RETUNE within LATE_WINDOW_S took longer than a tick, and they are
+      LATE_SHARE_TO_RETUNE of its samples or more): more threads, or,
       at the most, fewer (on a busy machine a spinning second thread can be the slower); at most every
       RETUNE_COOLDOWN_S, a wait that doubles (to MAX_MORE_COOLDOWN_S) each time more threads were no faster
       or were undone; but at once where the count just moved up and its first samples run late: a switch up
@@ -258,7 +263,8 @@ class PacedJudge:
         self.switches: list[ThreadSwitch] = []
         self.trial: Trial | None = None
         self.own_encode_next = False  # the next sample's own encode is the trial's (more threads)
-        self._late: deque[float] = deque()
+        self._late: deque[float] = deque()  # when samples ran late, over the last LATE_WINDOW_S
+        self._recent: deque[float] = deque()  # when samples came, over the last LATE_WINDOW_S
         self._encodes: deque[float] = deque(maxlen=JUDGE_SAMPLES)  # seconds per crop at the count in use
         self._last_trial = -float("inf")
         self._more_cooldown = RETUNE_COOLDOWN_S  # the least time before a trial of more threads
@@ -299,8 +305,10 @@ class PacedJudge:
         late = seconds > tick_s
         if late:
             self._late.append(now)
-        while self._late and self._late[0] < now - LATE_WINDOW_S:
-            self._late.popleft()
+        self._recent.append(now)
+        for times in (self._late, self._recent):
+            while times and times[0] < now - LATE_WINDOW_S:
+                times.popleft()
         if not self._judged:
             self._window.append(seconds)
             self._window_late += late
@@ -310,7 +318,10 @@ class PacedJudge:
         fewer = [n for n in self.candidates if n < self.threads]
         undo = self._went_up and not self._judged and fewer  # late right after a switch up: go back at once
         cooldown = self._more_cooldown if more else RETUNE_COOLDOWN_S
-        if len(self._late) >= LATE_SAMPLES_TO_RETUNE and (undo or now - self._last_trial >= cooldown):
+        late_enough = len(self._late) >= LATE_SAMPLES_TO_RETUNE and (
+            undo or len(self._late) >= LATE_SHARE_TO_RETUNE * len(self._recent)
+        )
+        if late_enough and (undo or now - self._last_trial >= cooldown):
             other = max(fewer) if undo else min(more) if more else max(fewer) if fewer else None
             if other is not None:
                 why = f"{len(self._late)} samples late within {LATE_WINDOW_S:g} s"

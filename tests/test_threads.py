@@ -435,6 +435,23 @@ def test_late_samples_try_more_threads_and_switch_only_when_they_are_faster():
     assert stream.judge.reason.startswith("paced at 10 Hz, 2 crops: switched 1 -> 2 at t=")
 
 
+def test_a_few_late_samples_among_many_are_not_a_reason_to_try_more_threads():
+    """Seen idle in the guest benchmark: 1 thread held the pace (0 ticks missed when fixed), but 3 samples of
+    a hundred ran late (a pause of the camera server), a trial found 2 threads faster, and the run spent the
+    rest at 2 threads for 50 % more CPU. Late samples make a trial due only where they are a tenth of the
+    last LATE_WINDOW_S's samples."""
+    stream = Stream(1, {1: 0.030, 2: 0.020})
+    stream.tick(0.060, count=100)
+    for _ in range(3):  # 3 late in 10 s of samples: 3 %
+        stream.tick(0.060, count=30)
+        stream.tick(0.120)
+    assert stream.built is None and not any(step.build for step in stream.steps)
+    for _ in range(10):  # now one in every five
+        stream.tick(0.060, count=4)
+        stream.tick(0.120)
+    assert sum(step.build is not None for step in stream.steps) == 1
+
+
 def test_a_switch_up_that_a_busy_core_misjudged_is_undone_in_seconds_and_more_threads_wait_longer():
     """Seen in the guest benchmark with one core busy: one trial's five encodes made 2 threads look faster,
     the switch went up, and its samples then ran late for 31 s (67 ticks missed) until the cooldown let a trial
