@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -172,7 +173,11 @@ def guest(
     configs=tuple(CONFIGS),
     log=lambda m: print(m, file=sys.stderr, flush=True),
     loads=LOADS,
+    rounds: int = 1,
 ) -> dict:
+    """Each configuration `rounds` times per load, in turns (the order rotated each round), so that the
+    machine's drift (these shared hosts swing 2x within minutes) falls on every configuration alike; the
+    verdicts compare medians over the rounds."""
     from .environment import machine_info, machine_speed
     from .mjpeg import MjpegServer, pot_frames
 
@@ -182,18 +187,24 @@ def guest(
         for load in loads:
             hog = subprocess.Popen([sys.executable, "-c", BUSY_LOOP]) if load != "idle" else None
             try:
-                for name in configs:
-                    speed = machine_speed()
-                    log(f"cookstate-guest: {name}, {load}, {seconds:g} s (machine {speed} GFLOP/s one-core matmul)")
-                    row = {"config": name, "label": LABELS[name], "load": load, "machine_gflops": speed}
-                    row.update(measure(name, camera.url, model_dir, seconds))
-                    rows.append(row)
+                for number in range(rounds):
+                    turn = configs[number % len(configs) :] + configs[: number % len(configs)]
+                    for name in turn:
+                        speed = machine_speed()
+                        log(
+                            f"cookstate-guest: {name}, {load}, round {number + 1}/{rounds}, {seconds:g} s "
+                            f"(machine {speed} GFLOP/s one-core matmul)"
+                        )
+                        row = {"config": name, "label": LABELS[name], "load": load, "machine_gflops": speed}
+                        row.update(measure(name, camera.url, model_dir, seconds), round=number + 1)
+                        rows.append(row)
             finally:
                 if hog is not None:
                     hog.kill()
                     hog.wait()
     return {
         "seconds_per_run": seconds,
+        "rounds": rounds,
         "rate_hz": RATE_HZ,
         "camera": {"fps": CAMERA_FPS, "size": [640, 480], "transport": "MJPEG over loopback HTTP"},
         "work": "int8 (torch: fp32), 2 regions, 4 state changes, series.csv per sample",
@@ -209,7 +220,9 @@ def verdicts(rows: list[dict]) -> list[dict]:
     """The issue's goals, measured in this run (None where a row is missing)."""
 
     def get(name, load, key):
-        return next((r.get(key) for r in rows if r["config"] == name and r["load"] == load), None)
+        """The median over the rounds (None where no round measured it)."""
+        values = [r[key] for r in rows if r["config"] == name and r["load"] == load and r.get(key) is not None]
+        return round(statistics.median(values), 2) if values else None
 
     out = []
     cpu = get("runtime-int8-auto", "idle", "cpu_ms_per_sample")
@@ -267,7 +280,7 @@ def markdown(result: dict) -> str:
     machine = result["machine"]
     lines = [
         f"## A light guest: 10 Hz from a live camera, idle and with one core busy ({result['seconds_per_run']:g} s "
-        "per run, random weights)",
+        f"per run, {result.get('rounds', 1)} round(s) in turns, random weights; goals on the medians)",
         "",
         f"- {machine.get('cpu')}, {machine.get('cores')} cores ({machine.get('cores_usable')} usable); load average "
         f"{result['load_average']['start'][0]} at start, {result['load_average']['end'][0]} at end",
@@ -318,15 +331,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--load", action="append", choices=list(LOADS), help="only these loads (repeatable)")
     parser.add_argument("--model", type=Path, help="a model folder (default: the benchmarks' cached ViT-B-32)")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"result JSON (default {DEFAULT_OUT})")
+    parser.add_argument("--rounds", type=int, default=1, help="runs of each configuration, in turns (medians)")
     args = parser.parse_args(argv)
     seconds = args.seconds or (5.0 if args.ci else 30.0)
     if not seconds > 0:
         parser.error("--seconds must be positive")
+    if args.rounds < 1:
+        parser.error("--rounds must be at least 1")
     if args.model is None:
         from .assets import ensure_model
 
         args.model, _ = ensure_model()
-    result = guest(seconds, args.model, tuple(args.config or CONFIGS), loads=tuple(args.load or LOADS))
+    result = guest(
+        seconds, args.model, tuple(args.config or CONFIGS), loads=tuple(args.load or LOADS), rounds=args.rounds
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     args.out.with_suffix(".md").write_text(markdown(result))
