@@ -29,7 +29,7 @@ from .model import FrameScores
 from .preprocess import Region
 from .prompts import PromptPair, shown_prompt
 from .recognizer import Recognizer, Watcher
-from .series import smoothed
+from .series import last_sample_at, smoothed
 from .seriesfile import SeriesTable
 
 HISTORY_S = 30.0  # seconds of curve in the strip
@@ -182,7 +182,7 @@ def drawing_of_series(
     carry the random-weights warning: nothing here claims recognition it cannot vouch for."""
     meta = table.meta
     times = next(iter(table.series.values())).t  # every series has the same sample times (read_series checks)
-    index = int(np.searchsorted(times, t, side="right")) - 1
+    index = last_sample_at(times, t)
     if index < 0:
         raise CookstateError(f"{table.path} has no sample at or before t={t:g} s")
     at = float(times[index])

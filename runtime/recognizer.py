@@ -28,6 +28,7 @@ from .series import (
     check_window,
     first_crossing,
     first_full_sample,
+    last_sample_at,
     smoothed,
     threshold_at,
 )
@@ -207,7 +208,7 @@ def annotated_before_full_window(recognizer: Recognizer, t: FloatSeries) -> str 
     first = first_full_sample(recognizer.window, recognizer.discrete, recognizer.full_window)
     if recognizer.annotated is None or first == 0 or len(t) == 0:
         return None
-    index = int(np.searchsorted(np.asarray(t, dtype=np.float64), recognizer.annotated, side="right")) - 1
+    index = last_sample_at(t, recognizer.annotated)
     if index >= first:
         return None
     full_at = f"t={float(t[first]):.2f} s" if first < len(t) else "a time the reference does not reach"

@@ -106,11 +106,17 @@ def la_slope(t: FloatSeries, values: FloatSeries) -> float:
     return float(np.dot(dt, p_pos - p_pos.mean()) / np.dot(dt, dt))
 
 
+def last_sample_at(t: FloatSeries, time_s: float) -> int:
+    """Index of the last sample at or before time_s (-1 where every sample is later): the sample the threshold
+    is read at, and the one a view of time_s shows."""
+    return int(np.searchsorted(np.asarray(t, dtype=np.float64), time_s, side="right")) - 1
+
+
 def threshold_at(t: FloatSeries, smoothed_values: FloatSeries, annotated: float) -> float:
     times = np.asarray(t, dtype=np.float64)
     if times.size == 0:
         raise CookstateError("cannot calibrate on an empty series")
-    index = int(np.searchsorted(times, annotated, side="right")) - 1
+    index = last_sample_at(times, annotated)
     if index < 0:
         raise CookstateError(
             f"annotated time {annotated} s lies before the first sample of the reference ({times[0]} s)"
