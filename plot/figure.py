@@ -22,14 +22,14 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 
 def frame_at(video: str | Path, t: float) -> np.ndarray | None:
-    """The RGB frame shown at time t (seconds) of a video file, or None where it cannot be read."""
+    """The BGR frame shown at time t (seconds) of a video file, or None where it cannot be read."""
     capture = cv2.VideoCapture(str(video))
     try:
         capture.set(cv2.CAP_PROP_POS_MSEC, max(0.0, t) * 1000.0)
         ok, image = capture.read()
     finally:
         capture.release()
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB) if ok else None
+    return image if ok else None
 
 
 def _shown(prompt: str, meta: dict) -> str:
@@ -126,9 +126,7 @@ def plot_series(
         ax.set_axis_off()
         ax.set_title(f"{label}: {t:.1f} s", fontsize=9)
         if image is not None:  # the debug view of that sample, as the run's overlay drew it; full size beside
-            view = draw_overlay(
-                cv2.cvtColor(image, cv2.COLOR_RGB2BGR), drawing_of_series(table, t, [rec] if rec else [])
-            )
+            view = draw_overlay(image, drawing_of_series(table, t, [rec] if rec else []))
             full = out.with_name(f"{out.stem}-{label}.png")
             if not cv2.imwrite(str(full), view):
                 raise CookstateError(f"cannot write {full}")

@@ -501,9 +501,7 @@ def test_plot_writes_each_marked_frame_as_the_debug_view_beside_the_figure(rando
     assert drawn.returncode == 0, drawn.stderr
     annotated = cv2.imread(str(tmp_path / "fig-annotated.png"))
     rec = Recognizer.load(recognizer)
-    expected = draw_overlay(
-        cv2.cvtColor(frame_at(video, 2.0), cv2.COLOR_RGB2BGR), drawing_of_series(read_series(run), 2.0, [rec])
-    )
+    expected = draw_overlay(frame_at(video, 2.0), drawing_of_series(read_series(run), 2.0, [rec]))
     assert annotated is not None and annotated.shape == expected.shape and annotated.shape[1] >= 640
     assert np.array_equal(annotated, expected)  # PNG: lossless
     detected = rec.detect(read_series(run).get("full", rec.prompt).t, read_series(run).get("full", rec.prompt).p_pos)
