@@ -306,16 +306,33 @@ def test_ctrl_c_stops_every_worker_and_leaves_no_run_the_cache_takes_for_complet
     assert "its run ended 'interrupted', not complete" in again.stderr
 
 
-def test_ctrl_c_on_ray_kills_every_actor_and_writes_nothing_partial(tiny_folder, long_bags, cluster, tmp_path):
-    out = tmp_path / "c"
+def _encode_on_ray_until_a_run_is_stored(sources, model, out, address) -> subprocess.Popen:
+    """`cookstate encode ... --ray ADDRESS` as a driver process of its own, once its first stored run arrived."""
     code = (
         "import sys\nfrom cookstate.runtime.cli import main\n"
-        f"sys.exit(main({['encode', str(long_bags), '--model', str(tiny_folder), *FLAGS, '--out', str(out), '--ray', cluster]!r}))"
+        f"sys.exit(main({['encode', str(sources), '--model', str(model), *FLAGS, '--out', str(out), '--ray', address]!r}))"
     )
     driver = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not list(out.glob("*/run.json")):  # the first stored run arrived
+    while time.monotonic() < deadline and "complete" not in _statuses(out):  # the first stored run arrived
         time.sleep(0.05)
+    return driver
+
+
+def _statuses(out: Path) -> set[str]:
+    """The statuses of the run.json files under out (a run's is there from its start, saying "running")."""
+    found = set()
+    for path in out.glob("*/run.json"):
+        try:
+            found.add(json.loads(path.read_text())["status"])
+        except (OSError, ValueError, KeyError):  # being replaced as we read it
+            continue
+    return found
+
+
+def test_ctrl_c_on_ray_kills_every_actor_and_writes_nothing_partial(tiny_folder, long_bags, cluster, tmp_path):
+    out = tmp_path / "c"
+    driver = _encode_on_ray_until_a_run_is_stored(long_bags, tiny_folder, out, cluster)
     driver.send_signal(signal.SIGINT)
     _, stderr = driver.communicate(timeout=60)
     assert driver.returncode == 130, stderr
@@ -390,14 +407,7 @@ def test_losing_the_cluster_mid_run_keeps_what_finished_and_lists_the_rest(tiny_
     address, _ = _ray_start(tmp_path)  # a cluster of its own, to lose
     port = int(address.rsplit(":", 1)[1])
     out = tmp_path / "c"
-    code = (
-        "import sys\nfrom cookstate.runtime.cli import main\n"
-        f"sys.exit(main({['encode', str(long_bags), '--model', str(tiny_folder), *FLAGS, '--out', str(out), '--ray', address]!r}))"
-    )
-    driver = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not list(out.glob("*/run.json")):  # the first stored run arrived
-        time.sleep(0.05)
+    driver = _encode_on_ray_until_a_run_is_stored(long_bags, tiny_folder, out, address)
     head = _cluster_processes(port)
     assert len(head) == 2, head
     for pid in head:
