@@ -110,6 +110,11 @@ class MjpegServer:
                 return
             data = self._jpeg(number)
             part = f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\nContent-Length: {len(data)}\r\n\r\n".encode()
+            # Sent at its slot, encoded before it: a steady rate with no drift, and every frame on time whatever
+            # its encode took (a frame that costs less to make must not arrive earlier in its slot than others)
+            delay = started + (number - first) / self.fps - self._clock()
+            if delay > 0 and self._closing.wait(delay):
+                return
             self.sent_at[number] = self._clock()
             try:
                 handler.wfile.write(part + data + b"\r\n")
@@ -117,9 +122,6 @@ class MjpegServer:
             except (BrokenPipeError, ConnectionResetError):
                 return  # the reader went away
             number += 1
-            delay = started + (number - first) / self.fps - self._clock()  # a steady rate, no drift
-            if delay > 0:
-                self._closing.wait(delay)
 
     def _handler(self):
         server = self
