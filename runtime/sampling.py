@@ -9,12 +9,16 @@ A frame's time is only as exact as the clock that stamped it: Matroska and WebM 
 30 fps frame at 33.33 ms is stamped 33 ms, before the tick it belongs to; MPEG-TS counts 90 kHz; a ROS
 stamp made from float epoch seconds is true to about a microsecond. So a frame within one unit of its
 source's clock before a tick counts as on it (the tick rounded down to that clock), whatever the clock.
+A live frame is stamped when it arrives, give or take the machine's scheduling (ArrivalTicks), so there the
+unit is a share of the camera's own frame interval.
 """
 
 from __future__ import annotations
 
 import math
+import statistics
 import sys
+from collections import deque
 from typing import TYPE_CHECKING, Callable, Protocol
 
 from .errors import CookstateError, UndecodableImage
@@ -32,6 +36,10 @@ CONTAINER_CLOCKS_S = (1e-3, 1 / 90_000, 1e-6, 1e-9)
 ROS_STAMP_RESOLUTION_S = 1e-6
 MONOTONIC_RESOLUTION_S = 1e-9  # live frames, stamped with time.monotonic() when grabbed
 _ON_CLOCK = 1e-3  # a time within this fraction of a unit of a clock's tick lies on it (float seconds' rounding)
+# A live frame that arrives up to this share of the camera's frame interval before a tick is on it. Not a half:
+# at 25 fps and 10 Hz every other tick lies half-way between two frames, and stays off the edge too.
+ON_TICK_SHARE_OF_FRAME = 0.4
+ARRIVALS_KEPT = 16  # the camera's frame interval: the median of the intervals between the last 16 arrivals
 
 
 UNDECODABLE_IN_A_ROW = 30  # frames in a row that cannot be decoded end the source with an error (~1 s at 30 fps)
@@ -113,6 +121,34 @@ class TickRule:
 
     def reset(self) -> None:
         self._next_tick = 0
+
+
+class ArrivalTicks(TickRule):
+    """The tick rule for frames stamped when they arrive (a camera or stream, on time.monotonic()).
+
+    t = 0 is a frame, so where the camera's rate is a multiple of the sampling rate (30 fps at 10 or 15 Hz)
+    every tick falls on a frame's arrival, and a millisecond of scheduling jitter would decide between that
+    frame and the next: steps of 67, 100 and 133 ms at 10 Hz. So a frame that arrives up to
+    ON_TICK_SHARE_OF_FRAME of the camera's frame interval (learnt from the arrivals: `arrived`) before a tick
+    counts as on it; never more than that share of a tick, for a camera slower than the rate.
+    """
+
+    def __init__(self, rate_hz: float = DEFAULT_RATE_HZ):
+        super().__init__(rate_hz, MONOTONIC_RESOLUTION_S)
+        self._arrivals: deque[float] = deque(maxlen=ARRIVALS_KEPT)
+
+    def arrived(self, moment: float) -> None:
+        """Every frame the source delivers, kept or not, at its arrival (seconds on any steady clock)."""
+        self._arrivals.append(moment)
+        if len(self._arrivals) < 2:
+            return
+        arrivals = list(self._arrivals)
+        interval = statistics.median(later - earlier for earlier, later in zip(arrivals, arrivals[1:]))
+        share = ON_TICK_SHARE_OF_FRAME * min(interval, 1 / self.rate_hz)
+        self.resolution_s = max(MONOTONIC_RESOLUTION_S, share)
+
+    def _learn_clock(self, t: float) -> None:
+        """The unit comes from the arrivals, not from the times."""
 
 
 class StampClock:

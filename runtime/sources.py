@@ -19,8 +19,8 @@ from .errors import CookstateError, SourceTimedOut, UndecodableImage
 from .framesource import COMPLETE, TIMED_OUT, FrameSource, SampledFrame, failed
 from .sampling import (
     DEFAULT_RATE_HZ,
-    MONOTONIC_RESOLUTION_S,
     UNDECODABLE_IN_A_ROW,
+    ArrivalTicks,
     Sampler,
     TickRule,
     UndecodableFrames,
@@ -78,10 +78,12 @@ class _NewestFrame:
         grab: Callable[[], bool],
         retrieve: Callable[[], np.ndarray],
         sampler: Sampler,
+        arrived: Callable[[float], None],
         release: Callable[[], None],
         name: str,
     ):
         self._open, self._grab, self._retrieve, self._sampler, self._release = open, grab, retrieve, sampler, release
+        self._arrived = arrived  # told of every frame grabbed, for the tick rule's tolerance (ArrivalTicks)
         self._name = name
         self.opened = False
         self._changed = threading.Condition()
@@ -112,6 +114,7 @@ class _NewestFrame:
                 grabbed = time.monotonic()
                 number += 1
                 self.last_grab = grabbed
+                self._arrived(grabbed)
                 if not self._waiting:
                     continue
                 t = 0.0 if self._origin is None else grabbed - self._origin
@@ -206,8 +209,9 @@ class VideoSource(FrameSource):
         self.paced = live  # a camera's frames come at its pace
         self.frames_read = 0
         self._closed = False
-        # a file's frame times are on its container's clock (learnt from them); a live frame's on time.monotonic()
-        ticks = TickRule(self.rate_hz, MONOTONIC_RESOLUTION_S if live else None)
+        # a file's frame times are on its container's clock (learnt from them); a live frame's on its arrival
+        self._arrivals = ArrivalTicks(self.rate_hz) if live else None
+        ticks = self._arrivals or TickRule(self.rate_hz)
         self._sampler = Sampler(ticks, UndecodableFrames(f"{'live source' if live else 'video'} {source}"))
         self._capture: cv2.VideoCapture | None = None
         self._grabber: _NewestFrame | None = None
@@ -239,11 +243,13 @@ class VideoSource(FrameSource):
         name = str(self.source)
         target: str | int = int(name) if name.isdigit() else name
         self.frame_count = None
+        assert self._arrivals is not None
         grabber = self._grabber = _NewestFrame(
             lambda: self._open_capture(target),
             self._grab,
             self._retrieve,
             self._sampler,
+            self._arrivals.arrived,
             self._release_capture,
             str(self.source),
         )

@@ -192,6 +192,18 @@ def test_a_live_mjpeg_stream_decodes_only_the_frames_it_hands_over_from_their_jp
     assert delays[len(delays) // 2] < 0.05 and delays[-2] < 0.15, delays
 
 
+@pytest.mark.parametrize("rate, step", [(15, 2), (10, 3)])
+def test_a_live_camera_at_a_multiple_of_the_rate_gives_every_nth_frame(frames, rate, step):
+    """30 fps sampled at 15 or 10 Hz: each tick lies on a frame's arrival (t = 0 is a frame), and the
+    arrival's jitter must not decide between that frame and the next (steps of 1 to 3 frames at 15 Hz).
+    Counted, not timed: a stall of the machine may still cost a step."""
+    with MjpegServer(frames, fps=30) as camera:
+        with VideoSource(camera.url, rate_hz=rate, live=True) as source:
+            numbers = [read_frame_number(s.image) for s in source.frames(until=time.monotonic() + 3)]
+    steps = [later - earlier for earlier, later in zip(numbers, numbers[1:])]
+    assert len(steps) >= 2 * rate and steps.count(step) >= 0.9 * len(steps), steps
+
+
 def test_undecodable_live_frames_are_skipped_counted_and_warned_about_once(tiny_folder, frames, tmp_path, capsys):
     from cookstate.runtime.cli import main
 

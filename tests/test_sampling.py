@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cookstate.runtime.errors import UndecodableImage
-from cookstate.runtime.sampling import Sampler, TickRule, UndecodableFrames
+from cookstate.runtime.sampling import ArrivalTicks, Sampler, TickRule, UndecodableFrames
 from cookstate.runtime.sources import VideoSource
 
 CLOCKS = [Fraction(1, 1000), Fraction(1, 90_000), Fraction(1, 1_000_000), Fraction(1, 1_000_000_000)]
@@ -66,6 +66,26 @@ def test_a_files_clock_is_learnt_from_its_frame_times(unit):
     rule = TickRule(30.0)
     assert all(rule.keep(s) for s in stamps)
     assert rule.resolution_s == unit
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    fps=st.sampled_from([5.0, 15.0, 25.0, 29.97, 30.0, 60.0]),
+    frames_per_tick=st.integers(1, 6),
+    jitter=st.lists(st.floats(-0.1, 0.1), min_size=2, max_size=80),
+)
+def test_live_arrivals_keep_every_nth_frame_whatever_the_jitter(fps, frames_per_tick, jitter):
+    """A camera at a multiple of the rate: its frames arrive on the ticks, each a tenth of a frame early or
+    late (the machine's scheduling). The oracle: every n-th frame from the first, as the camera sent them;
+    a rule that let the jitter decide would take the next frame whenever the one on a tick came a hair early."""
+    interval = 1 / fps
+    arrivals = [1000.0 + (number + shift) * interval for number, shift in enumerate(jitter)]
+    rule, kept = ArrivalTicks(fps / frames_per_tick), []
+    for number, arrival in enumerate(arrivals):
+        rule.arrived(arrival)
+        if rule.keep(arrival - arrivals[0]):  # t = 0 is the first sample
+            kept.append(number)
+    assert kept == list(range(0, len(arrivals), frames_per_tick))
 
 
 def write_video(path, frames=100, fps=30, fourcc="MJPG"):
