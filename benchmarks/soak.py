@@ -85,9 +85,18 @@ def _percentile(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, max(0, math.ceil(q / 100 * len(ordered)) - 1))]
 
 
-def ticks_missed(times: list[float], rate_hz: float) -> int:
+def answered_ticks(times: list[float], rate_hz: float, camera_fps: float) -> list[int]:
+    """The tick each live sample answers: its frame may arrive up to ON_TICK_SHARE_OF_FRAME of the camera's
+    frame interval before it."""
+    from cookstate.runtime.sampling import ON_TICK_SHARE_OF_FRAME
+
+    early = ON_TICK_SHARE_OF_FRAME * min(1 / camera_fps, 1 / rate_hz)
+    return [math.floor((t + early) * rate_hz + 1e-9) for t in times]
+
+
+def ticks_missed(times: list[float], rate_hz: float, camera_fps: float) -> int:
     """Ticks between the first and the last sample that no sample answered (each sample answers its own)."""
-    ticks = [math.floor(t * rate_hz + 1e-9) for t in times]
+    ticks = answered_ticks(times, rate_hz, camera_fps)
     return sum(max(0, b - a - 1) for a, b in zip(ticks, ticks[1:]))
 
 
@@ -142,7 +151,8 @@ def soak(minutes: float, model_dir: Path, log=lambda m: print(m, file=sys.stderr
         sent = len(camera.sent_at)
     delays_ms = [d * 1000 for d in child_result["delays"]]
     drift = rss_drift(rss, seconds)
-    expected_ticks = math.floor((times[-1] - times[0]) * RATE_HZ + 1e-9) + 1 if times else 0
+    ticks = answered_ticks(times, RATE_HZ, CAMERA_FPS)
+    expected_ticks = ticks[-1] - ticks[0] + 1 if ticks else 0
     return {
         "minutes": minutes,
         "wall_s": round(wall, 1),
@@ -165,7 +175,7 @@ def soak(minutes: float, model_dir: Path, log=lambda m: print(m, file=sys.stderr
             "first_minute_p50": round(statistics.median(delays_ms[: int(60 * RATE_HZ)]), 1),
             "last_minute_p50": round(statistics.median(delays_ms[-int(60 * RATE_HZ) :]), 1),
         },
-        "ticks": {"expected": expected_ticks, "scored": len(times), "missed": ticks_missed(times, RATE_HZ)},
+        "ticks": {"expected": expected_ticks, "scored": len(times), "missed": ticks_missed(times, RATE_HZ, CAMERA_FPS)},
     }
 
 

@@ -18,6 +18,7 @@ from conftest import make_video
 import cookstate.runtime
 from benchmarks.mjpeg import MjpegServer
 from cookstate.runtime.framesource import COMPLETE, TIMED_OUT, FrameSource, SampledFrame, failed
+from cookstate.runtime.sampling import ON_TICK_SHARE_OF_FRAME
 from cookstate.runtime.sources import open_source
 
 RUNTIME = Path(cookstate.runtime.__file__).parent
@@ -101,7 +102,9 @@ def test_every_kind_of_source_tells_its_frames_ending_and_counts_alike(video, ba
     assert all(isinstance(s, SampledFrame) and s.image.shape == (240, 320, 3) for s in samples)
     times = [s.t for s in samples]
     assert times[0] == 0.0 and all(a < b for a, b in zip(times, times[1:]))
-    ticks = [math.floor(t * 10 + 1e-6) for t in times]
+    # the tick a sample is on: a live frame may come up to its share of the 30 fps frame interval before it
+    slack = ON_TICK_SHARE_OF_FRAME / 30 if kind == "live" else 1e-6
+    ticks = [math.floor((t + slack) * 10) for t in times]
     assert all(a < b for a, b in zip(ticks, ticks[1:]))  # one frame per tick at most, whatever the source
     assert facts["video"] == source.name and facts["live"] == (kind == "live")
     if kind == "live":
