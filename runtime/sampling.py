@@ -9,8 +9,8 @@ A frame's time is only as exact as the clock that stamped it: Matroska and WebM 
 30 fps frame at 33.33 ms is stamped 33 ms, before the tick it belongs to; MPEG-TS counts 90 kHz; a ROS
 stamp made from float epoch seconds is true to about a microsecond. So a frame within one unit of its
 source's clock before a tick counts as on it (the tick rounded down to that clock), whatever the clock.
-A live frame is stamped when it arrives, give or take the machine's scheduling (ArrivalTicks), so there the
-unit is a share of the camera's own frame interval.
+A live frame is stamped when it arrives, and a ROS frame by its camera's driver, give or take a millisecond of
+scheduling (CameraTicks), so there the unit is a share of the camera's own frame interval.
 """
 
 from __future__ import annotations
@@ -36,10 +36,10 @@ CONTAINER_CLOCKS_S = (1e-3, 1 / 90_000, 1e-6, 1e-9)
 ROS_STAMP_RESOLUTION_S = 1e-6
 MONOTONIC_RESOLUTION_S = 1e-9  # live frames, stamped with time.monotonic() when grabbed
 _ON_CLOCK = 1e-3  # a time within this fraction of a unit of a clock's tick lies on it (float seconds' rounding)
-# A live frame that arrives up to this share of the camera's frame interval before a tick is on it. Not a half:
+# A camera's frame up to this share of its frame interval before a tick is on it (CameraTicks). Not a half:
 # at 25 fps and 10 Hz every other tick lies half-way between two frames, and stays off the edge too.
 ON_TICK_SHARE_OF_FRAME = 0.4
-ARRIVALS_KEPT = 16  # the camera's frame interval: the median of the intervals between the last 16 arrivals
+MOMENTS_KEPT = 16  # the camera's frame interval: the median of the intervals between its last 16 frames
 
 
 UNDECODABLE_IN_A_ROW = 30  # frames in a row that cannot be decoded end the source with an error (~1 s at 30 fps)
@@ -123,32 +123,40 @@ class TickRule:
         self._next_tick = 0
 
 
-class ArrivalTicks(TickRule):
-    """The tick rule for frames stamped when they arrive (a camera or stream, on time.monotonic()).
+class CameraTicks(TickRule):
+    """The tick rule for frames stamped by a camera or by the machine as they came (a live source's arrival on
+    time.monotonic(), a ROS header stamp from a camera driver): true to `resolution_s`, but jittered by a
+    millisecond or two of scheduling.
 
     t = 0 is a frame, so where the camera's rate is a multiple of the sampling rate (30 fps at 10 or 15 Hz)
-    every tick falls on a frame's arrival, and a millisecond of scheduling jitter would decide between that
-    frame and the next: steps of 67, 100 and 133 ms at 10 Hz. So a frame that arrives up to
-    ON_TICK_SHARE_OF_FRAME of the camera's frame interval (learnt from the arrivals: `arrived`) before a tick
-    counts as on it; never more than that share of a tick, for a camera slower than the rate.
+    every tick falls on a frame, and the jitter would decide between that frame and the next: steps of 67,
+    100 and 133 ms at 10 Hz. So a frame up to ON_TICK_SHARE_OF_FRAME of the camera's frame interval (learnt
+    from the frames' moments: `saw`) before a tick counts as on it; never more than that share of a tick,
+    for a camera slower than the rate.
     """
 
-    def __init__(self, rate_hz: float = DEFAULT_RATE_HZ):
-        super().__init__(rate_hz, MONOTONIC_RESOLUTION_S)
-        self._arrivals: deque[float] = deque(maxlen=ARRIVALS_KEPT)
+    def __init__(self, rate_hz: float = DEFAULT_RATE_HZ, resolution_s: float = MONOTONIC_RESOLUTION_S):
+        super().__init__(rate_hz, resolution_s)
+        self._finest = resolution_s
+        self._moments: deque[float] = deque(maxlen=MOMENTS_KEPT)
 
-    def arrived(self, moment: float) -> None:
-        """Every frame the source delivers, kept or not, at its arrival (seconds on any steady clock)."""
-        self._arrivals.append(moment)
-        if len(self._arrivals) < 2:
+    def saw(self, moment: float) -> None:
+        """Every frame the source delivers, kept or not, at its moment (seconds on the frames' own clock)."""
+        self._moments.append(moment)
+        if len(self._moments) < 2:
             return
-        arrivals = list(self._arrivals)
-        interval = statistics.median(later - earlier for earlier, later in zip(arrivals, arrivals[1:]))
-        share = ON_TICK_SHARE_OF_FRAME * min(interval, 1 / self.rate_hz)
-        self.resolution_s = max(MONOTONIC_RESOLUTION_S, share)
+        moments = list(self._moments)
+        interval = statistics.median(later - earlier for earlier, later in zip(moments, moments[1:]))
+        self.resolution_s = max(self._finest, ON_TICK_SHARE_OF_FRAME * min(interval, 1 / self.rate_hz))
 
     def _learn_clock(self, t: float) -> None:
-        """The unit comes from the arrivals, not from the times."""
+        """The unit comes from the frames' intervals (`saw`), not from their times."""
+
+    def reset(self) -> None:
+        """The clock starts again (a recording played again): so does what it learnt of the camera."""
+        super().reset()
+        self._moments.clear()
+        self.resolution_s = self._finest
 
 
 class StampClock:
@@ -170,7 +178,7 @@ class StampClock:
         self.zero_stamps = 0  # dropped: zero stamps on a stamped topic
         self.backwards = 0  # dropped: stamped before the last kept frame
         self.restarts = 0
-        self._ticks = TickRule(rate_hz, ROS_STAMP_RESOLUTION_S)
+        self._ticks = CameraTicks(rate_hz, ROS_STAMP_RESOLUTION_S)
         self._last_kept_ns: int | None = None
         self._timed: int | None = None  # the moment (ns) of the frame timed last
 
@@ -197,7 +205,9 @@ class StampClock:
                 self.backwards += 1
                 return None
         self._timed = moment
-        return (moment - self.first_ns) / 1e9
+        t = (moment - self.first_ns) / 1e9
+        self._ticks.saw(t)
+        return t
 
     def due(self, t: float) -> bool:
         return self._ticks.due(t)

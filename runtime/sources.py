@@ -20,7 +20,7 @@ from .framesource import COMPLETE, TIMED_OUT, FrameSource, SampledFrame, failed
 from .sampling import (
     DEFAULT_RATE_HZ,
     UNDECODABLE_IN_A_ROW,
-    ArrivalTicks,
+    CameraTicks,
     Sampler,
     TickRule,
     UndecodableFrames,
@@ -83,7 +83,7 @@ class _NewestFrame:
         name: str,
     ):
         self._open, self._grab, self._retrieve, self._sampler, self._release = open, grab, retrieve, sampler, release
-        self._arrived = arrived  # told of every frame grabbed, for the tick rule's tolerance (ArrivalTicks)
+        self._arrived = arrived  # told of every frame grabbed: the tick rule learns the camera's interval
         self._name = name
         self.opened = False
         self._changed = threading.Condition()
@@ -210,8 +210,8 @@ class VideoSource(FrameSource):
         self.frames_read = 0
         self._closed = False
         # a file's frame times are on its container's clock (learnt from them); a live frame's on its arrival
-        self._arrivals = ArrivalTicks(self.rate_hz) if live else None
-        ticks = self._arrivals or TickRule(self.rate_hz)
+        self._camera_ticks = CameraTicks(self.rate_hz) if live else None
+        ticks = self._camera_ticks or TickRule(self.rate_hz)
         self._sampler = Sampler(ticks, UndecodableFrames(f"{'live source' if live else 'video'} {source}"))
         self._capture: cv2.VideoCapture | None = None
         self._grabber: _NewestFrame | None = None
@@ -243,13 +243,13 @@ class VideoSource(FrameSource):
         name = str(self.source)
         target: str | int = int(name) if name.isdigit() else name
         self.frame_count = None
-        assert self._arrivals is not None
+        assert self._camera_ticks is not None
         grabber = self._grabber = _NewestFrame(
             lambda: self._open_capture(target),
             self._grab,
             self._retrieve,
             self._sampler,
-            self._arrivals.arrived,
+            self._camera_ticks.saw,
             self._release_capture,
             str(self.source),
         )

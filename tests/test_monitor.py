@@ -17,7 +17,7 @@ from cookstate.runtime.monitor import Monitor
 from cookstate.runtime.overlay import draw_overlay
 from cookstate.runtime.preprocess import Region
 from cookstate.runtime.recognizer import Recognizer
-from cookstate.runtime.sampling import UNDECODABLE_IN_A_ROW, StampClock, UndecodableFrames
+from cookstate.runtime.sampling import ON_TICK_SHARE_OF_FRAME, UNDECODABLE_IN_A_ROW, StampClock, UndecodableFrames
 
 EPOCH = 1_765_000_000 * 10**9
 FRAME = np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8)
@@ -199,17 +199,19 @@ def test_control_calls_do_not_wait_for_an_encode_or_a_session_build(tiny_folder)
     rate=st.sampled_from([2.0, 10.0, 30.0]),
 )
 def test_the_clock_keeps_one_frame_per_tick_whatever_the_stamps_do(steps, rate):
-    """Stamps that wander back and forth (jitter, no restarts): kept frames fall in strictly increasing tick
-    intervals, and a dropped frame is either behind the last kept one or in an interval already served."""
+    """Stamps that wander back and forth (jitter, no restarts): kept frames take strictly increasing ticks, and
+    a dropped frame is either behind the last kept one or in an interval already served. A frame takes the tick
+    its stamp lies in, or the next where it lies up to ON_TICK_SHARE_OF_FRAME of a tick before it."""
     clock = StampClock(rate)
     stamps = EPOCH + np.cumsum(steps)
-    last_kept, last_interval = None, -1
+    last_kept, last_lowest, last_highest = None, -1, -1  # the ticks the last kept frame may have taken
     for stamp in stamps:
         t = clock.offer(int(stamp), 0)
         moment = (int(stamp) - int(stamps[0])) / 1e9
-        interval = math.floor((moment + 1e-6) * rate)
+        lowest = math.floor((moment + 1e-6) * rate)
+        highest = math.floor((moment + 1e-6) * rate + ON_TICK_SHARE_OF_FRAME)
         if t is not None:
-            assert interval > last_interval and t == pytest.approx(moment, abs=1e-6)
-            last_kept, last_interval = int(stamp), interval
+            assert highest > last_lowest and t == pytest.approx(moment, abs=1e-6)
+            last_kept, last_lowest, last_highest = int(stamp), lowest, highest
         else:
-            assert int(stamp) < last_kept or interval <= last_interval
+            assert int(stamp) < last_kept or lowest <= last_highest

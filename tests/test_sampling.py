@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cookstate.runtime.errors import UndecodableImage
-from cookstate.runtime.sampling import ArrivalTicks, Sampler, TickRule, UndecodableFrames
+from cookstate.runtime.sampling import CameraTicks, Sampler, StampClock, TickRule, UndecodableFrames
 from cookstate.runtime.sources import VideoSource
 
 CLOCKS = [Fraction(1, 1000), Fraction(1, 90_000), Fraction(1, 1_000_000), Fraction(1, 1_000_000_000)]
@@ -73,19 +73,26 @@ def test_a_files_clock_is_learnt_from_its_frame_times(unit):
     fps=st.sampled_from([5.0, 15.0, 25.0, 29.97, 30.0, 60.0]),
     frames_per_tick=st.integers(1, 6),
     jitter=st.lists(st.floats(-0.1, 0.1), min_size=2, max_size=80),
+    stamped_by=st.sampled_from(["arrival", "ros header"]),
 )
-def test_live_arrivals_keep_every_nth_frame_whatever_the_jitter(fps, frames_per_tick, jitter):
-    """A camera at a multiple of the rate: its frames arrive on the ticks, each a tenth of a frame early or
-    late (the machine's scheduling). The oracle: every n-th frame from the first, as the camera sent them;
-    a rule that let the jitter decide would take the next frame whenever the one on a tick came a hair early."""
-    interval = 1 / fps
-    arrivals = [1000.0 + (number + shift) * interval for number, shift in enumerate(jitter)]
-    rule, kept = ArrivalTicks(fps / frames_per_tick), []
-    for number, arrival in enumerate(arrivals):
-        rule.arrived(arrival)
-        if rule.keep(arrival - arrivals[0]):  # t = 0 is the first sample
-            kept.append(number)
-    assert kept == list(range(0, len(arrivals), frames_per_tick))
+def test_a_cameras_jittered_frames_keep_every_nth_frame(fps, frames_per_tick, jitter, stamped_by):
+    """A camera at a multiple of the rate: its frames come on the ticks, each a tenth of a frame early or late
+    (the machine's scheduling, as a live frame's arrival or a driver's header stamp has it). The oracle: every
+    n-th frame from the first, as the camera took them; a rule that let the jitter decide would take the next
+    frame whenever the one on a tick came a hair early."""
+    moments = [1000.0 + (number + shift) / fps for number, shift in enumerate(jitter)]
+    rate, kept = fps / frames_per_tick, []
+    if stamped_by == "arrival":  # a live source: t = 0 is the first sample
+        rule = CameraTicks(rate)
+        for number, moment in enumerate(moments):
+            rule.saw(moment)
+            if rule.keep(moment - moments[0]):
+                kept.append(number)
+    else:
+        clock = StampClock(rate)
+        stamps = [1_700_000_000_000_000_000 + round(moment * 1e9) for moment in moments]
+        kept = [number for number, stamp in enumerate(stamps) if clock.offer(stamp, 0) is not None]
+    assert kept == list(range(0, len(moments), frames_per_tick))
 
 
 def write_video(path, frames=100, fps=30, fourcc="MJPG"):
