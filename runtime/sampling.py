@@ -36,9 +36,10 @@ CONTAINER_CLOCKS_S = (1e-3, 1 / 90_000, 1e-6, 1e-9)
 ROS_STAMP_RESOLUTION_S = 1e-6
 MONOTONIC_RESOLUTION_S = 1e-9  # live frames, stamped with time.monotonic() when grabbed
 _ON_CLOCK = 1e-3  # a time within this fraction of a unit of a clock's tick lies on it (float seconds' rounding)
-# A camera's frame up to this share of its frame interval before a tick is on it (CameraTicks). Not a half:
-# at 25 fps and 10 Hz every other tick lies half-way between two frames, and stays off the edge too.
-ON_TICK_SHARE_OF_FRAME = 0.4
+# A camera's frame up to this share of its frame interval before a tick is on it (CameraTicks): far from the
+# offsets at which common rates put ticks between frames (halves: 25 fps at 10 Hz; fifths: 24 fps at 10 Hz),
+# and 10 ms of jitter at 30 fps.
+ON_TICK_SHARE_OF_FRAME = 0.3
 MOMENTS_KEPT = 16  # the camera's frame interval: the median of the intervals between its last 16 frames
 
 
