@@ -209,16 +209,16 @@ class VideoSource(FrameSource):
         self.paced = live  # a camera's frames come at its pace
         self.frames_read = 0
         self._closed = False
-        # a file's frame times are on its container's clock (learnt from them); a live frame's on its arrival
-        self._camera_ticks = CameraTicks(self.rate_hz) if live else None
-        ticks = self._camera_ticks or TickRule(self.rate_hz)
-        self._sampler = Sampler(ticks, UndecodableFrames(f"{'live source' if live else 'video'} {source}"))
         self._capture: cv2.VideoCapture | None = None
         self._grabber: _NewestFrame | None = None
-        if live:
+        if live:  # a live frame's time is its arrival
+            camera_ticks = CameraTicks(self.rate_hz)
+            self._sampler = Sampler(camera_ticks, UndecodableFrames(f"live source {source}"))
             self.timeout_counts_from = opening_began  # waiting for the open is waiting for frames
-            self._open_live(opening_began, open_timeout_s)
+            self._open_live(opening_began, open_timeout_s, camera_ticks)
             return
+        # a file's frame times are on its container's clock, learnt from them
+        self._sampler = Sampler(TickRule(self.rate_hz), UndecodableFrames(f"video {source}"))
         if not Path(str(source)).is_file():  # a camera index without live=True is a missing file too
             raise CookstateError(f"video {source} does not exist")
         self._open_capture(str(source))
@@ -237,19 +237,18 @@ class VideoSource(FrameSource):
         self.height = int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
         self._jpeg_packets = self.paced and self._hand_over_jpeg_packets()
 
-    def _open_live(self, began: float, timeout_s: float | None) -> None:
+    def _open_live(self, began: float, timeout_s: float | None, ticks: CameraTicks) -> None:
         """Opens a camera or stream in the grabber thread and waits for it: at most `timeout_s` (the run's
         --timeout), and no longer than a signal takes to come."""
         name = str(self.source)
         target: str | int = int(name) if name.isdigit() else name
         self.frame_count = None
-        assert self._camera_ticks is not None
         grabber = self._grabber = _NewestFrame(
             lambda: self._open_capture(target),
             self._grab,
             self._retrieve,
             self._sampler,
-            self._camera_ticks.saw,
+            ticks.saw,
             self._release_capture,
             str(self.source),
         )
