@@ -512,11 +512,15 @@ def encode_corpus(
     summary = CorpusSummary(backend="ray" if ray else "local")
     entries: dict[str, dict[str, Any]] = {}
     to_encode: list[tuple[Recording, Path]] = []
-    for recording, folder in pairs:
-        verdict, why = run_verdict(
+
+    def verdict_on(recording: Recording, folder: Path) -> tuple[str, str]:
+        return run_verdict(
             folder, text.model_id, settings.precision, recording.path, recording.topic,
             settings.regions, settings.rate_hz, settings.prompt_names, settings.window,
         )  # fmt: skip
+
+    for recording, folder in pairs:
+        verdict, why = verdict_on(recording, folder)
         said = {"reuse": "reused", "rescore": "rescored", "encode": "encoding"}[verdict]
         log(f"{folder.name} ({recording.path}): {said}: {why}")
         entry: dict[str, Any] = {"name": recording.name, "path": str(recording.path), "folder": str(folder)}
@@ -566,6 +570,11 @@ def encode_corpus(
         for recording, folder in to_encode:
             entry = entries[recording.name]
             ended: dict | None = results.get(recording.name)
+            if ended is None and verdict_on(recording, folder)[0] == "reuse":
+                # stored whole before the stop, though the stop came before we heard (a worker's message on
+                # its way, a Ray result written but not yet counted): it was to be encoded, so it is this run's
+                meta = read_run_meta(folder / "series.csv")
+                ended = {"status": "complete", "samples": meta.get("samples", 0), "seconds": None, "attempts": 1}
             if ended is None:  # never finished: stopped by Ctrl-C, or lost with its workers
                 mark_unfinished(folder, "interrupted" if lost is None else "error", lost)
                 status = "interrupted" if lost is None else "error"

@@ -306,6 +306,44 @@ def test_ctrl_c_stops_every_worker_and_leaves_no_run_the_cache_takes_for_complet
     assert "its run ended 'interrupted', not complete" in again.stderr
 
 
+@pytest.mark.parametrize("workers", [1, 2])
+def test_ctrl_c_after_a_run_is_stored_but_before_it_is_counted_lists_it_complete(tiny_folder, bags, tmp_path, workers):
+    """The stop comes between a run stored whole and the driver hearing of it (a worker's last message on its
+    way; in this process, the last progress report): corpus.json says what the folders say."""
+    out = tmp_path / "c"
+    stopped_with = []
+
+    def ctrl_c_once_a_run_is_stored(kind, facts):
+        if kind == "samples" and not stopped_with and _statuses_of(out).get(facts["name"]) == "complete":
+            stopped_with.append(facts["name"])
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        encode_corpus(
+            pairs_in(out, recordings_in([bags])),
+            _settings(tiny_folder),
+            workers=workers,
+            on_event=ctrl_c_once_a_run_is_stored,
+            record=out / "corpus.json",
+        )
+    assert stopped_with, "no run was stored before the encode ended"
+    record = {r["name"]: r for r in json.loads((out / "corpus.json").read_text())["recordings"]}
+    assert record[stopped_with[0]]["status"] == "complete" and record[stopped_with[0]]["samples"] > 0, record
+    on_disk = _statuses_of(out)
+    assert {name: entry["status"] for name, entry in record.items() if name in on_disk} == on_disk
+
+
+def _statuses_of(out: Path) -> dict[str, str]:
+    """Each stored run's status by its folder's name (a run's run.json is there from its start: "running")."""
+    found = {}
+    for path in out.glob("*/run.json"):
+        try:
+            found[path.parent.name] = json.loads(path.read_text())["status"]
+        except (OSError, ValueError, KeyError):  # being replaced as we read it
+            continue
+    return found
+
+
 def _encode_on_ray_until_a_run_is_stored(sources, model, out, address) -> subprocess.Popen:
     """`cookstate encode ... --ray ADDRESS` as a driver process of its own, once its first stored run arrived."""
     code = (
@@ -314,20 +352,9 @@ def _encode_on_ray_until_a_run_is_stored(sources, model, out, address) -> subpro
     )
     driver = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and "complete" not in _statuses(out):  # the first stored run arrived
+    while time.monotonic() < deadline and "complete" not in _statuses_of(out).values():  # the first stored run
         time.sleep(0.05)
     return driver
-
-
-def _statuses(out: Path) -> set[str]:
-    """The statuses of the run.json files under out (a run's is there from its start, saying "running")."""
-    found = set()
-    for path in out.glob("*/run.json"):
-        try:
-            found.add(json.loads(path.read_text())["status"])
-        except (OSError, ValueError, KeyError):  # being replaced as we read it
-            continue
-    return found
 
 
 def test_ctrl_c_on_ray_kills_every_actor_and_writes_nothing_partial(tiny_folder, long_bags, cluster, tmp_path):
