@@ -308,10 +308,10 @@ def test_the_debug_image_carries_the_input_header_and_shows_the_frame_on_a_large
 
 def test_control_calls_during_a_stream_answer_at_once_and_leave_the_robot_programs_parameters(ros, tiny_folder, images):
     """100 ~start/~reload calls while frames come at 30 Hz, a tracker streams ~region ROIs at 30 Hz and
-    ~debug_image is watched: 95 of them answer in < 50 ms and all in < 0.5 s (calls that waited for the frame
-    thread's encode or session build would be slow again and again; a shared 2-core machine may stall any one
-    call), nothing fails, the parameters end as the robot program last set them, and every tick is scored or
-    counted as dropped."""
+    ~debug_image is watched: each answers in < 50 ms, nothing fails, the parameters end as the robot
+    program last set them, and every tick is scored or counted as dropped. The proxies are persistent, as a
+    program that calls often keeps them: the time is the node's answer, not the master lookup and the new
+    connection that rospy makes for every call of a non-persistent proxy (roscore's, on a shared machine)."""
     node = Node(ros, tiny_folder, "--prompt", "melting:b", "--region", ENTIRE, "image:=/pot4/image", name="busy")
     debug = Inbox("/busy/debug_image", Image)
     publisher = rospy.Publisher("/pot4/image", Image, queue_size=10)
@@ -330,10 +330,12 @@ def test_control_calls_during_a_stream_answer_at_once_and_leave_the_robot_progra
 
     stream = threading.Thread(target=camera_and_tracker, daemon=True)
     stream.start()
-    start, reload = rospy.ServiceProxy("/busy/start", Trigger), rospy.ServiceProxy("/busy/reload", Trigger)
+    start = rospy.ServiceProxy("/busy/start", Trigger, persistent=True)
+    reload = rospy.ServiceProxy("/busy/reload", Trigger, persistent=True)
     took = []
     try:
         time.sleep(1.0)  # frames flowing, the debug image drawn
+        assert start().success and reload().success  # each proxy's connection made, untimed
         for call in range(100):
             service = start
             if call % 2:
@@ -350,14 +352,15 @@ def test_control_calls_during_a_stream_answer_at_once_and_leave_the_robot_progra
     finally:
         streaming.clear()
         stream.join()
+        start.close()
+        reload.close()
     time.sleep(0.5)  # the last frame scored
     stats = json.loads(rospy.ServiceProxy("/busy/stats", Trigger)().message)
     code, output = node.stop()
     assert code == 0 and "Traceback" not in output, output
     assert "[ERROR]" not in output and "skipped the frame" not in output, output
     assert rospy.get_param("/busy/regions") == regions and rospy.get_param("/busy/recognizers") == recognizers
-    took.sort()
-    assert took[94] < 0.05 and took[-1] < 0.5, took[-8:]
+    assert max(took) < 0.05, sorted(took)[-5:]
     assert stats["scored"] >= 30 and debug.messages, stats
     assert stats["ticks"] == stats["scored"] + sum(stats["dropped"].values()), stats
     debug.close()
