@@ -437,7 +437,8 @@ class Progress:
 @dataclass
 class CorpusSummary:
     """How an encode went: one entry per recording (name, path, folder, status, samples, seconds,
-    attempts, error, verdict: reused / rescored / encoded)."""
+    attempts, error, verdict: reused / rescored / encoded). seconds and attempts are None for a run stored
+    whole whose result the driver had not heard when it was stopped."""
 
     recordings: list[dict] = field(default_factory=list)
     seconds: float = 0.0
@@ -574,7 +575,7 @@ def encode_corpus(
                 # stored whole before the stop, though the stop came before we heard (a worker's message on
                 # its way, a Ray result written but not yet counted): it was to be encoded, so it is this run's
                 meta = read_run_meta(folder / "series.csv")
-                ended = {"status": "complete", "samples": meta.get("samples", 0), "seconds": None, "attempts": 1}
+                ended = {"status": "complete", "samples": meta.get("samples", 0), "seconds": None, "attempts": None}
             if ended is None:  # never finished: stopped by Ctrl-C, or lost with its workers
                 mark_unfinished(folder, "interrupted" if lost is None else "error", lost)
                 status = "interrupted" if lost is None else "error"

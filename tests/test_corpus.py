@@ -328,7 +328,9 @@ def test_ctrl_c_after_a_run_is_stored_but_before_it_is_counted_lists_it_complete
         )
     assert stopped_with, "no run was stored before the encode ended"
     record = {r["name"]: r for r in json.loads((out / "corpus.json").read_text())["recordings"]}
-    assert record[stopped_with[0]]["status"] == "complete" and record[stopped_with[0]]["samples"] > 0, record
+    entry = record[stopped_with[0]]
+    assert entry["status"] == "complete" and entry["samples"] > 0, record
+    assert entry["seconds"] is None and entry["attempts"] is None  # not heard: not made up
     on_disk = _statuses_of(out)
     assert {name: entry["status"] for name, entry in record.items() if name in on_disk} == on_disk
 
