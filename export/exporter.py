@@ -22,10 +22,20 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Sequence
 
+import cv2
 import numpy as np
 
+from cookstate.runtime.cpu import this_cpu
 from cookstate.runtime.errors import CookstateError
 from cookstate.runtime.files import sha256_file
+from cookstate.runtime.imageencoder import (
+    CHECK_EMBEDDINGS,
+    CHECK_FOLDER,
+    CHECK_IMAGES,
+    MIN_INT8_COSINE,
+    cosines_to,
+    preprocess_check_images,
+)
 from cookstate.runtime.manifest import FORMAT, RANDOM_WEIGHTS_WARNING, write_manifest
 from cookstate.runtime.preprocess import Preprocessor, Region
 from cookstate.runtime.prompts import ROLES, default_prompt_file, load_prompt_file, manifest_rows
@@ -409,11 +419,6 @@ def _export_tower(module, example: np.ndarray, path: Path, input_name: str, what
         ) from None
 
 
-def _onnx_run(path: Path, array: np.ndarray) -> np.ndarray:
-    session = make_session(path, threads=2)
-    return session.run(None, {session.get_inputs()[0].name: array})[0]
-
-
 def _check_parity(what: str, path: Path, torch_fn, inputs: np.ndarray) -> float:
     """Fails loudly unless ONNX matches torch on every input, fed in batches of 1, 2 and 3
     (an export can silently fix the batch axis at the example's size)."""
@@ -438,7 +443,12 @@ def _check_parity(what: str, path: Path, torch_fn, inputs: np.ndarray) -> float:
 
 
 # What the int8 encoder is; the manifest records it, so a cache made by another recipe can be told apart.
-INT8_RECIPE = "dynamic, QInt8 weights, MatMul/Gemm, a ViT's patch embedding as MatMul"
+# 7-bit signed weights per output channel (reduce_range): without VNNI, onnxruntime sums pairs of u8 x s8
+# products in 16 bits, and 8-bit weights saturate them (ViT-B-32 min cosine 0.93-0.95 to fp32 on an AVX2-only
+# EPYC); 7 bits cannot. Measured in one run per CPU, random ViT-B-32, min cosine over check images / CPU-ms
+# per 2 crops at 1 thread: AVX2-only EPYC 0.99973 / 120 (fp32 248; 8-bit weights 0.99195), AVX-512 VNNI EPYC
+# 0.99973 / 71 (fp32 239; 8-bit weights 0.99985 / 69). NOTES.md has both tables.
+INT8_RECIPE = "dynamic, QInt8 7-bit weights per channel (reduce_range), MatMul/Gemm, a ViT's patch embedding as MatMul"
 
 
 def patch_embedding_as_matmul(model) -> bool:
@@ -520,13 +530,19 @@ def quantize_int8(fp32_path: Path, int8_path: Path) -> bool:
     source = int8_path.with_name(int8_path.name + ".in.onnx")
     onnx.save(model, str(source))
     del model
-    # MatMul/Gemm only, signed weights: int8 convolutions and unsigned weights are slower on CPUs here.
+    # MatMul/Gemm only, signed weights: int8 convolutions and unsigned weights are slower on CPUs here;
+    # reduce_range per channel: accurate without VNNI too (INT8_RECIPE)
     root = logging.getLogger()
     level = root.level
     root.setLevel(logging.ERROR)  # it advises pre-processing on the root logger; measured unnecessary here
     try:
         quantize_dynamic(
-            str(source), str(int8_path), op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8
+            str(source),
+            str(int8_path),
+            op_types_to_quantize=["MatMul", "Gemm"],
+            weight_type=QuantType.QInt8,
+            per_channel=True,
+            reduce_range=True,
         )
     finally:
         root.setLevel(level)
@@ -586,7 +602,6 @@ INT8_BY_FAMILY = {
         "0.9999; static QDQ per-channel 240 / 312",
     ),
 }
-MIN_INT8_COSINE = 0.999  # below it the int8 encoder is the fp32 graph, with the measured cosine as the reason
 
 
 def tokenizer_name(open_clip, model_name: str) -> str:
@@ -650,10 +665,23 @@ def _count_ops(path: Path, op_type: str) -> int:
     return sum(1 for node in onnx.load(str(path), load_external_data=False).graph.node if node.op_type == op_type)
 
 
-def _int8_encoder(work: Path, inputs: np.ndarray, model_name: str, family: str, log) -> dict:
-    """The manifest entry of the int8 image encoder, made by the family's recipe (INT8_BY_FAMILY). Where int8
-    is not worth it (measured slower, or below MIN_INT8_COSINE here) the entry names the fp32 graph and says
-    why, so `--int8` on the robot is never slower than fp32; the log says so too."""
+def square_check_images(frames: Sequence[np.ndarray], size: int) -> np.ndarray:
+    """The check images the model folder keeps for the runtime's int8 check: each frame's centre square at the
+    model's input size, uint8 BGR (150 KB each at 224 px)."""
+    squares = []
+    for frame in frames:
+        side = min(frame.shape[:2])
+        top, left = (frame.shape[0] - side) // 2, (frame.shape[1] - side) // 2
+        square = frame[top : top + side, left : left + side]
+        squares.append(cv2.resize(square, (size, size), interpolation=cv2.INTER_AREA))
+    return np.stack(squares)
+
+
+def _int8_encoder(work: Path, images: np.ndarray, preprocessor, model_name: str, family: str, log) -> dict:
+    """The manifest entry of the int8 image encoder, made by the family's recipe (INT8_BY_FAMILY), with the check
+    images and their fp32 embeddings the runtime checks it with on its own CPU (imageencoder.py). Where int8 is
+    not worth it (measured slower, or below MIN_INT8_COSINE on this CPU too) the entry names the fp32 graph and
+    says why, so `--int8` on the robot is never slower than fp32; the log says so too."""
     recipe, measured = INT8_BY_FAMILY.get(
         family, ("dynamic", f"the {family} family was not measured here; dynamic int8 of MatMul/Gemm is kept")
     )
@@ -675,17 +703,26 @@ def _int8_encoder(work: Path, inputs: np.ndarray, model_name: str, family: str, 
 
     if recipe == "fp32":
         return as_fp32(measured)
-    log("quantising the image tower to int8 (dynamic, signed, MatMul/Gemm weights) ...")
+    log("quantising the image tower to int8 (dynamic, signed 7-bit weights per channel, MatMul/Gemm) ...")
     patched = quantize_int8(work / IMAGE_FP32, work / IMAGE_INT8)
-    fp32 = _onnx_run(work / IMAGE_FP32, inputs)
-    int8 = _onnx_run(work / IMAGE_INT8, inputs)
-    cosine = float(np.min(np.sum(fp32 * int8, axis=1) / np.linalg.norm(int8, axis=1)))
-    log(f"  int8 vs fp32 embedding cosine (min over check images): {cosine:.5f}")
+    inputs = preprocess_check_images(images, preprocessor)
+    fp32_session = make_session(work / IMAGE_FP32, threads=2)
+    name = fp32_session.get_inputs()[0].name
+    expected = np.concatenate([fp32_session.run(None, {name: inputs[i : i + 1]})[0] for i in range(len(inputs))])
+    del fp32_session
+    cosine = float(np.min(cosines_to(make_session(work / IMAGE_INT8, threads=2), inputs, expected)))
+    cpu = this_cpu().describe()
+    log(f"  int8 vs fp32 embedding cosine (min over {len(images)} check images, on {cpu}): {cosine:.5f}")
     if cosine < MIN_INT8_COSINE:
         (work / IMAGE_INT8).unlink()
         return as_fp32(
-            f"dynamic int8 reached cosine {cosine:.5f} < {MIN_INT8_COSINE} to fp32 on the check images", cosine
+            f"dynamic int8 reached cosine {cosine:.5f} < {MIN_INT8_COSINE} to fp32 on the check images on {cpu} "
+            f"({this_cpu().int8_note()})",
+            cosine,
         )
+    (work / CHECK_FOLDER).mkdir()
+    np.save(work / CHECK_IMAGES, images)
+    np.save(work / CHECK_EMBEDDINGS, expected.astype(np.float32))
     convolutions = _count_ops(work / IMAGE_INT8, "Conv")
     if convolutions:
         log(
@@ -698,6 +735,9 @@ def _int8_encoder(work: Path, inputs: np.ndarray, model_name: str, family: str, 
         "quantized": True,
         "family": family,
         "min_cosine_vs_fp32": cosine,
+        "checked_on_cpu": cpu,
+        # the runtime checks the graph again on its own CPU with these (imageencoder.py)
+        "check": {"images": CHECK_IMAGES, "fp32_embeddings": CHECK_EMBEDDINGS, "min_cosine": MIN_INT8_COSINE},
         "recipe": INT8_RECIPE,
         "patch_embedding_int8": patched,
         "fp32_convolutions": convolutions,
@@ -803,7 +843,8 @@ def export_model(
         }
 
         if quantize == "int8":
-            image_encoders["int8"] = _int8_encoder(work, inputs, model_name, family, log)
+            squares = square_check_images(frames, facts["size"][0])
+            image_encoders["int8"] = _int8_encoder(work, squares, preprocessor, model_name, family, log)
 
         sentences = [
             getattr(pair, role) for styles in prompt_sets.values() for pair in styles.values() for role in ROLES

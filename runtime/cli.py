@@ -70,7 +70,9 @@ def _regions(texts) -> list:
 def _model(args):
     from .model import Model
 
-    return Model(args.model_dir, precision="int8" if args.int8 else "fp32", threads=args.threads)
+    return Model(
+        args.model_dir, precision="int8" if args.int8 else "fp32", threads=args.threads, require_int8=args.require_int8
+    )
 
 
 def _prompts(args, model) -> list:
@@ -85,7 +87,17 @@ def _prompts(args, model) -> list:
 def _add_model_args(p, prompts: bool = True) -> None:
     from .limits import DEFAULT_THREADS
 
-    p.add_argument("--int8", action="store_true", help="use the int8 image encoder (export with --quantize int8)")
+    p.add_argument(
+        "--int8",
+        action="store_true",
+        help="use the int8 image encoder (export with --quantize int8); it is checked on this CPU first, and the "
+        "fp32 graph runs, with a warning, where int8 is not accurate here",
+    )
+    p.add_argument(
+        "--require-int8",
+        action="store_true",
+        help="with --int8: refuse to run, rather than fall back to fp32, where int8 is not accurate on this CPU",
+    )
     p.add_argument(
         "--threads",
         type=THREADS,
@@ -477,7 +489,8 @@ def _encode_plan(args):
         model_dir = args.model or plan.model_dir
         if model_dir is None:
             raise CookstateError(f"{args.plan} names no model; pass --model MODEL_DIR")
-        return plan_recordings(plan, args.out), encode_settings(plan, model_dir, precision, args.threads)
+        settings = encode_settings(plan, model_dir, precision, args.threads, args.require_int8)
+        return plan_recordings(plan, args.out), settings
     if not args.sources:
         raise CookstateError("encode needs SOURCES (videos, bags, folders of them, globs) or --plan PLAN.toml")
     if args.model is None:
@@ -492,7 +505,7 @@ def _encode_plan(args):
         raise CookstateError("encode needs --prompt CHANGE:STYLE (or --positive/--negative)")
     settings = EncodeSettings(
         str(args.model), precision, args.threads, tuple(_regions(args.region)), tuple(prompts),
-        args.rate or DEFAULT_RATE_HZ, args.window,
+        args.rate or DEFAULT_RATE_HZ, args.window, args.require_int8,
     )  # fmt: skip
     return pairs_in(args.out, recordings_in(args.sources, args.topic)), settings
 
@@ -534,6 +547,7 @@ def cmd_evaluate(args) -> int:
             args.out,
             precision="int8" if args.int8 else "fp32",
             threads=args.threads,
+            require_int8=args.require_int8,
             progress=sys.stderr.isatty(),
             log=lambda m: print(m, file=sys.stderr),
             workers=args.workers,

@@ -73,6 +73,7 @@ class EncodeSettings:
     prompts: tuple[str | PromptPair, ...] = ()
     rate_hz: float = DEFAULT_RATE_HZ
     window: int = DEFAULT_WINDOW
+    require_int8: bool = False  # refuse, rather than run fp32, where int8 is not accurate on a worker's CPU
 
     @property
     def prompt_names(self) -> list[str]:
@@ -157,7 +158,12 @@ def encode_recording(
     from .sources import open_source
 
     started = time.perf_counter()
-    result = {"name": recording.name, "path": str(recording.path), "pid": os.getpid()}
+    result = {
+        "name": recording.name,
+        "path": str(recording.path),
+        "pid": os.getpid(),
+        "encoder": model.encoder_record(),
+    }
     try:
         with open_source(recording.path, settings.rate_hz, topic=recording.topic) as source:
             report("started", {"expected": source.expected_samples(), "pid": os.getpid()})
@@ -177,7 +183,12 @@ def encode_recording(
 def load_model(settings: EncodeSettings, folder: str | Path | None = None):
     from .model import Model
 
-    return Model(folder or settings.model_dir, precision=settings.precision, threads=settings.threads)
+    return Model(
+        folder or settings.model_dir,
+        precision=settings.precision,
+        threads=settings.threads,
+        require_int8=settings.require_int8,
+    )
 
 
 def share_cores(threads: int | str) -> None:
@@ -462,6 +473,8 @@ class CorpusSummary:
         widths = [max(len(str(h)), len(str(c))) for h, c in zip(header, row)]
         lines = ["  ".join(str(c).ljust(w) for c, w in zip(cells, widths)) for cells in (header, row)]
         lines += [f"failed: {r['name']} ({r['path']}): {r['status']}: {r.get('error')}" for r in self.failed]
+        ran = {(e["precision"], e["reason"], e["cpu"]): None for r in self.recordings if (e := r.get("encoder"))}
+        lines += [f"encoder: {precision} on {cpu}: {reason}" for precision, reason, cpu in ran]
         return "\n".join(lines)
 
     def to_json(self) -> dict:

@@ -311,12 +311,21 @@ def plan_recordings(plan: EvaluationPlan, out_dir: str | Path) -> list:
     return [(Recording(name, video.path, video.topic), Path(out_dir) / name) for name, video in videos]
 
 
-def encode_settings(plan: EvaluationPlan, model_dir: str | Path, precision: str, threads: int | str):
+def encode_settings(
+    plan: EvaluationPlan, model_dir: str | Path, precision: str, threads: int | str, require_int8: bool = False
+):
     """What a plan's recordings are encoded with."""
     from .corpus import EncodeSettings
 
     return EncodeSettings(
-        str(model_dir), precision, threads, tuple(plan.regions), tuple(plan.prompts), plan.rate_hz, plan.window
+        str(model_dir),
+        precision,
+        threads,
+        tuple(plan.regions),
+        tuple(plan.prompts),
+        plan.rate_hz,
+        plan.window,
+        require_int8,
     )
 
 
@@ -330,6 +339,7 @@ def evaluate(
     log=print,
     workers: int | None = None,
     ray: str | None = None,
+    require_int8: bool = False,
 ) -> list[dict]:
     """Select the best prompt per region on the reference, calibrate, detect on every unknown video.
 
@@ -347,7 +357,7 @@ def evaluate(
     loaded = model if isinstance(model, Model) else None
     text = loaded.text if loaded is not None else TextSide.open(model, threads)
     precision = loaded.precision if loaded is not None else precision
-    settings = encode_settings(plan, text.folder, precision, threads)
+    settings = encode_settings(plan, text.folder, precision, threads, require_int8)
     summary = encode_corpus(
         plan_recordings(plan, out_dir),
         settings,

@@ -111,7 +111,12 @@ def check_manifest(path: Path, manifest: dict[str, Any]) -> None:
     if not encoders:
         raise CookstateError(f"{key('image_encoder')} names no encoder")
     for precision in encoders:
-        read(read(encoders, f"image_encoder.{precision}", check_dict), f"image_encoder.{precision}.file", file_name)
+        entry = read(encoders, f"image_encoder.{precision}", check_dict)
+        read(entry, f"image_encoder.{precision}.file", file_name)
+        if "check" in entry:  # an int8 graph's check images and their fp32 embeddings (imageencoder.py)
+            check = read(entry, f"image_encoder.{precision}.check", check_dict)
+            for name in ("images", "fp32_embeddings"):
+                read(check, f"image_encoder.{precision}.check.{name}", file_name)
 
     if "text_note" in manifest:  # why there is no text tower (SigLIP: a tokenizer the runtime lacks); embed shows it
         read(manifest, "text_note", check_str)

@@ -15,11 +15,12 @@ import numpy as np
 
 from .errors import CookstateError
 from .files import check_int
+from .imageencoder import open_image_encoder
 from .manifest import read_manifest, verify_files
 from .preprocess import Preprocessor, Region, full_region
 from .prompts import PromptPair
 from .sampling import check_rate
-from .session import DEFAULT_THREADS, EncoderSession, Pace, ThreadSwitch, check_threads
+from .session import DEFAULT_THREADS, Pace, ThreadSwitch, check_threads
 from .textside import FrameScores, TextSide, degree_of_change  # noqa: F401 (degree_of_change: public here too)
 
 PRECISIONS = ("fp32", "int8")
@@ -28,21 +29,27 @@ PRECISIONS = ("fp32", "int8")
 class Model:
     """An exported model folder, verified and ready to score frames; load once, call per frame."""
 
-    def __init__(self, folder: str | Path, precision: str = "fp32", threads: int | str = DEFAULT_THREADS):
+    def __init__(
+        self,
+        folder: str | Path,
+        precision: str = "fp32",
+        threads: int | str = DEFAULT_THREADS,
+        require_int8: bool = False,
+    ):
+        """`precision` is what is asked for (the key stored runs are reused by); `encoder_record()` says what
+        runs. An int8 encoder is checked on this CPU first (imageencoder.py): where it is not accurate here,
+        the fp32 graph runs, with one warning, or `require_int8` refuses."""
         check_threads(threads)  # before the files are hashed, so a bad value costs nothing
         self.folder = Path(folder)
         self.manifest = read_manifest(self.folder)
         if precision not in PRECISIONS:
             raise CookstateError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-        encoders = self.manifest["image_encoder"]
-        if precision not in encoders:
+        if precision not in self.manifest["image_encoder"]:
             raise CookstateError(
                 f"{self.folder} has no {precision} image encoder; export with --quantize int8 to add one"
             )
         self.precision = precision
-        encoder_file = encoders[precision]["file"]
-        prompt_files = [entry["file"] for entry in self.manifest["prompt_sets"].values()]
-        verify_files(self.folder, self.manifest, [encoder_file, *prompt_files])
+        verify_files(self.folder, self.manifest, [entry["file"] for entry in self.manifest["prompt_sets"].values()])
         self.text = TextSide(self.folder, self.manifest, lambda: self.threads)
         self.model_id = self.text.model_id
         self.logit_scale = self.text.logit_scale
@@ -50,8 +57,14 @@ class Model:
         self.preprocess = Preprocessor(self.manifest["preprocess"])
         side = self.preprocess.size  # "auto" times this probe, one crop's shape, at start-up
         probe = np.random.default_rng(0).standard_normal((1, 3, side, side)).astype(np.float32)
-        self._encoder = EncoderSession(self.folder / encoder_file, threads, probe)
+        self._encoder, self.encoder = open_image_encoder(
+            self.folder, self.manifest, precision, threads, probe, self.preprocess, require_int8
+        )
         self._encoding = threading.Lock()  # see encode()
+
+    def encoder_record(self) -> dict:
+        """The image encoder that runs (precision, file), what was asked for, and why: run.json's "encoder"."""
+        return self.encoder.record()
 
     # -- threads ---------------------------------------------------------------------------------
     @property

@@ -168,7 +168,8 @@ def _run_meta(model: Model, source: FrameSource, watch: Watcher, window: int, st
         "model_dir": str(model.folder.absolute()),  # calibrate may run from another directory
         "model": model.model_id,
         "model_name": model.manifest["model"],
-        "precision": model.precision,
+        "precision": model.precision,  # what was asked for: the key a stored run is reused by
+        "encoder": model.encoder_record(),  # what ran: int8 only where it was accurate on this CPU
         **model.thread_record(),  # what --threads auto chose and why (updated at the end: it may switch)
         "thread_setting": model.thread_setting,
         "semantic": model.semantic,

@@ -7,13 +7,19 @@ a tiny config); they prove machinery and numerics, never recognition.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+
+# The user cache folder (int8 verdicts per model and CPU) of this test session, for every process it starts:
+# never the home folder's, and empty at the start, so each session checks int8 on its own CPU again.
+os.environ["COOKSTATE_CACHE_DIR"] = tempfile.mkdtemp(prefix="cookstate-test-cache-")
 
 TINY_CONFIG = {
     "embed_dim": 64,

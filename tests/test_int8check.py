@@ -1,0 +1,213 @@
+"""The int8 image encoder is checked on the CPU that runs it (imageencoder.py): accurate here, it runs and says
+so; inaccurate (a graph made wrong on purpose stands in for a CPU without VNNI), it warns once and runs fp32,
+or refuses with --require-int8; every record says which encoder ran. Nothing here assumes which CPU this is:
+the tests that depend on it read the CPU's features and say which case they check."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import cli, make_video, run_torch_free
+
+from cookstate.runtime.cpu import read_cpuinfo, this_cpu
+from cookstate.runtime.errors import CookstateError
+from cookstate.runtime.files import sha256_file
+from cookstate.runtime.imageencoder import CHECK_IMAGES, MIN_INT8_COSINE
+from cookstate.runtime.manifest import read_manifest, write_manifest
+from cookstate.runtime.model import Model
+from cookstate.runtime.preprocess import Region
+
+
+def _rewrite(folder: Path, name: str, data: bytes | None = None) -> None:
+    """Replace a model file (or keep it) and record its new sha256, as an export that made it would."""
+    if data is not None:
+        (folder / name).write_bytes(data)
+    manifest = read_manifest(folder)
+    manifest["files"][name] = sha256_file(folder / name)
+    write_manifest(folder, manifest)
+
+
+def _wrong_scales(folder: Path, seed: int = 0) -> None:
+    """The int8 graph with each weight scale multiplied by a random factor of 0.2-5: a graph as wrong as int8
+    saturating on a CPU without VNNI, on any CPU."""
+    import onnx
+    from onnx import numpy_helper
+
+    path = folder / "image_encoder.int8.onnx"
+    model = onnx.load(str(path))
+    rng = np.random.default_rng(seed)
+    changed = 0
+    for tensor in model.graph.initializer:
+        if tensor.name.endswith("_scale") and tensor.data_type == onnx.TensorProto.FLOAT:
+            value = numpy_helper.to_array(tensor)
+            factors = np.exp(rng.uniform(np.log(0.2), np.log(5.0), value.shape)).astype(np.float32)
+            tensor.CopyFrom(numpy_helper.from_array(value * factors, tensor.name))
+            changed += 1
+    assert changed >= 4, "the int8 graph has no weight scales to spoil"
+    onnx.save(model, str(path))
+    _rewrite(folder, path.name)
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch) -> Path:
+    """A cache folder of this test's own, here and in the processes it starts."""
+    folder = tmp_path / "cache"
+    monkeypatch.setenv("COOKSTATE_CACHE_DIR", str(folder))
+    return folder
+
+
+def test_the_cpu_is_described_by_its_vector_features():
+    avx2_only = read_cpuinfo("model name\t: AMD EPYC 7B12\nflags\t\t: fpu sse4_2 avx avx2 fma f16c\n", 2)
+    assert avx2_only.describe() == "AMD EPYC 7B12, 2 cores: AVX2, FMA; no AVX-512, no VNNI, no AMX"
+    assert not avx2_only.has_int8_dot_product and "16 bits" in avx2_only.int8_note()
+    xeon = read_cpuinfo("model name: Xeon\nflags: avx2 fma avx512f avx512_vnni amx_int8 amx_tile\n", 2)
+    assert xeon.describe() == "Xeon, 2 cores: AVX2, FMA, AVX-512, AVX-512 VNNI, AMX" and xeon.has_int8_dot_product
+    assert xeon.fingerprint() != avx2_only.fingerprint()
+    here = this_cpu()
+    print(f"this CPU: {here.describe()}")  # the case the other tests check
+    assert here.cores >= 1 and here.model
+
+
+def test_an_accurate_int8_encoder_is_checked_here_once_then_its_cached_verdict_is_used(tiny_folder, cache):
+    first = Model(tiny_folder, precision="int8", threads=1).encoder_record()
+    assert first["precision"] == "int8" and first["requested"] == "int8" and first["checked"] == "here"
+    assert first["min_cosine_vs_fp32"] >= MIN_INT8_COSINE and this_cpu().describe() in first["reason"]
+    assert len(list((cache / "int8-verdicts").glob("*.json"))) == 1
+    second = Model(tiny_folder, precision="int8", threads=1).encoder_record()
+    assert second["checked"] == "cached" and second["min_cosine_vs_fp32"] == first["min_cosine_vs_fp32"]
+    # a damaged verdict is measured again, not trusted
+    next((cache / "int8-verdicts").glob("*.json")).write_text("{not json")
+    assert Model(tiny_folder, precision="int8", threads=1).encoder_record()["checked"] == "here"
+    # fp32 asked for: nothing checked
+    assert Model(tiny_folder, precision="fp32", threads=1).encoder_record()["precision"] == "fp32"
+
+
+def test_an_unwritable_cache_folder_only_costs_the_check_at_each_start(tiny_folder, tmp_path, monkeypatch):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("COOKSTATE_CACHE_DIR", str(blocker / "cache"))
+    for _ in range(2):
+        assert Model(tiny_folder, precision="int8", threads=1).encoder_record()["checked"] == "here"
+
+
+def test_vitb32_int8_matches_fp32_on_real_photographs_checked_at_run_time(vitb32_folder, photos, cache):
+    """Done when: on real frames, int8 matches fp32 to >= 0.999, checked at run time, on whichever CPU this is."""
+    cpu = this_cpu()
+    print(f"checking ViT-B-32 int8 on {cpu.describe()} ({cpu.int8_note()})")
+    manifest = json.loads((vitb32_folder / "manifest.json").read_text())
+    assert manifest["image_encoder"]["int8"]["quantized"] is True  # a real int8 graph, not fp32 under its name
+    int8 = Model(vitb32_folder, precision="int8", threads=1)
+    record = int8.encoder_record()
+    assert record["precision"] == "int8" and record["min_cosine_vs_fp32"] >= MIN_INT8_COSINE, record
+    images = np.load(vitb32_folder / CHECK_IMAGES)
+    assert len(images) == len(photos) + 4  # the photographs passed with --check-image, and 4 synthetic ones
+    fp32 = Model(vitb32_folder, precision="fp32", threads=1)
+    for photo in photos:
+        frame = cv2.imread(str(photo))
+        region = [Region("pot", 10, 20, frame.shape[1] - 30, frame.shape[0] - 40)]
+        assert float(int8.encode(frame, region)[0] @ fp32.encode(frame, region)[0]) >= MIN_INT8_COSINE, photo.name
+
+
+def test_an_inaccurate_int8_encoder_warns_once_runs_fp32_and_run_json_says_so(
+    tiny_folder, copy_folder, tmp_path, cache
+):
+    """Done when: a folder whose int8 graph is inaccurate on this CPU warns once and runs fp32, and run.json says so."""
+    folder = copy_folder(tiny_folder)
+    _wrong_scales(folder)
+    video = make_video(tmp_path / "pot.avi", seconds=1.0, size=(96, 80))
+    args = ["--region", "pot=8,8,80,64", "--prompt", "melting:b", "--threads", "1"]
+    int8_run = cli("run", folder, video, *args, "--int8", "--out", tmp_path / "int8", torch_free=True)
+    assert int8_run.returncode == 0, int8_run.stderr
+    warnings = [line for line in int8_run.stderr.splitlines() if "int8 image encoder" in line]
+    assert len(warnings) == 1 and "WARNING" in warnings[0] and "fp32 graph instead" in warnings[0], int8_run.stderr
+    assert this_cpu().describe() in warnings[0]
+    meta = json.loads((tmp_path / "int8" / "run.json").read_text())
+    assert meta["precision"] == "int8"  # what was asked for ...
+    encoder = meta["encoder"]  # ... and what ran, and why
+    assert encoder["precision"] == "fp32" and encoder["file"] == "image_encoder.onnx"
+    assert encoder["min_cosine_vs_fp32"] < MIN_INT8_COSINE and "below the gate" in encoder["reason"]
+    # what ran is the fp32 graph: the same series as an fp32 run
+    fp32_run = cli("run", folder, video, *args, "--out", tmp_path / "fp32", torch_free=True)
+    assert fp32_run.returncode == 0, fp32_run.stderr
+    assert (tmp_path / "int8" / "series.csv").read_bytes() == (tmp_path / "fp32" / "series.csv").read_bytes()
+    # the next start takes the cached verdict, and says so again (once)
+    still = tmp_path / "pot.png"
+    cv2.imwrite(str(still), np.full((80, 96, 3), 120, np.uint8))
+    again = cli("score", folder, still, "--prompt", "melting:b", "--int8", "--json", torch_free=True)
+    assert again.returncode == 0, again.stderr
+    assert sum("int8 image encoder" in line for line in again.stderr.splitlines()) == 1
+
+
+def test_require_int8_refuses_an_int8_encoder_that_is_inaccurate_here(tiny_folder, copy_folder, tmp_path, cache):
+    folder = copy_folder(tiny_folder)
+    _wrong_scales(folder, seed=1)
+    still = tmp_path / "pot.png"
+    cv2.imwrite(str(still), np.full((80, 96, 3), 120, np.uint8))
+    result = cli("score", folder, still, "--prompt", "melting:b", "--int8", "--require-int8", torch_free=True)
+    assert result.returncode != 0
+    assert "--require-int8 refuses" in result.stderr and str(folder) in result.stderr
+    assert "Traceback" not in result.stderr
+    with pytest.raises(CookstateError, match="reaches cosine"):
+        Model(folder, precision="int8", require_int8=True)
+
+
+def test_an_int8_entry_that_is_the_fp32_graph_runs_fp32_and_says_why(tiny_folder, copy_folder, cache):
+    folder = copy_folder(tiny_folder)
+    manifest = read_manifest(folder)
+    manifest["image_encoder"]["int8"] = {
+        "file": "image_encoder.onnx",
+        "input": "image",
+        "quantized": False,
+        "reason": "int8 measured no gain on this family",
+    }
+    write_manifest(folder, manifest)
+    record = Model(folder, precision="int8", threads=1).encoder_record()
+    assert record["precision"] == "fp32" and record["requested"] == "int8"
+    assert "int8 measured no gain on this family" in record["reason"]
+    with pytest.raises(CookstateError, match="--require-int8"):
+        Model(folder, precision="int8", require_int8=True)
+
+
+def test_an_older_export_without_check_images_runs_int8_unchecked_and_says_so(tiny_folder, copy_folder, cache):
+    folder = copy_folder(tiny_folder)
+    manifest = read_manifest(folder)
+    del manifest["image_encoder"]["int8"]["check"]
+    write_manifest(folder, manifest)
+    shutil.rmtree(folder / "int8_check")
+    result = run_torch_free(
+        f"from cookstate.runtime.model import Model; import json\n"
+        f"print(json.dumps(Model({str(folder)!r}, precision='int8', threads=1).encoder_record()))"
+    )
+    assert result.returncode == 0, result.stderr
+    record = json.loads(result.stdout)
+    assert record["precision"] == "int8" and record["checked"] is None and "not checked" in record["reason"]
+    assert "export it again" in result.stderr
+
+
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        ("shape", "must hold uint8 images of shape"),
+        ("not-npy", "cannot read"),
+        ("edited", "does not match its sha256"),
+    ],
+)
+def test_damaged_check_images_are_refused_naming_the_file(tiny_folder, copy_folder, cache, damage, message):
+    folder = copy_folder(tiny_folder)
+    path = folder / CHECK_IMAGES
+    if damage == "shape":
+        buffer = path.with_suffix(".tmp.npy")
+        np.save(buffer, np.zeros((2, 5, 5, 3), np.uint8))
+        _rewrite(folder, CHECK_IMAGES, buffer.read_bytes())
+    elif damage == "not-npy":
+        _rewrite(folder, CHECK_IMAGES, b"these are not images")
+    else:
+        path.write_bytes(path.read_bytes()[:-10] + bytes(10))
+    with pytest.raises(CookstateError, match=message) as error:
+        Model(folder, precision="int8", threads=1)
+    assert str(path) in str(error.value)
