@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import re
 import shutil
 import tempfile
 import time
@@ -34,7 +35,8 @@ from typing import Callable
 
 from .corpus import EncodeSettings, Recording, encode_recording, load_model, lost_result, share_cores
 from .errors import CookstateError
-from .files import atomic_write_bytes
+from .files import atomic_write_bytes, sha256_file
+from .imageencoder import check_files
 from .prompts import PromptPair
 from .seriesfile import RUN_META, SERIES
 from .storedrun import EMBEDDINGS
@@ -73,10 +75,7 @@ def model_files(settings: EncodeSettings) -> dict[str, bytes]:
 
     folder = Path(settings.model_dir)
     manifest = read_manifest(folder)
-    skipped = {e["file"] for p, e in manifest["image_encoder"].items() if p != settings.precision}
-    if manifest.get("text_encoder") and not any(isinstance(p, PromptPair) for p in settings.prompts):
-        skipped.add(manifest["text_encoder"]["file"])
-    names = [MANIFEST, *(n for n in manifest["files"] if n not in skipped)]
+    names = [MANIFEST, *(n for n in manifest["files"] if n in needed_files(manifest, settings))]
     files = {}
     for name in names:
         try:
@@ -86,14 +85,37 @@ def model_files(settings: EncodeSettings) -> dict[str, bytes]:
     return files
 
 
+def needed_files(manifest: dict, settings: EncodeSettings) -> set[str]:
+    """The model folder's files an encode at `settings` may open: the prompt sets, the text tower where ad-hoc
+    sentences are scored, and the image encoder at its precision, which for int8 is the int8 graph, its check
+    files and the fp32 graph (what runs where int8 is not accurate on the worker's CPU, and what an int8
+    entry names where int8 was not worth it)."""
+    encoders = manifest["image_encoder"]
+    wanted = {encoders[settings.precision]["file"]}
+    if settings.precision == "int8":
+        wanted |= set(check_files(encoders["int8"])) | ({encoders["fp32"]["file"]} if "fp32" in encoders else set())
+    wanted |= {entry["file"] for entry in manifest["prompt_sets"].values()}
+    if manifest.get("text_encoder") and any(isinstance(p, PromptPair) for p in settings.prompts):
+        wanted.add(manifest["text_encoder"]["file"])
+    return wanted
+
+
 def materialise(files: dict[str, bytes]) -> Path:
     """The model files in a folder of this node's temp directory named by their content (made once per
-    node; a folder made by another actor is taken as it is: Model checks every sha256 when it loads)."""
+    node). A folder already there (another actor's) is used only where every file matches the bytes shipped;
+    one that does not (a file changed or cut off since) is made again."""
     digest = hashlib.sha256()
     for name in sorted(files):
         digest.update(name.encode() + b"\0" + hashlib.sha256(files[name]).digest())
     root = Path(tempfile.gettempdir()) / "cookstate-ray-models"
     folder = root / digest.hexdigest()[:32]
+    if folder.is_dir() and not _holds(folder, files):
+        stale = folder.with_name(f".stale-{folder.name}-{os.getpid()}")
+        try:
+            os.rename(folder, stale)
+        except OSError:  # another actor moved it first
+            pass
+        shutil.rmtree(stale, ignore_errors=True)
     if not folder.is_dir():
         root.mkdir(parents=True, exist_ok=True)
         scratch = Path(tempfile.mkdtemp(prefix=".incoming-", dir=root))
@@ -107,19 +129,40 @@ def materialise(files: dict[str, bytes]) -> Path:
     return folder
 
 
+def _last_line(exc: BaseException) -> str:
+    """The last line of a Ray error, without its terminal colour codes."""
+    lines = [line for line in re.sub(r"\x1b\[[0-9;]*m", "", str(exc)).splitlines() if line.strip()]
+    return lines[-1].strip() if lines else type(exc).__name__
+
+
+def _holds(folder: Path, files: dict[str, bytes]) -> bool:
+    """Every file of `files` is in `folder` with these bytes (by sha256)."""
+    for name, data in files.items():
+        try:
+            if sha256_file(folder / name) != hashlib.sha256(data).hexdigest():
+                return False
+        except OSError:
+            return False
+    return True
+
+
 class _RecordingEncoder:
     """A Ray actor: one model loaded from the shipped files, encoding one recording per call."""
 
     def __init__(self, settings: EncodeSettings, files: dict[str, bytes], board):
         self.settings, self.board = settings, board
         share_cores(settings.threads)
-        self.model = load_model(settings, materialise(files))
+        self.model, self.error = None, None
+        try:
+            self.model = load_model(settings, materialise(files))
+        except Exception as exc:  # said by ready() in one line, not as Ray's traceback of a failed actor
+            self.error = str(exc) if isinstance(exc, CookstateError) else f"{type(exc).__name__}: {exc}"
 
     def ready(self) -> dict:
         import socket
 
-        return {"pid": os.getpid(), "node": socket.gethostname(), "code": code_fingerprint(),
-                "threads": self.model.threads}  # fmt: skip
+        return {"pid": os.getpid(), "node": socket.gethostname(), "code": code_fingerprint(), "error": self.error,
+                "threads": self.model.threads if self.model is not None else None}  # fmt: skip
 
     def encode(self, recording: Recording) -> tuple[dict, dict[str, bytes]]:
         def report(kind: str, facts: dict) -> None:
@@ -128,6 +171,8 @@ class _RecordingEncoder:
         with tempfile.TemporaryDirectory(prefix="cookstate-ray-run-") as scratch:
             folder = Path(scratch) / recording.name
             try:
+                if self.model is None:  # ready() said why; the driver never sends work to such an actor
+                    raise CookstateError(self.error or "the model did not load")
                 result = encode_recording(self.model, self.settings, recording, folder, report)
             except Exception as exc:  # a fault of ours, not the process's: reported, not retried
                 result = {"name": recording.name, "path": str(recording.path), "status": "error", "samples": 0,
@@ -227,6 +272,8 @@ class RayPool:
 
     def _check(self, actor) -> None:
         facts = self.ray.get(actor.ready.remote())
+        if facts["error"] is not None:
+            raise CookstateError(f"the Ray worker on {facts['node']} cannot load the model: {facts['error']}")
         if facts["code"] != code_fingerprint():
             raise CookstateError(
                 f"the Ray worker on {facts['node']} (pid {facts['pid']}) runs another cookstate than this driver; "
@@ -248,8 +295,8 @@ class RayPool:
                 actor = self._start()
                 try:
                     self._check(actor)
-                except (RayTaskError, RayActorError) as exc:  # the actor could not load the model
-                    raise CookstateError(f"a Ray worker cannot load the model: {exc}") from None
+                except (RayTaskError, RayActorError) as exc:  # the actor's process died while it loaded
+                    raise CookstateError(f"a Ray worker died while it loaded the model: {_last_line(exc)}") from None
                 idle.append(actor)
             while len(results) < len(jobs):
                 while idle and queue:
