@@ -547,6 +547,8 @@ def encode_corpus(
             rescore(Embeddings.load(folder), text, list(settings.prompts), folder, window=settings.window)
         meta = read_run_meta(folder / "series.csv")
         entry.update(status="complete", samples=meta.get("samples", 0), seconds=0.0, attempts=0, error=None)
+        if "encoder" in meta:  # what encoded it when it was stored
+            entry["encoder"] = meta["encoder"]
     board = Progress(len(to_encode), progress, on_event)
     results: dict[str, dict] = {}
     interrupted, lost = False, None
@@ -594,6 +596,8 @@ def encode_corpus(
                 status = "interrupted" if lost is None else "error"
                 ended = {"status": status, "samples": 0, "seconds": 0.0, "attempts": 0, "error": lost}
             entry.update({k: ended.get(k) for k in ("status", "samples", "seconds", "attempts", "error")})
+            if ended.get("encoder") is not None:
+                entry["encoder"] = ended["encoder"]
             if "overhead_s" in ended:
                 entry["overhead_s"] = ended["overhead_s"]
         summary.recordings = [entries[n] for n in names]

@@ -457,3 +457,61 @@ def test_losing_the_cluster_mid_run_keeps_what_finished_and_lists_the_rest(tiny_
     again = _encode(tiny_folder, [long_bags], out, "--ray", cluster)
     assert again.returncode == 0, again.stderr
     assert again.stderr.count(": reused: ") == len(finished)
+
+
+def _int8_is_fp32_graph(folder: Path) -> None:
+    """The manifest of an export whose int8 entry is the fp32 graph by design (FastViT/MobileCLIP towers)."""
+    from cookstate.runtime.manifest import read_manifest, write_manifest
+
+    manifest = read_manifest(folder)
+    manifest["image_encoder"]["int8"] = {"file": "image_encoder.onnx", "input": "image", "quantized": False,
+                                         "reason": "int8 measured no gain on this family"}  # fmt: skip
+    (folder / "image_encoder.int8.onnx").unlink()
+    del manifest["files"]["image_encoder.int8.onnx"]
+    for name in [n for n in manifest["files"] if n.startswith("int8_check/")]:
+        del manifest["files"][name]
+    write_manifest(folder, manifest)
+
+
+@pytest.mark.parametrize("backend", ["workers", "ray"])
+def test_encode_with_an_int8_entry_that_is_the_fp32_graph_works_everywhere(
+    tiny_folder, bags, cluster, copy_folder, tmp_path, backend
+):
+    """Done when: `encode --ray` works with a model whose int8 entry is the fp32 graph (its file was never shipped)."""
+    folder = copy_folder(tiny_folder)
+    _int8_is_fp32_graph(folder)
+    extra = ["--ray", cluster] if backend == "ray" else ["--workers", "2"]
+    result = _encode(folder, [bags / "run0.bag", bags / "run1.bag"], tmp_path / "c", *extra)
+    assert result.returncode == 0, result.stderr
+    for name in ("run0", "run1"):
+        encoder = json.loads((tmp_path / "c" / name / "run.json").read_text())["encoder"]
+        assert encoder["precision"] == "fp32" and "no gain on this family" in encoder["reason"]
+    assert "encoder: fp32 on " in result.stdout + result.stderr
+
+
+def test_a_ray_worker_that_cannot_load_the_model_says_why_in_one_line(
+    tiny_folder, bags, cluster, copy_folder, tmp_path
+):
+    folder = copy_folder(tiny_folder)
+    _int8_is_fp32_graph(folder)
+    result = _encode(folder, [bags / "run0.bag"], tmp_path / "c", "--ray", cluster, "--require-int8")
+    assert result.returncode == 2, result.stderr
+    lines = [line for line in result.stderr.splitlines() if "cannot load the model" in line]
+    assert len(lines) == 1 and "--require-int8" in lines[0], result.stderr
+    assert "\x1b[" not in result.stderr and "Traceback" not in result.stderr
+
+
+def test_a_ray_model_folder_is_shipped_with_the_fp32_fallback_and_remade_where_damaged(tiny_folder):
+    from cookstate.runtime.corpus import EncodeSettings
+    from cookstate.runtime.raycluster import materialise, model_files
+
+    int8 = model_files(EncodeSettings(str(tiny_folder), "int8", 1, (), ("melting:b",)))
+    assert {"image_encoder.int8.onnx", "image_encoder.onnx", "int8_check/images.npy"} <= set(int8)
+    assert "text_encoder.onnx" not in int8  # no ad-hoc sentences: the text tower stays home
+    fp32 = model_files(EncodeSettings(str(tiny_folder), "fp32", 1, (), ("melting:b",)))
+    assert "image_encoder.int8.onnx" not in fp32 and "int8_check/images.npy" not in fp32
+    folder = materialise(int8)
+    assert materialise(int8) == folder
+    damaged = folder / "image_encoder.int8.onnx"
+    damaged.write_bytes(damaged.read_bytes()[:1000])  # cut off: another actor's folder is not trusted as it is
+    assert materialise(int8) == folder and damaged.read_bytes() == int8["image_encoder.int8.onnx"]
