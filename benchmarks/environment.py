@@ -51,8 +51,11 @@ def machine_info() -> dict:
         usable = len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         usable = os.cpu_count()
+    from cookstate.runtime.cpu import this_cpu
+
     return {
-        "cpu": _cpu_model(),
+        "cpu": this_cpu().describe(),  # the model, cores and vector features: beside every figure
+        "cpu_model": _cpu_model(),
         "cores": os.cpu_count(),
         "cores_usable": usable,
         "memory_gb": _memory_gb(),

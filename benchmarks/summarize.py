@@ -38,6 +38,14 @@ def _round(value, digits=3):
     return None if value is None else round(float(value), digits)
 
 
+def _label(name: str, encoder: dict | None) -> str:
+    """The configuration's label, saying so where int8 was asked for and the fp32 graph ran."""
+    label = LABELS.get(name, name)
+    if encoder and encoder.get("precision") != encoder.get("requested"):
+        label += f" (ran {encoder['precision']}: {encoder['reason']})"
+    return label
+
+
 def summarize(raw: dict) -> dict:
     extra = raw.get("cookstate", {})
     results = extra.get("results", {})
@@ -50,9 +58,10 @@ def summarize(raw: dict) -> dict:
         row = configs.setdefault(
             name,
             {
-                "label": LABELS.get(name, name),
+                "label": _label(name, info.get("encoder")),
                 "engine": info.get("engine"),
                 "precision": info.get("precision"),
+                "encoder": info.get("encoder"),
                 "threads": info.get("threads"),
                 "regions": 2,
             },

@@ -45,6 +45,8 @@ def _describe(
         p90_ms=float(np.percentile(data, 90)),
         torch_in_process=bool(torch_free_check()),
         events=path.events,
+        # the encoder that ran (int8 falls back to fp32 where it is not accurate on this CPU), and why
+        encoder=path.model.encoder_record() if engine == "runtime" else None,
         **load,
     )
 

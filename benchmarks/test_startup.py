@@ -9,15 +9,18 @@ model, scores the first frame of the video, scores `--bench-rss-frames` frames i
 its time stamps, ru_maxrss and which of torch / torchvision / open_clip it imported. The torch-free
 runtime child asserts that torch is not in sys.modules; this test checks it again.
 The pytest-benchmark timing of these entries is spawn-to-exit; the summary uses spawn-to-first-score.
+Each child starts with an empty cache folder, so an int8 child's start includes the int8 check on this CPU.
 Random weights: the speed is real, recognition is not measured.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 
 import pytest
@@ -51,8 +54,12 @@ def spawn(engine: str, precision: str, threads: int, folder, video, frames: int)
         "--frames",
         str(frames),
     ]
-    start = time.time()
-    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    # an empty cache folder: each start is the first on this CPU, so an int8 start includes its check on this
+    # CPU (imageencoder.py; later starts read the cached verdict and skip it)
+    with tempfile.TemporaryDirectory(prefix="cookstate-bench-cache-") as cache:
+        start = time.time()
+        env = {**os.environ, "COOKSTATE_CACHE_DIR": cache}
+        result = subprocess.run(command, capture_output=True, text=True, timeout=600, env=env)
     ended = time.time()
     assert result.returncode == 0, f"cold-start child failed ({result.returncode}):\n{result.stderr[-3000:]}"
     lines = [line for line in result.stdout.splitlines() if line.startswith(MARK)]

@@ -6,7 +6,10 @@ the tests that depend on it read the CPU's features and say which case they chec
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -211,3 +214,48 @@ def test_damaged_check_images_are_refused_naming_the_file(tiny_folder, copy_fold
     with pytest.raises(CookstateError, match=message) as error:
         Model(folder, precision="int8", threads=1)
     assert str(path) in str(error.value)
+
+
+def _in_qemu_without_vnni(code: str, cache: Path) -> subprocess.CompletedProcess:
+    """Python code in a process whose CPU is QEMU's Haswell model (AVX2 and FMA, no AVX-512, no VNNI): the
+    robot PC this project met, on whatever CPU runs the tests. onnxruntime picks its kernels by CPUID, which
+    QEMU emulates; /proc/cpuinfo is still the host's, so the verdict is cached in a folder of its own."""
+    qemu = shutil.which("qemu-x86_64")
+    assert qemu, "qemu-x86_64 is needed to emulate a CPU without VNNI: apt-get install qemu-user (as .ci/run does)"
+    env = {**os.environ, "COOKSTATE_CACHE_DIR": str(cache)}
+    return subprocess.run([qemu, "-cpu", "Haswell", sys.executable, "-c", code], capture_output=True, text=True,
+                          env=env, timeout=600)  # fmt: skip
+
+
+def test_on_a_cpu_without_vnni_the_recipe_holds_and_an_8_bit_one_is_caught(tiny_folder, copy_folder, tmp_path):
+    """Issue 26 on any host: 8-bit weights saturate onnxruntime's 16-bit pair sums without VNNI; the exporter's
+    7-bit per-channel recipe does not. The runtime's check tells them apart on the emulated CPU."""
+    import onnx
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    from cookstate.export.exporter import patch_embedding_as_matmul
+
+    eight_bit = copy_folder(tiny_folder)
+    graph = onnx.load(str(eight_bit / "image_encoder.onnx"))
+    assert patch_embedding_as_matmul(graph)
+    onnx.save(graph, str(tmp_path / "patched.onnx"))
+    quantize_dynamic(str(tmp_path / "patched.onnx"), str(eight_bit / "image_encoder.int8.onnx"),
+                     op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8)  # fmt: skip
+    _rewrite(eight_bit, "image_encoder.int8.onnx")
+    code = (
+        "import json, sys\nfrom cookstate.runtime.model import Model\n"
+        "print(json.dumps(Model(sys.argv[1], precision='int8', threads=1).encoder_record()))\n"
+    )
+    verdicts = {}
+    for name, folder in (("recipe", tiny_folder), ("8-bit", eight_bit)):
+        result = _in_qemu_without_vnni(code.replace("sys.argv[1]", repr(str(folder))), tmp_path / f"cache-{name}")
+        assert result.returncode == 0, result.stderr[-2000:]
+        verdicts[name] = json.loads(result.stdout.splitlines()[-1]), result.stderr
+    print({name: record["min_cosine_vs_fp32"] for name, (record, _) in verdicts.items()})
+    recipe, _ = verdicts["recipe"]
+    assert recipe["precision"] == "int8" and recipe["min_cosine_vs_fp32"] >= MIN_INT8_COSINE
+    caught, stderr = verdicts["8-bit"]
+    assert caught["precision"] == "fp32" and caught["min_cosine_vs_fp32"] < MIN_INT8_COSINE
+    assert sum("fp32 graph instead" in line for line in stderr.splitlines()) == 1
+    # on this host's own CPU the same 8-bit file may well pass: what is accurate depends on the CPU
+    print("on this CPU:", Model(eight_bit, precision="int8", threads=1).encoder_record()["min_cosine_vs_fp32"])
