@@ -165,7 +165,7 @@ def cmd_score(args) -> int:
             print(f"cookstate: error: {error}", file=sys.stderr)
             continue
         for record in scores.records():
-            record = {"image": str(path), **record, "semantic": model.semantic}
+            record = {"image": str(path), **record, "semantic": model.semantic, "encoder": model.encoder.precision}
             if args.json:
                 _print_json(record)
             else:

@@ -78,7 +78,7 @@ class Cpu:
 def read_cpuinfo(text: str, cores: int) -> Cpu:
     """A Cpu from the text of /proc/cpuinfo (its first processor's model name and flags)."""
     model, flags = "", frozenset[str]()
-    for line in text.splitlines():
+    for line in text.split("\n"):  # not splitlines(): a model name may hold \x1c-\x1e or \x85
         key, _, value = line.partition(":")
         key = key.strip()
         if key == "model name" and not model:

@@ -16,6 +16,8 @@ import cv2
 import numpy as np
 import pytest
 from conftest import cli, make_video, run_torch_free
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from cookstate.runtime.cpu import read_cpuinfo, this_cpu
 from cookstate.runtime.errors import CookstateError
@@ -74,6 +76,21 @@ def test_the_cpu_is_described_by_its_vector_features():
     here = this_cpu()
     print(f"this CPU: {here.describe()}")  # the case the other tests check
     assert here.cores >= 1 and here.model
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    flags=st.sets(st.sampled_from(["sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8"])),
+    model=st.text(min_size=1, max_size=40).filter(lambda text: text.strip() and "\n" not in text and ":" not in text),
+)
+def test_any_cpuinfo_is_described_and_vnni_is_named_missing_exactly_when_absent(flags, model):
+    text = f"processor\t: 0\nmodel name\t: {model}\nflags\t\t: {' '.join(sorted(flags))}\n"
+    cpu = read_cpuinfo(text, 2)
+    described = cpu.describe()
+    assert cpu.model == model.strip() and described.startswith(model.strip())
+    assert ("no VNNI" in described) == (not flags & {"avx512_vnni", "avx_vnni"}) or not flags
+    assert cpu.has_int8_dot_product == bool(flags & {"avx512_vnni", "avx_vnni", "amx_int8"})
+    assert ("16 bits" in cpu.int8_note()) == (bool(flags) and not cpu.has_int8_dot_product)
 
 
 def test_an_accurate_int8_encoder_is_checked_here_once_then_its_cached_verdict_is_used(tiny_folder, cache):
@@ -144,6 +161,7 @@ def test_an_inaccurate_int8_encoder_warns_once_runs_fp32_and_run_json_says_so(
     again = cli("score", folder, still, "--prompt", "melting:b", "--int8", "--json", torch_free=True)
     assert again.returncode == 0, again.stderr
     assert sum("int8 image encoder" in line for line in again.stderr.splitlines()) == 1
+    assert {json.loads(line)["encoder"] for line in again.stdout.splitlines()} == {"fp32"}
 
 
 def test_require_int8_refuses_an_int8_encoder_that_is_inaccurate_here(tiny_folder, copy_folder, tmp_path, cache):
