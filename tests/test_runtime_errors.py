@@ -84,7 +84,8 @@ def test_score_json_keys_and_full_region(tiny_folder, photos):
     records = [json.loads(line) for line in result.stdout.splitlines()]
     assert [(r["region"], r["prompt"]) for r in records] == [("full", "melting:b"), ("full", "maillard:a")]
     for r in records:
-        assert set(r) == {"image", "region", "prompt", "cos_pos", "cos_neg", "p_pos", "semantic"}
+        assert set(r) == {"image", "region", "prompt", "cos_pos", "cos_neg", "p_pos", "semantic", "encoder"}
+        assert r["encoder"] == "fp32"  # no --int8
         scale = json.loads((tiny_folder / "manifest.json").read_text())["logit_scale"]
         logits = scale * np.array([r["cos_pos"], r["cos_neg"]], dtype=np.float64)
         expected = np.exp(logits[0]) / np.exp(logits).sum()  # softmax over (positive, negative)
