@@ -7,7 +7,6 @@ from pathlib import Path
 
 import cv2
 import matplotlib
-import numpy as np
 
 from cookstate.runtime.errors import CookstateError
 from cookstate.runtime.manifest import RANDOM_WEIGHTS_WARNING
@@ -16,20 +15,10 @@ from cookstate.runtime.prompts import shown_prompt
 from cookstate.runtime.recognizer import Recognizer
 from cookstate.runtime.series import smoothed
 from cookstate.runtime.seriesfile import read_series
+from cookstate.runtime.sources import frame_at
 
 matplotlib.use("Agg")  # files only; a robot PC has no display
 import matplotlib.pyplot as plt  # noqa: E402
-
-
-def frame_at(video: str | Path, t: float) -> np.ndarray | None:
-    """The BGR frame shown at time t (seconds) of a video file, or None where it cannot be read."""
-    capture = cv2.VideoCapture(str(video))
-    try:
-        capture.set(cv2.CAP_PROP_POS_MSEC, max(0.0, t) * 1000.0)
-        ok, image = capture.read()
-    finally:
-        capture.release()
-    return image if ok else None
 
 
 def _shown(prompt: str, meta: dict) -> str:

@@ -244,12 +244,9 @@ def _candidate_prompts(args, text) -> list:
 
 def _text_side(args, runs):
     """The text side of the model that encoded the stored runs (--model, else the first run's model_dir)."""
-    from .textside import TextSide
+    from .rescore import text_side_of
 
-    folder = args.model or runs[0].meta.get("model_dir")
-    if folder is None:
-        raise CookstateError(f"{runs[0].folder} names no model folder; pass --model MODEL_DIR")
-    return TextSide.open(folder, threads=args.threads)
+    return text_side_of(runs, args.model, threads=args.threads)
 
 
 def _say_text_tower(text) -> None:
@@ -355,22 +352,14 @@ def cmd_rescore(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    from .experiment import recognizer_from_table
-    from .recognizer import annotated_before_full_window
+    from .experiment import calibrate_table
 
     table = _table(args.series)
-    recognizer = recognizer_from_table(table, args.at, args.region, args.prompt, args.window, args.discrete)
-    recognizer.ignore_first = args.ignore_first
-    recognizer.full_window = args.full_window
-    early = annotated_before_full_window(recognizer, table.get(recognizer.region, recognizer.prompt).t)
-    if early:
-        print(f"cookstate: WARNING: {early}", file=sys.stderr)
-    if recognizer.semantic is False:
-        print(
-            "cookstate: WARNING: the series was scored with random weights: this threshold proves the machinery, "
-            "not recognition",
-            file=sys.stderr,
-        )
+    recognizer, warnings = calibrate_table(
+        table, args.at, args.region, args.prompt, args.window, args.discrete, args.ignore_first, args.full_window
+    )
+    for warning in warnings:
+        print(f"cookstate: WARNING: {warning}", file=sys.stderr)
     recognizer.save(args.out)
     print(
         f"wrote {args.out}: {recognizer.prompt} on {recognizer.region}, threshold {recognizer.threshold:.6f}",
@@ -605,6 +594,22 @@ def _split_ros_arguments(argv: list[str]) -> tuple[list[str], list[str]]:
     return [a for a in argv if not remapping.match(a)], [a for a in argv if remapping.match(a)]
 
 
+def cmd_lab(args) -> int:
+    try:
+        from cookstate.lab.server import serve
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] not in ("starlette", "uvicorn"):
+            raise
+        raise CookstateError(
+            f"the lab is a web page served with Starlette and uvicorn ({exc}): pip install 'cookstate[lab]'"
+        ) from None
+    from cookstate.lab.session import Lab
+
+    lab = Lab(args.runs, args.out, args.model, args.prompts or (), window=args.window, threads=args.threads)
+    serve(lab, host=args.host, port=args.port, open_browser=args.open)
+    return 0
+
+
 def cmd_demo(args) -> int:
     try:
         from cookstate.export.demo import run_demo
@@ -830,6 +835,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--transport", choices=["raw", "compressed"], default="raw", help="image_transport (default raw)")
     _add_model_args(p)
     p.set_defaults(func=cmd_ros, ros_arguments=[])
+
+    p = sub.add_parser("lab", help="the prompt lab as a local web page over stored runs (pip install 'cookstate[lab]')")
+    p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="stored runs (run, encode); the first is the reference")
+    p.add_argument("--model", metavar="MODEL_DIR", help="default: the folder the first run was encoded with")
+    p.add_argument("--prompts", action="append", metavar="FILE.toml", help="candidates to rank (paper.toml's shape)")
+    p.add_argument("--out", default="recognizers", metavar="DIR", help="where Save writes (default ./recognizers)")
+    p.add_argument("--window", type=WINDOW, help="SMA window (default: the first run's)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on; off loopback the URL carries a token")
+    p.add_argument("--port", type=_number_type("a port from 0 to 65535", integer=True, minimum=0, maximum=65535),
+                   default=8765, help="0: any free port (default 8765)")  # fmt: skip
+    p.add_argument("--open", action="store_true", help="open the page in the default browser")
+    p.add_argument("--threads", type=THREADS, default=DEFAULT_THREADS)
+    p.set_defaults(func=cmd_lab, writes=("out", "folder"))
 
     p = sub.add_parser("demo", help="export (random weights if none can be had), make a sample, score it")
     p.add_argument("--out", default="cookstate-demo")

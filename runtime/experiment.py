@@ -20,7 +20,7 @@ from .files import (
 from .limits import DEFAULT_THREADS
 from .preprocess import Region
 from .prompts import ADHOC
-from .recognizer import Recognizer, calibrate
+from .recognizer import Recognizer, annotated_before_full_window, calibrate
 from .sampling import check_rate
 from .series import DEFAULT_WINDOW, check_window, la_slope
 from .seriesfile import SeriesTable
@@ -75,6 +75,40 @@ def recognizer_from_table(
         positive=sentences.get("positive") if adhoc else None,
         negative=sentences.get("negative") if adhoc else None,
     )
+
+
+CALIBRATED_ON_RANDOM_WEIGHTS = (
+    "the series was scored with random weights: this threshold proves the machinery, not recognition"
+)
+
+
+def calibrate_table(
+    table: SeriesTable,
+    annotated: float,
+    region: str,
+    prompt: str | None = None,
+    window: int = DEFAULT_WINDOW,
+    discrete: bool = False,
+    ignore_first: float = 0.0,
+    full_window: bool = True,
+) -> tuple[Recognizer, list[str]]:
+    """What `calibrate` saves for a series (a file's, or rescore's in memory), and the warnings it prints:
+    an annotated time before the first full window, random weights."""
+    recognizer = recognizer_from_table(table, annotated, region, prompt, window, discrete)
+    recognizer.ignore_first = check_number(ignore_first, "ignore_first (seconds)", minimum=0)
+    recognizer.full_window = check_bool(full_window, "full_window")
+    warnings = []
+    early = annotated_before_full_window(recognizer, table.get(recognizer.region, recognizer.prompt).t)
+    if early:
+        warnings.append(early)
+    if recognizer.semantic is False:
+        warnings.append(CALIBRATED_ON_RANDOM_WEIGHTS)
+    return recognizer, warnings
+
+
+def detection_diff(detected: float | None, annotated: float) -> float | None:
+    """The paper's Diff: |detected - annotated| seconds, None where nothing was detected."""
+    return None if detected is None else abs(detected - annotated)
 
 
 @dataclass
@@ -387,7 +421,7 @@ def evaluate(
                     "video": video.name,
                     "annotated": video.annotated,
                     "detected": detected,
-                    "diff": None if detected is None else abs(detected - video.annotated),
+                    "diff": detection_diff(detected, video.annotated),
                     "threshold": recognizer.threshold,
                     "semantic": text.semantic,
                     "slope": next(

@@ -19,10 +19,11 @@ from typing import Any, Sequence
 import numpy as np
 
 from .errors import CookstateError
+from .limits import DEFAULT_THREADS
 from .outfolder import claim_output
 from .prompts import PromptPair, load_prompt_file
 from .series import DEFAULT_WINDOW, check_window, la_slope, sma
-from .seriesfile import SERIES, SeriesWriter, write_run_meta
+from .seriesfile import SERIES, Series, SeriesTable, SeriesWriter, write_run_meta
 from .signals import uninterrupted
 from .storedrun import EMBEDDINGS, Embeddings
 from .textside import TextSide
@@ -40,29 +41,27 @@ def candidates_from_files(paths: Sequence[str | Path]) -> list[PromptPair]:
     return list(pairs.values())
 
 
+def text_side_of(runs: Sequence[Embeddings], model_dir: str | Path | None = None, threads=DEFAULT_THREADS) -> TextSide:
+    """The text side of the model that encoded stored runs: model_dir, else the folder the first run names."""
+    folder = model_dir or runs[0].meta.get("model_dir")
+    if folder is None:
+        raise CookstateError(f"{runs[0].folder} names no model folder; pass --model MODEL_DIR")
+    return TextSide.open(folder, threads=threads)
+
+
 def run_scores(embeddings: Embeddings, text: TextSide, prompts: Sequence[str | PromptPair]):
     """Scores [sample, region, prompt] of a stored run, bit-identical to the frames' scores in its run."""
     embeddings.check_model(text.model_id, str(text.folder))
     return text.score_embeddings(embeddings.array, embeddings.regions, prompts)
 
 
-def rescore(
-    embeddings: Embeddings,
-    text: TextSide,
-    prompts: Sequence[str | PromptPair],
-    out_dir: str | Path,
-    window: int | None = None,
-    overwrite: bool = False,
-) -> Path:
-    """Writes out_dir/series.csv and run.json as `run` would have written them with these prompts on the
-    same recording (same bytes in series.csv), and keeps the embeddings there too (a hard link where the
-    filesystem allows), so the result is a stored run itself. out_dir may be the stored run's own folder.
-    The series is written to a temporary file and renamed, so an interrupted rescore leaves the old one."""
-    out_dir = Path(out_dir)
+def _rescored(embeddings: Embeddings, text: TextSide, prompts: Sequence[str | PromptPair], window: int | None):
+    """What `run` would have recorded with these prompts: run.json's content, and the scores and SMAs
+    [sample, region, prompt] (the SMA as the run's RollingMeans gave it)."""
     window = check_window(window if window is not None else embeddings.meta.get("window", DEFAULT_WINDOW))
     scores = run_scores(embeddings, text, prompts)
     p_pos = scores.p_pos
-    smas = np.empty(p_pos.shape, dtype=np.float64)  # [sample, region, prompt], as the run's RollingMeans gave it
+    smas = np.empty(p_pos.shape, dtype=np.float64)
     for r in range(len(scores.regions)):
         for k in range(len(scores.prompts)):
             smas[:, r, k] = sma(p_pos[:, r, k].astype(np.float64).tolist(), window)
@@ -80,6 +79,38 @@ def rescore(
         "events": [],
         "error": None,
     }
+    return meta, scores, smas
+
+
+def rescored_table(
+    embeddings: Embeddings, text: TextSide, prompts: Sequence[str | PromptPair], window: int | None = None
+) -> SeriesTable:
+    """The series and run.json `rescore` writes, in memory: equal to read_series of its output (series.csv
+    holds each number's repr, which reads back exactly), so `calibrate` on either gives the same recogniser."""
+    meta, scores, smas = _rescored(embeddings, text, prompts, window)
+    table = SeriesTable(path=embeddings.folder / SERIES, meta=meta)
+    t = np.asarray(embeddings.t, dtype=np.float64)
+    for r, region in enumerate(scores.regions):
+        for k, prompt in enumerate(scores.prompts):
+            p_pos = scores.p_pos[:, r, k].astype(np.float64)
+            table.series[(region, prompt)] = Series(region, prompt, t, p_pos, smas[:, r, k])
+    return table
+
+
+def rescore(
+    embeddings: Embeddings,
+    text: TextSide,
+    prompts: Sequence[str | PromptPair],
+    out_dir: str | Path,
+    window: int | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Writes out_dir/series.csv and run.json as `run` would have written them with these prompts on the
+    same recording (same bytes in series.csv), and keeps the embeddings there too (a hard link where the
+    filesystem allows), so the result is a stored run itself. out_dir may be the stored run's own folder.
+    The series is written to a temporary file and renamed, so an interrupted rescore leaves the old one."""
+    out_dir = Path(out_dir)
+    meta, scores, smas = _rescored(embeddings, text, prompts, window)
     same_folder = out_dir.absolute() == embeddings.folder.absolute()
     with claim_output(out_dir, overwrite or same_folder):
         if not same_folder:
@@ -88,7 +119,7 @@ def rescore(
         os.close(fd)
         try:
             with SeriesWriter(scratch) as writer:
-                writer.write_series(embeddings.t, scores.regions, scores.prompts, p_pos, smas)
+                writer.write_series(embeddings.t, scores.regions, scores.prompts, scores.p_pos, smas)
             os.chmod(scratch, 0o644)
             with uninterrupted():  # the series and the run.json that describes it, or neither
                 os.replace(scratch, out_dir / SERIES)

@@ -420,3 +420,23 @@ def open_source(
     if topic is not None:
         raise CookstateError(f"--topic {topic} applies to bags; {source} is not a bag (.bag, .mcap or a ROS 2 folder)")
     return VideoSource(source, rate_hz=rate_hz, live=live, open_timeout_s=open_timeout_s)
+
+
+def frame_at(recording: str | Path, t: float, topic: str | None = None, rate_hz: float = DEFAULT_RATE_HZ):
+    """The BGR frame shown at time t (seconds) of a recording, or None where it cannot be read: a video file
+    by seeking; a bag by sampling it at `rate_hz` (as the run did) up to the last sample at or before t."""
+    if is_bag(recording):
+        shown = None
+        with BagSource(recording, topic=topic, rate_hz=rate_hz) as source:
+            for frame in source.frames():
+                if frame.t > t + 1e-9:
+                    break
+                shown = frame.image
+        return shown
+    capture = cv2.VideoCapture(str(recording))
+    try:
+        capture.set(cv2.CAP_PROP_POS_MSEC, max(0.0, t) * 1000.0)
+        ok, image = capture.read()
+    finally:
+        capture.release()
+    return image if ok else None

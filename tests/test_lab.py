@@ -1,0 +1,414 @@
+"""`cookstate lab`: the prompt lab's page, driven in a real browser (Debian's Chromium, through Playwright), its
+numbers compared with the commands' (rescore, select, calibrate, detect), and its guards attacked over HTTP."""
+
+from __future__ import annotations
+
+import http.client
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import urllib.parse
+from pathlib import Path
+
+import pytest
+from conftest import BLOCK_TORCH, _write_checkpoint, cli, make_video
+
+from cookstate.runtime.prompts import PromptPair
+from cookstate.runtime.seriesfile import read_series
+
+CHROMIUM = "/usr/bin/chromium"
+REGIONS = ["--region", "entire=20,10,280,220", "--region", "contents=100,70,120,100"]
+CANDIDATES = """
+[boil]
+plain = { positive = "Boiling water", negative = "Still water" }
+rolling = { positive = "Water at a rolling boil", negative = "Calm water in a pot" }
+[butter]
+b = { positive = "Melted liquid butter", negative = "Unmelted solid butter" }
+"""
+POSITIVE, NEGATIVE = "Bubbles rise through the water", "The water lies flat and still"
+
+
+@pytest.fixture(scope="module")
+def tiny_folder(tmp_path_factory, tiny_config):
+    """The tiny model with its weights left as initialised (logit scale 1/0.07): the exporter marks it random,
+    as every model here is, so the page must say so."""
+    checkpoint = _write_checkpoint("cookstate-tiny", tmp_path_factory.mktemp("ckpt") / "random.safetensors", seed=7)
+    out = tmp_path_factory.mktemp("models") / "tiny-random"
+    result = cli("export", "--model-config", tiny_config, "--checkpoint", checkpoint, "--out", out)
+    assert result.returncode == 0, result.stderr
+    assert json.loads((out / "manifest.json").read_text())["semantic"] is False
+    return out
+
+
+@pytest.fixture(scope="module")
+def lab_runs(tmp_path_factory, tiny_folder):
+    """Three stored runs of the random tiny model: the reference and two others, of different lengths."""
+    folder = tmp_path_factory.mktemp("labruns")
+    runs = []
+    for name, seconds, seed in (("reference", 3.0, 3), ("second", 2.0, 4), ("third", 4.0, 5)):
+        video = make_video(folder / f"{name}.avi", seconds=seconds, fps=30, seed=seed)
+        out = folder / name
+        result = cli("run", tiny_folder, video, *REGIONS, "--prompt", "vaporization:b", "--out", out)
+        assert result.returncode == 0, result.stderr
+        runs.append(out)
+    candidates = folder / "candidates.toml"
+    candidates.write_text(CANDIDATES)
+    return runs, candidates
+
+
+class LabServer:
+    """`cookstate lab ... --port 0` in its own process; the URL is read from the line it prints."""
+
+    def __init__(self, args: list, env: dict | None = None):
+        code = f"import sys\nfrom cookstate.runtime.cli import main\nsys.exit(main({list(map(str, args))!r}))"
+        self.process = subprocess.Popen(
+            [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+        )
+        for line in self.process.stdout:
+            found = re.search(r"serving (http://\S+)", line)
+            if found:
+                self.url = found.group(1)
+                break
+        else:
+            raise AssertionError(f"cookstate lab did not start: {self.process.stderr.read()}")
+        parsed = urllib.parse.urlsplit(self.url)
+        self.host, self.port = parsed.hostname, parsed.port
+        self.token = urllib.parse.parse_qs(parsed.query).get("token", [None])[0]
+
+    def request(self, method: str, path: str, body: bytes | None = None, headers: dict | None = None):
+        connection = http.client.HTTPConnection("127.0.0.1", self.port, timeout=30)
+        try:
+            connection.request(method, path, body=body, headers=headers or {})
+            response = connection.getresponse()
+            return response.status, response.read(), dict(response.getheaders())
+        finally:
+            connection.close()
+
+    def post(self, path: str, data: dict, headers: dict | None = None):
+        return self.request(
+            "POST", path, json.dumps(data).encode(), {"content-type": "application/json", **(headers or {})}
+        )
+
+    def stop(self) -> None:
+        self.process.terminate()
+        self.process.wait(timeout=20)
+
+
+@pytest.fixture(scope="module")
+def lab_out(tmp_path_factory):
+    return tmp_path_factory.mktemp("labout")
+
+
+@pytest.fixture(scope="module")
+def server(lab_runs, tiny_folder, lab_out):
+    runs, candidates = lab_runs
+    lab = LabServer(["lab", *runs, "--model", tiny_folder, "--prompts", candidates, "--out", lab_out, "--port", "0"])
+    yield lab
+    lab.stop()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"{CHROMIUM} is missing: apt-get install chromium (.ci/run installs it)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        yield chromium
+        chromium.close()
+
+
+@pytest.fixture
+def page(browser, server):
+    context = browser.new_context(viewport={"width": 1400, "height": 1200})
+    page = context.new_page()
+    errors = []
+    page.on("pageerror", lambda error: errors.append(str(error)))
+    page.goto(server.url)
+    page.wait_for_selector("body[data-ready=true]")
+    yield page
+    context.close()
+    assert not errors, errors
+
+
+def add_pair(page, positive: str = POSITIVE, negative: str = NEGATIVE) -> str:
+    page.get_by_test_id("positive").fill(positive)
+    page.get_by_test_id("negative").fill(negative)
+    page.get_by_test_id("add").click()
+    label = PromptPair.adhoc(positive, negative).name
+    page.wait_for_selector(f'[data-testid=curve][data-prompt="{label}"]')
+    return label
+
+
+def rescored(run: Path, out: Path, positive: str = POSITIVE, negative: str = NEGATIVE) -> Path:
+    result = cli("rescore", run, "--positive", positive, "--negative", negative, "--out", out)
+    assert result.returncode == 0, result.stderr
+    return out / "series.csv"
+
+
+def click_reference_at(page, fraction: float) -> float:
+    """Clicks the reference's chart at a fraction of its width; returns the time the `at` field then holds."""
+    over = page.locator('[data-testid=recording][data-index="0"] .u-over')
+    box = over.bounding_box()
+    over.click(position={"x": box["width"] * fraction, "y": box["height"] / 2})
+    page.wait_for_function("document.getElementById('threshold').dataset.value !== ''")
+    return float(page.get_by_test_id("at").input_value())
+
+
+# -- the page -------------------------------------------------------------------------------------------
+def test_a_new_sentence_draws_rescores_curves_on_every_recording(page, lab_runs, tmp_path):
+    runs, _ = lab_runs
+    assert "RANDOM WEIGHTS" in page.get_by_test_id("random-weights").inner_text()  # tiny: random, said loudly
+    assert page.get_by_test_id("recording").count() == 3
+    assert [page.get_by_test_id("recording").nth(i).get_attribute("data-run") for i in range(3)] == [
+        r.name for r in runs
+    ]
+    label = add_pair(page)
+    curves = page.locator(f'[data-testid=curve][data-prompt="{label}"]')
+    assert curves.count() == 3 * 2  # every recording x region
+    for run in runs:
+        expected = read_series(rescored(run, tmp_path / run.name))
+        for region in ("entire", "contents"):
+            curve = page.locator(f'[data-testid=curve][data-run="{run.name}"][data-region="{region}"]')
+            shown = curve.evaluate("element => element.values")
+            series = expected.get(region, label)
+            assert shown["t"] == list(series.t)  # exact: float64 through JSON, no rounding anywhere
+            assert shown["p_pos"] == list(series.p_pos)
+            assert shown["sma"] == list(series.sma)
+    assert float(page.get_by_test_id("timing").get_attribute("data-ms")) > 0
+
+
+def test_clicking_a_time_gives_calibrates_threshold_and_the_detections(page, lab_runs, lab_out, tmp_path):
+    runs, _ = lab_runs
+    label = add_pair(page)
+    page.get_by_test_id("region").select_option("contents")
+    at = click_reference_at(page, 0.6)
+    reference = read_series(rescored(runs[0], tmp_path / "reference"))
+    assert at in list(reference.get("contents", label).t)  # a click picks a sample time, exactly
+    recognizer = tmp_path / "calibrated.json"
+    result = cli(
+        "calibrate", tmp_path / "reference" / "series.csv", "--at", repr(at), "--region", "contents",
+        "--prompt", label, "--window", "10", "--out", recognizer,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    threshold = json.loads(recognizer.read_text())["threshold"]
+    assert float(page.get_by_test_id("threshold").get_attribute("data-value")) == threshold
+    assert page.get_by_test_id("threshold").inner_text() == f"{threshold:.6f}"
+    # each recording's detection is `detect`'s on its rescored series; the Diff where an annotated time is typed
+    third = page.locator('[data-testid=recording][data-run="third"]')
+    third.get_by_test_id("annotated").fill("1.5")
+    third.get_by_test_id("annotated").dispatch_event("change")
+    page.wait_for_function(
+        "document.querySelector('[data-testid=result][data-run=third] [data-testid=diff]')?.textContent !== 'NA'"
+        " || window.cookstateLab.moment.detections[2].detected === null"
+    )
+    for index, run in enumerate(runs):
+        detect = cli("detect", recognizer, rescored(run, tmp_path / f"d{index}"), "--json")
+        assert detect.returncode in (0, 1), detect.stderr
+        detected = json.loads(detect.stdout.strip().splitlines()[-1])["t"]
+        shown = page.evaluate(f"window.cookstateLab.moment.detections[{index}]")
+        assert shown["detected"] == detected, (run.name, detect.stdout)
+    row = page.evaluate("window.cookstateLab.moment.detections[2]")
+    assert row["annotated"] == 1.5
+    assert row["diff"] == (None if row["detected"] is None else abs(row["detected"] - 1.5))
+    shot = Path(os.environ.get("COOKSTATE_LAB_SCREENSHOT", tmp_path / "lab.png"))
+    page.screenshot(path=str(shot), full_page=True)
+    assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 20_000
+
+
+def test_save_writes_calibrates_file_byte_for_byte_under_out(page, lab_runs, lab_out, tmp_path):
+    runs, _ = lab_runs
+    label = add_pair(page)
+    page.get_by_test_id("region").select_option("entire")
+    at = click_reference_at(page, 0.8)
+    page.get_by_test_id("save-name").fill("boil/pot.json")
+    page.get_by_test_id("save").click()
+    page.wait_for_function("document.querySelector('[data-testid=saved]').textContent !== ''")
+    saved = Path(page.get_by_test_id("saved").inner_text())
+    assert saved == lab_out / "boil" / "pot.json"
+    expected = lab_out / "boil" / "by-calibrate.json"  # the same folder: model_dir is written relative to it
+    result = cli(
+        "calibrate", rescored(runs[0], tmp_path / "reference"), "--at", repr(at), "--region", "entire",
+        "--prompt", label, "--window", "10", "--out", expected,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert saved.read_bytes() == expected.read_bytes()
+    # again without overwrite: refused, the file kept; with it ticked: written
+    before = saved.stat().st_mtime_ns
+    page.get_by_test_id("save").click()
+    page.wait_for_selector("[data-testid=error]:not([hidden])")
+    assert "exists" in page.get_by_test_id("error").inner_text() and saved.stat().st_mtime_ns == before
+    page.get_by_test_id("overwrite").check()
+    page.get_by_test_id("save").click()
+    page.wait_for_function(f"document.querySelector('[data-testid=saved]').textContent === {str(saved)!r}")
+
+
+def test_candidates_table_holds_selects_numbers_sorts_and_shows_a_row(page, lab_runs, tiny_folder):
+    runs, candidates = lab_runs
+    result = cli("select", *runs, "--model", tiny_folder, "--prompts", candidates, "--json")
+    assert result.returncode == 0, result.stderr
+    expected = json.loads(result.stdout)
+    rows = page.get_by_test_id("candidate")
+    assert rows.count() == len(expected) == 6
+    for i, want in enumerate(expected):
+        row = rows.nth(i)
+        assert (row.get_attribute("data-region"), row.get_attribute("data-prompt")) == (want["region"], want["prompt"])
+        assert row.locator("td").nth(2).inner_text() == f"{want['slope']:.6f}"
+    page.locator("#candidates th[data-key=mean_slope]").click()  # highest mean first
+    means = [float(rows.nth(i).locator("td").nth(3).inner_text()) for i in range(rows.count())]
+    assert means == sorted(means, reverse=True)
+    page.locator("#candidates th[data-key=mean_slope]").click()
+    means = [float(rows.nth(i).locator("td").nth(3).inner_text()) for i in range(rows.count())]
+    assert means == sorted(means)
+    rows.nth(0).click()
+    prompt = rows.nth(0).get_attribute("data-prompt")
+    page.wait_for_selector(f'[data-testid=curve][data-prompt="{prompt}"]')
+    assert page.locator(f'[data-testid=curve][data-prompt="{prompt}"]').count() == 6
+
+
+def test_the_scrubber_shows_the_runs_frame_with_its_regions(page, server):
+    scrubber = page.locator('[data-testid=recording][data-index="1"] [data-testid=scrubber]')
+    scrubber.fill("10")
+    scrubber.dispatch_event("input")
+    card = page.locator('[data-testid=recording][data-index="1"]')
+    page.wait_for_function(
+        "document.querySelectorAll('[data-testid=recording]')[1].querySelector('img').naturalWidth > 0"
+    )
+    assert card.get_by_test_id("frame-time").inner_text() == "t = 1.00 s"
+    status, body, headers = server.request("GET", "/api/frame?run=1&t=1.0")
+    assert status == 200 and headers["content-type"] == "image/jpeg" and body[:2] == b"\xff\xd8"
+    import cv2
+    import numpy as np
+
+    image = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_COLOR)
+    assert image.shape[1] >= 640  # the debug view: the frame scaled up, its boxes, the panel under it
+
+
+# -- the guards -----------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "path",
+    [
+        "/static/../../pyproject.toml",
+        "/static/..%2f..%2fpyproject.toml",
+        "/static/%2e%2e/%2e%2e/etc/passwd",
+        "/static/server.py",
+        "/static//etc/passwd",
+        "/../../../../etc/passwd",
+        "/api/frame?run=../../etc/passwd&t=0",
+        "/api/frame?run=-1&t=0",
+        "/api/frame?run=3&t=0",
+        "/api/frame?run=0&t=nan",
+    ],
+)
+def test_no_request_path_reaches_the_filesystem(server, path):
+    status, body, _ = server.request("GET", path)
+    assert status in (400, 404), (path, status)
+    assert b"root:" not in body and b"[project]" not in body and b"import" not in body
+
+
+@pytest.mark.parametrize(
+    "name", ["../evil.json", "/tmp/evil.json", "a/../../evil.json", "..", "x/./../../evil.json", "evil.txt", ""]
+)
+def test_save_writes_nowhere_but_under_out(server, lab_out, name):
+    label = PromptPair.adhoc("Boiling water", "Still water").name
+    status, _, _ = server.post("/api/curves", {"positive": "Boiling water", "negative": "Still water"})
+    assert status == 200
+    before = set(lab_out.parent.rglob("*"))
+    status, body, _ = server.post(
+        "/api/save", {"prompt": label, "region": "entire", "at": 1.0, "reference": 0, "name": name}
+    )
+    assert status == 400, body
+    assert set(lab_out.parent.rglob("*")) == before and not Path("/tmp/evil.json").exists()
+
+
+def test_a_link_inside_out_leading_out_is_not_followed(server, lab_out, tmp_path):
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (lab_out / "link").symlink_to(outside)
+    try:
+        label = PromptPair.adhoc("Boiling water", "Still water").name
+        server.post("/api/curves", {"positive": "Boiling water", "negative": "Still water"})
+        status, body, _ = server.post(
+            "/api/save", {"prompt": label, "region": "entire", "at": 1.0, "name": "link/evil.json"}
+        )
+        assert status == 400 and b"out of the output folder" in body
+        assert list(outside.iterdir()) == []
+    finally:
+        (lab_out / "link").unlink()
+
+
+def test_oversized_and_foreign_requests_are_refused(server):
+    big = json.dumps({"positive": "a" * 100_000, "negative": "b"}).encode()
+    status, body, _ = server.request("POST", "/api/curves", big, {"content-type": "application/json"})
+    assert status == 413
+    # chunked: no Content-Length to trust; the body is counted as it comes
+    connection = http.client.HTTPConnection("127.0.0.1", server.port, timeout=30)
+    connection.request(
+        "POST", "/api/curves", body=iter([b"{" + b" " * 40_000] * 3), headers={"content-type": "application/json"},
+        encode_chunked=True,
+    )  # fmt: skip
+    assert connection.getresponse().status == 413
+    connection.close()
+    status, _, _ = server.request("POST", "/api/curves", b"{}", {"content-type": "text/plain"})
+    assert status == 415  # a form on another site cannot post JSON without asking first (CORS preflight)
+    status, _, _ = server.request("GET", "/api/state", headers={"host": "evil.example:80"})
+    assert status == 403  # DNS rebinding: a page of another name reaching 127.0.0.1
+    long = "a" * 1001
+    status, body, _ = server.post("/api/curves", {"positive": long, "negative": "b"})
+    assert status == 400 and b"1001 characters" in body
+    status, body, _ = server.post("/api/moment", {"prompt": "nope", "region": "entire", "at": 1.0})
+    assert status == 400 and b"no prompt" in body
+
+
+def test_off_loopback_every_request_needs_the_token(lab_runs, tiny_folder, tmp_path):
+    runs, _ = lab_runs
+    lab = LabServer(["lab", runs[0], "--model", tiny_folder, "--host", "0.0.0.0", "--out", tmp_path, "--port", "0"])
+    try:
+        assert lab.token is not None and len(lab.token) >= 40
+        assert lab.request("GET", "/api/state")[0] == 403
+        assert lab.request("GET", "/api/state?token=" + "x" * len(lab.token))[0] == 403
+        assert lab.request("GET", "/api/state", headers={"x-cookstate-token": lab.token[:-1]})[0] == 403
+        assert lab.request("GET", "/static/lab.js")[0] == 403
+        status, _, headers = lab.request("GET", "/?token=" + lab.token)
+        assert status == 200 and lab.token in headers.get("set-cookie", "")
+        cookie = headers["set-cookie"].split(";")[0]
+        assert lab.request("GET", "/api/state", headers={"cookie": cookie})[0] == 200
+        assert lab.request("GET", "/api/state", headers={"x-cookstate-token": lab.token})[0] == 200
+    finally:
+        lab.stop()
+    again = LabServer(["lab", runs[0], "--model", tiny_folder, "--host", "0.0.0.0", "--out", tmp_path, "--port", "0"])
+    try:
+        assert again.token != lab.token  # a fresh one each start
+    finally:
+        again.stop()
+
+
+def test_loopback_is_the_default_and_needs_no_token(server):
+    assert server.host == "127.0.0.1" and server.token is None
+    status, body, _ = server.request("GET", "/")
+    assert status == 200 and b'data-testid="positive"' in body
+    status, body, _ = server.request("GET", "/static/uPlot.iife.min.js")
+    assert status == 200 and b"uPlot" in body  # served from the package: the page works offline
+
+
+def test_lab_without_its_extra_names_the_extra(lab_runs, tiny_folder, tmp_path):
+    runs, _ = lab_runs
+    block = BLOCK_TORCH.replace("'matplotlib', 'ray'", "'matplotlib', 'ray', 'starlette', 'uvicorn'")
+    code = f"import sys\nfrom cookstate.runtime.cli import main\nsys.exit(main({['lab', str(runs[0]), '--out', str(tmp_path)]!r}))"
+    result = subprocess.run([sys.executable, "-c", block + "\n" + code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2, result.stderr
+    assert "pip install 'cookstate[lab]'" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_bad_runs_are_refused_before_serving(lab_runs, tiny_folder, tmp_path):
+    runs, _ = lab_runs
+    twin = tmp_path / "elsewhere" / runs[0].name
+    shutil.copytree(runs[0], twin)
+    result = cli("lab", runs[0], twin, "--model", tiny_folder, "--out", tmp_path / "o", "--port", "0")
+    assert result.returncode == 2 and "two runs are named" in result.stderr
+    result = cli("lab", tmp_path, "--model", tiny_folder, "--out", tmp_path / "o", "--port", "0")
+    assert result.returncode == 2 and "not a stored run" in result.stderr
