@@ -349,6 +349,7 @@ def serve(
         sock.bind((host.strip("[]"), port))
     except OSError as exc:
         raise CookstateError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+    sock.listen(128)  # before the URL is printed: a client that reads it and connects at once is queued
     port = sock.getsockname()[1]  # --port 0: the one the system chose
     shown_host = f"[{host.strip('[]')}]" if family == socket.AF_INET6 else host
     url = f"http://{shown_host}:{port}/" + (f"?token={token}" if token else "")

@@ -14,7 +14,7 @@ import urllib.parse
 from pathlib import Path
 
 import pytest
-from conftest import BLOCK_TORCH, _write_checkpoint, cli, make_video
+from conftest import _write_checkpoint, cli, make_video
 
 from cookstate.runtime.prompts import PromptPair
 from cookstate.runtime.seriesfile import read_series
@@ -271,12 +271,17 @@ def test_candidates_table_holds_selects_numbers_sorts_and_shows_a_row(page, lab_
 
 
 def test_the_scrubber_shows_the_runs_frame_with_its_regions(page, server):
-    scrubber = page.locator('[data-testid=recording][data-index="1"] [data-testid=scrubber]')
+    page.wait_for_function(  # every recording shows its first frame at once
+        "[...document.querySelectorAll('[data-testid=frame]')].every(image => image.naturalWidth > 0)"
+    )
+    card = page.locator('[data-testid=recording][data-index="1"]')
+    first = card.get_by_test_id("frame").get_attribute("src")
+    scrubber = card.get_by_test_id("scrubber")
     scrubber.fill("10")
     scrubber.dispatch_event("input")
-    card = page.locator('[data-testid=recording][data-index="1"]')
     page.wait_for_function(
-        "document.querySelectorAll('[data-testid=recording]')[1].querySelector('img').naturalWidth > 0"
+        f"document.querySelectorAll('[data-testid=frame]')[1].getAttribute('src') !== {first!r}"
+        " && document.querySelectorAll('[data-testid=frame]')[1].complete"
     )
     assert card.get_by_test_id("frame-time").inner_text() == "t = 1.00 s"
     status, body, headers = server.request("GET", "/api/frame?run=1&t=1.0")
@@ -397,7 +402,14 @@ def test_loopback_is_the_default_and_needs_no_token(server):
 
 def test_lab_without_its_extra_names_the_extra(lab_runs, tiny_folder, tmp_path):
     runs, _ = lab_runs
-    block = BLOCK_TORCH.replace("'matplotlib', 'ray'", "'matplotlib', 'ray', 'starlette', 'uvicorn'")
+    block = """
+import sys
+class _Missing:  # as an environment without the extra: `import uvicorn` finds no module
+    def find_spec(self, name, path=None, target=None):
+        if name.split('.')[0] in ('starlette', 'uvicorn'):
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+sys.meta_path.insert(0, _Missing())
+"""
     code = f"import sys\nfrom cookstate.runtime.cli import main\nsys.exit(main({['lab', str(runs[0]), '--out', str(tmp_path)]!r}))"
     result = subprocess.run([sys.executable, "-c", block + "\n" + code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 2, result.stderr

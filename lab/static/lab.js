@@ -41,6 +41,11 @@ async function api(path, body) {
   }
 }
 
+// an event handler that awaits the server: a refusal is shown by api() in the error banner, not thrown further
+function on(node, event, handler) {
+  node.addEventListener(event, (e) => { handler(e).catch(() => {}); });
+}
+
 function element(tag, attributes = {}, text = "") {
   const node = document.createElement(tag);
   for (const [key, value] of Object.entries(attributes)) node.setAttribute(key, value);
@@ -77,9 +82,9 @@ function buildRecordings() {
     const legend = element("div", { class: "legend" });
     card.append(title, row, scrubber, annotatedLabel, legend);
     main.append(card);
-    const entry = { run, card, image, caption, chart, scrubber, annotated, legend, detected, plot: null, index: 0 };
+    const entry = { run, card, image, caption, chart, scrubber, annotated, legend, detected, plot: null, index: 0, timer: null };
     scrubber.addEventListener("input", () => showFrame(entry, Number(scrubber.value)));
-    annotated.addEventListener("change", () => updateMoment());
+    on(annotated, "change", () => updateMoment());
     if (run.recording_problem) caption.textContent = run.recording_problem;
     else showFrame(entry, 0);
     return entry;
@@ -97,7 +102,6 @@ function markReference() {
   }
 }
 
-let frameTimer = null;
 function showFrame(entry, index) {
   entry.index = index;
   entry.scrubber.value = index;
@@ -106,17 +110,21 @@ function showFrame(entry, index) {
   entry.caption.textContent = `t = ${t.toFixed(2)} s`;
   for (const plot of lab.charts) if (plot) plot.redraw(false, false);
   if (entry.run.recording_problem) return;
-  clearTimeout(frameTimer);
-  frameTimer = setTimeout(async () => {
+  clearTimeout(entry.timer); // a scrubber dragged asks for its last position only
+  entry.timer = setTimeout(async () => {
     const url = `api/frame?run=${entry.run.index}&t=${t}` + (token ? `&token=${encodeURIComponent(token)}` : "");
-    const response = await fetch(url);
-    if (!response.ok) {
-      entry.caption.textContent = (await response.json()).error;
-      return;
+    try {
+      const response = await fetch(url);
+      if (!response.ok) {
+        entry.caption.textContent = (await response.json()).error;
+        return;
+      }
+      const old = entry.image.src;
+      entry.image.src = URL.createObjectURL(await response.blob());
+      if (old.startsWith("blob:")) URL.revokeObjectURL(old);
+    } catch (error) {
+      entry.caption.textContent = `the frame could not be had: ${error.message}`;
     }
-    const old = entry.image.src;
-    entry.image.src = URL.createObjectURL(await response.blob());
-    if (old.startsWith("blob:")) URL.revokeObjectURL(old);
   }, 30);
 }
 
@@ -210,7 +218,7 @@ function drawCharts() {
       showFrame(entry, index);
       if (entry.run.index === Number($("reference").value)) {
         $("at").value = entry.run.t[index]; // a sample time, exactly: what `calibrate --at` is given
-        updateMoment();
+        updateMoment().catch(() => {});
       }
     });
     return plot;
@@ -231,7 +239,7 @@ function showCurves(answer) {
   updateMoment();
 }
 
-$("new-pair").addEventListener("submit", async (event) => {
+on($("new-pair"), "submit", async (event) => {
   event.preventDefault();
   const started = performance.now();
   const answer = await api("api/curves", { positive: $("positive").value, negative: $("negative").value });
@@ -257,7 +265,7 @@ function buildCandidates() {
       element("td", {}, row.region), element("td", {}, row.shown),
       element("td", {}, row.slope.toFixed(6)), element("td", {}, row.mean_slope.toFixed(6)),
     );
-    tr.addEventListener("click", async () => {
+    on(tr, "click", async () => {
       $("region").value = row.region;
       showCurves(await api("api/curves", { prompt: row.prompt }));
     });
@@ -314,10 +322,9 @@ async function updateMoment() {
   for (const plot of lab.charts) if (plot) plot.redraw(false, false);
 }
 
-for (const id of ["at", "region", "prompt"]) $(id).addEventListener("change", () => updateMoment());
-$("reference").addEventListener("change", () => updateMoment());
+for (const id of ["at", "region", "prompt", "reference"]) on($(id), "change", () => updateMoment());
 
-$("save").addEventListener("click", async () => {
+on($("save"), "click", async () => {
   $("saved").textContent = "";
   const answer = await api("api/save", {
     ...momentRequest(), name: $("save-name").value, overwrite: $("overwrite").checked,
@@ -341,4 +348,4 @@ async function start() {
   drawCharts();
   document.body.dataset.ready = "true";
 }
-start();
+start().catch(() => {});
