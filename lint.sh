@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The checks that need no model, in seconds: ruff's lint and format check over the repository, and mypy over
-# runtime/ and export/ (configured in pyproject.toml). Uses .venv's pinned tools (the dev extra); run after
+# runtime/, export/ and lab/ (configured in pyproject.toml). Uses .venv's pinned tools (the dev extra); run after
 # setup-dev.sh (or test.sh). Stops at the first tool that finds something.
 set -euo pipefail
 cd "$(dirname "$0")"

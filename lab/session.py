@@ -103,13 +103,14 @@ class Lab:
         return shown_prompt(label, pair.positive if isinstance(pair, PromptPair) else None)
 
     # -- sentences -----------------------------------------------------------------------------------
-    def add_pair(self, positive: str, negative: str) -> str:
+    def add_pair(self, positive: object, negative: object) -> str:
         """A new positive/negative pair, embedded by the text tower now; its label (adhoc:<hash>)."""
         for role, sentence in (("positive", positive), ("negative", negative)):
             if not isinstance(sentence, str) or not sentence.strip():
                 raise CookstateError(f"the {role} sentence is empty")
             if len(sentence) > MAX_SENTENCE:
                 raise CookstateError(f"the {role} sentence is {len(sentence)} characters; at most {MAX_SENTENCE}")
+        assert isinstance(positive, str) and isinstance(negative, str)  # checked above; for the type checker
         with self._lock:
             pair = PromptPair.adhoc(positive, negative)
             if pair.name not in self.pairs and len(self.pairs) >= MAX_PAIRS:
@@ -173,7 +174,9 @@ class Lab:
             )
         return Moment(recognizer, warnings, detections)
 
-    def save(self, label: str, region: str, at: float, name: str, reference: int = 0, overwrite: bool = False) -> Path:
+    def save(
+        self, label: str, region: str, at: float, name: object, reference: int = 0, overwrite: bool = False
+    ) -> Path:
         """The recogniser `calibrate` writes for the same inputs, byte for byte, at out_dir/name."""
         path = output_path(self.out_dir, name)
         if path.exists() and not overwrite:

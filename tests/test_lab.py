@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 from conftest import _write_checkpoint, cli, make_video
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from cookstate.runtime.prompts import PromptPair
 from cookstate.runtime.seriesfile import read_series
@@ -424,3 +426,28 @@ def test_bad_runs_are_refused_before_serving(lab_runs, tiny_folder, tmp_path):
     assert result.returncode == 2 and "two runs are named" in result.stderr
     result = cli("lab", tmp_path, "--model", tiny_folder, "--out", tmp_path / "o", "--port", "0")
     assert result.returncode == 2 and "not a stored run" in result.stderr
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    name=st.lists(
+        st.sampled_from(["..", ".", "a", "b.json", "/", "\\\\", "link", "x.json", "\0", "é", " "]),
+        min_size=1,
+        max_size=6,
+    ).map("".join)
+)
+def test_any_name_is_refused_or_lands_under_out(tmp_path, name):
+    from cookstate.lab.session import output_path
+    from cookstate.runtime.errors import CookstateError
+
+    out = tmp_path / "out"
+    (out / "inside").mkdir(parents=True, exist_ok=True)
+    if not (out / "link").is_symlink():
+        (out / "link").symlink_to(tmp_path)
+    try:
+        path = output_path(out, name)
+    except CookstateError:
+        return
+    resolved = path.resolve()
+    assert resolved.parent == out.resolve() or out.resolve() in resolved.parents
+    assert path.name.endswith(".json") and not path.is_dir()
