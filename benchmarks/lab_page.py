@@ -7,7 +7,9 @@ embeddings repeated to 3000 samples (5 minutes at 10 Hz; benchmarks/lab.py's _fi
 folders. `cookstate lab` serves them; Debian's Chromium (Playwright) types a pair and clicks Add. Measured,
 from the click to every recording's curves being drawn (runs x 2 regions curve elements):
 - a pair of new sentences (the text tower runs: the page shows its progress indicator meanwhile);
-- pairs made of sentences embedded before (the goal: <= 1 s on 10 five-minute runs), median of --rounds.
+- pairs made of sentences embedded before (the goal: <= 1 s on 10 five-minute runs), median of --rounds,
+  each shown alone (the one before hidden);
+- the same, each drawn beside all the pairs before it (1, 2, ... --rounds shown).
 The page's own figure (performance.now from submit to the charts drawn) and the server's (scoring) beside it.
 Random weights: speed only.
 """
@@ -42,7 +44,7 @@ def _serve(runs: list[Path], model: Path, out: Path) -> tuple[subprocess.Popen, 
     raise RuntimeError("cookstate lab did not start")
 
 
-def _add(page, positive: str, negative: str, curves: int) -> dict:
+def _add(page, positive: str, negative: str, curves: int, hide: bool = True) -> dict:
     from cookstate.runtime.prompts import PromptPair
 
     label = PromptPair.adhoc(positive, negative).name
@@ -50,15 +52,18 @@ def _add(page, positive: str, negative: str, curves: int) -> dict:
     page.get_by_test_id("negative").fill(negative)
     started = time.perf_counter()
     page.get_by_test_id("add").click()
-    page.wait_for_function(
-        f"document.querySelectorAll('[data-testid=curve][data-prompt=\"{label}\"]').length === {curves}"
-    )
+    page.wait_for_selector(f'[data-testid=timing][data-prompt="{label}"]', timeout=120_000)  # painted
     seconds = time.perf_counter() - started
+    assert page.locator(f'[data-testid=curve][data-prompt="{label}"]').count() == curves
     timing = page.get_by_test_id("timing")
+    figures = {key: float(timing.get_attribute(f"data-{key}")) for key in ("server-ms", "answer-ms", "draw-ms")}
+    if hide:  # one pair shown at a time: the next is timed alone, not beside every earlier one
+        page.locator(f'[data-testid=hide][data-prompt="{label}"]').click()
     return {
         "click_to_curves_s": round(seconds, 3),
         "page_ms": float(timing.get_attribute("data-ms")),
         "text_tower_ms": float(timing.get_attribute("data-text-tower-ms")),
+        **figures,
     }
 
 
@@ -91,6 +96,8 @@ def measure(model: Path, video: Path, runs: int, rounds: int) -> dict:
                 sentences = [(f"Water boiling hard, try {i}", f"Water lying still, try {i}") for i in range(rounds)]
                 new = [_add(page, p, n, curves) for p, n in sentences]  # text tower each time
                 embedded = [_add(page, n, p, curves) for p, n in sentences]  # swapped: both sentences cached
+                crossed = [(sentences[i][0], sentences[(i + 1) % rounds][1]) for i in range(rounds)]
+                beside = [_add(page, p, n, curves, hide=False) for p, n in crossed]  # each beside the earlier
                 browser.close()
         finally:
             process.terminate()
@@ -106,6 +113,7 @@ def measure(model: Path, video: Path, runs: int, rounds: int) -> dict:
         "median_new_pair_s": statistics.median(r["click_to_curves_s"] for r in new),
         "median_embedded_pair_s": statistics.median(r["click_to_curves_s"] for r in embedded),
         "max_embedded_pair_s": max(r["click_to_curves_s"] for r in embedded),
+        "embedded_pair_beside_earlier": beside,
     }
 
 

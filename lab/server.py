@@ -10,6 +10,7 @@ write is Lab.save, under the output folder.
 
 from __future__ import annotations
 
+import base64
 import http.cookies
 import ipaddress
 import json
@@ -25,6 +26,7 @@ from importlib import resources
 from typing import Callable
 
 import cv2
+import numpy as np
 import uvicorn
 from starlette.applications import Starlette
 from starlette.concurrency import run_in_threadpool
@@ -133,9 +135,10 @@ class Guard:
         await self.app(scope, replay, send_with_cookie)
 
 
-def _json_floats(values) -> list[float]:
-    """Exact float64 values for JSON (Python writes each float's repr, which JavaScript reads back exactly)."""
-    return [float(v) for v in values]
+def _floats(values) -> str:
+    """Float64 values, exactly, as base64 of their little-endian bytes: a fifth of the time JSON numbers take
+    both to write here and to read in the page (a five-minute run's curve is 3000 numbers)."""
+    return base64.b64encode(np.ascontiguousarray(values, dtype="<f8").tobytes()).decode("ascii")
 
 
 def _number(value) -> float | None:
@@ -204,7 +207,7 @@ class LabApp:
                     {
                         "index": i,
                         "name": lab.names[i],
-                        "t": _json_floats(run.t),
+                        "t": _floats(run.t),
                         "regions": list(run.regions),
                         "recording_problem": lab.recording(i)[1],
                     }
@@ -248,8 +251,8 @@ class LabApp:
                     "run": index,
                     "region": series.region,
                     "prompt": label,
-                    "p_pos": _json_floats(series.p_pos),
-                    "sma": _json_floats(series.sma),
+                    "p_pos": _floats(series.p_pos),
+                    "sma": _floats(series.sma),
                 }
                 for index, table in enumerate(tables)
                 for series in table.series.values()

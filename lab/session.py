@@ -78,6 +78,8 @@ class Lab:
         self._lock = threading.RLock()
         self._sources: dict[int, tuple[str | None, str | None]] = {}
         self.last_text_tower_s = 0.0  # of the last add_pair: the page shows it
+        # ranked now: a candidates file the model refuses (a set's name with other sentences) fails before serving
+        self._ranking = rank_candidates(self.runs, self.text, self.candidates) if self.candidates else []
 
     # -- what the page shows first -------------------------------------------------------------------
     @property
@@ -94,9 +96,7 @@ class Lab:
 
     def ranking(self) -> list[dict]:
         """`select RUNS... --prompts FILE`'s rows: LA slope across every run, worst first decides."""
-        if not self.candidates:
-            return []
-        return rank_candidates(self.runs, self.text, self.candidates)
+        return [dict(row) for row in self._ranking]
 
     def shown(self, label: str) -> str:
         pair = self.pair(label)

@@ -142,7 +142,7 @@ def add_pair(page, positive: str = POSITIVE, negative: str = NEGATIVE) -> str:
     page.get_by_test_id("negative").fill(negative)
     page.get_by_test_id("add").click()
     label = PromptPair.adhoc(positive, negative).name
-    page.wait_for_selector(f'[data-testid=curve][data-prompt="{label}"]')
+    page.wait_for_selector(f'[data-testid=timing][data-prompt="{label}"]')  # drawn and painted, timed
     return label
 
 
@@ -169,7 +169,13 @@ def test_a_new_sentence_draws_rescores_curves_on_every_recording(page, lab_runs,
     assert [page.get_by_test_id("recording").nth(i).get_attribute("data-run") for i in range(3)] == [
         r.name for r in runs
     ]
+    page.evaluate(  # the progress indicator: shown while the text tower and the scoring run, hidden after
+        """() => new MutationObserver(() => { if (!document.getElementById('busy').hidden) window.busySeen = true; })
+            .observe(document.getElementById('busy'), {attributes: true})"""
+    )
     label = add_pair(page)
+    assert page.evaluate("window.busySeen") is True and page.get_by_test_id("busy").is_hidden()
+    assert float(page.get_by_test_id("timing").get_attribute("data-text-tower-ms")) > 0  # new sentences: embedded
     curves = page.locator(f'[data-testid=curve][data-prompt="{label}"]')
     assert curves.count() == 3 * 2  # every recording x region
     for run in runs:
@@ -217,6 +223,10 @@ def test_clicking_a_time_gives_calibrates_threshold_and_the_detections(page, lab
     row = page.evaluate("window.cookstateLab.moment.detections[2]")
     assert row["annotated"] == 1.5
     assert row["diff"] == (None if row["detected"] is None else abs(row["detected"] - 1.5))
+    cell = page.locator("[data-testid=result][data-run=third] [data-testid=diff]").inner_text()
+    assert cell == ("NA" if row["diff"] is None else f"{row['diff']:.1f}")
+    assert "random weights" in page.get_by_test_id("warnings").inner_text()  # calibrate's warning, as it prints it
+    assert "random weights" in result.stderr
     shot = Path(os.environ.get("COOKSTATE_LAB_SCREENSHOT", tmp_path / "lab.png"))
     page.screenshot(path=str(shot), full_page=True)
     assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 20_000
@@ -451,3 +461,11 @@ def test_any_name_is_refused_or_lands_under_out(tmp_path, name):
     resolved = path.resolve()
     assert resolved.parent == out.resolve() or out.resolve() in resolved.parents
     assert path.name.endswith(".json") and not path.is_dir()
+
+
+def test_a_candidates_file_the_model_refuses_fails_before_serving(lab_runs, tiny_folder, tmp_path):
+    runs, _ = lab_runs
+    clash = tmp_path / "clash.toml"
+    clash.write_text('[vaporization]\nb = { positive = "Not the folder\'s sentence", negative = "Nor this" }\n')
+    result = cli("lab", *runs, "--model", tiny_folder, "--prompts", clash, "--out", tmp_path / "o", "--port", "0")
+    assert result.returncode == 2 and "vaporization:b" in result.stderr and "serving" not in result.stdout

@@ -53,6 +53,14 @@ function element(tag, attributes = {}, text = "") {
   return node;
 }
 
+// float64 values sent as base64 of their little-endian bytes (exact; far quicker to read than JSON numbers)
+function floats(base64) {
+  const text = atob(base64);
+  const bytes = new Uint8Array(text.length);
+  for (let i = 0; i < text.length; i += 1) bytes[i] = text.charCodeAt(i);
+  return Array.from(new Float64Array(bytes.buffer));
+}
+
 function fmt(value, digits = 1) {
   return value === null || value === undefined ? "NA" : value.toFixed(digits);
 }
@@ -226,8 +234,24 @@ function drawCharts() {
 }
 
 // -- prompts ------------------------------------------------------------------------------------------
+function listShown() {
+  const list = $("shown");
+  list.textContent = "";
+  for (const label of lab.shown) {
+    const chip = element("span", { class: "chip", "data-prompt": label }, lab.names[label] + " ");
+    const hide = element("button", { "data-testid": "hide", "data-prompt": label, type: "button", title: "hide" }, "×");
+    hide.addEventListener("click", () => {
+      lab.shown = lab.shown.filter((l) => l !== label);
+      listShown();
+      drawCharts();
+    });
+    chip.append(hide);
+    list.append(chip);
+  }
+}
+
 function showCurves(answer) {
-  lab.curves[answer.prompt] = answer.curves;
+  lab.curves[answer.prompt] = answer.curves.map((c) => ({ ...c, p_pos: floats(c.p_pos), sma: floats(c.sma) }));
   lab.names[answer.prompt] = answer.shown;
   if (!lab.shown.includes(answer.prompt)) lab.shown.push(answer.prompt);
   const select = $("prompt");
@@ -235,6 +259,7 @@ function showCurves(answer) {
     select.append(element("option", { value: answer.prompt }, answer.shown));
   }
   select.value = answer.prompt;
+  listShown();
   drawCharts();
   updateMoment();
 }
@@ -243,11 +268,18 @@ on($("new-pair"), "submit", async (event) => {
   event.preventDefault();
   const started = performance.now();
   const answer = await api("api/curves", { positive: $("positive").value, negative: $("negative").value });
+  const arrived = performance.now();
   showCurves(answer);
+  const drawn = performance.now();
+  await new Promise((resolve) => requestAnimationFrame(() => setTimeout(resolve, 0))); // painted
   const ms = performance.now() - started;
   const timing = $("timing");
-  timing.dataset.ms = ms.toFixed(1);
+  timing.dataset.serverMs = (1000 * answer.seconds).toFixed(1);
+  timing.dataset.answerMs = (arrived - started).toFixed(1);
+  timing.dataset.drawMs = (drawn - arrived).toFixed(1);
   timing.dataset.textTowerMs = (1000 * answer.text_tower_s).toFixed(1);
+  timing.dataset.ms = ms.toFixed(1);
+  timing.dataset.prompt = answer.prompt; // last: a script waiting for it has every figure above
   timing.textContent = `curves in ${ms.toFixed(0)} ms` +
     (answer.text_tower_s ? ` (text tower ${(1000 * answer.text_tower_s).toFixed(0)} ms of it)` : "");
 });
@@ -335,6 +367,7 @@ on($("save"), "click", async () => {
 // -- start --------------------------------------------------------------------------------------------
 async function start() {
   const state = await api("api/state");
+  for (const run of state.runs) run.t = floats(run.t);
   lab.state = state;
   $("model").textContent = `model ${state.model} · SMA window ${state.window} · saves under ${state.out_dir}`;
   if (!state.semantic) {
