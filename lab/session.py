@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -241,10 +240,3 @@ def output_path(out_dir: Path, name: object) -> Path:
     if path.is_dir():
         raise CookstateError(f"{name!r} is a folder in {out_dir}")
     return out_dir / name  # as given, not resolved: the file's model_dir is written relative to this folder
-
-
-def timed(function, *args):
-    """function(*args) and the seconds it took."""
-    started = time.perf_counter()
-    result = function(*args)
-    return result, time.perf_counter() - started

@@ -371,7 +371,7 @@ async function start() {
   lab.state = state;
   $("model").textContent = `model ${state.model} · SMA window ${state.window} · saves under ${state.out_dir}`;
   if (!state.semantic) {
-    $("random-weights").textContent = `RANDOM WEIGHTS: ${state.warning}`;
+    $("random-weights").textContent = `RANDOM WEIGHTS: ${state.warning.replace(/^random weights: /, "")}`;
     $("random-weights").hidden = false;
   }
   for (const run of state.runs) $("reference").append(element("option", { value: run.index }, run.name));
