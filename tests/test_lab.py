@@ -94,9 +94,11 @@ class LabServer:
             "POST", path, json.dumps(data).encode(), {"content-type": "application/json", **(headers or {})}
         )
 
-    def stop(self) -> None:
+    def stop(self) -> tuple[int, str]:
+        """SIGTERM, as systemd or a terminal's close sends it: the exit status and what it printed."""
         self.process.terminate()
         self.process.wait(timeout=20)
+        return self.process.returncode, self.process.stderr.read()
 
 
 @pytest.fixture(scope="module")
@@ -396,7 +398,8 @@ def test_off_loopback_every_request_needs_the_token(lab_runs, tiny_folder, tmp_p
         assert lab.request("GET", "/api/state", headers={"cookie": cookie})[0] == 200
         assert lab.request("GET", "/api/state", headers={"x-cookstate-token": lab.token})[0] == 200
     finally:
-        lab.stop()
+        status, stderr = lab.stop()
+    assert status == 130 and "Traceback" not in stderr, stderr  # SIGTERM ends it quietly, as every command: 130
     again = LabServer(["lab", runs[0], "--model", tiny_folder, "--host", "0.0.0.0", "--out", tmp_path, "--port", "0"])
     try:
         assert again.token != lab.token  # a fresh one each start
