@@ -472,3 +472,38 @@ def test_a_candidates_file_the_model_refuses_fails_before_serving(lab_runs, tiny
     clash.write_text('[vaporization]\nb = { positive = "Not the folder\'s sentence", negative = "Nor this" }\n')
     result = cli("lab", *runs, "--model", tiny_folder, "--prompts", clash, "--out", tmp_path / "o", "--port", "0")
     assert result.returncode == 2 and "vaporization:b" in result.stderr and "serving" not in result.stdout
+
+
+# -- the Python API under the page ----------------------------------------------------------------------
+def test_frames_come_from_the_recording_a_run_names_bags_included(lab_runs, tiny_folder, tmp_path):
+    from bagmaker import video_frames, write_bag
+
+    from cookstate.lab.session import Lab
+    from cookstate.runtime.errors import CookstateError
+
+    runs, _ = lab_runs
+    video = tmp_path / "pot.avi"
+    make_video(video, seconds=2.0, fps=30, seed=9)
+    bag = write_bag(tmp_path / "pot_db3", video_frames(video), "db3")
+    result = cli("run", tiny_folder, bag, *REGIONS, "--prompt", "vaporization:b", "--out", tmp_path / "bagrun")
+    assert result.returncode == 0, result.stderr
+    moved = tmp_path / "moved"
+    shutil.copytree(runs[1], moved)
+    lab = Lab([tmp_path / "bagrun", moved], tmp_path / "out", tiny_folder)
+    assert lab.recording(0)[1] is None
+    frame = lab.frame(0, 1.0)
+    assert frame.ndim == 3 and frame.shape[1] >= 640  # the debug view of the bag's frame at 1.0 s
+    # a run whose recording changed since: the reason, naming the file, and no frame of another recording
+    source = Path(json.loads((moved / "run.json").read_text())["source_file"]["path"])
+    saved = source.read_bytes()
+    try:
+        source.write_bytes(saved[: len(saved) // 2])
+        fresh = Lab([moved], tmp_path / "out", tiny_folder)
+        path, why = fresh.recording(0)
+        assert why is not None and str(source) in why and "changed size" in why
+        with pytest.raises(CookstateError, match="changed size"):
+            fresh.frame(0, 0.5)
+    finally:
+        source.write_bytes(saved)
+    with pytest.raises(CookstateError, match="no run"):
+        lab.frame(5, 0.0)
