@@ -208,8 +208,11 @@ def build_open_clip_model(
     pretrained: str | None = None,
     checkpoint: str | Path | None = None,
     pretrained_config: dict | None = None,
+    seed: int | None = None,
 ):
     """(the open_clip model exactly as open_clip.create_model_and_transforms builds it, its weights' identity).
+
+    `seed`: of random weights (default 0), so that one command exports one model (one model_id) every time.
 
     `pretrained_config` (read_pretrained_config's result) sets the preprocessing and QuickGELU of the tag a
     checkpoint was trained as, as open_clip does itself when it downloads that tag."""
@@ -222,6 +225,8 @@ def build_open_clip_model(
             "--checkpoint FILE (or --pretrained none)"
         )
     check_model_name(model_name)
+    if seed is not None and (pretrained is not None or checkpoint is not None):
+        raise CookstateError("--seed applies to random weights (--pretrained none), not to trained ones")
     force = {}
     if pretrained_config is not None:
         force["force_preprocess_cfg"] = pretrained_config["preprocess"]
@@ -260,8 +265,9 @@ def build_open_clip_model(
                 f"HF_HUB_OFFLINE=1"
             )
     else:
-        weights = {"source": "random"}
+        weights = {"source": "random", "seed": 0 if seed is None else seed}
         source = None
+        torch.manual_seed(weights["seed"])  # open_clip draws the initial weights from torch's generator
     try:
         # create_model_and_transforms calls this; it has no fill_color argument, so force_preprocess_cfg is used
         model = open_clip.create_model(model_name, pretrained=source, **force)
@@ -719,6 +725,7 @@ def export_model(
     check_images: Sequence[str | Path] = (),
     log=print,
     tokenizer=None,
+    seed: int | None = None,
 ) -> Path:
     """Export a model folder; returns its path. Nothing is left at out_dir unless every check passed.
 
@@ -740,7 +747,7 @@ def export_model(
 
     if tokenizer is None:  # before the model is built, so a tokenizer that cannot be had fails at once
         tokenizer = load_tokenizer(model_name)
-    model, weights = build_open_clip_model(model_name, pretrained, checkpoint, tag_config)
+    model, weights = build_open_clip_model(model_name, pretrained, checkpoint, tag_config, seed=seed)
     semantic = weights["source"] != "random"
     if semantic and looks_untrained(model):
         semantic = False

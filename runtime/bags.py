@@ -21,13 +21,14 @@ from .sampling import DEFAULT_RATE_HZ, UNDECODABLE_IN_A_ROW, Sampler, StampClock
 from .storedrun import source_identity
 
 INSTALL_HINT = 'pip install "cookstate[ros]"'
+BAG_SUFFIXES = (".bag", ".mcap")  # ROS 1 bags and bare MCAP files; a ROS 2 bag is a folder with metadata.yaml
 
 
 def is_bag(path: str | Path) -> bool:
     path = Path(path)
     if path.is_dir():
         return (path / "metadata.yaml").is_file()
-    return path.suffix.lower() in (".bag", ".mcap")
+    return path.suffix.lower() in BAG_SUFFIXES
 
 
 def _open_reader(path: Path):

@@ -82,24 +82,30 @@ def _prompts(args, model) -> list:
     return prompts
 
 
-def _add_model_args(p, prompts: bool = True) -> None:
+def _add_model_args(p, prompts: bool = True, image_encoder: bool = True) -> None:
+    """The model's flags; `image_encoder=False` (rescore: no frame is encoded or decoded) leaves out --int8
+    and --max-pixels, and --threads is the text tower's."""
     from .limits import DEFAULT_THREADS
 
-    p.add_argument("--int8", action="store_true", help="use the int8 image encoder (export with --quantize int8)")
+    if image_encoder:
+        p.add_argument("--int8", action="store_true", help="use the int8 image encoder (export with --quantize int8)")
     p.add_argument(
         "--threads",
         type=THREADS,
         default=DEFAULT_THREADS,
         help="onnxruntime threads: a whole number, or auto (default: measures 1 and 2 at start-up; on a live "
-        "source or the node, the fewest that keep the pace, judged on the real samples and re-tried beside the stream)",
+        "source or the node, the fewest that keep the pace, judged on the real samples and re-tried beside the stream)"
+        if image_encoder
+        else "onnxruntime threads of the text tower, for sentences given directly",
     )
-    p.add_argument(
-        "--max-pixels",
-        type=COUNT,
-        metavar="N",
-        help="refuse encoded images (stills, compressed bag frames, stream packets) declaring more pixels "
-        "than this, before decoding them (default 50000000)",
-    )
+    if image_encoder:
+        p.add_argument(
+            "--max-pixels",
+            type=COUNT,
+            metavar="N",
+            help="refuse encoded images (stills, compressed bag frames, stream packets) declaring more pixels "
+            "than this, before decoding them (default 50000000)",
+        )
     if prompts:
         p.add_argument(
             "--prompt", action="append", metavar="CHANGE:STYLE", help="prompt set entry, e.g. vaporization:b"
@@ -136,6 +142,7 @@ def cmd_export(args) -> int:
         model_config=args.model_config,
         check_images=args.check_image or (),
         log=lambda m: print(m, file=sys.stderr),
+        seed=args.seed,
     )
     return 0
 
@@ -233,13 +240,14 @@ def _table(path):
 
 def _candidate_prompts(args, text) -> list:
     """--prompt names, every pair of --prompts files, and --positive/--negative pairs, in that order."""
+    from .prompts import unique_prompts
     from .rescore import candidates_from_files
 
     prompts = [*(args.prompt or []), *candidates_from_files(args.prompts or [])]
     positives, negatives = args.positive or [], args.negative or []
     if len(positives) != len(negatives):
         raise CookstateError("give --positive and --negative in pairs (one --negative per --positive)")
-    return prompts + [text.adhoc_pair(p, n) for p, n in zip(positives, negatives)]
+    return unique_prompts(prompts + [text.adhoc_pair(p, n) for p, n in zip(positives, negatives)])
 
 
 def _text_side(args, runs):
@@ -310,6 +318,15 @@ def cmd_select(args) -> int:
             raise CookstateError(result.error or f"scoring stopped ({result.status}); nothing ranked")
         inputs = [Path(args.out)]
         args.prompts = args.prompt = args.positive = None  # scored just now: rank that series as it is
+    else:  # stored runs or a series: no frame is encoded, so the image encoder's flags would be ignored
+        ignored = [flag for flag, given in (("--int8", args.int8), ("--max-pixels", args.max_pixels),
+                   ("--region", args.region), ("--live", args.live), ("--topic", args.topic), ("--out", args.out),
+                   ("--timeout", args.timeout), ("--overwrite", args.overwrite)) if given]  # fmt: skip
+        if ignored:
+            raise CookstateError(
+                f"{', '.join(ignored)} appl{'ies' if len(ignored) == 1 else 'y'} to select MODEL_DIR VIDEO, which "
+                f"encodes a video; {inputs[0]} is a stored run or series: drop {', '.join(ignored)}"
+            )
     if args.prompts or args.prompt or args.positive or len(inputs) > 1:  # candidates on stored embeddings
         from .rescore import rank_candidates
         from .storedrun import Embeddings
@@ -498,22 +515,27 @@ def _encode_plan(args):
 
 
 def cmd_encode(args) -> int:
-    from .corpus import corpus_record, encode_corpus
+    from .corpus import CorpusInterrupted, corpus_record, encode_corpus
 
     _check_parallel(args)
     pairs, settings = _encode_plan(args)
     if not settings.regions:
         raise CookstateError("encode needs --region NAME=x,y,w,h: one box for every recording of the corpus")
-    summary = encode_corpus(
-        pairs,
-        settings,
-        workers=args.workers,
-        ray=args.ray,
-        retries=args.retries,
-        progress=sys.stderr.isatty(),
-        log=lambda m: print(m, file=sys.stderr),
-        record=corpus_record(args.out),
-    )
+    try:
+        summary = encode_corpus(
+            pairs,
+            settings,
+            workers=args.workers,
+            ray=args.ray,
+            retries=args.retries,
+            progress=sys.stderr.isatty(),
+            log=lambda m: print(m, file=sys.stderr),
+            record=corpus_record(args.out),
+        )
+    except CorpusInterrupted as stop:  # what was stored before the stop, and what was not
+        print(stop.summary.table(), flush=True)
+        print(f"cookstate: interrupted; {corpus_record(args.out)} lists how far each recording got", file=sys.stderr)
+        return 130
     print(summary.table())
     return 1 if summary.failed else 0
 
@@ -643,6 +665,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="preprocessing (and QuickGELU) of the tag the --checkpoint was trained as, from open_clip's own "
         "table (no download), or a JSON file of open_clip preprocess keys",
     )
+    p.add_argument(
+        "--seed",
+        type=_number_type("a whole number ≥ 0", integer=True, minimum=0),
+        help="seed of random weights (--pretrained none; default 0): one command exports one model_id",
+    )
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--prompts", metavar="FILE", help="TOML prompt sets (default: the paper's)")
     p.add_argument("--quantize", choices=["int8"])
@@ -724,7 +751,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace the run --out holds already")
     p.add_argument("--window", type=WINDOW, help="SMA window (default: the stored run's)")
     candidate_args(p)
-    _add_model_args(p)
+    _add_model_args(p, image_encoder=False)
     p.set_defaults(func=cmd_rescore, writes=("out", "folder"))
 
     def full_window_arg(p, default: bool | None) -> None:

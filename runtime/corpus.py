@@ -9,7 +9,7 @@ calibrate, detect on the stored series) is cheap and stays with the caller:
     summary.failed                              # the recordings that could not be encoded, with why
 
 A recording already stored under its folder with the same key (model, precision, regions, rate, topic and
-content: experiment.run_verdict) is reused as it is, or rescored here where only the prompts changed.
+content: runrecord.judge) is reused as it is, or rescored here where only the prompts changed.
 `workers=1` encodes in this process, as `run` does; `workers=N` in N processes started fresh (spawn), each
 loading the model once; `ray="HOST:PORT"` on a Ray cluster (raycluster.py, imported only then). The three
 write the same bytes (series.csv, embeddings.f32) for the same thread count.
@@ -41,14 +41,13 @@ from .errors import CookstateError
 from .framesource import FrameSource
 from .preprocess import Region
 from .prompts import PromptPair
+from .runrecord import COMPLETE, ERROR, INTERRUPTED, RUNNING, RunRecord, Wanted, judge_folder, same_recording
 from .series import DEFAULT_WINDOW
-from .seriesfile import read_run_meta, write_run_meta
 from .session import AUTO, usable_cores
-from .sources import DEFAULT_RATE_HZ
+from .sources import BAG_SUFFIXES, DEFAULT_RATE_HZ, VIDEO_SUFFIXES, is_recording
 
 CORPUS_RECORD = "corpus.json"  # CORPUS/corpus.json: every recording of the last encode, how it ended
 DEFAULT_RETRIES = 2  # a recording whose worker dies is encoded at most 1 + DEFAULT_RETRIES times
-VIDEO_SUFFIXES = (".avi", ".mp4", ".mkv", ".mov", ".webm", ".m4v", ".mjpg", ".mjpeg", ".bag", ".mcap")
 REPORT_EVERY_S = 0.25  # a worker reports its samples done at most this often
 STOP_WAIT_S = 10.0  # after Ctrl-C, how long a worker may take to mark its run interrupted before it is killed
 
@@ -80,16 +79,11 @@ class EncodeSettings:
 
 
 # -- which recordings ---------------------------------------------------------------------------------------
-def _is_recording(path: Path) -> bool:
-    from .bags import is_bag
-
-    return is_bag(path) or (path.is_file() and path.suffix.lower() in VIDEO_SUFFIXES)
-
-
 def recordings_in(arguments: Sequence[str | Path], topic: str | None = None) -> list[Recording]:
     """The recordings SOURCES names: files, ROS 2 bag folders, folders of recordings (not descending into
     them further), and glob patterns; each named after its file or folder (stem), with a short hash of its
-    path where two would share a name. Every one must exist."""
+    path where two would share a name. Every one must exist. A recording is known by its resolved path (`..`
+    and symbolic links followed), so one file named three ways is one recording."""
     paths: list[Path] = []
     for argument in map(str, arguments):
         matches = [Path(m) for m in sorted(glob.glob(argument))] if glob.has_magic(argument) else [Path(argument)]
@@ -98,20 +92,24 @@ def recordings_in(arguments: Sequence[str | Path], topic: str | None = None) -> 
         for path in matches:
             if not path.exists():
                 raise CookstateError(f"{path} does not exist")
-            if path.is_dir() and not _is_recording(path):
-                inside = sorted(p for p in path.iterdir() if _is_recording(p))
+            if path.is_dir() and not is_recording(path):
+                inside = sorted(p for p in path.iterdir() if is_recording(p))
                 if not inside:
-                    raise CookstateError(f"{path} holds no recordings (videos, .bag, .mcap or ROS 2 bag folders)")
+                    raise CookstateError(
+                        f"{path} holds no recordings (files ending {', '.join(VIDEO_SUFFIXES + BAG_SUFFIXES)}, "
+                        "or ROS 2 bag folders)"
+                    )
                 paths += inside
             else:
                 paths.append(path)
-    paths = list(dict.fromkeys(p.absolute() for p in paths))
+    paths = list(dict.fromkeys(p.resolve() for p in paths))
     stems = [p.stem if p.is_file() else p.name for p in paths]
-    names = [
-        stem if stems.count(stem) == 1 else f"{stem}-{hashlib.sha1(str(p).encode()).hexdigest()[:8]}"
-        for stem, p in zip(stems, paths)
-    ]
+    names = [stem if stems.count(stem) == 1 else _hashed_name(stem, p) for stem, p in zip(stems, paths)]
     return [Recording(name, path, topic) for name, path in zip(names, paths)]
+
+
+def _hashed_name(stem: str, path: Path) -> str:
+    return f"{stem}-{hashlib.sha1(str(path).encode()).hexdigest()[:8]}"
 
 
 # -- the task -----------------------------------------------------------------------------------------------
@@ -230,6 +228,8 @@ def _worker_main(connection, settings: EncodeSettings) -> None:
                         "error": f"{recording.path}: {type(exc).__name__}: {exc}",
                     }
                 connection.send(("finished", result))
+                if result["status"] == "interrupted":  # a stop: the driver sends no more work
+                    return
     except (KeyboardInterrupt, EOFError, BrokenPipeError):  # stopped, or the driver is gone
         pass
 
@@ -270,12 +270,16 @@ class LocalPool:
         return worker
 
     def run(
-        self, jobs: list[tuple[Recording, Path]], on_event: Callable[[str, dict], None], retries: int, results: dict
+        self,
+        jobs: list[tuple[Recording, Path]],
+        on_event: Callable[[str, dict], None],
+        retries: int,
+        results: dict,
+        attempts: dict[str, int],
     ) -> None:
         """Encodes every job into `results` {name: result} (filled as they finish, so a fault or Ctrl-C keeps
-        the finished ones); on_event hears started/samples/finished/retry."""
+        the finished ones), counting each recording's `attempts`; on_event hears started/samples/finished/retry."""
         queue = list(jobs)
-        attempts: dict[str, int] = {}
         try:
             for _ in range(min(self.workers, len(queue))):
                 self._start()
@@ -328,14 +332,14 @@ class LocalPool:
             self.close()
 
     def close(self) -> None:
-        """Stops every worker: None to the idle ones, SIGINT to the busy ones (their run ends "interrupted"),
-        SIGKILL to any that has not ended within STOP_WAIT_S. Nothing outlives this."""
+        """Stops every worker: SIGINT to the busy ones (their run ends "interrupted"), then None to all (a
+        busy one reads it when its run has ended, and leaves instead of waiting for work), SIGKILL to any that
+        has not ended within STOP_WAIT_S. Nothing outlives this."""
         for worker in self._pool:
             try:
-                if worker.job is None:
-                    worker.connection.send(None)
-                elif worker.process.pid is not None:
+                if worker.job is not None and worker.process.pid is not None:
                     os.kill(worker.process.pid, signal.SIGINT)
+                worker.connection.send(None)  # a busy one reads it once its run has ended: it leaves at once
             except (OSError, ValueError):
                 pass
         deadline = time.monotonic() + STOP_WAIT_S
@@ -364,16 +368,18 @@ def lost_result(recording: Recording, folder: Path, why: str, attempts: int) -> 
     }
 
 
-def mark_unfinished(folder: Path, status: str, error: str | None = None) -> None:
+def mark_unfinished(folder: Path, status: str, error: str | None = None) -> RunRecord | None:
     """A run.json a lost worker left at "running" says how the run ended instead (the cache never reuses
-    anything but "complete"; this says why to a reader)."""
+    anything but "complete"; this says why to a reader); a run that ended keeps its ending. The record as
+    it now is (None: no readable run there)."""
     try:
-        meta = read_run_meta(Path(folder) / "series.csv")
+        record = RunRecord.read(folder)
     except CookstateError:
-        return
-    if meta.get("status") == "running":
-        meta.update(status=status, error=error)
-        write_run_meta(folder, meta)
+        return None
+    if record is not None and record.status == RUNNING:
+        record = record.ended(status, error)
+        record.write(folder)
+    return record
 
 
 # -- the driver ---------------------------------------------------------------------------------------------
@@ -445,6 +451,7 @@ class CorpusSummary:
     backend: str = "local"
     workers: int = 1
     facts: dict = field(default_factory=dict)  # Ray: seconds to connect (and ship the model), to leave
+    began: str = field(default_factory=lambda: datetime.now(timezone.utc).isoformat(timespec="seconds"))
 
     @property
     def failed(self) -> list[dict]:
@@ -476,8 +483,33 @@ class CorpusSummary:
 
 
 def pairs_in(corpus: str | Path, recordings: Sequence[Recording]) -> list[tuple[Recording, Path]]:
-    """Each recording with its stored run's folder in a corpus: CORPUS/NAME."""
-    return [(r, Path(corpus) / r.name) for r in recordings]
+    """Each recording with its stored run's folder in a corpus: CORPUS/NAME, or CORPUS/NAME-<hash of its
+    path> where CORPUS/NAME holds another recording's run (d1/x.mp4 encoded before, now d2/x.mp4: another
+    path and other content), so that a later encode never replaces an earlier recording's run."""
+    pairs = []
+    for recording in recordings:
+        folder = Path(corpus) / recording.name
+        try:
+            stored = RunRecord.read(folder)
+        except CookstateError:
+            stored = None  # damaged: encoded again in place
+        if not same_recording(stored, recording.path):
+            recording = Recording(_hashed_name(recording.name, recording.path), recording.path, recording.topic)
+            folder = Path(corpus) / recording.name
+        pairs.append((recording, folder))
+    return pairs
+
+
+class CorpusInterrupted(KeyboardInterrupt):
+    """Ctrl-C during encode_corpus: every worker is stopped, corpus.json written; `summary` says how far
+    each recording got (a KeyboardInterrupt, so a caller that does not look still stops)."""
+
+    def __init__(self, summary: "CorpusSummary"):
+        super().__init__("interrupted")
+        self.summary = summary
+
+
+NOT_STARTED = "not started"  # corpus.json's verdict of a recording a stop came before
 
 
 def encode_corpus(
@@ -493,12 +525,12 @@ def encode_corpus(
     on_event: Callable[[str, dict], None] | None = None,
 ) -> CorpusSummary:
     """Brings every (recording, folder) to a complete stored run of `settings`: reused where it is one,
-        rescored here where only the prompts changed, encoded (in this process, `workers` processes, or on the
-        Ray cluster at `ray`) otherwise. `record`: where corpus.json goes. `model`: a Model already loaded,
-        used where the encoding is done in this process. `on_event(kind, facts)` hears what the progress line
-    hears: started (expected samples, the worker's pid), samples, retry, finished. A KeyboardInterrupt stops
-    every worker first."""
-    from .experiment import run_verdict
+    rescored here where only the prompts changed (runrecord.judge), encoded (in this process, `workers`
+    processes, or on the Ray cluster at `ray`) otherwise. `record`: where corpus.json goes (written under a
+    lock, merged with what other encodes of the corpus listed, each entry as its folder says). `model`: a
+    Model already loaded, used where the encoding is done in this process. `on_event(kind, facts)` hears
+    what the progress line hears: started (expected samples, the worker's pid), samples, retry, finished.
+    A KeyboardInterrupt stops every worker first, and is raised as CorpusInterrupted with the summary."""
     from .rescore import rescore
     from .storedrun import Embeddings
     from .textside import TextSide
@@ -514,14 +546,12 @@ def encode_corpus(
     entries: dict[str, dict[str, Any]] = {}
     to_encode: list[tuple[Recording, Path]] = []
 
-    def verdict_on(recording: Recording, folder: Path) -> tuple[str, str]:
-        return run_verdict(
-            folder, text.model_id, settings.precision, recording.path, recording.topic,
-            settings.regions, settings.rate_hz, settings.prompt_names, settings.window,
-        )  # fmt: skip
+    def wanted(recording: Recording) -> Wanted:
+        return Wanted.of(text, settings.precision, recording.path, recording.topic, settings.regions,
+                         settings.rate_hz, settings.prompts, settings.window)  # fmt: skip
 
     for recording, folder in pairs:
-        verdict, why = verdict_on(recording, folder)
+        verdict, why = judge_folder(folder, wanted(recording))
         said = {"reuse": "reused", "rescore": "rescored", "encode": "encoding"}[verdict]
         log(f"{folder.name} ({recording.path}): {said}: {why}")
         entry: dict[str, Any] = {"name": recording.name, "path": str(recording.path), "folder": str(folder)}
@@ -532,10 +562,11 @@ def encode_corpus(
             continue
         if verdict == "rescore":
             rescore(Embeddings.load(folder), text, list(settings.prompts), folder, window=settings.window)
-        meta = read_run_meta(folder / "series.csv")
-        entry.update(status="complete", samples=meta.get("samples", 0), seconds=0.0, attempts=0, error=None)
+        stored = RunRecord.read(folder)
+        entry.update(status=COMPLETE, samples=stored.samples if stored else 0, seconds=0.0, attempts=0, error=None)
     board = Progress(len(to_encode), progress, on_event)
     results: dict[str, dict] = {}
+    attempts: dict[str, int] = {}  # the pools count them here, so a stop can say how many were made
     interrupted, lost = False, None
     try:
         if ray and to_encode:
@@ -544,17 +575,18 @@ def encode_corpus(
             pool = RayPool(ray, settings, workers)
             summary.workers = pool.slots
             try:
-                pool.run(to_encode, board.event, retries, results)
+                pool.run(to_encode, board.event, retries, results, attempts)
             finally:
                 summary.facts = {"connect_s": round(pool.connect_s, 3), "shutdown_s": round(pool.shutdown_s, 3)}
         elif (workers or 1) > 1 and len(to_encode) > 1:
             summary.workers = workers or 1
             local = EncodeSettings(**{**settings.__dict__, "threads": worker_threads(settings.threads, workers or 1)})
-            LocalPool(local, min(workers or 1, len(to_encode))).run(to_encode, board.event, retries, results)
+            LocalPool(local, min(workers or 1, len(to_encode))).run(to_encode, board.event, retries, results, attempts)
         elif to_encode:
             loaded = model if model is not None else load_model(settings)
             for recording, folder in to_encode:
                 report = lambda kind, facts, name=recording.name: board.event(kind, {"name": name, **facts})  # noqa: E731
+                attempts[recording.name] = 1
                 result = encode_recording(loaded, settings, recording, folder, report)
                 result["attempts"] = 1
                 results[recording.name] = result
@@ -571,28 +603,73 @@ def encode_corpus(
         for recording, folder in to_encode:
             entry = entries[recording.name]
             ended: dict | None = results.get(recording.name)
-            if ended is None and verdict_on(recording, folder)[0] == "reuse":
+            if ended is None and judge_folder(folder, wanted(recording))[0] == "reuse":
                 # stored whole before the stop, though the stop came before we heard (a worker's message on
                 # its way, a Ray result written but not yet counted): it was to be encoded, so it is this run's
-                meta = read_run_meta(folder / "series.csv")
-                ended = {"status": "complete", "samples": meta.get("samples", 0), "seconds": None, "attempts": None}
+                stored = RunRecord.read(folder)
+                ended = {"status": COMPLETE, "samples": stored.samples if stored else 0, "seconds": None,
+                         "attempts": None}  # fmt: skip
             if ended is None:  # never finished: stopped by Ctrl-C, or lost with its workers
-                mark_unfinished(folder, "interrupted" if lost is None else "error", lost)
-                status = "interrupted" if lost is None else "error"
-                ended = {"status": status, "samples": 0, "seconds": 0.0, "attempts": 0, "error": lost}
+                status = INTERRUPTED if lost is None else ERROR
+                tried = attempts.get(recording.name, 0)
+                left = mark_unfinished(folder, status, lost) if tried else None
+                # what its run.json says it holds, where that run is this encode's (Ray writes nothing partial)
+                began = str(left.facts.get("started", "")) if left is not None else ""
+                ours = left is not None and left.status != COMPLETE and began >= summary.began
+                ended = {"status": status, "seconds": None, "attempts": tried, "error": lost,
+                         "samples": left.samples if left is not None and ours else 0}  # fmt: skip
+                if not tried:
+                    entry["verdict"] = NOT_STARTED
             entry.update({k: ended.get(k) for k in ("status", "samples", "seconds", "attempts", "error")})
             if "overhead_s" in ended:
                 entry["overhead_s"] = ended["overhead_s"]
         summary.recordings = [entries[n] for n in names]
         summary.seconds = time.perf_counter() - started
         if record is not None:
-            from .files import write_json
-
-            Path(record).parent.mkdir(parents=True, exist_ok=True)
-            write_json(record, summary.to_json())
+            write_corpus_record(record, summary)
     if interrupted:
-        raise KeyboardInterrupt
+        raise CorpusInterrupted(summary)
     return summary
+
+
+def write_corpus_record(path: str | Path, summary: CorpusSummary) -> None:
+    """corpus.json, under a lock shared by every encode of the corpus: this encode's recordings replace
+    their entries, the others' stay, and each entry's status is what its folder's run.json says now (a run
+    another driver completed is never listed as this one's error)."""
+    import fcntl
+
+    from .files import read_json, write_json
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path.with_name(f".{path.name}.lock"), os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # held for a read and a write: milliseconds
+        mine = {r["name"] for r in summary.recordings}
+        try:
+            before = read_json(path, "corpus record") if path.exists() else {}
+        except CookstateError:
+            before = {}  # damaged: rewritten whole
+        kept = [r for r in (before.get("recordings") or []) if isinstance(r, dict) and r.get("name") not in mine]
+        recordings = [*kept, *(_as_folder_says(entry, summary.began) for entry in summary.recordings)]
+        write_json(path, {**summary.to_json(), "recordings": recordings})
+    finally:
+        os.close(fd)
+
+
+def _as_folder_says(entry: dict, since: str) -> dict:
+    """An entry this encode did not complete whose folder holds a complete run of it finished since this
+    encode began (another driver on the corpus encoded it meanwhile) is listed as the folder says."""
+    try:
+        stored = RunRecord.read(entry.get("folder", ""))
+    except CookstateError:
+        return entry
+    if stored is not None and stored.status == COMPLETE and entry.get("status") != COMPLETE:
+        finished = str(stored.facts.get("finished") or stored.facts.get("rescored") or "")
+        if finished >= since and same_recording(stored, entry.get("path", "")):
+            return {**entry, "status": COMPLETE, "samples": stored.samples, "error": None,
+                    "note": "completed by another encode of this corpus"}  # fmt: skip
+    return entry
 
 
 def corpus_record(corpus: str | Path) -> Path:

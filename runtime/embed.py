@@ -12,9 +12,26 @@ from . import __version__
 from .files import atomic_write_bytes, sha256_file
 from .manifest import read_manifest, verify_files, write_manifest
 from .outfolder import hold_folder
-from .prompts import load_prompt_file, manifest_rows
+from .prompts import ROLES, load_prompt_file, manifest_rows
 from .text import TextEncoder
 from .tokenizer import library_versions
+
+
+def _merged_set(folder: Path, entry: dict | None, styles: dict, encoder) -> tuple[list[list[str]], np.ndarray]:
+    """The rows and embeddings of a set after embedding `styles` into it: the styles the file defines are
+    embedded (replacing theirs, where they were); the set's other styles stay, with the embeddings they
+    have (a file that defines vaporization.b only must not drop vaporization.a, c and d)."""
+    new_rows = manifest_rows(styles)
+    vectors = encoder([text for _, _, text in new_rows])
+    rows = {(style, role): (text, vector) for (style, role, text), vector in zip(new_rows, vectors)}
+    order = [style for style, _, _ in new_rows]
+    if entry is not None:
+        old = np.load(folder / entry["file"], allow_pickle=False)  # verified against the manifest above
+        for (style, role, text), vector in zip(entry["rows"], old.astype(np.float32)):
+            rows.setdefault((style, role), (text, vector))
+        order = [style for style, _, _ in entry["rows"]] + order  # the old order; new styles after
+    merged = [[style, role, rows[(style, role)][0]] for style in dict.fromkeys(order) for role in ROLES]
+    return merged, np.stack([rows[(style, role)][1] for style, role, _ in merged]).astype(np.float32)
 
 
 def embed_prompt_file(folder: str | Path, prompts_file: str | Path, threads: int | str = 2) -> list[str]:
@@ -35,8 +52,7 @@ def _embed_prompt_file(folder: Path, prompts_file: str | Path, threads: int | st
     (folder / "prompts").mkdir(exist_ok=True)
     written, superseded = [], []
     for change, styles in sets.items():
-        rows = manifest_rows(styles)
-        embeddings = encoder([text for _, _, text in rows])
+        rows, embeddings = _merged_set(folder, manifest["prompt_sets"].get(change), styles, encoder)
         buffer = io.BytesIO()
         np.save(buffer, embeddings)
         data = buffer.getvalue()

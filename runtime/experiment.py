@@ -6,6 +6,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from .corpus import CORPUS_RECORD, EncodeSettings, Recording, encode_corpus
 from .errors import CookstateError
 from .files import (
     check_bool,
@@ -25,7 +26,6 @@ from .sampling import check_rate
 from .series import DEFAULT_WINDOW, check_window, la_slope
 from .seriesfile import SeriesTable
 from .sources import DEFAULT_RATE_HZ
-from .storedrun import source_changed
 
 
 def rank_prompts(table: SeriesTable) -> list[dict]:
@@ -154,6 +154,7 @@ class EvaluationPlan:
             check_text(name, f"{path}: region name")  # as Region checks it, but naming the plan
             regions.append(Region.from_box(name, box, key(f"regions.{name}")))
         prompts = [check_text(p, f"{path}: prompt name") for p in check_list(data["prompts"], key("prompts"))]
+        prompts = list(dict.fromkeys(prompts))  # a prompt named twice is one prompt (its series once)
         if not regions or not prompts:
             raise CookstateError(f"{path}: name at least one region and one prompt")
         reference = video(data["reference"], "reference")
@@ -202,13 +203,6 @@ def format_results_table(rows: list[dict], videos: list[str]) -> str:
     return "\n".join([render(header), render(["-" * w for w in widths]), *map(render, lines)])
 
 
-def stored_run_verdict(folder: Path, model_id: str, precision: str, video: Video, plan: EvaluationPlan):
-    """run_verdict for a plan's recording."""
-    return run_verdict(
-        folder, model_id, precision, video.path, video.topic, plan.regions, plan.rate_hz, plan.prompts, plan.window
-    )
-
-
 RESULT_COLUMNS = ("condition", "video", "annotated", "detected", "diff")
 
 
@@ -254,67 +248,15 @@ def write_results_csv(rows: list[dict], path: str | Path) -> Path:
     return Path(path)
 
 
-def run_verdict(
-    folder: Path,
-    model_id: str,
-    precision: str,
-    source: Path,
-    topic: str | None,
-    regions,
-    rate_hz: float,
-    prompts: list[str],
-    window: int,
-):
-    """What can be taken from the stored run in `folder`: ("reuse", why) its series as it is, ("rescore",
-    why) its embeddings with other prompts, or ("encode", why not). The key is everything that changes an
-    embedding: model, precision, regions, rate, the recording's content (storedrun.source_changed) and topic."""
-    from .seriesfile import read_run_meta
-
-    try:
-        meta = read_run_meta(folder / "series.csv")
-    except CookstateError as exc:
-        return "encode", f"its run.json is damaged ({exc})"
-    if not meta:
-        return "encode", "nothing stored yet"
-    wanted = {
-        "model": (meta.get("model"), model_id),
-        "precision": (meta.get("precision"), precision),
-        "rate": (meta.get("rate_hz"), rate_hz),
-        "regions": (meta.get("regions"), {r.name: r.box for r in regions}),
-    }
-    if topic is not None:  # None: the bag's only image topic, which the stored run read
-        wanted["topic"] = (meta.get("topic"), topic)
-    if meta.get("status") != "complete":
-        return "encode", f"its run ended {meta.get('status')!r}, not complete"
-    changed = [f"{what} {had!r} -> {want!r}" for what, (had, want) in wanted.items() if had != want]
-    if changed:
-        return "encode", "changed: " + "; ".join(changed)
-    moved = source_changed(meta.get("source_file"), source)
-    if moved:
-        return "encode", moved
-    if list(meta.get("prompts", {})) == list(prompts) and meta.get("window") == window:
-        return "reuse", "same recording, model, regions, rate and prompts"
-    if "embeddings" in meta:
-        return (
-            "rescore",
-            "same recording, model, regions and rate; scored its stored embeddings with the plan's prompts",
-        )
-    return "encode", "the prompts changed and the run stored no embeddings"
-
-
 def plan_recordings(plan: EvaluationPlan, out_dir: str | Path) -> list:
     """A plan's recordings with their stored runs' folders: OUT/reference, OUT/unknown-1, ... (a folder of
     its own per recording: one that is not reusable is encoded again, by design)."""
-    from .corpus import Recording
-
     videos = [("reference", plan.reference)] + [(f"unknown-{n}", v) for n, v in enumerate(plan.unknown, 1)]
     return [(Recording(name, video.path, video.topic), Path(out_dir) / name) for name, video in videos]
 
 
 def encode_settings(plan: EvaluationPlan, model_dir: str | Path, precision: str, threads: int | str):
     """What a plan's recordings are encoded with."""
-    from .corpus import EncodeSettings
-
     return EncodeSettings(
         str(model_dir), precision, threads, tuple(plan.regions), tuple(plan.prompts), plan.rate_hz, plan.window
     )
@@ -335,9 +277,8 @@ def evaluate(
 
     `model`: a Model, or a model folder, whose image encoder (at `precision`, `threads`) is loaded only if
     a recording must be encoded: a recording stored under out_dir with the same key is reused or rescored
-    (run_verdict), and `log` says which, and why. The ones to encode are encoded by corpus.encode_corpus:
+    (runrecord.judge), and `log` says which, and why. The ones to encode are encoded by corpus.encode_corpus:
     here, in `workers` processes, or on the Ray cluster at `ray`; the rest is done here."""
-    from .corpus import CORPUS_RECORD, encode_corpus
     from .model import Model
     from .seriesfile import read_series
     from .textside import TextSide

@@ -6,6 +6,7 @@ import hashlib
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 from .errors import CookstateError
 from .files import check_text, read_toml
@@ -37,6 +38,25 @@ class PromptPair:
 
 def prompt_label(prompt: "str | PromptPair") -> str:
     return prompt if isinstance(prompt, str) else prompt.name
+
+
+def unique_prompts(prompts: "Sequence[str | PromptPair]") -> "list[str | PromptPair]":
+    """Each label once, where it first appears: a repeated prompt would score every row twice. A name and a
+    PromptPair of that name are one prompt (the pair, which carries its sentences, is kept; the text side
+    refuses a pair whose sentences differ from the folder's); two pairs of one name with other sentences
+    are an error."""
+    kept: dict[str, str | PromptPair] = {}
+    for prompt in prompts:
+        label = prompt_label(prompt)
+        have = kept.get(label)
+        if have is None or (isinstance(have, str) and isinstance(prompt, PromptPair)):
+            kept[label] = prompt
+        elif isinstance(have, PromptPair) and isinstance(prompt, PromptPair) and have != prompt:
+            raise CookstateError(
+                f"prompt {label} is given twice with other sentences: ({have.positive!r} / {have.negative!r}) "
+                f"and ({prompt.positive!r} / {prompt.negative!r}); give one of them another name"
+            )
+    return list(kept.values())
 
 
 SHOWN_SENTENCE_CHARS = 40  # an ad-hoc prompt's sentence is cut to this on pictures and in log lines

@@ -153,6 +153,7 @@ class _ProgressBoard:
 def write_stored_run(folder: Path, files: dict[str, bytes], model_dir: str) -> None:
     """A stored run returned by an actor, in place of what `folder` held, whole or not at all."""
     from .files import json_text, read_json
+    from .runrecord import RunRecord
 
     folder = Path(folder)
     folder.parent.mkdir(parents=True, exist_ok=True)
@@ -161,8 +162,8 @@ def write_stored_run(folder: Path, files: dict[str, bytes], model_dir: str) -> N
         for name, data in files.items():
             if name == RUN_META:  # the model folder the driver knows, not the actor's copy of it
                 (scratch / name).write_bytes(data)
-                meta = read_json(scratch / name, "run record")
-                meta["model_dir"] = str(Path(model_dir).absolute())
+                record = RunRecord.from_meta(read_json(scratch / name, "run record"))
+                meta = record.with_facts(model_dir=str(Path(model_dir).absolute())).to_meta()
                 data = (json_text(meta, str(folder / name), indent=2) + "\n").encode("utf-8")
             atomic_write_bytes(scratch / name, data)
         old = folder.with_name(f".{folder.name}.old-{os.getpid()}")
@@ -234,13 +235,17 @@ class RayPool:
             )
 
     def run(
-        self, jobs: list[tuple[Recording, Path]], on_event: Callable[[str, dict], None], retries: int, results: dict
+        self,
+        jobs: list[tuple[Recording, Path]],
+        on_event: Callable[[str, dict], None],
+        retries: int,
+        results: dict,
+        attempts: dict[str, int],
     ) -> None:
         ray = self.ray
         from ray.exceptions import RayActorError, RayError, RayTaskError
 
         queue = list(jobs)
-        attempts: dict[str, int] = {}
         running: dict = {}  # object ref -> (actor, job)
         idle: list = []
         try:

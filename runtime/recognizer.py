@@ -19,7 +19,7 @@ import numpy as np
 from .errors import CookstateError
 from .files import check_bool, check_known_keys, check_number, check_str, check_text, read_json, write_json
 from .preprocess import Region
-from .prompts import PromptPair, prompt_label
+from .prompts import PromptPair, prompt_label, unique_prompts
 from .sampling import check_rate
 from .series import (
     DEFAULT_WINDOW,
@@ -246,7 +246,7 @@ class Watcher:
             if recognizer.region not in boxes:
                 boxes[recognizer.region] = recognizer.region_box
         self.regions = list(boxes.values())
-        self.prompts = list(dict.fromkeys([*prompts, *(r.prompt_pair for r in self.recognizers)]))
+        self.prompts = unique_prompts([*prompts, *(r.prompt_pair for r in self.recognizers)])
         if not self.regions or not self.prompts:
             raise CookstateError("nothing to watch: give at least one region and one prompt or recognizer")
         model.prompt_matrix(self.prompts)  # unknown prompts fail now, not on the first frame

@@ -20,7 +20,8 @@ import numpy as np
 
 from .errors import CookstateError
 from .outfolder import claim_output
-from .prompts import PromptPair, load_prompt_file
+from .prompts import PromptPair, load_prompt_file, unique_prompts
+from .runrecord import PromptSet, RunRecord
 from .series import DEFAULT_WINDOW, check_window, la_slope, sma
 from .seriesfile import SERIES, SeriesWriter, write_run_meta
 from .signals import uninterrupted
@@ -60,26 +61,25 @@ def rescore(
     The series is written to a temporary file and renamed, so an interrupted rescore leaves the old one."""
     out_dir = Path(out_dir)
     window = check_window(window if window is not None else embeddings.meta.get("window", DEFAULT_WINDOW))
+    prompts = unique_prompts(prompts)  # a repeated prompt is one prompt: its rows would repeat in series.csv
     scores = run_scores(embeddings, text, prompts)
     p_pos = scores.p_pos
     smas = np.empty(p_pos.shape, dtype=np.float64)  # [sample, region, prompt], as the run's RollingMeans gave it
     for r in range(len(scores.regions)):
         for k in range(len(scores.prompts)):
             smas[:, r, k] = sma(p_pos[:, r, k].astype(np.float64).tolist(), window)
-    meta = {
-        **embeddings.meta,
-        "window": window,
-        "prompts": {
-            pair.name: {"positive": pair.positive, "negative": pair.negative}
-            for pair in (text.pair(p) for p in prompts)
-        },
-        "rescored_from": str(embeddings.folder.absolute()),
-        "rescored": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "status": "complete",
-        "samples": len(embeddings.t),
-        "events": [],
-        "error": None,
-    }
+    # the source's status and error kept: a rescore of an interrupted run is no complete one
+    meta = (
+        RunRecord.from_meta(embeddings.meta)
+        .rescored(
+            PromptSet.resolve(prompts, text),
+            window,
+            len(embeddings.t),
+            rescored_from=str(embeddings.folder.absolute()),
+            rescored=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        )
+        .to_meta()
+    )
     same_folder = out_dir.absolute() == embeddings.folder.absolute()
     with claim_output(out_dir, overwrite or same_folder):
         if not same_folder:

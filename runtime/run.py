@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import tempfile
 import time
@@ -19,6 +20,7 @@ from .overlay import DrawingHistory, OverlayVideo, check_overlay_path, draw_over
 from .preprocess import Region, RegionOutsideFrame, full_region
 from .prompts import PromptPair
 from .recognizer import Event, Recognizer, Watcher
+from .runrecord import PromptSet, RunRecord
 from .sampling import UndecodableFrames
 from .series import DEFAULT_WINDOW
 from .seriesfile import SERIES, SeriesWriter, write_run_meta
@@ -139,7 +141,7 @@ def record_series(
                 if result.status == "running":  # a signal cut the except clause short
                     result.status = "interrupted"
                 folder.close(result)
-                folder.write_run_json(_final_meta(meta, result, source, unscorable, model))
+                folder.write_run_json(_final_meta(meta, result, source, unscorable, model, folder))
                 if progress:
                     sys.stderr.write("\n")
 
@@ -173,10 +175,7 @@ def _run_meta(model: Model, source: FrameSource, watch: Watcher, window: int, st
         "thread_setting": model.thread_setting,
         "semantic": model.semantic,
         "regions": {r.name: r.box for r in watch.regions},
-        "prompts": {
-            pair.name: {"positive": pair.positive, "negative": pair.negative}
-            for pair in (p if isinstance(p, PromptPair) else model.prompt_sentences(p) for p in watch.prompts)
-        },
+        "prompts": PromptSet.resolve(watch.prompts, model.text).to_meta(),  # sentences and text embeddings' hash
         **(
             {"embeddings": embeddings_record([r.name for r in watch.regions], model.manifest["embed_dim"])}
             if store_embeddings
@@ -201,19 +200,24 @@ def _rows(t: float, watch: Watcher) -> list[tuple[float, str, str, float, float]
     ]
 
 
-def _final_meta(meta: dict, result: RunResult, source: FrameSource, unscorable: UndecodableFrames, model) -> dict:
-    """run.json once the run has ended: how, with how many samples, and what the source skipped."""
-    return {
-        **meta,
+def _final_meta(
+    meta: dict, result: RunResult, source: FrameSource, unscorable: UndecodableFrames, model, folder: "_RunFolder"
+) -> dict:
+    """run.json once the run has ended: how, with how many samples, what the source skipped, and the
+    embeddings file as written (its length and sha256, which its readers check)."""
+    record = RunRecord.from_meta(meta)
+    if folder.stored is not None and record.embeddings is not None:
+        record = dataclasses.replace(record, embeddings={**record.embeddings, **folder.stored.written()})
+    return record.ended(
+        result.status,
+        result.error,
+        result.samples,
         **source.stats(),  # frames skipped (undecodable, dropped) and when a live run's t = 0 was
         **({"outside_regions": unscorable.count} if unscorable.count else {}),  # a box did not fit them
-        "status": result.status,
-        "samples": result.samples,
         **model.thread_record(),
-        "error": result.error,
-        "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "events": [e.__dict__ for e in result.events],
-    }
+        finished=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        events=[e.__dict__ for e in result.events],
+    ).to_meta()
 
 
 class _RunFolder:

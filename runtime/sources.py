@@ -13,7 +13,7 @@ from typing import Callable, Iterator
 import cv2
 import numpy as np
 
-from .bags import BagSource, is_bag
+from .bags import BAG_SUFFIXES, BagSource, is_bag
 from .decode import decode_frame, decode_still
 from .errors import CookstateError, SourceTimedOut, UndecodableImage
 from .framesource import COMPLETE, TIMED_OUT, FrameSource, SampledFrame, failed
@@ -54,7 +54,8 @@ def _first_timestamps(path: str, count: int = 2) -> list[float]:
         capture.release()
 
 
-__all__ = ["UNDECODABLE_IN_A_ROW", "SampledFrame", "VideoSource", "open_source", "read_image"]
+__all__ = ["BAG_SUFFIXES", "UNDECODABLE_IN_A_ROW", "VIDEO_SUFFIXES", "SampledFrame", "VideoSource", "is_recording",
+           "open_source", "read_image"]  # fmt: skip
 SILENCE_WARNING_S = 3.0  # a live source silent this long gets one warning per silent spell; it may resume
 GRABBER_JOIN_S = 0.25  # close() waits this long for the grabber; a read blocked on a stalled stream ends alone
 
@@ -404,6 +405,20 @@ class VideoSource(FrameSource):
             self._grabber.stop()  # the grabber thread releases the capture when its open or read returns
         else:
             self._release_capture()
+
+
+# The files a folder of recordings is scanned for (`encode FOLDER`): the containers OpenCV's FFmpeg reads
+# (`run` opens any file; a folder needs a list), and the bags (bags.BAG_SUFFIXES, ROS 2 bag folders).
+VIDEO_SUFFIXES = (
+    ".avi", ".mp4", ".m4v", ".mkv", ".mov", ".webm", ".3gp", ".3g2", ".mpg", ".mpeg", ".ts", ".mts", ".m2ts",
+    ".wmv", ".asf", ".flv", ".ogv", ".mjpg", ".mjpeg",
+)  # fmt: skip
+
+
+def is_recording(path: str | Path) -> bool:
+    """A file or folder a source opens as one recording: a video file, a bag file, a ROS 2 bag folder."""
+    path = Path(path)
+    return is_bag(path) or (path.is_file() and path.suffix.lower() in VIDEO_SUFFIXES)
 
 
 def open_source(

@@ -44,11 +44,20 @@ class EmbeddingsWriter:
         self.path = Path(path)
         self.shape = (regions, dim)
         self._file = AppendOnly(self.path, "embeddings file")
+        self._digest = hashlib.sha256()  # of the bytes written, kept as they are written: run.json records it
+        self.bytes = 0
 
     def write(self, embeddings: np.ndarray) -> None:
         if embeddings.shape != self.shape:
             raise CookstateError(f"{self.path}: a sample of shape {embeddings.shape}, expected {self.shape}")
-        self._file.append(np.ascontiguousarray(embeddings, dtype="<f4").tobytes())
+        data = np.ascontiguousarray(embeddings, dtype="<f4").tobytes()
+        self._file.append(data)  # cut back to whole samples if it fails: then the digest does not count it
+        self._digest.update(data)
+        self.bytes += len(data)
+
+    def written(self) -> dict:
+        """What run.json records of the file so far: its length and sha256, checked where it is read."""
+        return {"bytes": self.bytes, "sha256": self._digest.hexdigest()}
 
     def close(self) -> None:
         self._file.close()
@@ -74,7 +83,7 @@ def source_identity(path: str | Path) -> dict:
         with open(file, "rb") as handle:
             for block in iter(lambda: handle.read(1 << 20), b""):
                 digest.update(block)
-    return {"path": str(path.absolute()), "size": size, "mtime_ns": mtime_ns, "sha256": digest.hexdigest()}
+    return {"path": str(path.resolve()), "size": size, "mtime_ns": mtime_ns, "sha256": digest.hexdigest()}
 
 
 def source_changed(recorded: dict | None, path: str | Path) -> str | None:
@@ -108,6 +117,9 @@ def check_stored_meta(path: Path, meta: dict) -> dict:
             f"{path}: 'embeddings.layout' is {record.get('layout')!r}; this cookstate reads {LAYOUT!r}"
         )
     check_int(record.get("dim"), where("embeddings.dim"), minimum=1)
+    if "sha256" in record or "bytes" in record:  # absent: a run still running, killed, or by an older cookstate
+        check_int(record.get("bytes"), where("embeddings.bytes"), minimum=0)
+        check_str(record.get("sha256"), where("embeddings.sha256"))
     names = [
         check_text(n, f"{path}: embeddings region name")
         for n in check_list(record.get("regions"), where("embeddings.regions"))
@@ -119,6 +131,41 @@ def check_stored_meta(path: Path, meta: dict) -> dict:
     for key in ("model", "precision"):
         check_str(meta.get(key), where(key))
     return record
+
+
+UNIT_NORM_TOLERANCE = 1e-3  # float32 L2-normalised rows are within ~1e-6 of 1; an edited value is far off
+
+
+def _check_written(path: Path, size: int, record: dict, meta_path: Path) -> None:
+    """The file is the one its run wrote: the length and sha256 run.json recorded as it was written."""
+    if size != record["bytes"]:
+        raise CookstateError(
+            f"{path} holds {size} bytes but {meta_path} recorded {record['bytes']} as written: it is not the "
+            "embeddings file of this run (swapped, cut or appended to); run the recording again"
+        )
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    if digest.hexdigest() != record["sha256"]:
+        raise CookstateError(
+            f"{path} does not match the sha256 {meta_path} recorded as it was written ({record['sha256'][:12]}…, "
+            f"found {digest.hexdigest()[:12]}…): it is not this run's embeddings file (swapped or edited); "
+            "run the recording again"
+        )
+
+
+def _check_unit_norm(path: Path, array: np.ndarray, chunk: int = 4096) -> None:
+    """Every row L2-normalised, as the encoder writes them (a scaled or overflowing file is refused)."""
+    for start in range(0, len(array), chunk):
+        norms = np.linalg.norm(np.asarray(array[start : start + chunk], dtype=np.float64), axis=-1)
+        bad = np.argwhere(np.abs(norms - 1.0) > UNIT_NORM_TOLERANCE)
+        if bad.size:
+            sample, region = (int(i) for i in bad[0])
+            raise CookstateError(
+                f"{path}: sample {start + sample}, region {region} has norm {float(norms[sample, region]):.6g}, not 1: "
+                "the file is not embeddings an encoder wrote (edited or damaged); run the recording again"
+            )
 
 
 @dataclass
@@ -170,7 +217,9 @@ class Embeddings:
                 f"{path} holds {stored} whole samples but {folder / SERIES} has {len(t)}: the embeddings file is "
                 "damaged or from another run; run the recording again"
             )
-        if stored > len(t) or size % sample_bytes:
+        if "sha256" in record:  # the run recorded the file as it wrote it: anything else is another file
+            _check_written(path, size, record, folder / RUN_META)
+        elif stored > len(t) or size % sample_bytes:
             print(
                 f"cookstate: note: {path}: using the {len(t)} samples series.csv holds, ignoring "
                 f"{size - len(t) * sample_bytes} bytes written after them (the run was cut off)",
@@ -182,6 +231,7 @@ class Embeddings:
             array = np.memmap(path, dtype="<f4", mode="r", shape=(len(t), regions, dim))
         if not np.isfinite(array).all():  # a NaN here would be a NaN score in every rescored series
             raise CookstateError(f"{path} holds NaN or infinite values; run the recording again")
+        _check_unit_norm(path, array)
         return cls(folder, array, np.asarray(t), tuple(record["regions"]), meta)
 
     def check_model(self, model_id: str, where: str) -> None:

@@ -18,7 +18,7 @@ import numpy as np
 from .errors import CookstateError
 from .limits import DEFAULT_THREADS
 from .manifest import RANDOM_WEIGHTS_WARNING, read_manifest, verify_files
-from .prompts import PromptPair, prompt_label, split_name
+from .prompts import PromptPair, prompt_label, split_name, unique_prompts
 
 _warned_random: set[str] = set()
 
@@ -196,6 +196,13 @@ class TextSide:
         self._matrices[key] = matrix
         return matrix
 
+    def text_sha256(self, prompt: str | PromptPair) -> str:
+        """sha256 of the two text embeddings (float32, positive then negative) a prompt is scored with: what
+        a stored run's scores depend on besides its image embeddings (a re-embedded set changes it)."""
+        import hashlib
+
+        return hashlib.sha256(np.ascontiguousarray(self.prompt_matrix([prompt]).T, dtype="<f4").tobytes()).hexdigest()
+
     # -- scores ----------------------------------------------------------------------------------
     def score_embeddings(
         self, embeddings: np.ndarray, region_names: Sequence[str], prompts: Sequence[str | PromptPair]
@@ -205,6 +212,7 @@ class TextSide:
         at a time either way, and the softmax is element-wise."""
         if embeddings.ndim not in (2, 3) or embeddings.shape[-2] != len(region_names):
             raise CookstateError(f"image embeddings of shape {embeddings.shape} do not fit {len(region_names)} regions")
+        prompts = unique_prompts(prompts)  # a repeated prompt scores once: its rows would repeat in series.csv
         cosines = embeddings @ self.prompt_matrix(prompts)  # (..., regions, 2P)
         cos_pos, cos_neg = cosines[..., 0::2], cosines[..., 1::2]
         return FrameScores(

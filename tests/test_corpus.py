@@ -288,19 +288,27 @@ def test_ctrl_c_stops_every_worker_and_leaves_no_run_the_cache_takes_for_complet
     assert workers, "the driver started no worker processes"
     time.sleep(0.5)
     driver.send_signal(signal.SIGINT)
-    _, stderr = driver.communicate(timeout=60)
+    stopped = time.monotonic()
+    stdout, stderr = driver.communicate(timeout=60)
+    took = time.monotonic() - stopped
     assert driver.returncode == 130, stderr
+    # within 3 s, with no process left (a busy worker used to wait 10 s for work after its run was cut)
+    assert took < 3.0, f"the driver took {took:.1f} s to stop"
+    left = [Path(f"/proc/{pid}/cmdline").read_bytes()[:80] for pid in workers if Path(f"/proc/{pid}").exists()]
+    assert left == []
+    # the terminal says what corpus.json says: the table, and that it was interrupted
+    assert "recordings" in stdout and "failures" in stdout and "failed: long2" in stdout
+    assert "interrupted" in stderr
     statuses = {p.parent.name: json.loads(p.read_text())["status"] for p in out.glob("*/run.json")}
     assert statuses and set(statuses.values()) <= {"complete", "interrupted"}
     assert "interrupted" in statuses.values()
     record = json.loads((out / "corpus.json").read_text())
     assert [r["name"] for r in record["recordings"]] == ["long0", "long1", "long2", "long3"]
-    assert {r["status"] for r in record["recordings"][2:]} == {"interrupted"}  # never started
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline and any(Path(f"/proc/{pid}").exists() for pid in workers):
-        time.sleep(0.2)
-    left = [Path(f"/proc/{pid}/cmdline").read_bytes()[:80] for pid in workers if Path(f"/proc/{pid}").exists()]
-    assert left == []
+    for entry in record["recordings"][:2]:  # cut mid-recording: what its run.json holds, one attempt
+        meta = json.loads((out / entry["name"] / "run.json").read_text())
+        assert entry["attempts"] == 1 and entry["samples"] == meta["samples"] > 0, entry
+    for entry in record["recordings"][2:]:  # never started: not "encoded"
+        assert (entry["status"], entry["verdict"], entry["attempts"]) == ("interrupted", "not started", 0), entry
     again = _encode(tiny_folder, [long_bags], out, "--workers", "2")
     assert again.returncode == 0, again.stderr
     assert "its run ended 'interrupted', not complete" in again.stderr

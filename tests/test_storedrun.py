@@ -142,7 +142,13 @@ def test_a_damaged_embeddings_file_is_refused_and_extra_bytes_are_ignored(tiny_f
     fresh = run(tiny_folder, videos["other"], tmp_path / "r")
     path = fresh / EMBEDDINGS
     data = path.read_bytes()
-    path.write_bytes(data + data[:100])  # a sample and a bit more after a SIGKILL: ignored
+    path.write_bytes(data + data[:100])  # bytes after the ones the run recorded writing: not this run's file
+    with pytest.raises(CookstateError, match=rf"{path} holds {len(data) + 100} bytes but .*recorded {len(data)}"):
+        Embeddings.load(fresh)
+    meta = json.loads((fresh / "run.json").read_text())
+    for key in ("bytes", "sha256"):  # as a run killed outright leaves it: then a sample and a bit are ignored
+        meta["embeddings"].pop(key)
+    (fresh / "run.json").write_text(json.dumps(meta))
     assert Embeddings.load(fresh).array.shape[0] == 20
     path.write_bytes(data[: len(data) - 10])  # fewer whole samples than series.csv: damaged
     with pytest.raises(CookstateError, match=r"holds 19 whole samples but .*series.csv has 20"):
