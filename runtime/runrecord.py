@@ -130,9 +130,13 @@ class Wanted:
     rate_hz: float
     window: int
     prompts: PromptSet
+    # the encoder that will run (Model.encoder_record), where the caller has loaded it: a stored run whose
+    # encoder ran at another precision (an int8 file refused on its CPU, say) is then encoded again
+    encoder: dict | None = None
 
     @classmethod
-    def of(cls, text: "TextSide", precision: str, source: str | Path, topic, regions, rate_hz, prompts, window):
+    def of(cls, text: "TextSide", precision: str, source: str | Path, topic, regions, rate_hz, prompts, window,
+           encoder: dict | None = None) -> "Wanted":  # fmt: skip
         return cls(
             text.model_id,
             precision,
@@ -142,6 +146,7 @@ class Wanted:
             rate_hz,
             window,
             PromptSet.resolve(prompts, text),
+            encoder,
         )
 
 
@@ -253,6 +258,8 @@ def judge(record: RunRecord | None, wanted: Wanted) -> tuple[str, str]:
     }
     if wanted.topic is not None:
         pairs["topic"] = (record.topic, wanted.topic)
+    if wanted.encoder is not None and record.encoder is not None:
+        pairs["encoder that ran"] = (record.encoder.get("precision"), wanted.encoder.get("precision"))
     changed = [f"{what} {had!r} -> {want!r}" for what, (had, want) in pairs.items() if had != want]
     if changed:
         return "encode", "changed: " + "; ".join(changed)

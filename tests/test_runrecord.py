@@ -78,6 +78,34 @@ def test_a_rescore_keeps_the_status_and_only_a_complete_run_is_taken(status):
         assert verdict == "encode" and "not complete" in why
 
 
+def test_judge_keys_on_sentences_embeddings_and_the_encoder_that_ran(tmp_path):
+    from cookstate.runtime.storedrun import source_identity
+
+    video = tmp_path / "v.avi"
+    video.write_bytes(b"not really a video, but content all the same")
+    prompts = PromptSet((Prompt("boil:a", "Boiling water", "Still water", "h1"),))
+    stored = RunRecord(status="complete", samples=5, source_file=source_identity(video), model="m",
+                       precision="int8", encoder={"precision": "int8"}, regions={"entire": [0, 0, 4, 4]},
+                       rate_hz=10.0, window=10, prompts=prompts, embeddings={"file": EMBEDDINGS})  # fmt: skip
+    wanted = Wanted("m", "int8", video, None, {"entire": [0, 0, 4, 4]}, 10.0, 10, prompts)
+    assert judge(stored, wanted)[0] == "reuse"
+    assert judge(RunRecord.from_meta(stored.to_meta()), wanted)[0] == "reuse"  # to_meta/from_meta round trip
+    cat = PromptSet((Prompt("boil:a", "A photo of a cat", "Still water", "h2"),))
+    verdict, why = judge(stored, Wanted(**{**wanted.__dict__, "prompts": cat}))
+    assert verdict == "rescore" and "A photo of a cat" in why
+    reembedded = PromptSet((Prompt("boil:a", "Boiling water", "Still water", "h3"),))
+    verdict, why = judge(stored, Wanted(**{**wanted.__dict__, "prompts": reembedded}))
+    assert verdict == "rescore" and "embedded again" in why
+    import dataclasses
+
+    verdict, why = judge(dataclasses.replace(stored, embeddings=None), Wanted(**{**wanted.__dict__, "prompts": cat}))
+    assert verdict == "encode" and "no embeddings" in why
+    verdict, why = judge(stored, Wanted(**{**wanted.__dict__, "encoder": {"precision": "fp32"}}))
+    assert verdict == "encode" and "encoder that ran" in why
+    with pytest.raises(CookstateError, match="names a prompt twice"):
+        PromptSet((Prompt("boil:a", "x", "y"), Prompt("boil:a", "x", "y")))
+
+
 # -- prompts: keyed by sentence, each once ---------------------------------------------------------------
 def test_a_redefined_sentence_is_rescored_equal_to_a_fresh_run(tiny_folder, copy_folder, videos, tmp_path):
     model = copy_folder(tiny_folder)
