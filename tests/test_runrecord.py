@@ -9,6 +9,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +63,22 @@ def test_a_rescored_interrupted_run_is_encoded_again_not_reused(tiny_folder, vid
     encoded = ok(cli("encode", videos["slow"], "--model", tiny_folder, *FLAGS, "--out", corpus))
     assert "encoding: its run ended 'timeout', not complete" in encoded.stderr
     assert meta_of(corpus / "slow")["status"] == "complete" and meta_of(corpus / "slow")["samples"] == 600
+
+
+def test_a_rescore_of_a_run_still_being_written_is_no_complete_run(tiny_folder, videos, tmp_path):
+    args = ["run", str(tiny_folder), str(videos["slow"]), *FLAGS, "--out", str(tmp_path / "r")]
+    code = f"import sys\nfrom cookstate.runtime.cli import main\nsys.exit(main({args!r}))"
+    writer = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
+    try:
+        series = tmp_path / "r" / "series.csv"
+        while writer.poll() is None and not (series.exists() and series.read_text().count("\n") > 20):
+            time.sleep(0.05)
+        ok(cli("rescore", tmp_path / "r", *PROMPTS, "--out", tmp_path / "copy"))
+    finally:
+        writer.kill()
+        writer.communicate()
+    copy = meta_of(tmp_path / "copy")
+    assert copy["status"] == "interrupted" and "still running" in copy["error"] and 0 < copy["samples"] < 600
 
 
 @settings(max_examples=60, deadline=None)
