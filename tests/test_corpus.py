@@ -255,6 +255,19 @@ sys.exit(main(['encode', '{bags}', '--model', '{tiny_folder}', '--region', 'e=0,
     assert not (tmp_path / "c").exists()
 
 
+def _running(pids: list[int]) -> list[str]:
+    """Those of `pids` still running (a zombie, ended but not yet reaped, is not), with their command lines."""
+    left = []
+    for pid in pids:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+            if state != "Z":
+                left.append(f"{pid}: {Path(f'/proc/{pid}/cmdline').read_bytes()[:80]!r}")
+        except (OSError, IndexError):
+            continue
+    return left
+
+
 def _children(pid: int) -> list[int]:
     """The processes `pid` started, and theirs (from /proc)."""
     parents = {}
@@ -294,8 +307,9 @@ def test_ctrl_c_stops_every_worker_and_leaves_no_run_the_cache_takes_for_complet
     assert driver.returncode == 130, stderr
     # within 3 s, with no process left (a busy worker used to wait 10 s for work after its run was cut)
     assert took < 3.0, f"the driver took {took:.1f} s to stop"
-    left = [Path(f"/proc/{pid}/cmdline").read_bytes()[:80] for pid in workers if Path(f"/proc/{pid}").exists()]
-    assert left == []
+    while time.monotonic() < stopped + 3.0 and _running(workers):  # an orphan exits as init reaps it
+        time.sleep(0.05)
+    assert _running(workers) == [], f"{time.monotonic() - stopped:.1f} s after SIGINT"
     # the terminal says what corpus.json says: the table, and that it was interrupted
     assert "recordings" in stdout and "failures" in stdout and "failed: long2" in stdout
     assert "interrupted" in stderr
@@ -347,6 +361,8 @@ def _statuses_of(out: Path) -> dict[str, str]:
     """Each stored run's status by its folder's name (a run's run.json is there from its start: "running")."""
     found = {}
     for path in out.glob("*/run.json"):
+        if path.parent.name.startswith("."):  # a stored run on its way in (raycluster.write_stored_run)
+            continue
         try:
             found[path.parent.name] = json.loads(path.read_text())["status"]
         except (OSError, ValueError, KeyError):  # being replaced as we read it
