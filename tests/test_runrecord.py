@@ -180,6 +180,18 @@ def test_repeated_prompts_are_one_prompt_everywhere_and_leave_readable_runs(tiny
         unique_prompts([PromptPair("x:a", "p", "n"), PromptPair("x:a", "p", "other")])
 
 
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(["a:x", "a:y", "b:x"]), st.booleans()), max_size=8))
+def test_unique_prompts_keeps_each_label_once_where_it_first_appears(given_prompts):
+    prompts = [PromptPair(name, f"{name} yes", f"{name} no") if pair else name for name, pair in given_prompts]
+    kept = unique_prompts(prompts)
+    labels = [p if isinstance(p, str) else p.name for p in kept]
+    assert labels == list(dict.fromkeys(name for name, _ in given_prompts))
+    for prompt in kept:  # the pair, where one was given for that label
+        name = prompt if isinstance(prompt, str) else prompt.name
+        assert isinstance(prompt, PromptPair) == any(n == name and pair for n, pair in given_prompts)
+
+
 def test_an_evaluate_plan_that_repeats_a_prompt_runs_again_and_again(tiny_folder, videos, tmp_path):
     plan = tmp_path / "plan.toml"
     plan.write_text(f"""
