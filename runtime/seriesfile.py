@@ -140,6 +140,8 @@ def read_run_meta(series_path: str | Path) -> dict:
         check_text(name, f"{path}: prompt name")
         for role in ("positive", "negative"):
             check_text(check_dict(pair, where(f"prompts.{name}")).get(role), where(f"prompts.{name}.{role}"))
+        if pair.get("text_sha256") is not None:  # runrecord.Prompt: the text embeddings it was scored with
+            check_str(pair["text_sha256"], where(f"prompts.{name}.text_sha256"))
     return meta
 
 

@@ -6,7 +6,10 @@ Format (run.json's "embeddings" says it too): OUT/embeddings.f32 holds raw littl
 sample at a time, before that sample's rows of series.csv and under the same `uninterrupted()` block, so
 after Ctrl-C, SIGTERM or an error the two files hold the same samples; after a SIGKILL or power loss the
 embeddings may hold one sample (or part of one) more. A reader takes exactly the samples series.csv holds
-and ignores anything after them, so nothing half-written is ever read as data:
+and ignores anything after them, so nothing half-written is ever read as data. When the run ends, run.json's
+"embeddings" records the file's "bytes" and "sha256" as written (EmbeddingsWriter hashes as it appends);
+a reader refuses a file of another length or hash (another run's, appended to, edited), naming it, and
+any row whose norm is not 1 (the only check left where a run killed outright recorded no hash):
 
     emb = Embeddings.load("runs/reference")     # memory-mapped, checked against run.json and series.csv
     emb.array.shape                             # (samples, regions, dim); emb.t, emb.regions
