@@ -235,10 +235,13 @@ def test_embed_adds_prompt_sets_atomically(tiny_folder, copy_folder, tmp_path):
 
     tokenizer = {"cookstate": __version__, "regex": regex.__version__, "ftfy": ftfy.__version__}
     assert manifest["prompt_sets"]["pasta"]["tokenizer"] == manifest["prompt_sets"]["melting"]["tokenizer"] == tokenizer
-    # re-embedding melting:b with the ONNX text tower gives the exporter's (torch) embeddings
-    old = np.load(tiny_folder / before["prompt_sets"]["melting"]["file"])[2:4]
+    # re-embedding melting:b with the ONNX text tower gives the exporter's (torch) embeddings, in b's place;
+    # the set's other styles stay as they were (a file that defines only b used to drop them)
+    assert manifest["prompt_sets"]["melting"]["rows"] == before["prompt_sets"]["melting"]["rows"]
+    old = np.load(tiny_folder / before["prompt_sets"]["melting"]["file"])
     new = np.load(folder / manifest["prompt_sets"]["melting"]["file"])
-    assert np.all(np.sum(old * new, axis=1) >= 0.9999)
+    assert np.all(np.sum(old[2:4] * new[2:4], axis=1) >= 0.9999)
+    assert np.array_equal(np.delete(old, [2, 3], axis=0).astype(np.float32), np.delete(new, [2, 3], axis=0))
     assert not (folder / before["prompt_sets"]["melting"]["file"]).exists()  # superseded file removed
     for name in manifest["files"]:
         assert (folder / name).is_file()
