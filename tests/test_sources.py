@@ -114,7 +114,7 @@ def test_every_kind_of_source_tells_its_frames_ending_and_counts_alike(video, ba
         assert 10 <= len(samples) <= 22
     else:
         assert ending == COMPLETE and stats == {} and source.timeout_counts_from is None
-        assert facts["source_file"]["path"] == str(Path(source.name).absolute())
+        assert facts["source_file"]["path"] == str(Path(source.name).resolve())  # links and .. followed
         assert times == pytest.approx([k / 10 for k in range(20)], abs=1e-6)  # 30 fps at 10 Hz: every third frame
         assert [s.index for s in samples] == list(range(0, 60, 3))
     assert source.expected_samples() == (20 if kind == "file" else None)
