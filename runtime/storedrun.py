@@ -161,8 +161,10 @@ def _check_written(path: Path, size: int, record: dict, meta_path: Path) -> None
 def _check_unit_norm(path: Path, array: np.ndarray, chunk: int = 4096) -> None:
     """Every row L2-normalised, as the encoder writes them (a scaled or overflowing file is refused)."""
     for start in range(0, len(array), chunk):
-        norms = np.linalg.norm(np.asarray(array[start : start + chunk], dtype=np.float64), axis=-1)
-        bad = np.argwhere(np.abs(norms - 1.0) > UNIT_NORM_TOLERANCE)
+        rows = np.asarray(array[start : start + chunk])
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflow is a bad row, reported below
+            norms = np.sqrt(np.einsum("...i,...i->...", rows, rows))  # float32: its error is ~1e-6 here
+        bad = np.argwhere(~(np.abs(norms - 1.0) <= UNIT_NORM_TOLERANCE))
         if bad.size:
             sample, region = (int(i) for i in bad[0])
             raise CookstateError(
