@@ -12,8 +12,9 @@ embeddings.f32 (storedrun.py). Its RunRecord says, frozen:
     record = RunRecord.read(folder)                 # None: nothing stored there
     verdict, why = judge(record, wanted)            # "reuse" | "rescore" | "encode", and why
 
-`encode`, `evaluate` and `rescore` decide with `judge`; `record_series`, `rescore`, `corpus` and `raycluster`
-write run.json through `to_meta`.
+`encode` and `evaluate` (corpus.encode_corpus) decide with `judge` whether a stored run is reused, rescored
+or encoded again; `record_series`, `rescore`, `corpus` (mark_unfinished) and `raycluster` write run.json
+through `to_meta`, `rescore` through the `rescored` transition (which keeps the source's status).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
 from .errors import CookstateError
-from .prompts import PromptPair, prompt_label, unique_prompts
+from .prompts import PromptPair, unique_prompts
 from .seriesfile import SERIES, read_run_meta, write_run_meta
 from .storedrun import source_changed
 
@@ -244,8 +245,9 @@ class RunRecord:
 def judge(record: RunRecord | None, wanted: Wanted) -> tuple[str, str]:
     """What can be taken from a stored run: ("reuse", why) its series as it is, ("rescore", why) its
     embeddings with other prompts, or ("encode", why not). The key is everything that changes an embedding:
-    model, precision asked for, regions, rate, topic and the
-    recording's content (storedrun.source_changed); a run that did not end "complete" is never taken."""
+    model, precision asked for (and the encoder that ran, where both say), regions, rate, topic and the
+    recording's content (storedrun.source_changed); prompts are compared by label, sentences and text
+    embeddings' hash. A run that did not end "complete" is never taken."""
     if record is None:
         return "encode", "nothing stored yet"
     if record.status != COMPLETE:
@@ -294,4 +296,4 @@ def same_recording(record: RunRecord | None, source: str | Path) -> bool:
     return source_changed(record.source_file, source) is None
 
 
-__all__ = ["Prompt", "PromptSet", "RunRecord", "Wanted", "judge", "judge_folder", "same_recording", "prompt_label"]
+__all__ = ["Prompt", "PromptSet", "RunRecord", "Wanted", "judge", "judge_folder", "same_recording"]
