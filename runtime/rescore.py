@@ -21,7 +21,8 @@ import numpy as np
 from .errors import CookstateError
 from .limits import DEFAULT_THREADS
 from .outfolder import claim_output
-from .prompts import PromptPair, load_prompt_file
+from .prompts import PromptPair, load_prompt_file, unique_prompts
+from .runrecord import PromptSet, RunRecord
 from .series import DEFAULT_WINDOW, check_window, la_slope, sma
 from .seriesfile import SERIES, Series, SeriesTable, SeriesWriter, write_run_meta
 from .signals import uninterrupted
@@ -59,26 +60,25 @@ def _rescored(embeddings: Embeddings, text: TextSide, prompts: Sequence[str | Pr
     """What `run` would have recorded with these prompts: run.json's content, and the scores and SMAs
     [sample, region, prompt] (the SMA as the run's RollingMeans gave it)."""
     window = check_window(window if window is not None else embeddings.meta.get("window", DEFAULT_WINDOW))
+    prompts = unique_prompts(prompts)  # a repeated prompt is one prompt: its rows would repeat in series.csv
     scores = run_scores(embeddings, text, prompts)
     p_pos = scores.p_pos
     smas = np.empty(p_pos.shape, dtype=np.float64)
     for r in range(len(scores.regions)):
         for k in range(len(scores.prompts)):
             smas[:, r, k] = sma(p_pos[:, r, k].astype(np.float64).tolist(), window)
-    meta = {
-        **embeddings.meta,
-        "window": window,
-        "prompts": {
-            pair.name: {"positive": pair.positive, "negative": pair.negative}
-            for pair in (text.pair(p) for p in prompts)
-        },
-        "rescored_from": str(embeddings.folder.absolute()),
-        "rescored": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "status": "complete",
-        "samples": len(embeddings.t),
-        "events": [],
-        "error": None,
-    }
+    # the source's status and error kept: a rescore of an interrupted run is no complete one
+    meta = (
+        RunRecord.from_meta(embeddings.meta)
+        .rescored(
+            PromptSet.resolve(prompts, text),
+            window,
+            len(embeddings.t),
+            rescored_from=str(embeddings.folder.absolute()),
+            rescored=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        )
+        .to_meta()
+    )
     return meta, scores, smas
 
 
