@@ -4,25 +4,31 @@ The ROS node is a thin adapter over this (no ROS here): it offers each message's
 the tick rule keeps, and can be re-armed, paused, re-aimed and reconfigured between a robot's actions.
 
 monitor = Monitor(model, recognizers, regions, prompts, rate_hz=10, window=10)
-ticket = monitor.offer(stamp_ns, received_ns)    # None: not a tick, or paused
+ticket = monitor.offer(stamp_ns, received_ns, decode)  # None: not a tick, paused, or it did not decode
 if ticket is not None:
-    sample = monitor.feed(ticket, frame_bgr)     # None when re-armed or paused since the offer
+    sample = monitor.feed(ticket, ticket.image)  # None when re-armed or paused since the offer
 
 Control calls (arm, pause, reaim, configure) come from other threads and never wait for an encode: the lock
 is held for a few lines, never through the encode or a session build. Frames are fed from one thread. Every
 tick is scored or counted as dropped, with why (`stats`).
 
-Frames are offered here rather than asked for, so the Monitor is no FrameSource, but it samples by what every
-source does: the tick rule on header stamps (sampling.StampClock, as bags), taken at the offer (the frame is
-decoded later, on the frame thread, and a newer one may replace it), and the bad-frame policy
-(sampling.UndecodableFrames) for a kept frame that does not decode (`skip_undecodable`, `decoded`).
+Frames are offered here rather than asked for, so the Monitor is no FrameSource, but it samples as every
+source does, through sampling.Sampler: the tick rule on header stamps (sampling.StampClock, as bags), then the
+decode, and the tick is taken only by a frame that decoded (a bad frame leaves its tick to the next one, and
+the bad-frame policy, sampling.UndecodableFrames, counts it). The kept frame then waits for the frame thread,
+and a newer one may replace it (counted as dropped).
+
+It also measures the pace (`pace`): the rate at which ticks were scored over the last PACE_PERIOD_S seconds
+of stamps. The SMA stays the paper's "last `window` samples" whatever the rate; where the node scores
+fewer ticks than the rate asks for, the window then spans more time and events come late, which `pace` says.
 """
 
 from __future__ import annotations
 
 import threading
+from collections import deque
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -32,19 +38,23 @@ from .overlay import Drawing, DrawingHistory
 from .preprocess import Region
 from .prompts import PromptPair
 from .recognizer import Event, Recognizer, Watcher
-from .sampling import DEFAULT_RATE_HZ, StampClock, UndecodableFrames, check_rate
+from .sampling import DEFAULT_RATE_HZ, Sampler, StampClock, UndecodableFrames, check_rate
 from .series import DEFAULT_WINDOW, check_window
 
 RESTART_AFTER_S = 1.0  # stamps that jump back further than this restart t (a recording played again)
+PACE_PERIOD_S = 5.0  # the scored rate is measured over this many seconds of stamps
+BEHIND_SHARE = 0.8  # scored below this share of the rate over a period: behind (jitter stays above it)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Ticket:
-    """A frame the tick rule kept: valid only within the arming (generation) it was offered in."""
+    """A frame the tick rule kept: valid only within the arming (generation) it was offered in. `image`: the
+    decoded frame, where the offer decoded it (offer's `decode`)."""
 
     generation: int
     t: float
     stamp_ns: int
+    image: np.ndarray | None = None
 
 
 @dataclass
@@ -81,6 +91,9 @@ class Monitor:
         # every tick is scored or dropped, with why
         self._ticks = self._scored = 0
         self._dropped: dict[str, int] = {}
+        # t of the ticks taken and of the samples scored since arming, over the last PACE_PERIOD_S at least
+        self._tick_times: deque[float] = deque()
+        self._scored_times: deque[float] = deque()
         self.configure(recognizers, regions, prompts)
 
     # -- control -----------------------------------------------------------------------------------
@@ -130,6 +143,8 @@ class Monitor:
         self.clock = StampClock(self.rate_hz, restart_after_s=RESTART_AFTER_S)
         self._generation += 1
         self.armed = True
+        self._tick_times.clear()
+        self._scored_times.clear()
 
     def drop(self, why: str) -> None:
         """Counts a tick that was not scored (the node: overwritten by a newer frame, undecodable, failed)."""
@@ -137,16 +152,44 @@ class Monitor:
             self._drop_unlocked(why)
 
     # -- frames ------------------------------------------------------------------------------------
-    def offer(self, stamp_ns: int, received_ns: int) -> Ticket | None:
-        """A ticket when this frame is to be scored (the tick rule on its stamp, before any decode); else None."""
+    def offer(self, stamp_ns: int, received_ns: int, decode: Callable[[], np.ndarray] | None = None) -> Ticket | None:
+        """A ticket when this frame is to be scored; else None. With `decode` (which raises UndecodableImage
+        for a frame that is not an image), as sampling.Sampler does for every source: the tick rule on the
+        stamp before any decode, then the decode, and only a frame that decoded takes the tick; its image
+        rides on the ticket. Without it (a frame decoded already) the tick is taken at once. A decode that
+        raises another CookstateError (an encoding it cannot read) propagates, its tick not taken."""
         with self._lock:
             if not self.armed:
                 return None
-            t = self.clock.offer(stamp_ns, received_ns)
-            if t is None:
+            clock, generation = self.clock, self._generation
+        # the clock is replaced, never changed, by control calls; only the frame-offering thread changes it,
+        # so the decode runs with no lock held (a control call does not wait for it)
+        t = clock.time_of(stamp_ns, received_ns)
+        image = None
+        if t is None:
+            return None
+        if decode is None:
+            if not clock.due(t):
                 return None
+            clock.keep(t)
+        else:
+            image = Sampler(clock, self._undecodable).sample(
+                t, f"stamped {(stamp_ns or received_ns) / 1e9:.3f}", decode
+            )
+            if image is None:
+                return None
+        t = round(t, 6)
+        with self._lock:
             self._ticks += 1
-            return Ticket(self._generation, t, stamp_ns or received_ns)
+            if generation == self._generation:
+                self._remember(self._tick_times, t)
+        return Ticket(generation, t, stamp_ns or received_ns, image)
+
+    def _remember(self, times: deque[float], t: float) -> None:
+        """Adds t; forgets what lies more than a period before it (under the lock)."""
+        times.append(t)
+        while times and times[0] < t - 2 * PACE_PERIOD_S:
+            times.popleft()
 
     def feed(self, ticket: Ticket, frame_bgr: np.ndarray) -> Sample | None:
         """Scores the frame; None when the monitor was re-armed, reconfigured or paused since its offer (or
@@ -168,26 +211,39 @@ class Monitor:
                 return None
             self._frame_size = (frame_bgr.shape[1], frame_bgr.shape[0])
             self._scored += 1
+            self._remember(self._scored_times, ticket.t)
         return Sample(ticket.t, ticket.stamp_ns, drawing.scores, drawing.sma, drawing, events)
-
-    def skip_undecodable(self, frame: str, reason: str) -> None:
-        """A kept frame that does not decode (frame: its stamp, for messages): its tick is dropped, and the
-        bad-frame policy of every source raises CookstateError once too many came in a row."""
-        self.drop("undecodable")
-        self._undecodable.skip(frame, reason)
-
-    def decoded(self) -> None:
-        """A kept frame decoded: the bad frames in a row are over."""
-        self._undecodable.decoded()
 
     def _drop_unlocked(self, why: str) -> None:
         self._dropped[why] = self._dropped.get(why, 0) + 1
 
     @property
     def stats(self) -> dict:
-        """{"ticks", "scored", "dropped": {why: count}}, a copy taken under the lock (a service thread reads it)."""
+        """{"ticks", "scored", "dropped": {why: count}, "undecodable", "pace"}, a copy taken under the lock (a
+        service thread reads it). `undecodable`: frames skipped because they did not decode, their ticks left
+        to the next frame (so not among the ticks)."""
         with self._lock:
-            return {"ticks": self._ticks, "scored": self._scored, "dropped": dict(self._dropped)}
+            counts = {"ticks": self._ticks, "scored": self._scored, "dropped": dict(self._dropped)}
+        return counts | {"undecodable": self._undecodable.count, "pace": self.pace()}
+
+    def pace(self) -> dict:
+        """The rate ticks were scored at over the last PACE_PERIOD_S seconds of stamps since arming, and what it
+        means for the SMA: {"rate_hz": asked for, "scored_hz", "ticks_hz" (ticks the frames offered),
+        "window", "window_spans_s" (the `window` samples at the scored rate), "behind" (scored below
+        BEHIND_SHARE of the rate)}. scored_hz is None until a full period of stamps has come since arming."""
+        with self._lock:
+            ticks, scored = list(self._tick_times), list(self._scored_times)
+        record = {"rate_hz": self.rate_hz, "scored_hz": None, "ticks_hz": None, "window": self.window}
+        record |= {"window_spans_s": round(self.window / self.rate_hz, 3), "behind": False}
+        if not ticks or ticks[-1] < PACE_PERIOD_S - 0.5 / self.rate_hz:
+            return record
+        since = ticks[-1] - PACE_PERIOD_S
+        scored_hz = sum(t > since for t in scored) / PACE_PERIOD_S
+        record["scored_hz"] = round(scored_hz, 3)
+        record["ticks_hz"] = round(sum(t > since for t in ticks) / PACE_PERIOD_S, 3)
+        record["window_spans_s"] = round(self.window / scored_hz, 3) if scored_hz > 0 else None
+        record["behind"] = scored_hz < BEHIND_SHARE * self.rate_hz
+        return record
 
     @property
     def regions(self) -> list[Region]:

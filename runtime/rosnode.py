@@ -4,11 +4,16 @@ In: `image` (sensor_msgs/Image) or `image/compressed` (sensor_msgs/CompressedIma
 Out: `state` (std_msgs/String, the lab's contract: a recogniser's positive sentence once per arming),
 `~event` (JSON), `~scores` and `~sma` (Float32MultiArray [region, prompt]), `~debug_image` (while watched).
 Control (std_srvs/Trigger): `~start` arms, `~stop` pauses, `~reload` re-reads `~recognizers` and `~regions`,
-`~stats` says how many ticks were scored and why the others were dropped (JSON); `~region/NAME`
+`~stats` says how many ticks were scored and why the others were dropped, the scored rate, the threads and
+the encoder that run and the regions encoded (JSON); `/diagnostics` (diagnostic_updater) says OK at pace, WARN
+behind it, ERROR when frames stop or fail; `~region/NAME`
 (sensor_msgs/RegionOfInterest) re-aims a region live. The parameters are the robot program's: the node writes
 them once, at start-up, where it was configured by flags, and never per frame, per ROI or per reload.
-Services answer without waiting for the frame thread. A frame that fails is skipped and logged (throttled);
-FAILURES_TO_END in a row end the node with an error (exit 1), so roslaunch's `respawn` can act.
+Services answer without waiting for the frame thread. Frames are sampled as every source samples them
+(sampling.Sampler, through Monitor.offer): a frame on a tick is decoded on the subscriber thread, and only one
+that decoded takes the tick. A frame that fails is skipped and logged (throttled); FAILURES_TO_END in a row end
+the node with an error (exit 1), and so does a master that is gone (roscore ended, or restarted and no longer
+knows the node), within MASTER_GONE_AFTER_S plus a poll, so roslaunch's `respawn` can act.
 """
 
 from __future__ import annotations
@@ -17,12 +22,13 @@ import json
 import signal
 import threading
 import time
+import xmlrpc.client
 from types import SimpleNamespace
 from typing import Any, Sequence
 
 from .errors import CookstateError, NodeFailed
 from .files import check_known_keys, json_text
-from .monitor import Monitor, Sample, Ticket
+from .monitor import PACE_PERIOD_S, Monitor, Sample, Ticket
 from .overlay import draw_overlay
 from .preprocess import Region, RegionOutsideFrame
 from .prompts import PromptPair, prompt_label, shown_prompt
@@ -32,11 +38,15 @@ from .sampling import UNDECODABLE_IN_A_ROW, UndecodableFrames
 
 ROS_PACKAGES = (
     "python3-rospy python3-sensor-msgs python3-std-msgs python3-std-srvs python3-roslaunch "
-    "python3-rostopic python3-rosservice"
+    "python3-rostopic python3-rosservice python3-diagnostic-updater python3-diagnostic-msgs"
 )
 RECEIVE_BUFFER = 2 * 1920 * 1080 * 4  # two 1080p BGRA frames: rospy's default (64 KiB) makes a backlog
 FAILURES_TO_END = UNDECODABLE_IN_A_ROW  # frames in a row that fail (not decode failures: those too) end the node
 LOG_THROTTLE_S = 10.0  # a message that repeats is logged at most this often
+MASTER_POLL_S = 0.5  # how often the node asks the master whether it still knows the node
+MASTER_TIMEOUT_S = 1.0  # a master that takes longer to answer does not answer
+MASTER_GONE_AFTER_S = 1.5  # the master unreachable or not knowing the node this long: the node ends (exit 1)
+DIAGNOSTIC_PERIOD_S = 1.0  # /diagnostics, and the falling-behind check, once a second
 PARAM_KEYS = (
     "prompt",
     "positive",
@@ -58,6 +68,8 @@ def import_ros() -> SimpleNamespace:
         from sensor_msgs import msg as sensor_msgs
         from std_msgs import msg as std_msgs
         from std_srvs import srv as std_srvs
+        import diagnostic_updater
+        from diagnostic_msgs.msg import DiagnosticStatus
     except ImportError as exc:
         raise CookstateError(
             f"cookstate ros needs ROS 1's rospy and messages ({exc}). On Debian: apt-get install {ROS_PACKAGES}, "
@@ -74,6 +86,8 @@ def import_ros() -> SimpleNamespace:
         MultiArrayDimension=std_msgs.MultiArrayDimension,
         Trigger=std_srvs.Trigger,
         TriggerResponse=std_srvs.TriggerResponse,
+        diagnostic_updater=diagnostic_updater,
+        DiagnosticStatus=DiagnosticStatus,
     )
 
 
@@ -183,7 +197,15 @@ class CookstateNode:
         # what was last said about the stamps: clock, zero stamps, restarts
         self._clock_notes: tuple[str | None, bool, int] = (None, False, 0)
         self._region_subscribers: dict[str, Any] = {}
-        self._failing = 0  # frames in a row that failed other than by not decoding
+        # frames in a row that failed other than by not decoding (those meet the Sampler's policy): any frame
+        # tried since that did not fail ends the run, whatever it was (scored, skipped for its box, undecodable)
+        self._failing = 0
+        self._last_failure: str | None = None  # why the last frame tried failed; None once one did not
+        self._failing_lock = threading.Lock()  # frames are decoded on the subscriber thread, scored on the main
+        self._ending: str | None = None  # why the node must end (exit 1), said by another thread than spin's
+        self._behind_said = False  # the falling-behind warning is out; "back at pace" is due when it ends
+        self._encoder = _encoder_record(model)
+        self._unreadable = 0  # frames in an encoding it cannot read (each left its tick to the next frame)
 
         self.state = rospy.Publisher("state", ros.String, queue_size=10)
         self.event = rospy.Publisher("~event", ros.String, queue_size=10)
@@ -198,8 +220,14 @@ class CookstateNode:
         # queue of one + a receive buffer for whole frames: the newest frame wins, no backlog builds up
         rospy.Subscriber(image_topic, message_class, self._on_image, queue_size=1, buff_size=RECEIVE_BUFFER)
         rospy.loginfo(f"cookstate: {image_topic} at {rate_hz:g} Hz; configured from {origin}: {self._configuration()}")
+        rospy.loginfo(f"cookstate: {self._what_runs()}")
         if not model.semantic:
             rospy.logwarn("cookstate: the model has random weights: its state messages are not recognition")
+        self._stall_s = max(2.0, 10.0 / self.monitor.rate_hz)
+        self._diagnostics = ros.diagnostic_updater.Updater()
+        self._diagnostics.setHardwareID("none")  # software: no device of its own
+        self._diagnostics.add("pace and frames", self._diagnose)
+        threading.Thread(target=self._watch, name="cookstate-watch", daemon=True).start()
 
     # -- control -----------------------------------------------------------------------------------
     def _trigger(self, action):
@@ -259,8 +287,27 @@ class CookstateNode:
             f"recognizers: {', '.join(watched) or 'none'}; scoring {', '.join(scored)}; regions: {', '.join(regions)}"
         )
 
+    def _what_runs(self) -> str:
+        """The threads and why, the encoder and why, the regions encoded: the start-up line and ~stats say it."""
+        thread = self.model.thread_record()
+        encoder = self._encoder
+        why = f" ({encoder['reason']})" if encoder.get("reason") else ""
+        return (
+            f"image encoder {encoder['precision']}{why}, {thread['threads']} threads ({thread['threads_reason']}); "
+            f"regions encoded: {', '.join(r.name for r in self.monitor.regions)}"
+        )
+
     def _stats(self) -> str:
-        return json_text(self.monitor.stats, "~stats")
+        thread = self.model.thread_record()
+        stats = self.monitor.stats | {
+            "threads": thread["threads"],
+            "threads_reason": thread["threads_reason"],
+            "thread_switches": thread["thread_switches"],
+            "encoder": self._encoder,
+            "regions_encoded": [r.name for r in self.monitor.regions],
+            "unreadable": self._unreadable,
+        }
+        return json_text(stats, "~stats")
 
     def _publish_params(self) -> None:
         """The configuration the flags gave, so `rosparam get` shows it and a robot program edits it for ~reload."""
@@ -288,12 +335,33 @@ class CookstateNode:
 
     # -- frames ------------------------------------------------------------------------------------
     def _on_image(self, message) -> None:
-        """Subscriber thread: the tick rule on the stamp, before any decode; the newest kept frame waits."""
+        """Subscriber thread: the tick rule on the stamp, then (a frame on a tick) the decode, as the Sampler of
+        every source has it: only a frame that decoded takes the tick. The newest kept frame waits."""
         if self._last_frame is None:
             self.rospy.loginfo(f"cookstate: first frame on {self.image_topic}")
         self._last_frame = time.monotonic()
-        ticket = self.monitor.offer(stamp_ns(message.header), self.rospy.Time.now().to_nsec())
-        self._say_what_the_clock_did()
+        stamp = stamp_ns(message.header)
+
+        def decode():
+            try:
+                return to_bgr(self._type, message, self.image_topic)
+            except UndecodableImage:
+                self._frame_did_not_fail()  # the Sampler's policy counts it, in its own row
+                raise
+            except CookstateError as exc:  # an encoding it cannot read: every frame of the topic will fail alike
+                raise _Unreadable(str(exc)) from None
+
+        try:
+            ticket = self.monitor.offer(stamp, self.rospy.Time.now().to_nsec(), decode)
+        except _Unreadable as exc:
+            self._unreadable += 1  # not a tick: it leaves its tick to the next frame, as a bad frame does
+            self._frame_failed(f"skipped the frame stamped {stamp / 1e9:.3f}: {exc}", ticked=False)
+            return
+        except CookstateError as ending:  # the Sampler's policy: too many in a row did not decode
+            self._end(f"cookstate ros: {ending}")
+            return
+        finally:
+            self._say_what_the_clock_did()
         if ticket is None:
             return
         with self._wake:
@@ -315,22 +383,33 @@ class CookstateNode:
         if clock.restarts > said[2]:
             self.rospy.logwarn(f"cookstate: {self.image_topic}: stamps jumped back (a replay?); t restarts at 0")
 
+    def _end(self, why: str) -> None:
+        """From any thread: the node ends with exit 1 (spin raises NodeFailed), so `respawn` can act."""
+        with self._wake:
+            if self._ending is None:
+                self._ending = why
+            self._wake.notify()
+
     def spin(self) -> None:
-        """Main thread: score the newest kept frame, publish; until SIGINT/SIGTERM (rospy's handlers)."""
+        """Main thread: score the newest kept frame, publish; until SIGINT/SIGTERM (rospy's handlers), frames
+        that keep failing, or a master that is gone (NodeFailed: exit 1)."""
         rospy = self.rospy
-        stall_s = max(2.0, 10.0 / self.monitor.rate_hz)
         rospy.loginfo(f"cookstate: waiting for the first frame on {self.image_topic}")
         while not rospy.is_shutdown():
             with self._wake:
-                if self._pending is None:
+                if self._pending is None and self._ending is None:
                     self._wake.wait(timeout=0.25)
                 pending, self._pending = self._pending, None
+                ending = self._ending
+            if ending is not None:
+                rospy.logfatal(ending)
+                raise NodeFailed(ending)
             if pending is None:
                 last = self._last_frame  # None: no frame yet, which the start-up line has said
-                stalled = last is not None and time.monotonic() - last > stall_s
+                stalled = last is not None and time.monotonic() - last > self._stall_s
                 if self.monitor.armed and stalled and not self._warned_stall:
                     self._warned_stall = True
-                    rospy.logwarn(f"cookstate: frames on {self.image_topic} stopped: none for {stall_s:.0f} s")
+                    rospy.logwarn(f"cookstate: frames on {self.image_topic} stopped: none for {self._stall_s:.0f} s")
                 continue
             self._warned_stall = False
             try:
@@ -340,44 +419,144 @@ class CookstateNode:
                 raise
 
     def _score(self, ticket, message) -> None:
-        """Decode, score, publish one kept frame; a failure skips it, counted and logged (throttled), and
-        FAILURES_TO_END in a row (or a topic of frames that do not decode) end the node."""
+        """Score and publish one kept (decoded) frame; a failure skips it, counted and logged (throttled), and
+        FAILURES_TO_END in a row end the node."""
         stamp = ticket.stamp_ns / 1e9
         taken = time.monotonic()
-        try:
-            frame = to_bgr(self._type, message, self.image_topic)
-        except UndecodableImage as exc:
-            try:
-                self.monitor.skip_undecodable(f"stamped {stamp:.3f}", str(exc))
-            except CookstateError as ending:
-                raise NodeFailed(f"cookstate ros: {ending}") from None
-            return
-        except CookstateError as exc:  # an encoding it cannot read: every frame of the topic will fail alike
-            self._failed(f"skipped the frame stamped {stamp:.3f}: {exc}")
-            return
-        self.monitor.decoded()
+        frame = ticket.image
         try:
             sample = self.monitor.feed(ticket, frame)
             if sample is not None:  # None: re-armed or paused since the frame came (counted by the monitor)
                 self._publish(sample, frame, message.header)
         except RegionOutsideFrame as exc:  # a box set up for another camera: this frame's, not the node's, fault
             self.monitor.drop("a region lies outside the frame")
+            self._frame_did_not_fail()
             self.rospy.logwarn_throttle(LOG_THROTTLE_S, f"cookstate: skipped frames stamped from {stamp:.3f}: {exc}")
             return
         except Exception as exc:
             name = "" if isinstance(exc, CookstateError) else f"{type(exc).__name__}: "
-            self._failed(f"skipped the frame stamped {stamp:.3f}: {name}{exc}")
+            self._frame_failed(f"skipped the frame stamped {stamp:.3f}: {name}{exc}")
+            if self._ending is not None:
+                raise NodeFailed(self._ending) from None
             return
-        self._failing = 0
+        self._frame_did_not_fail()
         # with --threads auto: judged on the samples, another count tried in a tick's idle time, switches logged
         self.model.sample_took(time.monotonic() - taken, say=lambda line: self.rospy.loginfo(f"cookstate: {line}"))
 
-    def _failed(self, message: str) -> None:
-        self.monitor.drop("failed")
-        self._failing += 1
+    def _frame_failed(self, message: str, ticked: bool = True) -> None:
+        if ticked:
+            self.monitor.drop("failed")
+        with self._failing_lock:
+            self._failing += 1
+            self._last_failure = message
+            failing = self._failing
         self.rospy.logerr_throttle(LOG_THROTTLE_S, f"cookstate: {message}")
-        if self._failing >= FAILURES_TO_END:
-            raise NodeFailed(f"cookstate ros: its last {self._failing} frames in a row failed; the last: {message}")
+        if failing >= FAILURES_TO_END:
+            self._end(f"cookstate ros: its last {failing} frames in a row failed; the last: {message}")
+
+    def _frame_did_not_fail(self) -> None:
+        with self._failing_lock:
+            self._failing = 0
+            self._last_failure = None
+
+    # -- health: the master, the pace, /diagnostics ------------------------------------------------
+    def _watch(self) -> None:
+        """Its own thread: asks the master every MASTER_POLL_S whether it knows this node (roscore gone, or
+        restarted and knowing nothing of it: the node is orphaned, its topics, services and parameters gone),
+        and ends the node when not for MASTER_GONE_AFTER_S; publishes /diagnostics and says when the scored
+        rate falls behind, every DIAGNOSTIC_PERIOD_S. A frame thread stuck in an encode does not stop it."""
+        rospy = self.rospy
+        master_uri = _master_uri()
+        master = xmlrpc.client.ServerProxy(master_uri, transport=_TimeoutTransport(MASTER_TIMEOUT_S))
+        name, uri = rospy.get_name(), rospy.get_node_uri()
+        failing_since: float | None = None
+        next_diagnosis = time.monotonic()
+        while not rospy.is_shutdown() and self._ending is None:
+            asked = time.monotonic()
+            try:
+                code, _, known = master.lookupNode(name, name)
+                problem = None if code == 1 and known == uri else "no longer knows this node (roscore restarted?)"
+            except (OSError, xmlrpc.client.Error) as exc:
+                problem = f"does not answer ({exc})"
+            if problem is None:
+                failing_since = None
+            else:
+                failing_since = asked if failing_since is None else failing_since
+                if time.monotonic() - failing_since >= MASTER_GONE_AFTER_S:
+                    self._end(
+                        f"cookstate ros: the master at {master_uri} {problem}: this node's topics, services and "
+                        "parameters are gone with it; ending (exit 1) so that roslaunch's respawn starts it afresh"
+                    )
+                    return
+            if time.monotonic() >= next_diagnosis:
+                next_diagnosis += DIAGNOSTIC_PERIOD_S
+                self._say_the_pace()
+                try:
+                    self._diagnostics.force_update()
+                except Exception as exc:  # a publisher shut down under it: the next round says it again
+                    rospy.logdebug(f"cookstate: /diagnostics not published: {exc}")
+            time.sleep(max(0.0, MASTER_POLL_S - (time.monotonic() - asked)))
+
+    def _behind(self, pace: dict) -> str:
+        """The falling-behind message of a pace record (Monitor.pace) that is behind."""
+        rate, scored, window = pace["rate_hz"], pace["scored_hz"], pace["window"]
+        if pace["ticks_hz"] >= 0.8 * rate:
+            why = "the node scores slower than the frames come (see ~stats: overwritten by a newer frame)"
+        else:
+            why = f"frames on {self.image_topic} come on only {pace['ticks_hz']:g} Hz of ticks"
+        spans = "ever" if not scored else f"{window / scored:.1f} s"
+        windows = "".join(
+            f"; {self._shown(r.prompt)}@{r.region}: {r.window} samples = "
+            + ("ever" if not scored else f"{r.window / scored:.1f} s")
+            + f", calibrated as {r.window / (r.rate_hz or rate):.1f} s"
+            for r in self.monitor.recognizers
+        )
+        return (
+            f"falling behind: scored {scored:g} Hz of {rate:g} Hz over the last {PACE_PERIOD_S:g} s of stamps ({why});"
+            f" the SMA of {window} samples spans {spans}, not {window / rate:.1f} s{windows}: events come late"
+        )
+
+    def _say_the_pace(self) -> None:
+        pace = self.monitor.pace()
+        if self.monitor.armed and pace["behind"]:
+            self._behind_said = True
+            self.rospy.logwarn_throttle(LOG_THROTTLE_S, f"cookstate: {self._behind(pace)}")
+        elif self._behind_said and pace["scored_hz"] is not None:
+            self._behind_said = False
+            self.rospy.loginfo(f"cookstate: back at pace: scored {pace['scored_hz']:g} Hz of {pace['rate_hz']:g} Hz")
+
+    def _diagnose(self, stat):
+        """/diagnostics: ERROR when frames fail or stopped coming, WARN when behind the pace or no frame came
+        yet, OK otherwise (paused included); the pace, threads, encoder and regions beside it."""
+        status, pace = self.ros.DiagnosticStatus, self.monitor.pace()
+        last, failure = self._last_frame, self._last_failure
+        if failure is not None:
+            stat.summary(status.ERROR, f"frames fail: {failure}")
+        elif last is not None and time.monotonic() - last > self._stall_s:
+            stat.summary(status.ERROR, f"no frame on {self.image_topic} for {time.monotonic() - last:.0f} s")
+        elif last is None:
+            stat.summary(status.WARN, f"no frame yet on {self.image_topic}")
+        elif not self.monitor.armed:
+            stat.summary(status.OK, "paused (~start arms)")
+        elif pace["behind"]:
+            stat.summary(status.WARN, self._behind(pace))
+        elif pace["scored_hz"] is None:
+            stat.summary(status.OK, f"armed; the scored rate is known after {PACE_PERIOD_S:g} s of frames")
+        else:
+            stat.summary(status.OK, f"at pace: scored {pace['scored_hz']:g} Hz of {pace['rate_hz']:g} Hz")
+        thread = self.model.thread_record()
+        for key, value in (
+            ("rate_hz", pace["rate_hz"]),
+            ("scored_hz", pace["scored_hz"]),
+            ("window_spans_s", pace["window_spans_s"]),
+            ("threads", thread["threads"]),
+            ("threads_reason", thread["threads_reason"]),
+            ("encoder", self._encoder["precision"]),
+            ("regions_encoded", ", ".join(r.name for r in self.monitor.regions)),
+            ("image_topic", self.image_topic),
+        ):
+            stat.add(key, "unknown yet" if value is None else str(value))
+        return stat
 
     def _publish(self, sample: Sample, frame, header) -> None:
         for event in sample.events:
@@ -422,3 +601,32 @@ class CookstateNode:
         message.header.frame_id = header.frame_id
         message.data = image.tobytes()
         return message
+
+
+class _Unreadable(Exception):
+    """A frame in an encoding the node cannot read (not a bad frame: every frame of such a topic fails)."""
+
+
+class _TimeoutTransport(xmlrpc.client.Transport):
+    """XML-RPC to the master with a timeout: a master that hangs must not hang the watch."""
+
+    def __init__(self, timeout_s: float):
+        super().__init__()
+        self.timeout_s = timeout_s
+
+    def make_connection(self, host):
+        connection = super().make_connection(host)
+        connection.timeout = self.timeout_s
+        return connection
+
+
+def _master_uri() -> str:
+    import rosgraph
+
+    return rosgraph.get_master_uri()
+
+
+def _encoder_record(model) -> dict:
+    """The image encoder that runs ({"precision", and where the model says it, "requested", "reason"})."""
+    record = getattr(model, "encoder_record", None)
+    return dict(record()) if callable(record) else {"precision": model.precision}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import threading
+from fractions import Fraction
 import time
 
 import numpy as np
@@ -11,13 +12,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cookstate.runtime.errors import CookstateError
+from cookstate.runtime.errors import CookstateError, UndecodableImage
 from cookstate.runtime.model import Model
 from cookstate.runtime.monitor import Monitor
 from cookstate.runtime.overlay import draw_overlay
 from cookstate.runtime.preprocess import Region
 from cookstate.runtime.recognizer import Recognizer
-from cookstate.runtime.sampling import ON_TICK_SHARE_OF_FRAME, UNDECODABLE_IN_A_ROW, StampClock, UndecodableFrames
+from cookstate.runtime.sampling import (
+    ON_TICK_SHARE_OF_FRAME,
+    UNDECODABLE_IN_A_ROW,
+    Sampler,
+    StampClock,
+    UndecodableFrames,
+)
 
 EPOCH = 1_765_000_000 * 10**9
 FRAME = np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8)
@@ -61,24 +68,84 @@ def test_a_frame_offered_before_start_stop_or_reload_is_not_scored_after_it(mode
     assert first.t == 0.0 and first.events == []  # t restarted: ignore_first holds again
 
 
+def belonging_good_frames(times: list[Fraction], rate: Fraction, bad: set[int]) -> list[int]:
+    """The oracle of every source (test_sampling.belonging_frames) with bad frames: for each tick k / rate up
+    to the last frame, the first frame at or after it that decodes; each such frame once."""
+    kept: list[int] = []
+    for k in range(int(times[-1] * rate) + 1):
+        first = next((i for i, t in enumerate(times) if t >= k / rate and i not in bad), None)
+        if first is not None and first not in kept:
+            kept.append(first)
+    return kept
+
+
+def _decoder(number: int, bad: set[int], decoded: list[int]):
+    def decode():
+        decoded.append(number)
+        if number in bad:
+            raise UndecodableImage("not a JPEG")
+        return np.full((4, 4, 3), number % 256, np.uint8)
+
+    return decode
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    camera=st.sampled_from([(30, 10), (30, 15), (25, 10), (15, 10), (30, 4)]),
+    frames=st.integers(2, 90),
+    bad=st.sets(st.integers(0, 89), max_size=20),
+)
+def test_the_monitor_keeps_the_frames_every_source_keeps_when_some_do_not_decode(model, camera, frames, bad):
+    """The node's rule is the Sampler's (the one of bags, files, live sources): a frame on a tick that does not
+    decode leaves the tick to the next frame. Checked against the oracle on exact times and against a bag's
+    own Sampler on the same stamps; each kept frame's image rides on its ticket."""
+    fps, rate = camera
+    times = [Fraction(k, fps) for k in range(frames)]
+    stamps = [EPOCH + round(t * 10**9) for t in times]
+    monitor = Monitor(model, [], [Region("pot", 0, 0, 4, 4)], ["melting:b"], rate_hz=rate)
+    monitor._undecodable = UndecodableFrames("topic /t", warn=lambda _: None)  # as the node hands it over
+    decoded: list[int] = []
+    node = []
+    for number, stamp in enumerate(stamps):
+        ticket = monitor.offer(stamp, 0, _decoder(number, bad, decoded))
+        if ticket is not None:
+            assert ticket.image[0, 0, 0] == number % 256 and ticket.t == pytest.approx(float(times[number]), abs=1e-6)
+            node.append(number)
+    bag = Sampler(StampClock(rate), UndecodableFrames("bag", warn=lambda _: None))
+    offline = [
+        n for n, s in enumerate(stamps) if bag.sample(bag.ticks.time_of(s, 0), str(n), _decoder(n, bad, [])) is not None
+    ]
+    assert node == offline == belonging_good_frames(times, Fraction(rate), bad)
+    assert monitor.stats["ticks"] == len(node) and monitor.stats["undecodable"] == len(bad & set(decoded))
+
+
+def test_the_issues_stream_a_bad_frame_at_0_1_s_leaves_its_tick_to_the_next_frame(model):
+    """30 fps at 10 Hz, the frame at 0.1 s bad: ticks on frames 0, 4, 6, 9, 12 (the node used to take 0, 6, 9,
+    12: the bad frame took its tick at the offer and dropped it when the decode failed)."""
+    monitor = Monitor(model, [], [Region("pot", 0, 0, 4, 4)], ["melting:b"], rate_hz=10)
+    kept = [n for n in range(13) if monitor.offer(EPOCH + round(n * 10**9 / 30), 0, _decoder(n, {3}, [])) is not None]
+    assert kept == [0, 4, 6, 9, 12]
+
+
 def test_frames_that_do_not_decode_meet_the_bad_frame_policy_of_every_source(model):
-    """The node's policy, handed to its Monitor: each undecodable kept frame is a dropped tick, warned about
-    once; a good frame breaks the run of bad ones; UNDECODABLE_IN_A_ROW in a row end it, naming the topic."""
+    """The node's policy, handed to its Monitor: an undecodable frame on a tick is skipped (not a tick), warned
+    about once; a frame that decodes breaks the run of bad ones; UNDECODABLE_IN_A_ROW in a row end it, naming
+    the topic."""
     warnings = []
     policy = UndecodableFrames("topic /camera/image", warn=warnings.append)
     recognizer = Recognizer(threshold=2.0, region="pot", prompt="melting:b", box=[10, 10, 200, 150])
     monitor = Monitor(model, [recognizer], [], [], rate_hz=10, window=10, undecodable=policy)
-    stamp = EPOCH
+    stamps = iter(range(EPOCH, EPOCH + 10**12, 10**8))
+    bad, good = _decoder(1, {1}, []), _decoder(2, {1}, [])
     for _ in range(UNDECODABLE_IN_A_ROW - 1):
-        monitor.offer(stamp, 0)
-        monitor.skip_undecodable(f"stamped {stamp / 1e9:.3f}", "not a JPEG")
-        stamp += 10**8
-    monitor.decoded()  # a frame that decoded: the bad ones in a row start again from none
+        assert monitor.offer(next(stamps), 0, bad) is None
+    assert monitor.offer(next(stamps), 0, good) is not None  # decoded: the bad ones in a row start again
     for _ in range(UNDECODABLE_IN_A_ROW - 1):
-        monitor.skip_undecodable("x", "not a JPEG")
+        monitor.offer(next(stamps), 0, bad)
     with pytest.raises(CookstateError, match=rf"topic /camera/image: its last {UNDECODABLE_IN_A_ROW} frames in a row"):
-        monitor.skip_undecodable("x", "not a JPEG")
-    assert policy.count == 2 * UNDECODABLE_IN_A_ROW - 1 == monitor.stats["dropped"]["undecodable"]
+        monitor.offer(next(stamps), 0, bad)
+    assert policy.count == 2 * UNDECODABLE_IN_A_ROW - 1 == monitor.stats["undecodable"]
+    assert monitor.stats["ticks"] == 1 and monitor.stats["dropped"] == {}  # a bad frame is no tick
     assert len(warnings) == 1 and warnings[0].startswith("topic /camera/image: frame stamped")
 
 
@@ -215,3 +282,30 @@ def test_the_clock_keeps_one_frame_per_tick_whatever_the_stamps_do(steps, rate):
             last_kept, last_lowest, last_highest = int(stamp), lowest, highest
         else:
             assert int(stamp) < last_kept or lowest <= last_highest
+
+
+def test_the_pace_says_the_scored_rate_and_the_time_the_window_spans(model):
+    """Ticks at 10 Hz, every fifth scored (the others overwritten, as on a slow PC): after a period of stamps
+    the pace reads 2 Hz and a 10-sample SMA spanning 5 s, behind; scoring every tick again reads 10 Hz and 1 s;
+    ~start forgets what was measured."""
+    monitor = Monitor(model, [], [Region("pot", 0, 0, 64, 64)], ["melting:b"], rate_hz=10, window=10)
+    image = FRAME[:64, :64].copy()
+    assert monitor.pace()["scored_hz"] is None and not monitor.pace()["behind"]
+    k = 0
+    for _ in range(60):  # 6 s of ticks
+        ticket = monitor.offer(EPOCH + k * 10**8, 0)
+        if k % 5 == 0:
+            monitor.feed(ticket, image)
+        else:
+            monitor.drop("overwritten by a newer frame before it was scored")
+        k += 1
+    pace = monitor.pace()
+    assert pace["scored_hz"] == 2.0 and pace["ticks_hz"] == 10.0 and pace["window_spans_s"] == 5.0
+    assert pace["behind"] and monitor.stats["pace"] == pace
+    for _ in range(50):  # 5 s at pace
+        monitor.feed(monitor.offer(EPOCH + k * 10**8, 0), image)
+        k += 1
+    pace = monitor.pace()
+    assert pace["scored_hz"] == 10.0 and pace["window_spans_s"] == 1.0 and not pace["behind"]
+    monitor.arm()
+    assert monitor.pace()["scored_hz"] is None
