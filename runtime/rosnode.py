@@ -24,7 +24,7 @@ import threading
 import time
 import xmlrpc.client
 from types import SimpleNamespace
-from typing import Any, Sequence
+from typing import Any, Sequence, cast
 
 from .errors import CookstateError, NodeFailed
 from .files import check_known_keys, json_text
@@ -64,12 +64,12 @@ PARAM_KEYS = (
 def import_ros() -> SimpleNamespace:
     """rospy and the message classes the node uses, as one namespace; a clear error where ROS is missing."""
     try:
+        import diagnostic_updater
         import rospy
+        from diagnostic_msgs.msg import DiagnosticStatus
         from sensor_msgs import msg as sensor_msgs
         from std_msgs import msg as std_msgs
         from std_srvs import srv as std_srvs
-        import diagnostic_updater
-        from diagnostic_msgs.msg import DiagnosticStatus
     except ImportError as exc:
         raise CookstateError(
             f"cookstate ros needs ROS 1's rospy and messages ({exc}). On Debian: apt-get install {ROS_PACKAGES}, "
@@ -474,7 +474,7 @@ class CookstateNode:
         while not rospy.is_shutdown() and self._ending is None:
             asked = time.monotonic()
             try:
-                code, _, known = master.lookupNode(name, name)
+                code, _, known = cast(tuple, master.lookupNode(name, name))
                 problem = None if code == 1 and known == uri else "no longer knows this node (roscore restarted?)"
             except (OSError, xmlrpc.client.Error) as exc:
                 problem = f"does not answer ({exc})"

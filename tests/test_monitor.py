@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import math
 import threading
-from fractions import Fraction
 import time
+from fractions import Fraction
 
 import numpy as np
 import pytest
