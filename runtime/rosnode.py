@@ -293,7 +293,8 @@ class CookstateNode:
         encoder = self._encoder
         why = f" ({encoder['reason']})" if encoder.get("reason") else ""
         return (
-            f"image encoder {encoder['precision']}{why}, {thread['threads']} threads ({thread['threads_reason']}); "
+            f"image encoder {encoder['precision']}{why}, {thread['threads']} thread{'' if thread['threads'] == 1 else 's'} "
+            f"({thread['threads_reason']}); "
             f"regions encoded: {', '.join(r.name for r in self.monitor.regions)}"
         )
 
@@ -501,19 +502,25 @@ class CookstateNode:
         """The falling-behind message of a pace record (Monitor.pace) that is behind."""
         rate, scored, window = pace["rate_hz"], pace["scored_hz"], pace["window"]
         if pace["ticks_hz"] >= 0.8 * rate:
-            why = "the node scores slower than the frames come (see ~stats: overwritten by a newer frame)"
+            why = "the node scores slower than the frames come: ~stats counts those overwritten by a newer frame"
         else:
-            why = f"frames on {self.image_topic} come on only {pace['ticks_hz']:g} Hz of ticks"
-        spans = "ever" if not scored else f"{window / scored:.1f} s"
+            why = (
+                f"frames took ticks at only {pace['ticks_hz']:.3g} Hz: they come slower than the rate, or the node "
+                "is too busy to take them"
+            )
+
+        def spans(samples: int) -> str:
+            return "for ever" if not scored else f"{samples / scored:.3g} s"
+
         windows = "".join(
-            f"; {self._shown(r.prompt)}@{r.region}: {r.window} samples = "
-            + ("ever" if not scored else f"{r.window / scored:.1f} s")
-            + f", calibrated as {r.window / (r.rate_hz or rate):.1f} s"
+            f"; {self._shown(r.prompt)}@{r.region}: {r.window} samples = {spans(r.window)}"
+            + (f", calibrated as {r.window / r.rate_hz:.3g} s" if r.rate_hz else "")
             for r in self.monitor.recognizers
         )
         return (
-            f"falling behind: scored {scored:g} Hz of {rate:g} Hz over the last {PACE_PERIOD_S:g} s of stamps ({why});"
-            f" the SMA of {window} samples spans {spans}, not {window / rate:.1f} s{windows}: events come late"
+            f"falling behind: scored {scored:.3g} Hz of {rate:g} Hz over the last {PACE_PERIOD_S:g} s of stamps "
+            f"({why}); the SMA of {window} samples spans {spans(window)}, not {window / rate:.3g} s{windows}: "
+            "events come late"
         )
 
     def _say_the_pace(self) -> None:
@@ -523,7 +530,7 @@ class CookstateNode:
             self.rospy.logwarn_throttle(LOG_THROTTLE_S, f"cookstate: {self._behind(pace)}")
         elif self._behind_said and pace["scored_hz"] is not None:
             self._behind_said = False
-            self.rospy.loginfo(f"cookstate: back at pace: scored {pace['scored_hz']:g} Hz of {pace['rate_hz']:g} Hz")
+            self.rospy.loginfo(f"cookstate: back at pace: scored {pace['scored_hz']:.3g} Hz of {pace['rate_hz']:g} Hz")
 
     def _diagnose(self, stat):
         """/diagnostics: ERROR when frames fail or stopped coming, WARN when behind the pace or no frame came
@@ -543,7 +550,7 @@ class CookstateNode:
         elif pace["scored_hz"] is None:
             stat.summary(status.OK, f"armed; the scored rate is known after {PACE_PERIOD_S:g} s of frames")
         else:
-            stat.summary(status.OK, f"at pace: scored {pace['scored_hz']:g} Hz of {pace['rate_hz']:g} Hz")
+            stat.summary(status.OK, f"at pace: scored {pace['scored_hz']:.3g} Hz of {pace['rate_hz']:g} Hz")
         thread = self.model.thread_record()
         for key, value in (
             ("rate_hz", pace["rate_hz"]),

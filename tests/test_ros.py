@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -552,3 +553,128 @@ def test_without_rospy_the_command_names_the_debian_packages(tiny_folder):
     )
     assert result.returncode == 2 and "apt-get install python3-rospy" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def _echo(env, topic, wanted, timeout=30.0):
+    """`rostopic echo TOPIC` (Debian's tool) until a message satisfies `wanted` (its YAML, as a dict); that
+    message, and the seconds it took. rostopic prints '---' after each message."""
+    import yaml
+
+    echo = subprocess.Popen(
+        ["rostopic", "echo", topic], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    began, text = time.monotonic(), ""
+    reader = threading.Timer(timeout, echo.kill)  # a silent topic: readline would wait for ever
+    reader.start()
+    try:
+        for line in echo.stdout:
+            if line.strip() != "---":
+                text += line
+                continue
+            message, text = yaml.safe_load(text), ""
+            if isinstance(message, dict) and wanted(message):
+                return message, time.monotonic() - began
+        raise AssertionError(f"no message on {topic} as wanted within {timeout:g} s")
+    finally:
+        reader.cancel()
+        echo.kill()
+        echo.communicate()
+
+
+def _status(message, name):
+    """The node's DiagnosticStatus in a /diagnostics message (as rostopic echo prints it), or None."""
+    return next((s for s in message.get("status", []) if s["name"] == f"{name}: pace and frames"), None)
+
+
+def _values(status) -> dict:
+    return {pair["key"]: pair["value"] for pair in status["values"]}
+
+
+def test_a_node_slower_than_its_pace_warns_in_its_log_stats_and_diagnostics(ros, tiny_folder):
+    """A pace the node cannot keep (1000 Hz of stamps, sent as fast as this process can): within 15 s it logs
+    the throttled falling-behind warning with the scored rate and the time its SMA window then spans,
+    `rostopic echo /diagnostics` shows WARN with the rate, and ~stats says the same."""
+    node = Node(
+        ros,
+        tiny_folder,
+        "--prompt",
+        "melting:b",
+        "--region",
+        "pot=0,0,64,48",
+        "--rate",
+        "1000",
+        "image:=/fast/image",
+        name="fast",
+    )
+    publisher = rospy.Publisher("/fast/image", Image, queue_size=10)
+    _connected(publisher)
+    frame = np.random.default_rng(3).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    streaming = threading.Event()
+    streaming.set()
+
+    def camera():
+        k = 0
+        while streaming.is_set():
+            publisher.publish(_raw(frame, 100.0 + k / 1000))  # stamps 1 ms apart
+            k += 1
+            time.sleep(0.0005)
+
+    began, wall_began = time.monotonic(), time.time()
+    stream = threading.Thread(target=camera, daemon=True)
+    stream.start()
+    try:
+        message, _ = _echo(ros, "/diagnostics", lambda m: (_status(m, "fast") or {}).get("level") == 1, timeout=30.0)
+        warned_after = time.monotonic() - began
+        stats = json.loads(rospy.ServiceProxy("/fast/stats", Trigger)().message)
+    finally:
+        streaming.clear()
+        stream.join()
+    code, output = node.stop()
+    assert code == 0 and "Traceback" not in output, output
+    status = _status(message, "fast")
+    values = _values(status)
+    assert warned_after < 15.0 and "falling behind" in status["message"] and "of 1000 Hz" in status["message"]
+    assert float(values["rate_hz"]) == 1000.0 and 0 < float(values["scored_hz"]) < 800.0, values
+    assert "events come late" in status["message"]
+    pace = stats["pace"]
+    assert pace["behind"] and pace["rate_hz"] == 1000.0 and pace["scored_hz"] < 800.0, pace
+    assert pace["window_spans_s"] == pytest.approx(10 / pace["scored_hz"], rel=1e-2)
+    warnings = [line for line in output.splitlines() if "[WARN]" in line and "falling behind" in line]
+    assert warnings, output
+    logged_at = float(warnings[0].split("[", 2)[2].split("]")[0])  # rospy: [WARN] [epoch seconds]: ...
+    assert logged_at - wall_began < 15.0, warnings[0]
+    assert f"the SMA of 10 samples spans {10 / float(values['scored_hz']):.2g}" in status["message"]
+    assert "the SMA of 10 samples spans" in warnings[0] and "not 0.01 s" in warnings[0], warnings[0]
+    assert len(warnings) <= 1 + (time.monotonic() - began) / 10  # throttled: once per 10 s at most
+
+
+def test_stats_and_diagnostics_show_threads_encoder_rate_and_regions(ros, tiny_folder, images):
+    """At pace: ~stats carries the thread count and why, the encoder that ran, the scored rate (10 Hz of 10)
+    and the regions encoded, as the start-up log says them; /diagnostics says OK at pace, then ERROR once the
+    frames stop."""
+    node = Node(
+        ros, tiny_folder, "--prompt", "melting:b", "--region", ENTIRE, "--int8", "image:=/paced/image", name="paced"
+    )
+    scores = Inbox("/paced/scores", Float32MultiArray)
+    publisher = rospy.Publisher("/paced/image", Image, queue_size=100)
+    _connected(publisher, scores)
+    _publish(publisher, (images * 3)[:60], start=300.0, answered=scores)  # 6 s of stamps, each frame scored
+    stats = json.loads(rospy.ServiceProxy("/paced/stats", Trigger)().message)
+    at_pace, _ = _echo(ros, "/diagnostics", lambda m: _status(m, "paced") is not None, timeout=10.0)
+    stopped, _ = _echo(ros, "/diagnostics", lambda m: (_status(m, "paced") or {}).get("level") == 2, timeout=15.0)
+    code, output = node.stop()
+    assert code == 0 and "Traceback" not in output, output
+    assert isinstance(stats["threads"], int) and stats["threads"] >= 1 and stats["threads_reason"], stats
+    assert stats["encoder"]["precision"] == "int8" and stats["regions_encoded"] == ["entire"], stats
+    assert stats["pace"]["scored_hz"] == 10.0 and not stats["pace"]["behind"], stats
+    assert stats["pace"]["window_spans_s"] == 1.0 and stats["scored"] == 60, stats
+    ok = _status(at_pace, "paced")
+    assert ok["level"] == 0 and "at pace" in ok["message"], ok
+    assert _values(ok)["threads"] == str(stats["threads"]) and _values(ok)["encoder"] == "int8"
+    assert "no frame on /paced/image" in _status(stopped, "paced")["message"]
+    (started,) = [line for line in output.splitlines() if "image encoder" in line]
+    # with threads auto the count and its reason may have changed since the start: the line says its own
+    said = re.search(r"image encoder (\w+), (\d+) threads? \((.+)\); regions encoded: (.+)$", started)
+    assert said and said[1] == "int8" and int(said[2]) >= 1 and said[4] == "entire", started
+    assert said[3].startswith("paced at 10 Hz, 1 crop"), started
+    scores.close()
