@@ -294,7 +294,8 @@ class CookstateNode:
         why = f" ({encoder['reason']})" if encoder.get("reason") else ""
         plural = "" if thread["threads"] == 1 else "s"
         return (
-            f"image encoder {encoder['precision']}{why}, {thread['threads']} thread{plural} ({thread['threads_reason']}); "
+            f"image encoder {encoder['precision']}{why}, {thread['threads']} thread{plural} "
+            f"({thread['threads_reason']}); "
             f"regions encoded: {', '.join(r.name for r in self.monitor.regions)}"
         )
 
