@@ -678,3 +678,157 @@ def test_stats_and_diagnostics_show_threads_encoder_rate_and_regions(ros, tiny_f
     assert said and said[1] == "int8" and int(said[2]) >= 1 and said[4] == "entire", started
     assert said[3].startswith("paced at 10 Hz, 1 crop"), started
     scores.close()
+
+
+def _own_roscore(port: int, home: Path) -> tuple[subprocess.Popen, dict]:
+    """A roscore of this test's own on `port` (the module's master stays up): the process and the environment
+    that points at it."""
+    import rosgraph
+
+    env = {**os.environ, "ROS_MASTER_URI": f"http://127.0.0.1:{port}", "ROS_HOSTNAME": "127.0.0.1"}
+    env["ROS_HOME"] = str(home)
+    core = subprocess.Popen(
+        ["roscore", "-p", str(port)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    deadline = time.monotonic() + 60
+    while not rosgraph.is_master_online(master_uri=env["ROS_MASTER_URI"]):
+        assert core.poll() is None and time.monotonic() < deadline, f"roscore on port {port} did not come up"
+        time.sleep(0.2)
+    return core, env
+
+
+def _kill(core: subprocess.Popen, env: dict) -> None:
+    """roscore killed outright, as a crash or `kill -9` leaves it: roscore, its master and its rosout (each in a
+    process group of its own, so found by asking the master and rosout for their pids)."""
+    import xmlrpc.client
+
+    import rosgraph
+
+    pids = []
+    try:
+        master = rosgraph.Master("/cookstate_test_killer", master_uri=env["ROS_MASTER_URI"])
+        pids.append(master.getPid())
+        pids.append(xmlrpc.client.ServerProxy(master.lookupNode("/rosout")).getPid("/cookstate_test_killer")[2])
+    except Exception:  # already gone: nothing more to kill
+        pass
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    if core.poll() is None:
+        os.killpg(core.pid, signal.SIGKILL)
+        core.wait(timeout=20)
+
+
+def _stats_answer(env, service="/cookstate/stats", timeout=60.0) -> dict:
+    """~stats called with Debian's rosservice until it answers; its JSON."""
+    deadline = time.monotonic() + timeout
+    while True:
+        result = subprocess.run(["rosservice", "call", service], env=env, capture_output=True, text=True, timeout=30)
+        if result.returncode == 0 and "success: True" in result.stdout:
+            import yaml
+
+            return json.loads(yaml.safe_load(result.stdout)["message"])
+        assert time.monotonic() < deadline, f"{service} did not answer: {result.stdout}{result.stderr}"
+        time.sleep(0.5)
+
+
+@pytest.mark.parametrize("restarted", [False, True])
+def test_a_node_whose_roscore_is_gone_ends_non_zero_within_5_s(tiny_folder, tmp_path, restarted):
+    """roscore killed (and, in the second case, started again on the same port, where the node used to go on
+    orphaned: no topics, no services, no parameters; the node is paused meanwhile, so that it meets a master
+    that answers but does not know it): the node logs why and exits 1 within 5 s."""
+    from benchmarks.roscore import free_port
+
+    port = free_port()
+    core, env = _own_roscore(port, tmp_path)
+    node = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cookstate.runtime.cli",
+            "ros",
+            str(tiny_folder),
+            "--prompt",
+            "melting:b",
+            "--region",
+            ENTIRE,
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        _stats_answer(env)
+        if restarted:  # paused meanwhile, so it first sees a master that answers but no longer knows it
+            node.send_signal(signal.SIGSTOP)
+        _kill(core, env)
+        if restarted:
+            core, env = _own_roscore(port, tmp_path)
+            node.send_signal(signal.SIGCONT)
+        killed = time.monotonic()
+        try:
+            node.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            node.kill()
+        took = time.monotonic() - killed
+        output = node.communicate(timeout=30)[0]
+    finally:
+        if node.poll() is None:
+            node.kill()
+            node.communicate()
+        _kill(core, env)
+    assert node.returncode == 1 and took < 5.0, (node.returncode, took, output)
+    said = "no longer knows this node" if restarted else "does not answer"
+    assert f"the master at http://127.0.0.1:{port}" in output and said in output, output
+    assert "Traceback" not in output, output
+
+
+def test_under_the_readmes_launch_file_the_node_comes_back_after_roscore_returns(tiny_folder, tmp_path):
+    """The shipped launch file (respawn): roscore killed and started again on its port; the node ends, roslaunch
+    starts it again, it configures itself from its arguments (not from the lost parameter server) and answers
+    ~stats; `rosparam get` shows its regions again."""
+    from benchmarks.roscore import free_port
+
+    port = free_port()
+    core, env = _own_roscore(port, tmp_path)
+    env["ROS_PACKAGE_PATH"] = f"{REPO / 'ros'}:{env.get('ROS_PACKAGE_PATH', '')}".rstrip(":")
+    env["PATH"] = f"{Path(sys.executable).parent}:{env['PATH']}"
+    launch = subprocess.Popen(
+        [
+            "roslaunch",
+            "cookstate_ros",
+            "cookstate.launch",
+            f"model:={tiny_folder}",
+            f"args:=--prompt melting:b --region {ENTIRE}",
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        first = _stats_answer(env, timeout=90)
+        _kill(core, env)
+        core, env2 = _own_roscore(port, tmp_path)
+        again = _stats_answer(env, timeout=90)
+        regions = subprocess.run(["rosparam", "get", "/cookstate/regions"], env=env, capture_output=True, text=True)
+    finally:
+        os.killpg(launch.pid, signal.SIGINT)
+        try:
+            output = launch.communicate(timeout=60)[0]
+        except subprocess.TimeoutExpired:
+            os.killpg(launch.pid, signal.SIGKILL)
+            output = launch.communicate()[0]
+        _kill(core, env)
+    assert first["regions_encoded"] == again["regions_encoded"] == ["entire"], (first, again)
+    assert "exit code 1" in output and "[cookstate-1] restarting process" in output, output[-4000:]
+    assert "no longer knows this node" in output or "does not answer" in output, output
+    assert "name: entire" in regions.stdout and "[20, 10, 280, 220]" in regions.stdout, regions.stdout
