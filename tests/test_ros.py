@@ -831,4 +831,6 @@ def test_under_the_readmes_launch_file_the_node_comes_back_after_roscore_returns
     assert first["regions_encoded"] == again["regions_encoded"] == ["entire"], (first, again)
     assert "exit code 1" in output and "[cookstate-1] restarting process" in output, output[-4000:]
     assert "no longer knows this node" in output or "does not answer" in output, output
-    assert "name: entire" in regions.stdout and "[20, 10, 280, 220]" in regions.stdout, regions.stdout
+    import yaml
+
+    assert yaml.safe_load(regions.stdout) == [{"name": "entire", "box": [20, 10, 280, 220]}], regions.stdout
