@@ -834,3 +834,47 @@ def test_under_the_readmes_launch_file_the_node_comes_back_after_roscore_returns
     import yaml
 
     assert yaml.safe_load(regions.stdout) == [{"name": "entire", "box": [20, 10, 280, 220]}], regions.stdout
+
+
+def test_the_node_and_run_score_the_same_ticks_on_a_bag_with_a_bad_frame(ros, tiny_folder, pot_video, tmp_path):
+    """30 fps at 10 Hz, the JPEG at 0.1 s garbled: offline (`run` on the bag, the Sampler of every source) and
+    the node under `rosbag play` score the same frames (0, 4, 6, 9, 12, ...): the bad frame leaves its tick to
+    the next one. The node used to take the tick when the frame came and drop it when the decode failed."""
+    import csv
+
+    compressed = "/bad/image/compressed"
+    bag = write_bag(
+        tmp_path / "bad.bag", video_frames(pot_video), "ros1", topic=compressed, compressed="jpeg", garbled=[3]
+    )
+    scored = cli("run", tiny_folder, bag, "--region", ENTIRE, "--prompt", "melting:b", "--out", tmp_path / "s")
+    assert scored.returncode == 0, scored.stderr
+    with open(tmp_path / "s" / "series.csv") as file:
+        rows = list(csv.DictReader(file))
+    offline_t = [float(row["t"]) for row in rows]
+    assert offline_t[:5] == pytest.approx([0.0, 4 / 30, 0.2, 0.3, 0.4], abs=1e-3)  # frame 4 took tick 1
+
+    node = Node(
+        ros,
+        tiny_folder,
+        "--prompt",
+        "melting:b",
+        "--region",
+        ENTIRE,
+        "--transport",
+        "compressed",
+        "image:=/bad/image",
+        name="badbag",
+    )
+    scores = Inbox("/badbag/scores", Float32MultiArray)
+    _connected(scores)
+    _rostool(ros, "rosbag", "play", "-q", "-d", "1", "-r", "0.5", str(bag))  # half speed: every tick is scored
+    scores.wait(len(rows), timeout=30)
+    stats = json.loads(rospy.ServiceProxy("/badbag/stats", Trigger)().message)
+    code, output = node.stop()
+    assert code == 0 and "Traceback" not in output, output
+    assert stats["dropped"] == {} and stats["undecodable"] == 1, stats  # a drop here: this machine was too busy
+    assert stats["ticks"] == stats["scored"] == len(rows), (stats, len(rows))
+    offline = [float(row["p_pos"]) for row in rows]
+    assert [m.data[0] for m in scores.messages] == pytest.approx(offline, abs=1e-5)
+    assert "cannot be decoded" in output
+    scores.close()
