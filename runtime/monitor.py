@@ -92,6 +92,7 @@ class Monitor:
         self._ticks = self._scored = 0
         self._dropped: dict[str, int] = {}
         # t of the ticks taken and of the samples scored since arming, over the last PACE_PERIOD_S at least
+        self.regions_encoded: list[str] = []  # at the last frame scored
         self._tick_times: deque[float] = deque()
         self._scored_times: deque[float] = deque()
         self.configure(recognizers, regions, prompts)
@@ -191,9 +192,10 @@ class Monitor:
         while times and times[0] < t - 2 * PACE_PERIOD_S:
             times.popleft()
 
-    def feed(self, ticket: Ticket, frame_bgr: np.ndarray) -> Sample | None:
+    def feed(self, ticket: Ticket, frame_bgr: np.ndarray, skip_unwatched: bool = False) -> Sample | None:
         """Scores the frame; None when the monitor was re-armed, reconfigured or paused since its offer (or
-        while it was scored: a control call does not wait for the encode)."""
+        while it was scored: a control call does not wait for the encode). `skip_unwatched`: regions that no
+        recogniser watches are not encoded (their scores NaN: nobody reads them), as `regions_encoded` says."""
         with self._lock:
             if ticket.generation != self._generation or not self.armed:
                 self._drop_unlocked("re-armed, paused or reloaded before it was scored")
@@ -203,7 +205,9 @@ class Monitor:
                 watcher.reset()
                 self._history.clear()
                 self._reset_due = False
-        events = watcher.feed(ticket.t, frame_bgr)  # the encode, with no lock held
+        skip = watcher.unwatched if skip_unwatched else []
+        events = watcher.feed(ticket.t, frame_bgr, skip)  # the encode, with no lock held
+        self.regions_encoded = [r.name for r in watcher.regions if r.name not in skip]
         drawing = self._history.add(ticket.t, watcher)
         with self._lock:
             if ticket.generation != self._generation:

@@ -9,10 +9,11 @@ for t, frame in camera:
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -33,9 +34,7 @@ from .series import (
     threshold_at,
 )
 from .seriesfile import Series
-
-if TYPE_CHECKING:
-    from .model import FrameScores
+from .textside import FrameScores
 
 RECOGNIZER_KEYS = ("model", "region", "prompt", "window", "threshold", "discrete")
 
@@ -282,12 +281,46 @@ class Watcher:
             raise CookstateError("the watcher has encoded no frame since it was armed")
         return self.last_embeddings
 
-    def feed(self, t: float, frame_bgr: np.ndarray) -> list[Event]:
-        self.last_embeddings = self.model.encode(frame_bgr, self.regions)  # what a stored run keeps
-        scores = self.model.score_embeddings(self.last_embeddings, self.prompts, self._region_names)
+    @property
+    def unwatched(self) -> list[str]:
+        """Regions no recogniser watches (scored only for the prompts beside them); none without recognisers,
+        whose every region is what the watcher is for."""
+        if not self.recognizers:
+            return []
+        watched = {r.region for r in self.recognizers}
+        return [r.name for r in self.regions if r.name not in watched]
+
+    def feed(self, t: float, frame_bgr: np.ndarray, skip: Sequence[str] = ()) -> list[Event]:
+        """Encodes and scores the frame; `skip`: unwatched regions not to encode this time (nobody reads their
+        scores: the ROS node with no subscriber to ~scores, ~sma or ~debug_image). Their scores, embeddings
+        and SMAs are NaN for this frame, and their SMAs start afresh when they are encoded again."""
+        regions = self.regions  # one list for the frame: a re-aim replaces it
+        skipped = set(skip)
+        if skipped & {r.region for r in self.recognizers}:
+            raise CookstateError(f"a recogniser watches a region asked to be skipped: {sorted(skipped)}")
+        kept = [number for number, region in enumerate(regions) if region.name not in skipped]
+        embeddings = self.model.encode(frame_bgr, [regions[number] for number in kept])
+        if len(kept) == len(regions):
+            self.last_embeddings = embeddings  # what a stored run keeps
+            scores = self.model.score_embeddings(embeddings, self.prompts, self._region_names)
+        else:
+            some = self.model.score_embeddings(embeddings, self.prompts, [self._region_names[n] for n in kept])
+            self.last_embeddings = np.full((len(regions), embeddings.shape[1]), np.nan, embeddings.dtype)
+            self.last_embeddings[kept] = embeddings
+            whole = []
+            for part in (some.cos_pos, some.cos_neg, some.p_pos):
+                array = np.full((len(regions), len(self.prompts)), np.nan, part.dtype)
+                array[kept] = part
+                whole.append(array)
+            scores = FrameScores(tuple(self._region_names), some.prompts, *whole)
+            for number in set(range(len(regions))) - set(kept):
+                self._means[number] = [RollingMean(self.window) for _ in self.prompts]
         self.last_scores = scores
         self.last_sma = np.array(
-            [[mean.add(float(v)) for mean, v in zip(row, values)] for row, values in zip(self._means, scores.p_pos)]
+            [
+                [mean.add(float(v)) if r in kept else math.nan for mean, v in zip(row, values)]
+                for r, (row, values) in enumerate(zip(self._means, scores.p_pos))
+            ]
         )
         events, self.last_values = [], []
         for recognizer, (r, p), positive in zip(self.recognizers, self._index, self._positives):

@@ -296,8 +296,17 @@ class CookstateNode:
         return (
             f"image encoder {encoder['precision']}{why}, {thread['threads']} thread{plural} "
             f"({thread['threads_reason']}); "
-            f"regions encoded: {', '.join(r.name for r in self.monitor.regions)}"
+            f"regions encoded: {self._regions_encoded()}"
         )
+
+    def _regions_encoded(self) -> str:
+        """What each frame encodes: the watched regions, the others only while ~scores, ~sma or ~debug_image
+        has a subscriber."""
+        unwatched = self.monitor.watcher.unwatched
+        watched = [r.name for r in self.monitor.regions if r.name not in unwatched]
+        if not unwatched:
+            return ", ".join(watched)
+        return f"{', '.join(watched)}; {', '.join(unwatched)} only while ~scores, ~sma or ~debug_image is subscribed"
 
     def _stats(self) -> str:
         thread = self.model.thread_record()
@@ -306,7 +315,8 @@ class CookstateNode:
             "threads_reason": thread["threads_reason"],
             "thread_switches": thread["thread_switches"],
             "encoder": self._encoder,
-            "regions_encoded": [r.name for r in self.monitor.regions],
+            "regions_encoded": self.monitor.regions_encoded,  # at the last frame
+            "regions_skipped": [r for r in self.monitor.watcher.unwatched if r not in self.monitor.regions_encoded],
             "unreadable": self._unreadable,
         }
         return json_text(stats, "~stats")
@@ -427,7 +437,9 @@ class CookstateNode:
         taken = time.monotonic()
         frame = ticket.image
         try:
-            sample = self.monitor.feed(ticket, frame)
+            # a region no recogniser watches is encoded only while someone reads its scores
+            read = any(p.get_num_connections() > 0 for p in (self.scores, self.sma, self.debug))
+            sample = self.monitor.feed(ticket, frame, skip_unwatched=not read)
             if sample is not None:  # None: re-armed or paused since the frame came (counted by the monitor)
                 self._publish(sample, frame, message.header)
         except RegionOutsideFrame as exc:  # a box set up for another camera: this frame's, not the node's, fault
@@ -560,7 +572,7 @@ class CookstateNode:
             ("threads", thread["threads"]),
             ("threads_reason", thread["threads_reason"]),
             ("encoder", self._encoder["precision"]),
-            ("regions_encoded", ", ".join(r.name for r in self.monitor.regions)),
+            ("regions_encoded", ", ".join(self.monitor.regions_encoded)),
             ("image_topic", self.image_topic),
         ):
             stat.add(key, "unknown yet" if value is None else str(value))

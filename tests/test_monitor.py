@@ -309,3 +309,29 @@ def test_the_pace_says_the_scored_rate_and_the_time_the_window_spans(model):
     assert pace["scored_hz"] == 10.0 and pace["window_spans_s"] == 1.0 and not pace["behind"]
     monitor.arm()
     assert monitor.pace()["scored_hz"] is None
+
+
+def test_an_unwatched_region_is_not_encoded_when_asked_and_its_sma_starts_afresh(model):
+    """skip_unwatched: the region no recogniser watches is not encoded (the encoder sees one crop), its scores
+    are NaN, the watched region's are what a full encode gives; encoded again, its SMA restarts from that
+    sample rather than averaging in samples from before the gap."""
+    pot, lid = Region("pot", 10, 10, 200, 150), Region("lid", 100, 60, 120, 100)
+    recognizer = Recognizer(threshold=2.0, region="pot", prompt="melting:b", box=pot.box)
+    monitor = Monitor(model, [recognizer], [pot, lid], [], rate_hz=10)
+    crops = []
+    encode = model.encode
+    model.encode = lambda frame, regions: crops.append([r.name for r in regions]) or encode(frame, regions)
+    try:
+        first = monitor.feed(monitor.offer(EPOCH, 0), FRAME)
+        skipped = monitor.feed(monitor.offer(EPOCH + 10**8, 0), FRAME[::-1].copy(), skip_unwatched=True)
+        assert monitor.regions_encoded == ["pot"]
+        again = monitor.feed(monitor.offer(EPOCH + 2 * 10**8, 0), FRAME)
+    finally:
+        del model.encode
+    assert crops == [["pot", "lid"], ["pot"], ["pot", "lid"]] and monitor.regions_encoded == ["pot", "lid"]
+    full = model.score(FRAME[::-1].copy(), [pot, lid], ["melting:b"]).p_pos
+    assert skipped.scores.p_pos[0, 0] == full[0, 0] and math.isnan(skipped.scores.p_pos[1, 0])
+    assert math.isnan(skipped.sma[1, 0]) and skipped.sma[0, 0] == pytest.approx(
+        (first.scores.p_pos[0, 0] + full[0, 0]) / 2
+    )
+    assert again.sma[1, 0] == again.scores.p_pos[1, 0]  # a fresh mean: the sample before the gap is forgotten

@@ -878,3 +878,50 @@ def test_the_node_and_run_score_the_same_ticks_on_a_bag_with_a_bad_frame(ros, ti
     assert [m.data[0] for m in scores.messages] == pytest.approx(offline, abs=1e-5)
     assert "cannot be decoded" in output
     scores.close()
+
+
+def test_a_region_no_recogniser_watches_is_encoded_only_while_its_scores_are_read(ros, tiny_folder, images, tmp_path):
+    """A recogniser on `pot`, and `lid` beside it: with nobody on ~scores, ~sma or ~debug_image, only `pot` is
+    encoded (~stats, and the start-up line says so); once ~scores has a subscriber, `lid` is encoded too and
+    its scores are the offline ones."""
+    model = Model(tiny_folder)
+    pot, lid = Region.parse("pot=20,10,200,150"), Region.parse("lid=120,80,160,120")
+    recognizer = tmp_path / "pot.json"
+    Recognizer(threshold=2.0, region="pot", prompt="melting:b", box=pot.box).save(recognizer)
+    node = Node(
+        ros,
+        tiny_folder,
+        "--recognizer",
+        recognizer,
+        "--region",
+        "lid=120,80,160,120",
+        "image:=/lidded/image",
+        name="lidded",
+    )
+    publisher = rospy.Publisher("/lidded/image", Image, queue_size=100)
+    stats = rospy.ServiceProxy("/lidded/stats", Trigger)
+    _connected(publisher)
+
+    def scored(count):
+        deadline = time.monotonic() + 30
+        while (answer := json.loads(stats().message))["scored"] < count:
+            assert time.monotonic() < deadline, answer
+            time.sleep(0.05)
+        return answer
+
+    for number, image in enumerate(images[:5]):
+        publisher.publish(_raw(image, 900.0 + number / 10))
+        scored(number + 1)  # each frame scored before the next: none overwritten
+    unread = scored(5)
+    scores = Inbox("/lidded/scores", Float32MultiArray)
+    _connected(scores)
+    _publish(publisher, images[5:8], start=901.0, answered=scores)
+    read = scored(8)
+    code, output = node.stop()
+    assert code == 0 and "Traceback" not in output, output
+    assert unread["regions_encoded"] == ["pot"] and unread["regions_skipped"] == ["lid"], unread
+    assert read["regions_encoded"] == ["lid", "pot"] and read["regions_skipped"] == [], read  # the flags' first
+    offline = [model.score(image, [lid, pot], ["melting:b"]).p_pos[:, 0] for image in images[5:8]]
+    assert [list(m.data) for m in scores.messages] == [pytest.approx(list(o), abs=1e-6) for o in offline]
+    assert "regions encoded: pot; lid only while ~scores, ~sma or ~debug_image is subscribed" in output, output
+    scores.close()
