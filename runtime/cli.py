@@ -196,9 +196,10 @@ def cmd_run(args) -> int:
 
     if args.overlay is not None:
         check_writable_output(args.overlay, "--overlay", folder=False)
+    recognizers = [Recognizer.load(r) for r in args.recognizer or []]
+    args.rate = _rate_for(recognizers, args.rate)
     model = _model(args)
     prompts = _prompts(args, model)
-    recognizers = [Recognizer.load(r) for r in args.recognizer or []]
     if not prompts and not recognizers:
         raise CookstateError("run needs --prompt CHANGE:STYLE (or --positive/--negative, or --recognizer)")
     regions = _regions(args.region)
@@ -223,6 +224,19 @@ def cmd_run(args) -> int:
         print(f"cookstate: error: {result.error}", file=sys.stderr)
         return 1
     return 130 if result.status == "interrupted" else 0
+
+
+RATE_OF_RECOGNIZERS = "samples per second (default: the rate its recognizers were calibrated at, or 10)"
+
+
+def _rate_for(recognizers, given: float | None) -> float:
+    """--rate, or the rate the recognisers were calibrated at; a warning for each calibrated at another."""
+    from .recognizer import recognizers_rate
+
+    rate, warnings = recognizers_rate(recognizers, given)
+    for warning in warnings:
+        print(f"cookstate: WARNING: {warning}", file=sys.stderr)
+    return rate
 
 
 def _table(path):
@@ -381,7 +395,7 @@ def cmd_calibrate(args) -> int:
 
 def cmd_detect(args) -> int:
     from .bags import is_bag
-    from .recognizer import Recognizer
+    from .recognizer import Recognizer, rate_warning
     from .run import detect_in_video
 
     recognizer = Recognizer.load(args.recognizer)
@@ -407,6 +421,10 @@ def cmd_detect(args) -> int:
     if source_is_series:
         table = _table(source_path)
         recognizer.check_model(table.meta.get("model"), f"the model that scored {table.path}")
+        if table.meta.get("rate_hz") is not None:  # a series made by hand says no rate
+            warning = rate_warning(recognizer, float(table.meta["rate_hz"]), f"the series {table.path}")
+            if warning is not None:
+                print(f"cookstate: WARNING: {warning}", file=sys.stderr)
         series = table.get(recognizer.region, recognizer.prompt)
         detected, status, semantic = recognizer.detect(series.t, series.p_pos), "complete", table.meta.get("semantic")
     else:
@@ -418,7 +436,7 @@ def cmd_detect(args) -> int:
                 f"{args.recognizer} was calibrated with the model folder {args.model_dir}, which does not exist "
                 "here; pass --model MODEL_DIR (it overrides the recognizer's)"
             )
-        args.video, args.rate = args.input, args.rate or recognizer.rate_hz or DEFAULT_RATE_HZ
+        args.video, args.rate = args.input, _rate_for([recognizer], args.rate)
         model = _model(args)
         with _source(args) as source:
             result = detect_in_video(
@@ -575,6 +593,7 @@ def cmd_ros(args) -> int:
     from .rosnode import CookstateNode, import_ros
 
     import_ros()  # without rospy: exit 2 naming the Debian packages, before the model loads
+    recognizers = [Recognizer.load(r) for r in args.recognizer or []]
     model = _model(args)
     given = [
         *(f"--recognizer {r}" for r in args.recognizer or []),
@@ -584,7 +603,7 @@ def cmd_ros(args) -> int:
     ]
     node = CookstateNode(
         model,
-        recognizers=[Recognizer.load(r) for r in args.recognizer or []],
+        recognizers=recognizers,
         regions=_regions(args.region),
         prompts=_prompts(args, model),
         rate_hz=args.rate,
@@ -672,9 +691,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=THREADS, default=DEFAULT_THREADS)
     p.set_defaults(func=cmd_embed, writes=("model_dir", "folder"))
 
-    def video_args(p, out_required: bool):
+    def video_args(p, out_required: bool, recognizers: bool = False):
         p.add_argument("--region", action="append", metavar="NAME=x,y,w,h")
-        p.add_argument("--rate", type=RATE, default=DEFAULT_RATE_HZ, help="samples per second (default 10)")
+        if recognizers:
+            p.add_argument("--rate", type=RATE, help=RATE_OF_RECOGNIZERS)
+        else:
+            p.add_argument("--rate", type=RATE, default=DEFAULT_RATE_HZ, help="samples per second (default 10)")
         p.add_argument("--live", action="store_true", help="VIDEO is a camera index or stream URL")
         p.add_argument("--topic", metavar="NAME", help="image topic of a bag (default: its only image topic)")
         p.add_argument("--out", required=out_required, metavar="DIR")
@@ -696,7 +718,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="keep every sample's image embeddings in DIR/embeddings.f32, for `cookstate rescore` and "
         "`select --prompts` (default on; ~4 KB per sample for two 512-d regions)",
     )
-    video_args(p, True)
+    video_args(p, True, recognizers=True)
     _add_model_args(p)
     p.set_defaults(func=cmd_run, writes=("out", "folder"))
 
@@ -825,7 +847,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("model_dir")
     p.add_argument("--recognizer", action="append", metavar="FILE", help="watch for this change (repeatable)")
     p.add_argument("--region", action="append", metavar="NAME=x,y,w,h")
-    p.add_argument("--rate", type=RATE, default=DEFAULT_RATE_HZ, help="samples per second by header stamp")
+    p.add_argument("--rate", type=RATE, help=f"samples per second by header stamp; {RATE_OF_RECOGNIZERS}")
     p.add_argument("--window", type=WINDOW, default=DEFAULT_WINDOW, help="SMA window of ~sma (default 10)")
     p.add_argument("--transport", choices=["raw", "compressed"], default="raw", help="image_transport (default raw)")
     _add_model_args(p)

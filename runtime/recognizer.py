@@ -21,7 +21,7 @@ from .errors import CookstateError
 from .files import check_bool, check_known_keys, check_number, check_str, check_text, read_json, write_json
 from .preprocess import Region
 from .prompts import PromptPair, prompt_label
-from .sampling import check_rate
+from .sampling import DEFAULT_RATE_HZ, check_rate
 from .series import (
     DEFAULT_WINDOW,
     FloatSeries,
@@ -216,6 +216,39 @@ def annotated_before_full_window(recognizer: Recognizer, t: FloatSeries) -> str 
         f"{recognizer.window} samples ({full_at}): the threshold is the mean of only {index + 1} samples, and a "
         "detection needs a full window; annotate a later change, shorten --window, or pass --no-full-window"
     )
+
+
+def rate_warning(recognizer: Recognizer, rate_hz: float, what: str) -> str | None:
+    """A warning where `what` (a flag, a series) samples at another rate than the recogniser was calibrated
+    at: its window of `window` samples then spans another time, which its threshold does not describe."""
+    calibrated = recognizer.rate_hz
+    if calibrated is None or math.isclose(calibrated, rate_hz, rel_tol=1e-9):
+        return None
+    samples = 1 if recognizer.discrete else recognizer.window
+    return (
+        f"the recognizer for {recognizer.prompt!r} on {recognizer.region} was calibrated at {calibrated:g} Hz, where "
+        f"its window of {samples} samples spans {samples / calibrated:.3g} s; {what} samples at {rate_hz:g} Hz, "
+        f"where it spans {samples / rate_hz:.3g} s: its threshold does not hold there and events move; sample at "
+        f"{calibrated:g} Hz, or calibrate again at {rate_hz:g} Hz"
+    )
+
+
+def recognizers_rate(
+    recognizers: Sequence[Recognizer], given: float | None, what: str = "--rate"
+) -> tuple[float, list[str]]:
+    """The sampling rate to use with these recognisers, and the warnings to give: `given` where given (a
+    warning for each recogniser calibrated at another), else the one rate they were calibrated at, else the
+    default. Recognisers calibrated at different rates need a rate given."""
+    rates = sorted({r.rate_hz for r in recognizers if r.rate_hz is not None})
+    if given is None:
+        if len(rates) > 1:
+            raise CookstateError(
+                f"the recognizers were calibrated at different rates ({', '.join(f'{r:g} Hz' for r in rates)}): "
+                "pass --rate (each at another rate is warned about), or calibrate them at one"
+            )
+        return (rates[0] if rates else DEFAULT_RATE_HZ), []
+    rate = check_rate(given, what)
+    return rate, [w for r in recognizers if (w := rate_warning(r, rate, f"{what} {rate:g}")) is not None]
 
 
 class Watcher:

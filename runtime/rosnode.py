@@ -32,7 +32,7 @@ from .monitor import PACE_PERIOD_S, Monitor, Sample, Ticket
 from .overlay import draw_overlay
 from .preprocess import Region, RegionOutsideFrame
 from .prompts import PromptPair, prompt_label, shown_prompt
-from .recognizer import Recognizer
+from .recognizer import Recognizer, rate_warning, recognizers_rate
 from .rosimage import COMPRESSED_TYPE, RAW_TYPE, UndecodableImage, stamp_ns, to_bgr
 from .sampling import UNDECODABLE_IN_A_ROW, UndecodableFrames
 
@@ -58,6 +58,7 @@ PARAM_KEYS = (
     "ignore_first",
     "full_window",
     "model",
+    "rate_hz",
 )
 
 
@@ -147,7 +148,7 @@ class CookstateNode:
         recognizers: Sequence[Recognizer],
         regions: Sequence[Region],
         prompts: Sequence[str | PromptPair],
-        rate_hz: float,
+        rate_hz: float | None,
         window: int,
         transport: str,
         ros_argv: Sequence[str] = (),
@@ -155,7 +156,8 @@ class CookstateNode:
     ):
         """`origin`: where the recognisers, regions and prompts given came from (logged at start: the CLI says
         which files and flags); given none, the node takes `~regions` and `~recognizers` from the parameter
-        server."""
+        server. `rate_hz`: None for the rate the recognisers were calibrated at (or 10); a recogniser calibrated
+        at another than the rate used is warned about."""
         self.ros = ros = import_ros()
         self.rospy = rospy = ros.rospy
         self.model = model
@@ -176,6 +178,7 @@ class CookstateNode:
             )
             regions = regions_from_param(rospy.get_param("~regions", []))
             recognizers = recognizers_from_param(rospy.get_param("~recognizers"), regions)
+        rate_hz, rate_warnings = recognizers_rate(recognizers, rate_hz)
         image_topic = rospy.resolve_name("image")
         if transport == "compressed":
             image_topic, message_class, self._type = f"{image_topic}/compressed", ros.CompressedImage, COMPRESSED_TYPE
@@ -221,6 +224,8 @@ class CookstateNode:
         rospy.Subscriber(image_topic, message_class, self._on_image, queue_size=1, buff_size=RECEIVE_BUFFER)
         rospy.loginfo(f"cookstate: {image_topic} at {rate_hz:g} Hz; configured from {origin}: {self._configuration()}")
         rospy.loginfo(f"cookstate: {self._what_runs()}")
+        for warning in rate_warnings:
+            rospy.logwarn(f"cookstate: {warning}")
         if not model.semantic:
             rospy.logwarn("cookstate: the model has random weights: its state messages are not recognition")
         self._stall_s = max(2.0, 10.0 / self.monitor.rate_hz)
@@ -263,6 +268,10 @@ class CookstateNode:
             raise CookstateError(f"{exc}; the running configuration stays, and the parameters show it again") from None
         self._learn_sentences()
         self._subscribe_regions()  # the parameters stay as the robot program wrote them
+        for recognizer in recognizers:  # the rate is the node's: a reload does not change it
+            warning = rate_warning(recognizer, self.monitor.rate_hz, "this node")
+            if warning is not None:
+                rospy.logwarn(f"cookstate: {warning}")
         rospy.loginfo(f"cookstate: reloaded from the parameter server: {self._configuration()}")
         return f"reloaded {len(recognizers)} recognizers on {len(self.monitor.regions)} regions; armed"
 

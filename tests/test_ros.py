@@ -925,3 +925,21 @@ def test_a_region_no_recogniser_watches_is_encoded_only_while_its_scores_are_rea
     assert [list(m.data) for m in scores.messages] == [pytest.approx(list(o), abs=1e-6) for o in offline]
     assert "regions encoded: pot; lid only while ~scores, ~sma or ~debug_image is subscribed" in output, output
     scores.close()
+
+
+def test_the_node_takes_its_recognizers_rate_and_warns_at_another(ros, tiny_folder, tmp_path):
+    """A recogniser calibrated at 0.5 Hz: the node samples at 0.5 Hz unless told otherwise, and `~recognizers`
+    carries the rate; at --rate 1 it warns that the window then spans another time."""
+    recognizer = tmp_path / "slow.json"
+    Recognizer(threshold=2.0, region="entire", prompt="melting:b", box=[20, 10, 280, 220], rate_hz=0.5).save(recognizer)
+    default = Node(ros, tiny_folder, "--recognizer", recognizer, "image:=/slow/image", name="slow")
+    (carried,) = rospy.get_param("/slow/recognizers")
+    pace = json.loads(rospy.ServiceProxy("/slow/stats", Trigger)().message)["pace"]
+    code, output = default.stop()
+    assert code == 0 and pace["rate_hz"] == 0.5 and carried["rate_hz"] == 0.5, (pace, carried)
+    assert "/slow/image at 0.5 Hz" in output and "calibrated at" not in output, output
+    other = Node(ros, tiny_folder, "--recognizer", recognizer, "--rate", "1", "image:=/slow/image", name="quick")
+    code, output = other.stop()
+    assert code == 0, output
+    warned = [line for line in output.splitlines() if "[WARN]" in line and "calibrated at 0.5 Hz" in line]
+    assert len(warned) == 1 and "--rate 1 samples at 1 Hz, where it spans 10 s" in warned[0], output

@@ -461,3 +461,43 @@ def test_bad_recognizer_and_plan_files_give_clear_errors(ref_run, tmp_path, vide
     )
     result = cli("evaluate", plan, "--out", tmp_path / "e")
     assert result.returncode == 2 and "distinct names" in result.stderr
+
+
+def test_a_recognizer_calibrated_at_half_a_hertz_sets_the_rate_and_warns_at_another(tiny_folder, tmp_path):
+    """calibrate records the reference's rate (0.5 Hz); detect and run take it by default (no warning); at
+    --rate 1, on a video or on a series scored at 1 Hz, they warn that the window then spans another time."""
+    video = make_video(tmp_path / "slow.avi", seconds=12.0, fps=10, seed=5)
+    common = ["--region", "entire=20,10,280,220", "--prompt", "melting:b"]
+    for rate in ("0.5", "1"):
+        scored = cli("run", tiny_folder, video, *common, "--rate", rate, "--out", tmp_path / f"at{rate}")
+        assert scored.returncode == 0, scored.stderr
+    recognizer = tmp_path / "slow.json"
+    made = cli(
+        "calibrate",
+        tmp_path / "at0.5" / "series.csv",
+        "--at",
+        "6",
+        "--window",
+        "2",
+        "--region",
+        "entire",
+        "--out",
+        recognizer,
+    )
+    assert made.returncode == 0, made.stderr
+    assert json.loads(recognizer.read_text())["rate_hz"] == 0.5
+
+    default = cli("detect", recognizer, video, "--json")
+    assert "calibrated at" not in default.stderr, default.stderr
+    run_default = cli("run", tiny_folder, video, "--recognizer", recognizer, "--out", tmp_path / "r0")
+    assert run_default.returncode in (0, 1) and "calibrated at" not in run_default.stderr, run_default.stderr
+    assert json.loads((tmp_path / "r0" / "run.json").read_text())["rate_hz"] == 0.5  # the recogniser's rate
+    said = "was calibrated at 0.5 Hz, where its window of 2 samples spans 4 s; --rate 1 samples at 1 Hz, where it spans 2 s"
+    for args in (
+        ("detect", recognizer, video, "--rate", "1", "--json"),
+        ("run", tiny_folder, video, "--recognizer", recognizer, "--rate", "1", "--out", tmp_path / "r1"),
+    ):
+        result = cli(*args)
+        assert f"WARNING: the recognizer for 'melting:b' on entire {said}" in result.stderr, result.stderr
+    stored = cli("detect", recognizer, tmp_path / "at1" / "series.csv")
+    assert "samples at 1 Hz, where it spans 2 s" in stored.stderr and "the series" in stored.stderr, stored.stderr
