@@ -4,7 +4,8 @@
 
 Two regions of a 640x480 frame, one watched by a recogniser: each sample's process CPU time (user+sys) with
 both encoded (the node while ~scores, ~sma or ~debug_image is subscribed) and with the unwatched one skipped
-(the node otherwise), in turn; medians. One onnxruntime thread, so the count is CPU, not a wall time that spare cores hide.
+(the node otherwise), in turn; medians. One onnxruntime thread, so the count is CPU, not a wall time that
+spare cores hide.
 Weights may be random: this measures speed, not recognition.
 """
 

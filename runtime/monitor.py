@@ -92,7 +92,7 @@ class Monitor:
         self._ticks = self._scored = 0
         self._dropped: dict[str, int] = {}
         # t of the ticks taken and of the samples scored since arming, over the last PACE_PERIOD_S at least
-        self.regions_encoded: list[str] = []  # at the last frame scored
+        self.regions_encoded: list[str] = []  # at the last frame scored (before any: all the regions)
         self._tick_times: deque[float] = deque()
         self._scored_times: deque[float] = deque()
         self.configure(recognizers, regions, prompts)
@@ -110,6 +110,7 @@ class Monitor:
         self.model.pace(self.rate_hz, len(watcher.regions))  # frames come at most once a tick (may build a session)
         with self._lock:
             self.watcher = watcher
+            self.regions_encoded = [r.name for r in watcher.regions]  # until a frame says otherwise
             self._arm()
 
     def arm(self) -> None:
@@ -245,7 +246,7 @@ class Monitor:
         scored_hz = sum(t > since for t in scored) / PACE_PERIOD_S
         record["scored_hz"] = round(scored_hz, 3)
         record["ticks_hz"] = round(sum(t > since for t in ticks) / PACE_PERIOD_S, 3)
-        record["window_spans_s"] = round(self.window / scored_hz, 3) if scored_hz > 0 else None
+        record["window_spans_s"] = float(f"{self.window / scored_hz:.4g}") if scored_hz > 0 else None
         record["behind"] = scored_hz < BEHIND_SHARE * self.rate_hz
         return record
 
