@@ -461,6 +461,27 @@ def test_a_failure_that_persists_is_logged_once_and_ends_the_node_for_respawn(ro
     assert len(logged) == 1, output  # not once a frame
 
 
+def test_failures_spread_over_frames_that_did_not_fail_do_not_end_the_node(ros, tiny_folder, images):
+    """ "In a row" means in a row: 40 frames in an encoding it cannot read, each followed by a frame that decodes
+    but that the box does not fit (skipped for the box, the frame's fault, not a failure). The node used to
+    reset its count only on a scored frame, so these 40 failures ended it; now it lives, and counts them."""
+    name = "spread"
+    node = Node(
+        ros, tiny_folder, "--prompt", "melting:b", "--region", "big=0,0,600,400", f"image:=/{name}/image", name=name
+    )
+    publisher = rospy.Publisher(f"/{name}/image", Image, queue_size=100)
+    _connected(publisher)
+    for k in range(80):
+        publisher.publish(_raw(images[0], 60.0 + k / 10, encoding="bayer_rggb8" if k % 2 == 0 else "bgr8"))
+        time.sleep(0.05)
+    time.sleep(0.5)
+    stats = json.loads(rospy.ServiceProxy(f"/{name}/stats", Trigger)().message)
+    alive = node.process.poll() is None
+    code, output = node.stop()
+    assert alive and code == 0 and "Traceback" not in output, output
+    assert stats["unreadable"] == 40 and stats["dropped"] == {"a region lies outside the frame": 40}, stats
+
+
 def test_rosbag_play_fires_at_the_sample_detect_finds_offline_and_start_rearms(ros, tiny_folder, pot_video, tmp_path):
     compressed = "/camera/rgb/image_rect_color/compressed"
     bag = write_bag(tmp_path / "recording.bag", video_frames(pot_video), "ros1", topic=compressed, compressed="jpeg")
