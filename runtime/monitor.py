@@ -26,7 +26,6 @@ fewer ticks than the rate asks for, the window then spans more time and events c
 from __future__ import annotations
 
 import threading
-from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -38,12 +37,10 @@ from .overlay import Drawing, DrawingHistory
 from .preprocess import Region
 from .prompts import PromptPair
 from .recognizer import Event, Recognizer, Watcher
-from .sampling import DEFAULT_RATE_HZ, Sampler, StampClock, UndecodableFrames, check_rate
+from .sampling import DEFAULT_RATE_HZ, PaceMeter, Sampler, StampClock, UndecodableFrames, check_rate
 from .series import DEFAULT_WINDOW, check_window
 
 RESTART_AFTER_S = 1.0  # stamps that jump back further than this restart t (a recording played again)
-PACE_PERIOD_S = 5.0  # the scored rate is measured over this many seconds of stamps
-BEHIND_SHARE = 0.8  # scored below this share of the rate over a period: behind (jitter stays above it)
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,10 +88,8 @@ class Monitor:
         # every tick is scored or dropped, with why
         self._ticks = self._scored = 0
         self._dropped: dict[str, int] = {}
-        # t of the ticks taken and of the samples scored since arming, over the last PACE_PERIOD_S at least
         self.regions_encoded: list[str] = []  # at the last frame scored (before any: all the regions)
-        self._tick_times: deque[float] = deque()
-        self._scored_times: deque[float] = deque()
+        self._pace = PaceMeter(self.rate_hz, self.window)  # the ticks taken and scored since arming
         self.configure(recognizers, regions, prompts)
 
     # -- control -----------------------------------------------------------------------------------
@@ -145,8 +140,7 @@ class Monitor:
         self.clock = StampClock(self.rate_hz, restart_after_s=RESTART_AFTER_S)
         self._generation += 1
         self.armed = True
-        self._tick_times.clear()
-        self._scored_times.clear()
+        self._pace.clear()
 
     def drop(self, why: str) -> None:
         """Counts a tick that was not scored (the node: overwritten by a newer frame, undecodable, failed)."""
@@ -184,14 +178,8 @@ class Monitor:
         with self._lock:
             self._ticks += 1
             if generation == self._generation:
-                self._remember(self._tick_times, t)
+                self._pace.ticked(t)
         return Ticket(generation, t, stamp_ns or received_ns, image)
-
-    def _remember(self, times: deque[float], t: float) -> None:
-        """Adds t; forgets what lies more than a period before it (under the lock)."""
-        times.append(t)
-        while times and times[0] < t - 2 * PACE_PERIOD_S:
-            times.popleft()
 
     def feed(self, ticket: Ticket, frame_bgr: np.ndarray, skip_unwatched: bool = False) -> Sample | None:
         """Scores the frame; None when the monitor was re-armed, reconfigured or paused since its offer (or
@@ -216,7 +204,7 @@ class Monitor:
                 return None
             self._frame_size = (frame_bgr.shape[1], frame_bgr.shape[0])
             self._scored += 1
-            self._remember(self._scored_times, ticket.t)
+            self._pace.scored(ticket.t)
         return Sample(ticket.t, ticket.stamp_ns, drawing.scores, drawing.sma, drawing, events)
 
     def _drop_unlocked(self, why: str) -> None:
@@ -232,23 +220,10 @@ class Monitor:
         return counts | {"undecodable": self._undecodable.count, "pace": self.pace()}
 
     def pace(self) -> dict:
-        """The rate ticks were scored at over the last PACE_PERIOD_S seconds of stamps since arming, and what it
-        means for the SMA: {"rate_hz": asked for, "scored_hz", "ticks_hz" (ticks the frames offered),
-        "window", "window_spans_s" (the `window` samples at the scored rate), "behind" (scored below
-        BEHIND_SHARE of the rate)}. scored_hz is None until a full period of stamps has come since arming."""
+        """The scored rate over the last PACE_PERIOD_S seconds of stamps since arming, and what the SMA window
+        then spans (sampling.PaceMeter.record), taken under the lock."""
         with self._lock:
-            ticks, scored = list(self._tick_times), list(self._scored_times)
-        record = {"rate_hz": self.rate_hz, "scored_hz": None, "ticks_hz": None, "window": self.window}
-        record |= {"window_spans_s": round(self.window / self.rate_hz, 3), "behind": False}
-        if not ticks or ticks[-1] < PACE_PERIOD_S - 0.5 / self.rate_hz:
-            return record
-        since = ticks[-1] - PACE_PERIOD_S
-        scored_hz = sum(t > since for t in scored) / PACE_PERIOD_S
-        record["scored_hz"] = round(scored_hz, 3)
-        record["ticks_hz"] = round(sum(t > since for t in ticks) / PACE_PERIOD_S, 3)
-        record["window_spans_s"] = float(f"{self.window / scored_hz:.4g}") if scored_hz > 0 else None
-        record["behind"] = scored_hz < BEHIND_SHARE * self.rate_hz
-        return record
+            return self._pace.record()
 
     @property
     def regions(self) -> list[Region]:

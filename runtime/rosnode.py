@@ -28,13 +28,13 @@ from typing import Any, Sequence, cast
 
 from .errors import CookstateError, NodeFailed
 from .files import check_known_keys, json_text
-from .monitor import PACE_PERIOD_S, Monitor, Sample, Ticket
+from .monitor import Monitor, Sample, Ticket
 from .overlay import draw_overlay
 from .preprocess import Region, RegionOutsideFrame
 from .prompts import PromptPair, prompt_label, shown_prompt
 from .recognizer import Recognizer, rate_warning, recognizers_rate
 from .rosimage import COMPRESSED_TYPE, RAW_TYPE, UndecodableImage, stamp_ns, to_bgr
-from .sampling import UNDECODABLE_IN_A_ROW, UndecodableFrames
+from .sampling import PACE_PERIOD_S, UNDECODABLE_IN_A_ROW, UndecodableFrames, falling_behind
 
 ROS_PACKAGES = (
     "python3-rospy python3-sensor-msgs python3-std-msgs python3-std-srvs python3-roslaunch "
@@ -521,29 +521,23 @@ class CookstateNode:
             time.sleep(max(0.0, MASTER_POLL_S - (time.monotonic() - asked)))
 
     def _behind(self, pace: dict) -> str:
-        """The falling-behind message of a pace record (Monitor.pace) that is behind."""
-        rate, scored, window = pace["rate_hz"], pace["scored_hz"], pace["window"]
-        if pace["ticks_hz"] >= 0.8 * rate:
+        """The falling-behind message of a pace record (Monitor.pace) that is behind: why, and what each
+        recogniser's window then spans."""
+        if pace["ticks_hz"] >= 0.8 * pace["rate_hz"]:
             why = "the node scores slower than the frames come: ~stats counts those overwritten by a newer frame"
         else:
             why = (
                 f"frames took ticks at only {pace['ticks_hz']:.3g} Hz: they come slower than the rate, or the node "
                 "is too busy to take them"
             )
-
-        def spans(samples: int) -> str:
-            return "for ever" if not scored else f"{samples / scored:.3g} s"
-
+        scored = pace["scored_hz"]
         windows = "".join(
-            f"; {self._shown(r.prompt)}@{r.region}: {r.window} samples = {spans(r.window)}"
+            f"; {self._shown(r.prompt)}@{r.region}: {r.window} samples = "
+            + ("for ever" if not scored else f"{r.window / scored:.3g} s")
             + (f", calibrated as {r.window / r.rate_hz:.3g} s" if r.rate_hz else "")
             for r in self.monitor.recognizers
         )
-        return (
-            f"falling behind: scored {scored:.3g} Hz of {rate:g} Hz over the last {PACE_PERIOD_S:g} s of stamps "
-            f"({why}); the SMA of {window} samples spans {spans(window)}, not {window / rate:.3g} s{windows}: "
-            "events come late"
-        )
+        return f"{falling_behind(pace, windows)} ({why})"
 
     def _say_the_pace(self) -> None:
         pace = self.monitor.pace()

@@ -19,7 +19,7 @@ from .overlay import DrawingHistory, OverlayVideo, check_overlay_path, draw_over
 from .preprocess import Region, RegionOutsideFrame, full_region
 from .prompts import PromptPair
 from .recognizer import Event, Recognizer, Watcher
-from .sampling import UndecodableFrames
+from .sampling import PaceMeter, UndecodableFrames, falling_behind
 from .series import DEFAULT_WINDOW
 from .seriesfile import SERIES, SeriesWriter, write_run_meta
 from .signals import hold_signals, run_to_end, uninterrupted
@@ -76,6 +76,7 @@ def record_series(
     meta = _run_meta(model, source, watch, window, store_embeddings)
     result = RunResult(series_path=out_dir / SERIES, samples=0, status="running")
     unscorable = UndecodableFrames(source.name, problem="be scored")  # a box that does not fit a frame
+    pace = _LivePace(source.rate_hz, window) if source.paced else None  # a camera: can this PC keep its pace?
     total = source.expected_samples()
     started = time.monotonic() if source.timeout_counts_from is None else source.timeout_counts_from
     # A source that waits for frames (a camera) watches the deadline itself while it waits.
@@ -106,6 +107,8 @@ def record_series(
                             on_event(event)
                 if source.paced:  # "auto" judges its thread count on the samples, trying another in idle time
                     model.sample_took(time.monotonic() - taken)
+                if pace is not None:
+                    pace.sample(sample.t)
                 if progress:
                     _progress(result.samples, total)
                 if stop_when_detected and watch.done:
@@ -139,7 +142,9 @@ def record_series(
                 if result.status == "running":  # a signal cut the except clause short
                     result.status = "interrupted"
                 folder.close(result)
-                folder.write_run_json(_final_meta(meta, result, source, unscorable, model))
+                folder.write_run_json(
+                    _final_meta(meta, result, source, unscorable, model) | ({"pace": pace.record()} if pace else {})
+                )
                 if progress:
                     sys.stderr.write("\n")
 
@@ -199,6 +204,40 @@ def _rows(t: float, watch: Watcher) -> list[tuple[float, str, str, float, float]
         for r, region_name in enumerate(scores.regions)
         for p, label in enumerate(scores.prompts)
     ]
+
+
+class _LivePace:
+    """A live run's scored rate (sampling.PaceMeter), as the ROS node measures its own: while it is behind the
+    rate, a warning on stderr at most every WARN_EVERY_S; run.json's "pace" records the last measure, the
+    warnings given, the slowest rate and the last warning. The SMA stays "the last `window` samples"."""
+
+    WARN_EVERY_S = 10.0
+
+    def __init__(self, rate_hz: float, window: int):
+        self.meter = PaceMeter(rate_hz, window)
+        self.warnings = 0
+        self.slowest_hz: float | None = None
+        self.warning: str | None = None
+        self._said_at = -float("inf")
+
+    def sample(self, t: float) -> None:
+        self.meter.ticked(t)  # a live source's missed ticks are not seen: the scored rate says it all
+        self.meter.scored(t)
+        pace = self.meter.record()
+        if not pace["behind"]:
+            return
+        self.slowest_hz = pace["scored_hz"] if self.slowest_hz is None else min(self.slowest_hz, pace["scored_hz"])
+        if time.monotonic() - self._said_at >= self.WARN_EVERY_S:
+            self._said_at, self.warnings = time.monotonic(), self.warnings + 1
+            self.warning = falling_behind(pace)
+            print(f"cookstate: warning: {self.warning}", file=sys.stderr, flush=True)
+
+    def record(self) -> dict:
+        return self.meter.record() | {
+            "behind_warnings": self.warnings,
+            "slowest_scored_hz": self.slowest_hz,
+            "last_warning": self.warning,
+        }
 
 
 def _final_meta(meta: dict, result: RunResult, source: FrameSource, unscorable: UndecodableFrames, model) -> dict:

@@ -230,6 +230,65 @@ class StampClock:
         return round(t, 6)
 
 
+PACE_PERIOD_S = 5.0  # the scored rate is measured over this many seconds of frame times
+BEHIND_SHARE = 0.8  # scored below this share of the rate over a period: behind (jitter stays above it)
+
+
+class PaceMeter:
+    """The rate at which ticks were scored over the last PACE_PERIOD_S seconds of frame times, and what it
+    means for an SMA of `window` samples: a slow PC scores fewer ticks than the rate asks for, so the window
+    spans more time and events come late. The SMA stays "the last `window` samples"; this says what they span.
+    Not thread-safe: its owner locks (the Monitor) or feeds it from one thread (a live run)."""
+
+    def __init__(self, rate_hz: float, window: int):
+        self.rate_hz, self.window = rate_hz, window
+        self._ticks: deque[float] = deque()
+        self._scored: deque[float] = deque()
+
+    def clear(self) -> None:
+        self._ticks.clear()
+        self._scored.clear()
+
+    def ticked(self, t: float) -> None:
+        """A tick taken by a frame at t (scored or not)."""
+        self._remember(self._ticks, t)
+
+    def scored(self, t: float) -> None:
+        self._remember(self._scored, t)
+
+    @staticmethod
+    def _remember(times: deque[float], t: float) -> None:
+        times.append(t)
+        while times and times[0] < t - 2 * PACE_PERIOD_S:
+            times.popleft()
+
+    def record(self) -> dict:
+        """{"rate_hz", "scored_hz", "ticks_hz", "window", "window_spans_s", "behind"}; scored_hz is None until
+        a full period of frame times has come."""
+        ticks, scored = list(self._ticks), list(self._scored)
+        record = {"rate_hz": self.rate_hz, "scored_hz": None, "ticks_hz": None, "window": self.window}
+        record |= {"window_spans_s": float(f"{self.window / self.rate_hz:.4g}"), "behind": False}
+        if not ticks or ticks[-1] < PACE_PERIOD_S - 0.5 / self.rate_hz:
+            return record
+        since = ticks[-1] - PACE_PERIOD_S
+        scored_hz = sum(t > since for t in scored) / PACE_PERIOD_S
+        record["scored_hz"] = round(scored_hz, 3)
+        record["ticks_hz"] = round(sum(t > since for t in ticks) / PACE_PERIOD_S, 3)
+        record["window_spans_s"] = float(f"{self.window / scored_hz:.4g}") if scored_hz > 0 else None
+        record["behind"] = scored_hz < BEHIND_SHARE * self.rate_hz
+        return record
+
+
+def falling_behind(pace: dict, windows: str = "") -> str:
+    """The falling-behind warning of a pace record that is behind (`windows`: what each recogniser's spans)."""
+    rate, scored, window = pace["rate_hz"], pace["scored_hz"], pace["window"]
+    spans = "for ever" if not scored else f"{window / scored:.3g} s"
+    return (
+        f"falling behind: scored {scored:.3g} Hz of {rate:g} Hz over the last {PACE_PERIOD_S:g} s of frames; the SMA "
+        f"of {window} samples spans {spans}, not {window / rate:.3g} s{windows}: events come late"
+    )
+
+
 class Ticks(Protocol):
     """A tick rule: TickRule on a source's own times, StampClock on header stamps."""
 

@@ -501,3 +501,34 @@ def test_a_recognizer_calibrated_at_half_a_hertz_sets_the_rate_and_warns_at_anot
         assert f"WARNING: the recognizer for 'melting:b' on entire {said}" in result.stderr, result.stderr
     stored = cli("detect", recognizer, tmp_path / "at1" / "series.csv")
     assert "samples at 1 Hz, where it spans 2 s" in stored.stderr and "the series" in stored.stderr, stored.stderr
+
+
+def test_a_live_run_slower_than_its_pace_warns_and_records_it(tiny_folder, videos, tmp_path, camera_speed, capsys):
+    """A camera at 30 frames/s sampled at 30 Hz by an encoder that takes 0.1 s (a slow robot PC): the run says,
+    on stderr, that it falls behind, with the rate it scored and what its SMA window then spans, and run.json
+    records it. The SMA stays 10 samples: the warning is what keeps the late event from being silent."""
+    from cookstate.runtime.cli import main
+    from cookstate.runtime.model import Model
+
+    encode = Model.encode
+
+    def slow(self, *args, **kwargs):
+        time.sleep(0.1)
+        return encode(self, *args, **kwargs)
+
+    Model.encode = slow
+    try:
+        out = tmp_path / "slow"
+        code = main(
+            ["run", str(tiny_folder), str(videos["long"]), "--live", "--rate", "30", "--prompt", "melting:b",
+             "--timeout", "9", "--out", str(out)]
+        )  # fmt: skip
+    finally:
+        Model.encode = encode
+    err = capsys.readouterr().err
+    assert code == 0 and "frames (timeout)" in err, err  # it ran until --timeout
+    warned = [line for line in err.splitlines() if "falling behind: scored" in line]
+    assert len(warned) == 1 and "Hz of 30 Hz" in warned[0] and "not 0.333 s: events come late" in warned[0], err
+    pace = json.loads((out / "run.json").read_text())["pace"]
+    assert pace["behind_warnings"] == 1 and pace["behind"] and pace["rate_hz"] == 30.0, pace
+    assert 0 < pace["slowest_scored_hz"] <= 10.0 and pace["last_warning"] in warned[0], pace
