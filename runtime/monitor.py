@@ -4,25 +4,30 @@ The ROS node is a thin adapter over this (no ROS here): it offers each message's
 the tick rule keeps, and can be re-armed, paused, re-aimed and reconfigured between a robot's actions.
 
 monitor = Monitor(model, recognizers, regions, prompts, rate_hz=10, window=10)
-ticket = monitor.offer(stamp_ns, received_ns)    # None: not a tick, or paused
+ticket = monitor.offer(stamp_ns, received_ns, decode)  # None: not a tick, paused, or it did not decode
 if ticket is not None:
-    sample = monitor.feed(ticket, frame_bgr)     # None when re-armed or paused since the offer
+    sample = monitor.feed(ticket, ticket.image)  # None when re-armed or paused since the offer
 
 Control calls (arm, pause, reaim, configure) come from other threads and never wait for an encode: the lock
 is held for a few lines, never through the encode or a session build. Frames are fed from one thread. Every
 tick is scored or counted as dropped, with why (`stats`).
 
-Frames are offered here rather than asked for, so the Monitor is no FrameSource, but it samples by what every
-source does: the tick rule on header stamps (sampling.StampClock, as bags), taken at the offer (the frame is
-decoded later, on the frame thread, and a newer one may replace it), and the bad-frame policy
-(sampling.UndecodableFrames) for a kept frame that does not decode (`skip_undecodable`, `decoded`).
+Frames are offered here rather than asked for, so the Monitor is no FrameSource, but it samples as every
+source does, through sampling.Sampler: the tick rule on header stamps (sampling.StampClock, as bags), then the
+decode, and the tick is taken only by a frame that decoded (a bad frame leaves its tick to the next one, and
+the bad-frame policy, sampling.UndecodableFrames, counts it). The kept frame then waits for the frame thread,
+and a newer one may replace it (counted as dropped).
+
+It also measures the pace (`pace`): the rate at which ticks were scored over the last PACE_PERIOD_S seconds
+of stamps. The SMA stays the paper's "last `window` samples" whatever the rate; where the node scores
+fewer ticks than the rate asks for, the window then spans more time and events come late, which `pace` says.
 """
 
 from __future__ import annotations
 
 import threading
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -32,19 +37,21 @@ from .overlay import Drawing, DrawingHistory
 from .preprocess import Region
 from .prompts import PromptPair
 from .recognizer import Event, Recognizer, Watcher
-from .sampling import DEFAULT_RATE_HZ, StampClock, UndecodableFrames, check_rate
+from .sampling import DEFAULT_RATE_HZ, PaceMeter, Sampler, StampClock, UndecodableFrames, check_rate
 from .series import DEFAULT_WINDOW, check_window
 
 RESTART_AFTER_S = 1.0  # stamps that jump back further than this restart t (a recording played again)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Ticket:
-    """A frame the tick rule kept: valid only within the arming (generation) it was offered in."""
+    """A frame the tick rule kept: valid only within the arming (generation) it was offered in. `image`: the
+    decoded frame, where the offer decoded it (offer's `decode`)."""
 
     generation: int
     t: float
     stamp_ns: int
+    image: np.ndarray | None = None
 
 
 @dataclass
@@ -81,6 +88,8 @@ class Monitor:
         # every tick is scored or dropped, with why
         self._ticks = self._scored = 0
         self._dropped: dict[str, int] = {}
+        self.regions_encoded: list[str] = []  # at the last frame scored (before any: all the regions)
+        self._pace = PaceMeter(self.rate_hz, self.window)  # the ticks taken and scored since arming
         self.configure(recognizers, regions, prompts)
 
     # -- control -----------------------------------------------------------------------------------
@@ -96,6 +105,7 @@ class Monitor:
         self.model.pace(self.rate_hz, len(watcher.regions))  # frames come at most once a tick (may build a session)
         with self._lock:
             self.watcher = watcher
+            self.regions_encoded = [r.name for r in watcher.regions]  # until a frame says otherwise
             self._arm()
 
     def arm(self) -> None:
@@ -130,6 +140,7 @@ class Monitor:
         self.clock = StampClock(self.rate_hz, restart_after_s=RESTART_AFTER_S)
         self._generation += 1
         self.armed = True
+        self._pace.clear()
 
     def drop(self, why: str) -> None:
         """Counts a tick that was not scored (the node: overwritten by a newer frame, undecodable, failed)."""
@@ -137,20 +148,43 @@ class Monitor:
             self._drop_unlocked(why)
 
     # -- frames ------------------------------------------------------------------------------------
-    def offer(self, stamp_ns: int, received_ns: int) -> Ticket | None:
-        """A ticket when this frame is to be scored (the tick rule on its stamp, before any decode); else None."""
+    def offer(self, stamp_ns: int, received_ns: int, decode: Callable[[], np.ndarray] | None = None) -> Ticket | None:
+        """A ticket when this frame is to be scored; else None. With `decode` (which raises UndecodableImage
+        for a frame that is not an image), as sampling.Sampler does for every source: the tick rule on the
+        stamp before any decode, then the decode, and only a frame that decoded takes the tick; its image
+        rides on the ticket. Without it (a frame decoded already) the tick is taken at once. A decode that
+        raises another CookstateError (an encoding it cannot read) propagates, its tick not taken."""
         with self._lock:
             if not self.armed:
                 return None
-            t = self.clock.offer(stamp_ns, received_ns)
-            if t is None:
+            clock, generation = self.clock, self._generation
+        # the clock is replaced, never changed, by control calls; only the frame-offering thread changes it,
+        # so the decode runs with no lock held (a control call does not wait for it)
+        t = clock.time_of(stamp_ns, received_ns)
+        image = None
+        if t is None:
+            return None
+        if decode is None:
+            if not clock.due(t):
                 return None
+            clock.keep(t)
+        else:
+            image = Sampler(clock, self._undecodable).sample(
+                t, f"stamped {(stamp_ns or received_ns) / 1e9:.3f}", decode
+            )
+            if image is None:
+                return None
+        t = round(t, 6)
+        with self._lock:
             self._ticks += 1
-            return Ticket(self._generation, t, stamp_ns or received_ns)
+            if generation == self._generation:
+                self._pace.ticked(t)
+        return Ticket(generation, t, stamp_ns or received_ns, image)
 
-    def feed(self, ticket: Ticket, frame_bgr: np.ndarray) -> Sample | None:
+    def feed(self, ticket: Ticket, frame_bgr: np.ndarray, skip_unwatched: bool = False) -> Sample | None:
         """Scores the frame; None when the monitor was re-armed, reconfigured or paused since its offer (or
-        while it was scored: a control call does not wait for the encode)."""
+        while it was scored: a control call does not wait for the encode). `skip_unwatched`: regions that no
+        recogniser watches are not encoded (their scores NaN: nobody reads them), as `regions_encoded` says."""
         with self._lock:
             if ticket.generation != self._generation or not self.armed:
                 self._drop_unlocked("re-armed, paused or reloaded before it was scored")
@@ -160,7 +194,9 @@ class Monitor:
                 watcher.reset()
                 self._history.clear()
                 self._reset_due = False
-        events = watcher.feed(ticket.t, frame_bgr)  # the encode, with no lock held
+        skip = watcher.unwatched if skip_unwatched else []
+        events = watcher.feed(ticket.t, frame_bgr, skip)  # the encode, with no lock held
+        self.regions_encoded = [r.name for r in watcher.regions if r.name not in skip]
         drawing = self._history.add(ticket.t, watcher)
         with self._lock:
             if ticket.generation != self._generation:
@@ -168,26 +204,26 @@ class Monitor:
                 return None
             self._frame_size = (frame_bgr.shape[1], frame_bgr.shape[0])
             self._scored += 1
+            self._pace.scored(ticket.t)
         return Sample(ticket.t, ticket.stamp_ns, drawing.scores, drawing.sma, drawing, events)
-
-    def skip_undecodable(self, frame: str, reason: str) -> None:
-        """A kept frame that does not decode (frame: its stamp, for messages): its tick is dropped, and the
-        bad-frame policy of every source raises CookstateError once too many came in a row."""
-        self.drop("undecodable")
-        self._undecodable.skip(frame, reason)
-
-    def decoded(self) -> None:
-        """A kept frame decoded: the bad frames in a row are over."""
-        self._undecodable.decoded()
 
     def _drop_unlocked(self, why: str) -> None:
         self._dropped[why] = self._dropped.get(why, 0) + 1
 
     @property
     def stats(self) -> dict:
-        """{"ticks", "scored", "dropped": {why: count}}, a copy taken under the lock (a service thread reads it)."""
+        """{"ticks", "scored", "dropped": {why: count}, "undecodable", "pace"}, a copy taken under the lock (a
+        service thread reads it). `undecodable`: frames skipped because they did not decode, their ticks left
+        to the next frame (so not among the ticks)."""
         with self._lock:
-            return {"ticks": self._ticks, "scored": self._scored, "dropped": dict(self._dropped)}
+            counts = {"ticks": self._ticks, "scored": self._scored, "dropped": dict(self._dropped)}
+        return counts | {"undecodable": self._undecodable.count, "pace": self.pace()}
+
+    def pace(self) -> dict:
+        """The scored rate over the last PACE_PERIOD_S seconds of stamps since arming, and what the SMA window
+        then spans (sampling.PaceMeter.record), taken under the lock."""
+        with self._lock:
+            return self._pace.record()
 
     @property
     def regions(self) -> list[Region]:

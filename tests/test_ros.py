@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -460,6 +461,27 @@ def test_a_failure_that_persists_is_logged_once_and_ends_the_node_for_respawn(ro
     assert len(logged) == 1, output  # not once a frame
 
 
+def test_failures_spread_over_frames_that_did_not_fail_do_not_end_the_node(ros, tiny_folder, images):
+    """ "In a row" means in a row: 40 frames in an encoding it cannot read, each followed by a frame that decodes
+    but that the box does not fit (skipped for the box, the frame's fault, not a failure). The node used to
+    reset its count only on a scored frame, so these 40 failures ended it; now it lives, and counts them."""
+    name = "spread"
+    node = Node(
+        ros, tiny_folder, "--prompt", "melting:b", "--region", "big=0,0,600,400", f"image:=/{name}/image", name=name
+    )
+    publisher = rospy.Publisher(f"/{name}/image", Image, queue_size=100)
+    _connected(publisher)
+    for k in range(80):
+        publisher.publish(_raw(images[0], 60.0 + k / 10, encoding="bayer_rggb8" if k % 2 == 0 else "bgr8"))
+        time.sleep(0.05)
+    time.sleep(0.5)
+    stats = json.loads(rospy.ServiceProxy(f"/{name}/stats", Trigger)().message)
+    alive = node.process.poll() is None
+    code, output = node.stop()
+    assert alive and code == 0 and "Traceback" not in output, output
+    assert stats["unreadable"] == 40 and stats["dropped"] == {"a region lies outside the frame": 40}, stats
+
+
 def test_rosbag_play_fires_at_the_sample_detect_finds_offline_and_start_rearms(ros, tiny_folder, pot_video, tmp_path):
     compressed = "/camera/rgb/image_rect_color/compressed"
     bag = write_bag(tmp_path / "recording.bag", video_frames(pot_video), "ros1", topic=compressed, compressed="jpeg")
@@ -552,3 +574,394 @@ def test_without_rospy_the_command_names_the_debian_packages(tiny_folder):
     )
     assert result.returncode == 2 and "apt-get install python3-rospy" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def _echo(env, topic, wanted, timeout=30.0):
+    """`rostopic echo TOPIC` (Debian's tool) until a message satisfies `wanted` (its YAML, as a dict); that
+    message, and the seconds it took. rostopic prints '---' after each message."""
+    import yaml
+
+    echo = subprocess.Popen(
+        ["rostopic", "echo", topic], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    began, text = time.monotonic(), ""
+    reader = threading.Timer(timeout, echo.kill)  # a silent topic: readline would wait for ever
+    reader.start()
+    try:
+        for line in echo.stdout:
+            if line.strip() != "---":
+                text += line
+                continue
+            message, text = yaml.safe_load(text), ""
+            if isinstance(message, dict) and wanted(message):
+                return message, time.monotonic() - began
+        raise AssertionError(f"no message on {topic} as wanted within {timeout:g} s")
+    finally:
+        reader.cancel()
+        echo.kill()
+        echo.communicate()
+
+
+def _status(message, name):
+    """The node's DiagnosticStatus in a /diagnostics message (as rostopic echo prints it), or None."""
+    return next((s for s in message.get("status", []) if s["name"] == f"{name}: pace and frames"), None)
+
+
+def _values(status) -> dict:
+    return {pair["key"]: pair["value"] for pair in status["values"]}
+
+
+def test_a_node_slower_than_its_pace_warns_in_its_log_stats_and_diagnostics(ros, tiny_folder):
+    """A pace the node cannot keep (1000 Hz of stamps, sent as fast as this process can): within 15 s it logs
+    the throttled falling-behind warning with the scored rate and the time its SMA window then spans,
+    `rostopic echo /diagnostics` shows WARN with the rate, and ~stats says the same."""
+    node = Node(
+        ros,
+        tiny_folder,
+        "--prompt",
+        "melting:b",
+        "--region",
+        "pot=0,0,64,48",
+        "--rate",
+        "1000",
+        "image:=/fast/image",
+        name="fast",
+    )
+    publisher = rospy.Publisher("/fast/image", Image, queue_size=10)
+    _connected(publisher)
+    frame = np.random.default_rng(3).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    streaming = threading.Event()
+    streaming.set()
+
+    def camera():
+        k = 0
+        while streaming.is_set():
+            publisher.publish(_raw(frame, 100.0 + k / 1000))  # stamps 1 ms apart
+            k += 1
+            time.sleep(0.0005)
+
+    began, wall_began = time.monotonic(), time.time()
+    stream = threading.Thread(target=camera, daemon=True)
+    stream.start()
+    try:
+        message, _ = _echo(ros, "/diagnostics", lambda m: (_status(m, "fast") or {}).get("level") == 1, timeout=30.0)
+        warned_after = time.monotonic() - began
+        stats = json.loads(rospy.ServiceProxy("/fast/stats", Trigger)().message)
+    finally:
+        streaming.clear()
+        stream.join()
+    code, output = node.stop()
+    assert code == 0 and "Traceback" not in output, output
+    status = _status(message, "fast")
+    values = _values(status)
+    assert warned_after < 15.0 and "falling behind" in status["message"] and "of 1000 Hz" in status["message"]
+    assert float(values["rate_hz"]) == 1000.0 and 0 < float(values["scored_hz"]) < 800.0, values
+    assert "events come late" in status["message"]
+    pace = stats["pace"]
+    assert pace["behind"] and pace["rate_hz"] == 1000.0 and pace["scored_hz"] < 800.0, pace
+    assert pace["window_spans_s"] == pytest.approx(10 / pace["scored_hz"], rel=1e-2)
+    warnings = [line for line in output.splitlines() if "[WARN]" in line and "falling behind" in line]
+    assert warnings, output
+    logged_at = float(warnings[0].split("[", 2)[2].split("]")[0])  # rospy: [WARN] [epoch seconds]: ...
+    assert logged_at - wall_began < 15.0, warnings[0]
+    assert f"the SMA of 10 samples spans {10 / float(values['scored_hz']):.2g}" in status["message"]
+    assert "the SMA of 10 samples spans" in warnings[0] and "not 0.01 s" in warnings[0], warnings[0]
+    assert len(warnings) <= 1 + (time.monotonic() - began) / 10  # throttled: once per 10 s at most
+
+
+def test_stats_and_diagnostics_show_threads_encoder_rate_and_regions(ros, tiny_folder, images):
+    """At pace: ~stats carries the thread count and why, the encoder that ran, the scored rate (10 Hz of 10)
+    and the regions encoded, as the start-up log says them; /diagnostics says OK at pace, then ERROR once the
+    frames stop."""
+    node = Node(
+        ros, tiny_folder, "--prompt", "melting:b", "--region", ENTIRE, "--int8", "image:=/paced/image", name="paced"
+    )
+    scores = Inbox("/paced/scores", Float32MultiArray)
+    publisher = rospy.Publisher("/paced/image", Image, queue_size=100)
+    _connected(publisher, scores)
+    _publish(publisher, (images * 3)[:60], start=300.0, answered=scores)  # 6 s of stamps, each frame scored
+    stats = json.loads(rospy.ServiceProxy("/paced/stats", Trigger)().message)
+    at_pace, _ = _echo(ros, "/diagnostics", lambda m: _status(m, "paced") is not None, timeout=10.0)
+    stopped, _ = _echo(ros, "/diagnostics", lambda m: (_status(m, "paced") or {}).get("level") == 2, timeout=15.0)
+    code, output = node.stop()
+    assert code == 0 and "Traceback" not in output, output
+    assert isinstance(stats["threads"], int) and stats["threads"] >= 1 and stats["threads_reason"], stats
+    assert stats["encoder"]["precision"] == "int8" and stats["regions_encoded"] == ["entire"], stats
+    assert stats["pace"]["scored_hz"] == 10.0 and not stats["pace"]["behind"], stats
+    assert stats["pace"]["window_spans_s"] == 1.0 and stats["scored"] == 60, stats
+    ok = _status(at_pace, "paced")
+    assert ok["level"] == 0 and "at pace" in ok["message"], ok
+    assert _values(ok)["threads"] == str(stats["threads"]) and _values(ok)["encoder"] == "int8"
+    assert "no frame on /paced/image" in _status(stopped, "paced")["message"]
+    (started,) = [line for line in output.splitlines() if "image encoder" in line]
+    # with threads auto the count and its reason may have changed since the start: the line says its own
+    said = re.search(r"image encoder (\w+) \((.+)\), (\d+) threads? \((.+)\); regions encoded: (.+)$", started)
+    assert said and said[1] == "int8" and int(said[3]) >= 1 and said[5] == "entire", started
+    assert "cosine" in said[2] and "to fp32 on 4 check images on this CPU" in said[2], started  # checked here
+    assert said[4].startswith("paced at 10 Hz, 1 crop"), started
+    scores.close()
+
+
+def _own_roscore(port: int, home: Path) -> tuple[subprocess.Popen, dict]:
+    """A roscore of this test's own on `port` (the module's master stays up): the process and the environment
+    that points at it."""
+    import rosgraph
+
+    env = {**os.environ, "ROS_MASTER_URI": f"http://127.0.0.1:{port}", "ROS_HOSTNAME": "127.0.0.1"}
+    env["ROS_HOME"] = str(home)
+    core = subprocess.Popen(
+        ["roscore", "-p", str(port)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    deadline = time.monotonic() + 60
+    while not rosgraph.is_master_online(master_uri=env["ROS_MASTER_URI"]):
+        assert core.poll() is None and time.monotonic() < deadline, f"roscore on port {port} did not come up"
+        time.sleep(0.2)
+    return core, env
+
+
+def _kill(core: subprocess.Popen, env: dict) -> None:
+    """roscore killed outright, as a crash or `kill -9` leaves it: roscore, its master and its rosout (each in a
+    process group of its own, so found by asking the master and rosout for their pids)."""
+    import xmlrpc.client
+
+    import rosgraph
+
+    pids = []
+    try:
+        master = rosgraph.Master("/cookstate_test_killer", master_uri=env["ROS_MASTER_URI"])
+        pids.append(master.getPid())
+        pids.append(xmlrpc.client.ServerProxy(master.lookupNode("/rosout")).getPid("/cookstate_test_killer")[2])
+    except Exception:  # already gone: nothing more to kill
+        pass
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    if core.poll() is None:
+        os.killpg(core.pid, signal.SIGKILL)
+        core.wait(timeout=20)
+
+
+def _stats_answer(env, service="/cookstate/stats", timeout=60.0) -> dict:
+    """~stats called with Debian's rosservice until it answers; its JSON."""
+    deadline = time.monotonic() + timeout
+    while True:
+        result = subprocess.run(["rosservice", "call", service], env=env, capture_output=True, text=True, timeout=30)
+        if result.returncode == 0 and "success: True" in result.stdout:
+            import yaml
+
+            return json.loads(yaml.safe_load(result.stdout)["message"])
+        assert time.monotonic() < deadline, f"{service} did not answer: {result.stdout}{result.stderr}"
+        time.sleep(0.5)
+
+
+@pytest.mark.parametrize("restarted", [False, True])
+def test_a_node_whose_roscore_is_gone_ends_non_zero_within_5_s(tiny_folder, tmp_path, restarted):
+    """roscore killed (and, in the second case, started again on the same port, where the node used to go on
+    orphaned: no topics, no services, no parameters; the node is paused meanwhile, so that it meets a master
+    that answers but does not know it): the node logs why and exits 1 within 5 s."""
+    from benchmarks.roscore import free_port
+
+    port = free_port()
+    core, env = _own_roscore(port, tmp_path)
+    node = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cookstate.runtime.cli",
+            "ros",
+            str(tiny_folder),
+            "--prompt",
+            "melting:b",
+            "--region",
+            ENTIRE,
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        _stats_answer(env)
+        if restarted:  # paused meanwhile, so it first sees a master that answers but no longer knows it
+            node.send_signal(signal.SIGSTOP)
+        _kill(core, env)
+        if restarted:
+            core, env = _own_roscore(port, tmp_path)
+            node.send_signal(signal.SIGCONT)
+        killed = time.monotonic()
+        try:
+            node.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            node.kill()
+        took = time.monotonic() - killed
+        output = node.communicate(timeout=30)[0]
+    finally:
+        if node.poll() is None:
+            node.kill()
+            node.communicate()
+        _kill(core, env)
+    assert node.returncode == 1 and took < 5.0, (node.returncode, took, output)
+    said = "no longer knows this node" if restarted else "does not answer"
+    assert f"the master at http://127.0.0.1:{port}" in output and said in output, output
+    assert "Traceback" not in output, output
+
+
+def test_under_the_readmes_launch_file_the_node_comes_back_after_roscore_returns(tiny_folder, tmp_path):
+    """The shipped launch file (respawn): roscore killed and started again on its port; the node ends, roslaunch
+    starts it again, it configures itself from its arguments (not from the lost parameter server) and answers
+    ~stats; `rosparam get` shows its regions again."""
+    from benchmarks.roscore import free_port
+
+    port = free_port()
+    core, env = _own_roscore(port, tmp_path)
+    env["ROS_PACKAGE_PATH"] = f"{REPO / 'ros'}:{env.get('ROS_PACKAGE_PATH', '')}".rstrip(":")
+    env["PATH"] = f"{Path(sys.executable).parent}:{env['PATH']}"
+    launch = subprocess.Popen(
+        [
+            "roslaunch",
+            "cookstate_ros",
+            "cookstate.launch",
+            f"model:={tiny_folder}",
+            f"args:=--prompt melting:b --region {ENTIRE}",
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        first = _stats_answer(env, timeout=90)
+        _kill(core, env)
+        core, env2 = _own_roscore(port, tmp_path)
+        again = _stats_answer(env, timeout=90)
+        regions = subprocess.run(["rosparam", "get", "/cookstate/regions"], env=env, capture_output=True, text=True)
+    finally:
+        os.killpg(launch.pid, signal.SIGINT)
+        try:
+            output = launch.communicate(timeout=60)[0]
+        except subprocess.TimeoutExpired:
+            os.killpg(launch.pid, signal.SIGKILL)
+            output = launch.communicate()[0]
+        _kill(core, env)
+    assert first["regions_encoded"] == again["regions_encoded"] == ["entire"], (first, again)
+    assert "exit code 1" in output and "[cookstate-1] restarting process" in output, output[-4000:]
+    assert "no longer knows this node" in output or "does not answer" in output, output
+    import yaml
+
+    assert yaml.safe_load(regions.stdout) == [{"name": "entire", "box": [20, 10, 280, 220]}], regions.stdout
+
+
+def test_the_node_and_run_score_the_same_ticks_on_a_bag_with_a_bad_frame(ros, tiny_folder, pot_video, tmp_path):
+    """30 fps at 10 Hz, the JPEG at 0.1 s garbled: offline (`run` on the bag, the Sampler of every source) and
+    the node under `rosbag play` score the same frames (0, 4, 6, 9, 12, ...): the bad frame leaves its tick to
+    the next one. The node used to take the tick when the frame came and drop it when the decode failed."""
+    import csv
+
+    compressed = "/bad/image/compressed"
+    bag = write_bag(
+        tmp_path / "bad.bag", video_frames(pot_video), "ros1", topic=compressed, compressed="jpeg", garbled=[3]
+    )
+    scored = cli("run", tiny_folder, bag, "--region", ENTIRE, "--prompt", "melting:b", "--out", tmp_path / "s")
+    assert scored.returncode == 0, scored.stderr
+    with open(tmp_path / "s" / "series.csv") as file:
+        rows = list(csv.DictReader(file))
+    offline_t = [float(row["t"]) for row in rows]
+    assert offline_t[:5] == pytest.approx([0.0, 4 / 30, 0.2, 0.3, 0.4], abs=1e-3)  # frame 4 took tick 1
+
+    node = Node(
+        ros,
+        tiny_folder,
+        "--prompt",
+        "melting:b",
+        "--region",
+        ENTIRE,
+        "--transport",
+        "compressed",
+        "image:=/bad/image",
+        name="badbag",
+    )
+    scores = Inbox("/badbag/scores", Float32MultiArray)
+    _connected(scores)
+    _rostool(ros, "rosbag", "play", "-q", "-d", "1", "-r", "0.5", str(bag))  # half speed: every tick is scored
+    scores.wait(len(rows), timeout=30)
+    stats = json.loads(rospy.ServiceProxy("/badbag/stats", Trigger)().message)
+    code, output = node.stop()
+    assert code == 0 and "Traceback" not in output, output
+    assert stats["dropped"] == {} and stats["undecodable"] == 1, stats  # a drop here: this machine was too busy
+    assert stats["ticks"] == stats["scored"] == len(rows), (stats, len(rows))
+    offline = [float(row["p_pos"]) for row in rows]
+    assert [m.data[0] for m in scores.messages] == pytest.approx(offline, abs=1e-5)
+    assert "cannot be decoded" in output
+    scores.close()
+
+
+def test_a_region_no_recogniser_watches_is_encoded_only_while_its_scores_are_read(ros, tiny_folder, images, tmp_path):
+    """A recogniser on `pot`, and `lid` beside it: with nobody on ~scores, ~sma or ~debug_image, only `pot` is
+    encoded (~stats, and the start-up line says so); once ~scores has a subscriber, `lid` is encoded too and
+    its scores are the offline ones."""
+    model = Model(tiny_folder)
+    pot, lid = Region.parse("pot=20,10,200,150"), Region.parse("lid=120,80,160,120")
+    recognizer = tmp_path / "pot.json"
+    Recognizer(threshold=2.0, region="pot", prompt="melting:b", box=pot.box).save(recognizer)
+    node = Node(
+        ros,
+        tiny_folder,
+        "--recognizer",
+        recognizer,
+        "--region",
+        "lid=120,80,160,120",
+        "image:=/lidded/image",
+        name="lidded",
+    )
+    publisher = rospy.Publisher("/lidded/image", Image, queue_size=100)
+    stats = rospy.ServiceProxy("/lidded/stats", Trigger)
+    _connected(publisher)
+
+    def scored(count):
+        deadline = time.monotonic() + 30
+        while (answer := json.loads(stats().message))["scored"] < count:
+            assert time.monotonic() < deadline, answer
+            time.sleep(0.05)
+        return answer
+
+    for number, image in enumerate(images[:5]):
+        publisher.publish(_raw(image, 900.0 + number / 10))
+        scored(number + 1)  # each frame scored before the next: none overwritten
+    unread = scored(5)
+    scores = Inbox("/lidded/scores", Float32MultiArray)
+    _connected(scores)
+    _publish(publisher, images[5:8], start=901.0, answered=scores)
+    read = scored(8)
+    code, output = node.stop()
+    assert code == 0 and "Traceback" not in output, output
+    assert unread["regions_encoded"] == ["pot"] and unread["regions_skipped"] == ["lid"], unread
+    assert read["regions_encoded"] == ["lid", "pot"] and read["regions_skipped"] == [], read  # the flags' first
+    offline = [model.score(image, [lid, pot], ["melting:b"]).p_pos[:, 0] for image in images[5:8]]
+    assert [list(m.data) for m in scores.messages] == [pytest.approx(list(o), abs=1e-6) for o in offline]
+    assert "regions encoded: pot; lid only while ~scores, ~sma or ~debug_image is subscribed" in output, output
+    scores.close()
+
+
+def test_the_node_takes_its_recognizers_rate_and_warns_at_another(ros, tiny_folder, tmp_path):
+    """A recogniser calibrated at 0.5 Hz: the node samples at 0.5 Hz unless told otherwise, and `~recognizers`
+    carries the rate; at --rate 1 it warns that the window then spans another time."""
+    recognizer = tmp_path / "slow.json"
+    Recognizer(threshold=2.0, region="entire", prompt="melting:b", box=[20, 10, 280, 220], rate_hz=0.5).save(recognizer)
+    default = Node(ros, tiny_folder, "--recognizer", recognizer, "image:=/slow/image", name="slow")
+    (carried,) = rospy.get_param("/slow/recognizers")
+    pace = json.loads(rospy.ServiceProxy("/slow/stats", Trigger)().message)["pace"]
+    code, output = default.stop()
+    assert code == 0 and pace["rate_hz"] == 0.5 and carried["rate_hz"] == 0.5, (pace, carried)
+    assert "/slow/image at 0.5 Hz" in output and "calibrated at" not in output, output
+    other = Node(ros, tiny_folder, "--recognizer", recognizer, "--rate", "1", "image:=/slow/image", name="quick")
+    code, output = other.stop()
+    assert code == 0, output
+    warned = [line for line in output.splitlines() if "[WARN]" in line and "calibrated at 0.5 Hz" in line]
+    assert len(warned) == 1 and "--rate 1 samples at 1 Hz, where it spans 10 s" in warned[0], output

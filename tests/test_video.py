@@ -461,3 +461,74 @@ def test_bad_recognizer_and_plan_files_give_clear_errors(ref_run, tmp_path, vide
     )
     result = cli("evaluate", plan, "--out", tmp_path / "e")
     assert result.returncode == 2 and "distinct names" in result.stderr
+
+
+def test_a_recognizer_calibrated_at_half_a_hertz_sets_the_rate_and_warns_at_another(tiny_folder, tmp_path):
+    """calibrate records the reference's rate (0.5 Hz); detect and run take it by default (no warning); at
+    --rate 1, on a video or on a series scored at 1 Hz, they warn that the window then spans another time."""
+    video = make_video(tmp_path / "slow.avi", seconds=12.0, fps=10, seed=5)
+    common = ["--region", "entire=20,10,280,220", "--prompt", "melting:b"]
+    for rate in ("0.5", "1"):
+        scored = cli("run", tiny_folder, video, *common, "--rate", rate, "--out", tmp_path / f"at{rate}")
+        assert scored.returncode == 0, scored.stderr
+    recognizer = tmp_path / "slow.json"
+    made = cli(
+        "calibrate",
+        tmp_path / "at0.5" / "series.csv",
+        "--at",
+        "6",
+        "--window",
+        "2",
+        "--region",
+        "entire",
+        "--out",
+        recognizer,
+    )
+    assert made.returncode == 0, made.stderr
+    assert json.loads(recognizer.read_text())["rate_hz"] == 0.5
+
+    default = cli("detect", recognizer, video, "--json")
+    assert "calibrated at" not in default.stderr, default.stderr
+    run_default = cli("run", tiny_folder, video, "--recognizer", recognizer, "--out", tmp_path / "r0")
+    assert run_default.returncode in (0, 1) and "calibrated at" not in run_default.stderr, run_default.stderr
+    assert json.loads((tmp_path / "r0" / "run.json").read_text())["rate_hz"] == 0.5  # the recogniser's rate
+    said = "was calibrated at 0.5 Hz, where its window of 2 samples spans 4 s; --rate 1 samples at 1 Hz, where it spans 2 s"
+    for args in (
+        ("detect", recognizer, video, "--rate", "1", "--json"),
+        ("run", tiny_folder, video, "--recognizer", recognizer, "--rate", "1", "--out", tmp_path / "r1"),
+    ):
+        result = cli(*args)
+        assert f"WARNING: the recognizer for 'melting:b' on entire {said}" in result.stderr, result.stderr
+    stored = cli("detect", recognizer, tmp_path / "at1" / "series.csv")
+    assert "samples at 1 Hz, where it spans 2 s" in stored.stderr and "the series" in stored.stderr, stored.stderr
+
+
+def test_a_live_run_slower_than_its_pace_warns_and_records_it(tiny_folder, videos, tmp_path, camera_speed, capsys):
+    """A camera at 30 frames/s sampled at 30 Hz by an encoder that takes 0.1 s (a slow robot PC): the run says,
+    on stderr, that it falls behind, with the rate it scored and what its SMA window then spans, and run.json
+    records it. The SMA stays 10 samples: the warning is what keeps the late event from being silent."""
+    from cookstate.runtime.cli import main
+    from cookstate.runtime.model import Model
+
+    encode = Model.encode
+
+    def slow(self, *args, **kwargs):
+        time.sleep(0.1)
+        return encode(self, *args, **kwargs)
+
+    Model.encode = slow
+    try:
+        out = tmp_path / "slow"
+        code = main(
+            ["run", str(tiny_folder), str(videos["long"]), "--live", "--rate", "30", "--prompt", "melting:b",
+             "--timeout", "9", "--out", str(out)]
+        )  # fmt: skip
+    finally:
+        Model.encode = encode
+    err = capsys.readouterr().err
+    assert code == 0 and "frames (timeout)" in err, err  # it ran until --timeout
+    warned = [line for line in err.splitlines() if "falling behind: scored" in line]
+    assert len(warned) == 1 and "Hz of 30 Hz" in warned[0] and "not 0.333 s: events come late" in warned[0], err
+    pace = json.loads((out / "run.json").read_text())["pace"]
+    assert pace["behind_warnings"] == 1 and pace["behind"] and pace["rate_hz"] == 30.0, pace
+    assert 0 < pace["slowest_scored_hz"] <= 10.0 and pace["last_warning"] in warned[0], pace
