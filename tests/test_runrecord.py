@@ -37,7 +37,8 @@ def videos(tmp_path_factory):
         "a": make_video(folder / "a.avi", seconds=2.0, fps=30, seed=21),
         "b": make_video(folder / "b.avi", seconds=2.0, fps=30, seed=22),
         "long": make_video(folder / "long.avi", seconds=3.0, fps=30, seed=23),
-        "slow": make_video(folder / "slow.avi", seconds=60.0, fps=10, seed=24),
+        # long enough that a tiny model on a quiet machine is still at it after --timeout 1 (~1 ms a sample)
+        "slow": make_video(folder / "slow.avi", seconds=300.0, fps=10, seed=24),
     }
 
 
@@ -56,13 +57,13 @@ def test_a_rescored_interrupted_run_is_encoded_again_not_reused(tiny_folder, vid
     # a run cut short (here by --timeout) into the folder encode would use, then rescored into itself
     ok(cli("run", tiny_folder, videos["slow"], *FLAGS, "--out", corpus / "slow", "--timeout", "1"))
     cut = meta_of(corpus / "slow")
-    assert cut["status"] == "timeout" and 0 < cut["samples"] < 600
+    assert cut["status"] == "timeout" and 0 < cut["samples"] < 3000
     ok(cli("rescore", corpus / "slow", *PROMPTS, "--out", corpus / "slow"))
     rescored = meta_of(corpus / "slow")
     assert rescored["status"] == "timeout" and rescored["samples"] == cut["samples"]  # not "complete"
     encoded = ok(cli("encode", videos["slow"], "--model", tiny_folder, *FLAGS, "--out", corpus))
     assert "encoding: its run ended 'timeout', not complete" in encoded.stderr
-    assert meta_of(corpus / "slow")["status"] == "complete" and meta_of(corpus / "slow")["samples"] == 600
+    assert meta_of(corpus / "slow")["status"] == "complete" and meta_of(corpus / "slow")["samples"] == 3000
 
 
 def test_a_rescore_of_a_run_still_being_written_is_no_complete_run(tiny_folder, videos, tmp_path):
@@ -78,7 +79,7 @@ def test_a_rescore_of_a_run_still_being_written_is_no_complete_run(tiny_folder, 
         writer.kill()
         writer.communicate()
     copy = meta_of(tmp_path / "copy")
-    assert copy["status"] == "interrupted" and "still running" in copy["error"] and 0 < copy["samples"] < 600
+    assert copy["status"] == "interrupted" and "still running" in copy["error"] and 0 < copy["samples"] < 3000
 
 
 @settings(max_examples=60, deadline=None)
