@@ -95,6 +95,7 @@ def _stored(folder: Path) -> dict:
     meta = json.loads((folder / "run.json").read_text())
     for key in TIMESTAMPS:
         meta.pop(key)
+    meta["encoder"].pop("checked")  # "here" in the first process to open the model, "cached" in the others
     return {
         "series": (folder / "series.csv").read_bytes(),
         "embeddings": (folder / "embeddings.f32").read_bytes(),
