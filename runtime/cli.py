@@ -257,12 +257,28 @@ def _say_text_tower(text) -> None:
         print(
             f"cookstate: embedded {text.sentences_embedded} new sentences with the text tower in "
             f"{text.text_tower_s:.2f} s ({1000 * text.text_tower_s / text.sentences_embedded:.0f} ms per sentence, "
-            "its loading included)",
+            f"its loading included); kept in the sentence cache {text.cache.path}",
+            file=sys.stderr,
+        )
+    if text.sentences_from_cache:
+        print(
+            f"cookstate: {text.sentences_from_cache} sentences from the sentence cache {text.cache.path}",
             file=sys.stderr,
         )
 
 
-def _print_ranking(rows: list[dict], semantic, runs: int, sentences: dict[str, str]) -> None:
+def _slope(value: float) -> str:
+    """Four significant digits at any scale: a slope of -1.46e-7 is not `-0.000000`."""
+    return f"{value:+.3e}"
+
+
+def _reference_labels(references: list[str]) -> dict[str, str]:
+    """Each reference as the table shows it: its folder's name, or the whole path where names repeat."""
+    names = [Path(r).name or r for r in references]
+    return {r: (n if names.count(n) == 1 else r) for r, n in zip(references, names)}
+
+
+def _print_ranking(rows: list[dict], semantic, references: list[str], sentences: dict[str, str], hidden: int) -> None:
     """`sentences`: each prompt's positive sentence, shown for sentences given directly (not adhoc:<hash>)."""
     from .prompts import shown_prompt
 
@@ -270,16 +286,23 @@ def _print_ranking(rows: list[dict], semantic, runs: int, sentences: dict[str, s
         print("# random weights: slopes prove the machinery, not which prompt recognises the change")
     shown = {r["prompt"]: shown_prompt(r["prompt"], sentences.get(r["prompt"])) for r in rows}
     width = max([22, *(len(s) for s in shown.values())])
-    if runs > 1:
-        print(f"# {runs} references: ranked by the worst slope across them; the mean beside it")
-        print(f"{'region':<12} {'prompt':<{width}} {'worst slope':>12} {'mean slope':>12}")
+    if len(references) > 1:
+        labels = _reference_labels(references)
+        print(f"# {len(references)} references: ranked by the worst slope across them (per second); the mean beside it")
+        print(f"{'region':<12} {'prompt':<{width}} {'worst slope':>11} {'mean slope':>11}  worst on")
         for r in rows:
             best = "  <- best" if r["best"] else ""
-            print(f"{r['region']:<12} {shown[r['prompt']]:<{width}} {r['slope']:>12.6f} {r['mean_slope']:>12.6f}{best}")
-        return
-    print(f"{'region':<12} {'prompt':<{width}} {'LA slope':>12}")
-    for r in rows:
-        print(f"{r['region']:<12} {shown[r['prompt']]:<{width}} {r['slope']:>12.6f}{'  <- best' if r['best'] else ''}")
+            print(
+                f"{r['region']:<12} {shown[r['prompt']]:<{width}} {_slope(r['slope']):>11} "
+                f"{_slope(r['mean_slope']):>11}  {labels[r['worst']]}{best}"
+            )
+    else:
+        print(f"{'region':<12} {'prompt':<{width}} {'LA slope /s':>11}")
+        for r in rows:
+            best = "  <- best" if r["best"] else ""
+            print(f"{r['region']:<12} {shown[r['prompt']]:<{width}} {_slope(r['slope']):>11}{best}")
+    if hidden:
+        print(f"# {hidden} more rows not shown (--top)")
 
 
 def cmd_select(args) -> int:
@@ -318,16 +341,21 @@ def cmd_select(args) -> int:
         text = _text_side(args, runs)
         prompts = _candidate_prompts(args, text) or text.prompt_names
         rows = rank_candidates(runs, text, prompts)
+        references = [str(run.folder) for run in runs]  # the keys of each row's `slopes`
         _say_text_tower(text)
         semantic = text.semantic
         sentences = {p.name: p.positive for p in prompts if not isinstance(p, str)}
     else:
         table = _table(inputs[0])
         rows = rank_prompts(table)
+        references = [str(inputs[0])]
         semantic = table.meta.get("semantic")
         sentences = {name: pair.get("positive") for name, pair in table.meta.get("prompts", {}).items()}
+    hidden = max(0, len(rows) - args.top) if args.top else 0
+    rows = rows[: args.top] if args.top else rows
     if args.json:
-        across = ("mean_slope", "slopes") if len(inputs) > 1 else ()  # one reference: its slope is the slope
+        # several references: `slopes` by reference (as given), `worst` the one that gave `slope`
+        across = ("mean_slope", "slopes", "worst") if len(inputs) > 1 else ()  # one: its slope is the slope
         _print_json(
             [
                 {key: r[key] for key in ("region", "prompt", "slope", *across) if key in r} | {"semantic": semantic}
@@ -335,7 +363,7 @@ def cmd_select(args) -> int:
             ]
         )
     else:
-        _print_ranking(rows, semantic, len(inputs), sentences)
+        _print_ranking(rows, semantic, references, sentences, hidden)
     return 0
 
 
@@ -713,6 +741,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("inputs", nargs="+", metavar="RUN_DIR|SERIES_CSV|MODEL_DIR VIDEO")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--top", type=COUNT, metavar="K", help="show the K best rows only (default: every row)")
     candidate_args(p)
     video_args(p, False)
     _add_model_args(p)

@@ -111,33 +111,42 @@ def _keep_embeddings(source: Path, target: Path) -> None:
 
 def rank_candidates(runs: Sequence[Embeddings], text: TextSide, prompts: Sequence[str | PromptPair]) -> list[dict]:
     """LA slope of every (region, prompt) on every run, ranked by the worst run (a prompt must rise on
-    every reference, not on one), best first; `mean_slope` beside it, `best` marks the best per region.
+    every reference, not on one), best first; `mean_slope` beside it, `slopes` by reference (its folder as
+    given), `worst` the reference that gave `slope`, `best` marks the best per region.
     With one run, `slope` is that run's slope, as rank_prompts gives it on the series."""
     if not runs:
         raise CookstateError("rank needs at least one stored run")
+    names = [str(run.folder) for run in runs]
+    real = [os.path.realpath(name) for name in names]
+    twice = [name for name, path in zip(names, real) if real.count(path) > 1]
+    if twice:  # it would count as two references that agree
+        raise CookstateError(f"the stored run {twice[0]} is given twice (as {' and '.join(twice)})")
     regions = [r for r in runs[0].regions if all(r in run.regions for run in runs[1:])]
     if not regions:
         raise CookstateError(
             "the runs have no region in common: " + "; ".join(f"{run.folder}: {list(run.regions)}" for run in runs)
         )
-    slopes: dict[tuple[str, str], list[float]] = {}
-    for run in runs:
+    slopes: dict[tuple[str, str], dict[str, float]] = {}
+    for run, name in zip(runs, names):
         scores = run_scores(run, text, prompts)
         for region in regions:
             r = run.regions.index(region)
             for k, label in enumerate(scores.prompts):
                 values = np.array([float(v) for v in scores.p_pos[:, r, k]])
-                slopes.setdefault((region, label), []).append(la_slope(run.t, values))
-    rows: list[dict[str, Any]] = [
-        {
-            "region": region,
-            "prompt": prompt,
-            "slope": min(values),
-            "mean_slope": float(np.mean(values)),
-            "slopes": values,
-        }
-        for (region, prompt), values in slopes.items()
-    ]
+                slopes.setdefault((region, label), {})[name] = la_slope(run.t, values)
+    rows: list[dict[str, Any]] = []
+    for (region, prompt), by_reference in slopes.items():
+        worst = min(by_reference, key=lambda name: by_reference[name])  # the first of equal ones, in given order
+        rows.append(
+            {
+                "region": region,
+                "prompt": prompt,
+                "slope": by_reference[worst],
+                "mean_slope": float(np.mean(list(by_reference.values()))),
+                "slopes": by_reference,
+                "worst": worst,
+            }
+        )
     rows.sort(key=lambda row: (-row["slope"], -row["mean_slope"], row["region"], row["prompt"]))
     seen = set()
     for row in rows:

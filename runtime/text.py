@@ -12,7 +12,7 @@ from .errors import CookstateError
 from .files import check_text
 from .manifest import verify_files
 from .session import make_session
-from .tokenizer import ClipTokenizer, vocab_sha256
+from .tokenizer import ClipTokenizer, library_versions, vocab_sha256
 
 TEXT_BATCH = 16  # sentences per text-tower call (see __call__)
 _warned_cut: set[str] = set()  # sentences already warned about, so a process says it once per sentence
@@ -39,19 +39,15 @@ class TextEncoder:
 
     def __call__(self, sentences: Sequence[str]) -> np.ndarray:
         """L2-normalised embeddings (N, D) of the sentences, as open_clip's encode_text gives them."""
+        return self.encode(sentences)[0]
+
+    def encode(self, sentences: Sequence[str]) -> tuple[np.ndarray, list[int]]:
+        """The embeddings (N, D) and each sentence's length in tokens before the cut at the context."""
         for sentence in sentences:
             check_text(sentence, "a prompt sentence")
         tokens, lengths = self.tokenizer.tokenize(list(sentences))
-        context = self.tokenizer.context_length
         for sentence, length in zip(sentences, lengths):
-            if length > context and sentence not in _warned_cut:
-                _warned_cut.add(sentence)
-                shown = sentence if len(sentence) <= 60 else sentence[:59] + "…"
-                print(
-                    f"cookstate: warning: sentence {shown!r} is {length} tokens long and is cut at the "
-                    f"{context}-token context; the text tower sees only its first {context - 2} tokens",
-                    file=sys.stderr,
-                )
+            warn_if_cut(sentence, length, self.tokenizer.context_length)
         # In chunks: memory stays flat in the number of sentences (one batch of a 600-pair prompt file took
         # 3.5 GB, ~2.7 MB a sentence for ViT-B-32), and a sentence's embedding does not depend on the sentences
         # beside it (tests/test_text.py checks it bit for bit), so the cache by text holds and a rescored run
@@ -60,4 +56,29 @@ class TextEncoder:
             self._session.run(None, {self._input_name: tokens[start : start + TEXT_BATCH]})[0]
             for start in range(0, len(tokens), TEXT_BATCH)
         ]
-        return np.concatenate(chunks).astype(np.float32) if chunks else np.zeros((0, 0), np.float32)
+        embeddings = np.concatenate(chunks).astype(np.float32) if chunks else np.zeros((0, 0), np.float32)
+        return embeddings, lengths
+
+
+def tower_key(manifest: dict) -> str | None:
+    """What a sentence's embedding depends on besides its cleaned text: the text tower's bytes (the sha256 the
+    manifest records; TextEncoder refuses a file that differs), its context length (where a long sentence is
+    cut) and the pre-tokenizer's library. None where the folder has no usable text tower."""
+    facts = manifest.get("text_encoder") or {}
+    sha = manifest.get("files", {}).get(facts.get("file"))
+    if not sha or facts.get("tokenizer") != "clip-bpe" or facts.get("vocab_sha256") != vocab_sha256():
+        return None
+    return f"{sha}:ctx{int(facts['context_length'])}:regex-{library_versions()['regex']}"
+
+
+def warn_if_cut(sentence: str, length: int, context: int) -> None:
+    """Says once per process and sentence that it is longer than the context, whether it was embedded now
+    or found in the sentence cache."""
+    if length > context and sentence not in _warned_cut:
+        _warned_cut.add(sentence)
+        shown = sentence if len(sentence) <= 60 else sentence[:59] + "…"
+        print(
+            f"cookstate: warning: sentence {shown!r} is {length} tokens long and is cut at the "
+            f"{context}-token context; the text tower sees only its first {context - 2} tokens",
+            file=sys.stderr,
+        )

@@ -16,11 +16,22 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .errors import CookstateError
+from .files import check_text
 from .limits import DEFAULT_THREADS
 from .manifest import RANDOM_WEIGHTS_WARNING, read_manifest, verify_files
 from .prompts import PromptPair, prompt_label, split_name
+from .sentencecache import SentenceCache
 
 _warned_random: set[str] = set()
+
+
+def _progress(total: int):
+    """A bar with an ETA on a terminal (tqdm leaves itself out where stderr is no TTY); none for one batch."""
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total, desc="cookstate: text tower", unit=" sentences", disable=None if total else True, file=sys.stderr
+    )
 
 
 def degree_of_change(cos_pos: np.ndarray, cos_neg: np.ndarray, logit_scale: float) -> np.ndarray:
@@ -67,6 +78,9 @@ class TextSide:
         self._sentences: dict[str, np.ndarray] = {}
         self.sentences_embedded = 0  # by the text tower in this process, and the seconds it took
         self.text_tower_s = 0.0
+        self._tower_s_before = 0.0
+        self.sentences_from_cache = 0  # found in the persistent sentence cache instead
+        self.cache = SentenceCache(dim=int(manifest["embed_dim"]))
         self._matrices: dict[tuple, np.ndarray] = {}
         self._embedding = threading.RLock()
         if not self.semantic and str(folder) not in _warned_random:  # once per folder and process
@@ -153,22 +167,53 @@ class TextSide:
             return self._embed_sentences(sentences)
 
     def _embed_sentences(self, sentences: Sequence[str]) -> np.ndarray:
-        """L2-normalised text embeddings (N, D), cached by sentence.
+        """L2-normalised text embeddings (N, D): from this process's memory, else the sentence cache shared by
+        every process of this user (sentencecache.py), else the text tower, whose batches go into that cache
+        as each is done, so an interrupted encode keeps every batch before it.
 
         The text tower is loaded for the sentences not yet cached and dropped when they are embedded:
         held, it would more than double the RSS of a process that scores frames for hours. A new sentence
         later (e.g. sent to the ROS node) loads it again: 0.3 s (tiny) to 2 s (ViT-B-32) measured here.
         """
         missing = [s for s in dict.fromkeys(sentences) if s not in self._sentences]
+        for sentence in missing:  # here, not only in the tower: a cached sentence is checked alike
+            check_text(sentence, "a prompt sentence")
         if missing:
-            from .text import TextEncoder
-
-            started = time.perf_counter()
-            encoder = TextEncoder(self.folder, self.manifest, self._threads())
-            self._sentences.update(zip(missing, encoder(missing)))
-            self.text_tower_s += time.perf_counter() - started  # loading the tower included
-            self.sentences_embedded += len(missing)
+            self._embed_missing(missing)
         return np.stack([self._sentences[s] for s in sentences])
+
+    def _embed_missing(self, missing: list[str]) -> None:
+        from .text import TEXT_BATCH, TextEncoder, tower_key, warn_if_cut
+        from .tokenizer import clean_text  # ftfy and regex: only where a sentence is new to this process
+
+        tower = tower_key(self.manifest)
+        if tower is None:  # no usable text tower: TextEncoder says why
+            TextEncoder(self.folder, self.manifest, self._threads())
+            raise CookstateError(f"{self.folder} cannot embed new sentences")  # not reached: it raised
+        context = int(self.manifest["text_encoder"]["context_length"])
+        cleaned = {s: clean_text(s) for s in missing}
+        found = self.cache.lookup(tower, cleaned.values())
+        for sentence in missing:
+            hit = found.get(cleaned[sentence])
+            if hit is not None:
+                warn_if_cut(sentence, hit[0], context)
+                self._sentences[sentence] = hit[1]
+                self.sentences_from_cache += 1
+        todo = [s for s in missing if s not in self._sentences]
+        if not todo:
+            return
+        started = time.perf_counter()
+        encoder = TextEncoder(self.folder, self.manifest, self._threads())
+        with _progress(len(todo) if len(todo) > TEXT_BATCH else 0) as bar:
+            for first in range(0, len(todo), TEXT_BATCH):
+                batch = todo[first : first + TEXT_BATCH]
+                vectors, lengths = encoder.encode(batch)
+                self._sentences.update(zip(batch, vectors))
+                self.cache.store(tower, [(cleaned[s], n, v) for s, n, v in zip(batch, lengths, vectors)])
+                self.sentences_embedded += len(batch)
+                self.text_tower_s = time.perf_counter() - started + self._tower_s_before
+                bar.update(len(batch))
+        self._tower_s_before = self.text_tower_s
 
     def prompt_matrix(self, prompts: Sequence[str | PromptPair]) -> np.ndarray:
         """(D, 2P) text embeddings, columns pos_0, neg_0, pos_1, ...; raises for an unknown prompt."""

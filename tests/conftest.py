@@ -47,6 +47,25 @@ def cli(*args: str, torch_free: bool = False, timeout: int = 600) -> subprocess.
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def private_sentence_cache(tmp_path_factory):
+    """The persistent sentence cache (runtime/sentencecache.py) in a folder of this session, for every test and
+    every process a test starts: no test reads or writes the user's ~/.cache."""
+    folder = tmp_path_factory.mktemp("sentence-cache")
+    patch = pytest.MonkeyPatch()
+    patch.setenv("COOKSTATE_CACHE_DIR", str(folder))
+    yield folder
+    patch.undo()
+
+
+@pytest.fixture
+def fresh_sentence_cache(tmp_path, monkeypatch) -> Path:
+    """An empty sentence cache for one test (that counts what the text tower embeds)."""
+    folder = tmp_path / "sentence-cache"
+    monkeypatch.setenv("COOKSTATE_CACHE_DIR", str(folder))
+    return folder
+
+
 @pytest.fixture(scope="session")
 def photos(tmp_path_factory) -> list[Path]:
     """Real photographs shipped with scikit-image, saved losslessly as PNG."""

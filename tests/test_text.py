@@ -127,12 +127,12 @@ def test_adhoc_sentences_equal_exported_prompt_sets(vitb32_folder, photos):
         assert b[key] == pytest.approx(a[key], abs=2e-5), key
 
 
-def test_adhoc_embeddings_are_cached_by_text(tiny_folder, monkeypatch):
+def test_adhoc_embeddings_are_cached_by_text(tiny_folder, monkeypatch, fresh_sentence_cache):
     from cookstate.runtime import text
 
     batches = []
-    embed = text.TextEncoder.__call__
-    monkeypatch.setattr(text.TextEncoder, "__call__", lambda self, s: batches.append(list(s)) or embed(self, s))
+    embed = text.TextEncoder.encode
+    monkeypatch.setattr(text.TextEncoder, "encode", lambda self, s: batches.append(list(s)) or embed(self, s))
     model = Model(tiny_folder)
     first = model.adhoc_pair("Boiling water", "Still water")
     assert model.adhoc_pair("Boiling water", "Still water") == first
@@ -143,16 +143,18 @@ def test_adhoc_embeddings_are_cached_by_text(tiny_folder, monkeypatch):
         model.adhoc_pair("", "Still water")
 
 
-def test_text_tower_is_released_after_embedding_and_reloaded_for_new_sentences(tiny_folder, monkeypatch):
+def test_text_tower_is_released_after_embedding_and_reloaded_for_new_sentences(
+    tiny_folder, monkeypatch, fresh_sentence_cache
+):
     import gc
     import weakref
 
     from cookstate.runtime import text
 
     encoders = []
-    embed = text.TextEncoder.__call__
+    embed = text.TextEncoder.encode
     monkeypatch.setattr(
-        text.TextEncoder, "__call__", lambda self, s: encoders.append(weakref.ref(self)) or embed(self, s)
+        text.TextEncoder, "encode", lambda self, s: encoders.append(weakref.ref(self)) or embed(self, s)
     )
     model = Model(tiny_folder)
     model.embed_sentences(["Boiling water", "Still water"])
