@@ -378,22 +378,35 @@ def mark_unfinished(folder: Path, status: str, error: str | None = None) -> None
 
 # -- the driver ---------------------------------------------------------------------------------------------
 class Progress:
-    """One status line on a terminal: recordings and samples done, samples/s, ETA. Silent elsewhere."""
+    """One status line on a terminal: recordings and samples done, samples/s, ETA. Silent elsewhere.
 
-    def __init__(self, total: int, enabled: bool, also: Callable[[str, dict], None] | None = None, stream=sys.stderr):
+    The ETA is the samples left over the rate since the first recording started: `expected` gives the
+    recordings' sample counts known from their frame counts before any is encoded (a recording without one
+    counts as the mean of those known), and the model loads before the first start are not in the rate."""
+
+    def __init__(
+        self,
+        total: int,
+        enabled: bool,
+        also: Callable[[str, dict], None] | None = None,
+        stream=sys.stderr,
+        expected: dict[str, int] | None = None,
+    ):
         self.total, self.enabled, self.also, self.stream = total, enabled, also, stream
-        self.started = time.monotonic()
+        self.started: float | None = None  # the first recording's start
         self.done = 0
         self.samples: dict[str, int] = {}
-        self.expected: dict[str, int] = {}
+        self.expected: dict[str, int] = dict(expected or {})
         self._drawn = 0.0
 
     def event(self, kind: str, facts: dict) -> None:
         if self.also is not None:
             self.also(kind, facts)
         name = facts.get("name", "")
-        if kind == "started" and facts.get("expected"):
-            self.expected[name] = facts["expected"]
+        if kind == "started":
+            self.started = time.monotonic() if self.started is None else self.started
+            if facts.get("expected"):
+                self.expected[name] = facts["expected"]
         elif kind == "samples":
             self.samples[name] = facts["samples"]
         elif kind == "retry":
@@ -404,6 +417,16 @@ class Progress:
             self.samples[name] = facts.get("samples", 0)
             self.expected[name] = facts.get("samples", 0)
         self.draw()
+
+    def eta_s(self, now: float) -> float | None:
+        """Seconds left at the rate so far, or None before there is a rate or a known count."""
+        samples = sum(self.samples.values())
+        known = list(self.expected.values())
+        if self.started is None or samples <= 0 or not known:
+            return None
+        rate = samples / max(now - self.started, 1e-9)
+        total = sum(known) + (self.total - len(known)) * sum(known) / len(known)
+        return max(0.0, total - samples) / rate
 
     def line(self, text: str, force: bool = False) -> None:
         if self.enabled or force:
@@ -416,15 +439,12 @@ class Progress:
             return
         self._drawn = now
         samples = sum(self.samples.values())
-        rate = samples / max(now - self.started, 1e-9)
-        known = list(self.expected.values())
-        unknown = self.total - len(known)
-        total = sum(known) + (unknown * sum(known) / len(known) if known else 0)
-        eta = f"{(total - samples) / rate:.0f} s" if rate > 0 and known else "?"
+        rate = samples / max(now - self.started, 1e-9) if self.started is not None else 0.0
+        eta = self.eta_s(now)
         filled = int(30 * self.done / max(self.total, 1))
         self.stream.write(
             f"\r\033[K[{'#' * filled}{'.' * (30 - filled)}] {self.done}/{self.total} recordings, "
-            f"{samples} samples, {rate:.1f} samples/s, ETA {eta}"
+            f"{samples} samples, {rate:.1f} samples/s, ETA {'?' if eta is None else f'{eta:.0f} s'}"
         )
         self.stream.flush()
 
@@ -534,7 +554,8 @@ def encode_corpus(
             rescore(Embeddings.load(folder), text, list(settings.prompts), folder, window=settings.window)
         meta = read_run_meta(folder / "series.csv")
         entry.update(status="complete", samples=meta.get("samples", 0), seconds=0.0, attempts=0, error=None)
-    board = Progress(len(to_encode), progress, on_event)
+    counts = expected_samples(to_encode, settings) if progress else {}
+    board = Progress(len(to_encode), progress, on_event, expected=counts)
     results: dict[str, dict] = {}
     interrupted, lost = False, None
     try:
@@ -593,6 +614,24 @@ def encode_corpus(
     if interrupted:
         raise KeyboardInterrupt
     return summary
+
+
+def expected_samples(to_encode: Sequence[tuple[Recording, Path]], settings: EncodeSettings) -> dict[str, int]:
+    """Each recording's samples, from its container's frame count and rate (a bag's are not known ahead):
+    the progress line's ETA from the start, not extrapolated from the first recordings (issue 29). A
+    recording that cannot be opened here is left out; its encode says why."""
+    from .sources import open_source
+
+    counts: dict[str, int] = {}
+    for recording, _ in to_encode:
+        try:
+            with open_source(recording.path, settings.rate_hz, topic=recording.topic) as source:
+                count = source.expected_samples()
+        except CookstateError:
+            continue
+        if count:
+            counts[recording.name] = count
+    return counts
 
 
 def corpus_record(corpus: str | Path) -> Path:

@@ -392,6 +392,35 @@ def test_the_progress_line_says_recordings_samples_rate_and_eta():
     assert quiet.getvalue() == ""
 
 
+def test_the_eta_counts_from_the_known_frame_counts_and_the_first_start():
+    """Every recording's samples known before the first is encoded (from the frame counts): the ETA is the
+    samples left over the rate since the first start, not a guess from the first recordings; the time
+    before the first start (the model loading) is not in the rate."""
+    from cookstate.runtime.corpus import Progress
+
+    progress = Progress(3, enabled=False, expected={"a": 100, "b": 300, "c": 600})
+    assert progress.eta_s(time.monotonic()) is None  # no rate yet
+    time.sleep(0.2)  # loading: not counted
+    progress.event("started", {"name": "a", "expected": 100, "pid": 1})
+    started = progress.started
+    progress.event("samples", {"name": "a", "samples": 50})
+    now = started + 2.0  # 50 samples in 2 s: 25 samples/s, 950 samples left
+    assert progress.eta_s(now) == pytest.approx(950 / 25)
+    progress.event("finished", {"name": "a", "samples": 90, "status": "complete"})  # fewer than expected
+    assert progress.eta_s(started + 3.0) == pytest.approx((990 - 90) / 30)
+
+
+def test_encode_knows_each_videos_samples_before_encoding(tmp_path):
+    from conftest import make_video
+
+    from cookstate.runtime.corpus import EncodeSettings, Recording, expected_samples
+
+    videos = [make_video(tmp_path / f"{n}.avi", seconds=s, fps=30) for n, s in (("a", 2.0), ("b", 3.0))]
+    pairs = [(Recording(p.stem, p), tmp_path / p.stem) for p in videos]
+    pairs.append((Recording("gone", tmp_path / "missing.avi"), tmp_path / "gone"))
+    assert expected_samples(pairs, EncodeSettings(model_dir="unused", rate_hz=10.0)) == {"a": 20, "b": 30}
+
+
 def test_workers_die_with_a_driver_killed_outright(tiny_folder, long_bags, tmp_path):
     out = tmp_path / "c"
     code = (

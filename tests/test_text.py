@@ -187,7 +187,7 @@ print(rss_mib())
 """
 
 
-def test_rss_after_embedding_is_lower_than_with_the_tower_loaded(tiny_folder):
+def test_rss_after_embedding_is_lower_than_with_the_tower_loaded(tiny_folder, fresh_sentence_cache):
     """Each state in a fresh process; the gap must be at least half the tower's file size."""
 
     def rss_after(hold: bool) -> float:
@@ -384,7 +384,7 @@ def test_a_sentences_embedding_does_not_depend_on_the_sentences_embedded_beside_
     assert np.array_equal(together, alone)
 
 
-def test_embedding_many_sentences_keeps_memory_flat(vitb32_folder):
+def test_embedding_many_sentences_keeps_memory_flat(vitb32_folder, fresh_sentence_cache):
     """One text-tower batch of every sentence took ~2.7 MB a sentence (600 pairs: 3.5 GB); in chunks, 100
     sentences add less than half of the 270 MB one batch of 100 would."""
     code = f"""
