@@ -11,7 +11,7 @@ import numpy as np
 
 from cookstate.runtime.errors import CookstateError
 from cookstate.runtime.manifest import RANDOM_WEIGHTS_WARNING
-from cookstate.runtime.overlay import draw_overlay, drawing_of_series
+from cookstate.runtime.overlay import UNIT_RANGE, draw_overlay, drawing_of_series, series_colours
 from cookstate.runtime.prompts import shown_prompt
 from cookstate.runtime.recognizer import Recognizer
 from cookstate.runtime.series import smoothed
@@ -55,9 +55,14 @@ def plot_series(
     annotated: float | None = None,
     video: str | Path | None = None,
     region: str | None = None,
+    top: int = 8,
+    unit_range: bool = False,
 ) -> Path:
-    """The paper's figure. With `region`: every prompt scored on that region, one curve each (their SMA),
-    the steepest by LA slope drawn boldest and marked best, so a person sees why one sentence wins."""
+    """The paper's figure. With `region`: the `top` prompts by LA slope on that region, one curve each (their
+    SMA), each in its own colour (the frame's too), the steepest drawn boldest and marked best, so a person
+    sees why one sentence wins. The y-axes follow the values drawn; `unit_range` fixes them to 0-1."""
+    if top < 1:
+        raise CookstateError(f"plot shows the top K prompts with K ≥ 1, got {top}")
     table = read_series(series_path)
     meta = table.meta
     rec = Recognizer.load(recognizer) if recognizer else None
@@ -71,7 +76,7 @@ def plot_series(
     marks = [(label, t) for label, t in (("annotated", annotated), ("detected", detected)) if t is not None]
     frames = [(label, t, frame_at(video, t)) for label, t in marks] if video and Path(video).is_file() else []
 
-    rows = len(table.series) if region is not None else 0  # at most every series, one legend row per two
+    rows = min(len(table.series), top) if region is not None else 0  # at most every series, one legend row per two
     figure = plt.figure(figsize=(12 if frames else 9, 5 + 0.16 * (rows // 2 if rows > 4 else 0)))
     grid = figure.add_gridspec(len(frames) or 1, 3 if frames else 1)
     axis = figure.add_subplot(grid[:, :2] if frames else grid[:, 0])
@@ -80,19 +85,26 @@ def plot_series(
     window = rec.window if rec is not None else int(meta.get("window", 10))
     discrete = rec.discrete if rec is not None else False
     ranked = _candidates(table, region) if region is not None and rec is None else None
+    hidden = 0
     if ranked is not None:
+        hidden = max(0, len(ranked) - top)
+        ranked = ranked[:top]
         shown = {(region, row["prompt"]): table.get(region, row["prompt"]) for row in ranked}
-    for (region_name, prompt), s in shown.items():
+    colours = [(r / 255, g / 255, b / 255) for b, g, r in series_colours(len(shown))]  # the frame panel's BGR
+    for number, ((region_name, prompt), s) in enumerate(shown.items()):
         if ranked is not None:
             row = next(r for r in ranked if r["prompt"] == prompt)
             sentence = meta.get("prompts", {}).get(prompt, {}).get("positive", "")
             shown_text = sentence if len(sentence) <= 40 else sentence[:39] + "…"
             name = _shown(prompt, meta)  # an ad-hoc prompt's name is its sentence already
             sentence_shown = f" “{shown_text}”" if name == prompt else ""
-            label = f"{'BEST ' if row['best'] else ''}{name}{sentence_shown} slope {row['slope']:.4f}"
-            axis.plot(s.t, smoothed(s.p_pos, window, discrete), lw=3 if row["best"] else 1.2, label=label)
+            label = f"{'BEST ' if row['best'] else ''}{name}{sentence_shown} slope {row['slope']:+.3e}/s"
+            curve = smoothed(s.p_pos, window, discrete)
+            axis.plot(s.t, curve, lw=3 if row["best"] else 1.2, label=label, color=colours[number])
             continue
-        (line,) = axis.plot(s.t, s.p_pos, lw=0.8, alpha=0.45, marker="o" if discrete else None, ms=3)
+        (line,) = axis.plot(
+            s.t, s.p_pos, lw=0.8, alpha=0.45, marker="o" if discrete else None, ms=3, color=colours[number]
+        )
         if not discrete:
             axis.plot(
                 s.t,
@@ -107,6 +119,8 @@ def plot_series(
         axis.axhline(rec.threshold, color="k", ls="--", lw=1, label=f"threshold {rec.threshold:.4f}")
     for label, t in marks:
         axis.axvline(t, color="tab:green" if label == "annotated" else "tab:red", lw=1.5, label=f"{label} {t:.1f} s")
+    if unit_range:
+        axis.set_ylim(*UNIT_RANGE)
     axis.set_xlabel("time (s)")
     axis.set_ylabel("P(positive) — degree of state change")
     if ranked is not None and len(ranked) > 4:  # many candidates: the legend goes under the curves
@@ -115,7 +129,9 @@ def plot_series(
         axis.legend(fontsize=7, loc="best")
     title = f"{Path(table.path).parent.name}: {meta.get('model_name', '')}"
     if ranked is not None:
-        title += f" — candidates on {region} (SMA {window}), best by LA slope"
+        title += f" — top {len(ranked)} candidates on {region} (SMA {window}) by LA slope"
+        if hidden:
+            title += f", {hidden} more not drawn"
     if meta.get("semantic") is False:
         title += "\n" + RANDOM_WEIGHTS_WARNING.split(":")[0].upper() + ": not a semantic result"
     axis.set_title(title, fontsize=9, color="tab:red" if meta.get("semantic") is False else "black")
@@ -126,7 +142,11 @@ def plot_series(
         ax.set_axis_off()
         ax.set_title(f"{label}: {t:.1f} s", fontsize=9)
         if image is not None:  # the debug view of that sample, as the run's overlay drew it; full size beside
-            view = draw_overlay(image, drawing_of_series(table, t, [rec] if rec else []))
+            keys = list(shown) if ranked is not None else None  # the same top K as the curves, in their order
+            drawing = drawing_of_series(
+                table, t, [rec] if rec else [], keys=keys, y_range=UNIT_RANGE if unit_range else None
+            )
+            view = draw_overlay(image, drawing)
             full = out.with_name(f"{out.stem}-{label}.png")
             if not cv2.imwrite(str(full), view):
                 raise CookstateError(f"cannot write {full}")

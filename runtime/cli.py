@@ -593,6 +593,8 @@ def cmd_plot(args) -> int:
         annotated=args.annotated,
         video=args.video,
         region=args.region,
+        top=args.top,
+        unit_range=args.unit_range,
     )
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
@@ -840,8 +842,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--annotated", type=FINITE, metavar="SECONDS")
     p.add_argument("--video", help="video to take the frames from (default: the one run.json names)")
     p.add_argument(
-        "--region", metavar="NAME", help="compare every prompt scored on this region, best by LA slope marked"
+        "--region", metavar="NAME", help="compare the prompts scored on this region, best by LA slope marked"
     )
+    p.add_argument("--top", type=COUNT, default=8, metavar="K", help="with --region: the K best by slope (default 8)")
+    p.add_argument("--unit-range", action="store_true", help="y from 0 to 1 (default: the range of the values drawn)")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_plot, writes=("out", "file"))
 

@@ -44,7 +44,8 @@ MARGIN = 8
 STRIP = 150  # height of the curve plot, in units
 PANEL, TEXT, MUTED, GRID, WARNING = (32, 32, 32), (235, 235, 235), (150, 150, 150), (72, 72, 72), (80, 80, 255)
 OTHER_REGION = (150, 150, 150)  # boxes no drawn series watches
-# BGR, bright enough on the dark panel, distinct from one another; series i gets PALETTE[i % len(PALETTE)]
+# BGR, bright enough on the dark panel and visible on white (plot's curves share them), distinct from one
+# another; series past these get hues a golden angle apart (series_colours)
 PALETTE = (
     (0, 200, 255),
     (255, 160, 0),
@@ -53,8 +54,34 @@ PALETTE = (
     (0, 110, 255),
     (230, 230, 0),
     (140, 140, 255),
-    (255, 255, 255),
+    (120, 60, 200),
 )
+UNIT_RANGE = (0.0, 1.0)
+
+
+def series_colours(count: int) -> tuple[tuple[int, int, int], ...]:
+    """BGR colours of `count` series, no two alike: PALETTE, then hues 137.5° apart (never a repeat every 8)."""
+    import colorsys
+
+    extra = []
+    for i in range(max(0, count - len(PALETTE))):
+        r, g, b = colorsys.hsv_to_rgb((0.07 + i * 0.381966) % 1.0, 0.65 + 0.3 * (i % 2), 0.95 - 0.2 * (i % 3 == 2))
+        extra.append((int(round(b * 255)), int(round(g * 255)), int(round(r * 255))))
+    return (PALETTE + tuple(extra))[:count]
+
+
+def data_range(series: Sequence["SeriesView"]) -> tuple[float, float]:
+    """A strip's y-range that follows the values drawn (P, SMA, thresholds) with a margin, so 0.47-0.52 is not
+    a flat band; at least 0.01 high, within 0-1."""
+    values = [v for item in series for v in item.history[:, 1:].ravel().tolist()]
+    values += [item.threshold for item in series if item.threshold is not None]
+    values = [v for v in values if math.isfinite(v)]
+    if not values:
+        return UNIT_RANGE
+    lo, hi = min(values), max(values)
+    pad = max(0.05 * (hi - lo), 0.005)
+    lo, hi = max(0.0, lo - pad), min(1.0, hi + pad)
+    return (lo, hi) if hi > lo else UNIT_RANGE
 
 
 @dataclass(frozen=True)
@@ -85,6 +112,7 @@ class Drawing:
     series: tuple[SeriesView, ...]
     semantic: bool
     span_s: float
+    y_range: tuple[float, float] = UNIT_RANGE  # of the strip; the live view keeps 0-1, plot follows the data
 
 
 _NO_HISTORY = np.empty((0, 3))
@@ -174,12 +202,18 @@ class DrawingHistory:
 
 
 def drawing_of_series(
-    table: SeriesTable, t: float, recognizers: Sequence[Recognizer] = (), span_s: float = HISTORY_S
+    table: SeriesTable,
+    t: float,
+    recognizers: Sequence[Recognizer] = (),
+    span_s: float = HISTORY_S,
+    keys: Sequence[tuple[str, str]] | None = None,
+    y_range: tuple[float, float] | None = UNIT_RANGE,
 ) -> Drawing:
     """The drawing of a recorded run at its last sample at or before t, from series.csv and run.json alone:
     what the run's own overlay drew there (each recogniser's series, or every region x prompt with the SMA
-    series.csv holds), so `plot` shows its frames as the debug view does. Unknown weights (no run.json)
-    carry the random-weights warning: nothing here claims recognition it cannot vouch for."""
+    series.csv holds, or the (region, prompt) `keys` in their order), so `plot` shows its frames as the debug
+    view does. `y_range`: the strip's, None to follow the values drawn (data_range). Unknown weights (no
+    run.json) carry the random-weights warning: nothing here claims recognition it cannot vouch for."""
     meta = table.meta
     times = next(iter(table.series.values())).t  # every series has the same sample times (read_series checks)
     index = last_sample_at(times, t)
@@ -190,7 +224,7 @@ def drawing_of_series(
     sentences = {name: pair.get("positive") for name, pair in meta.get("prompts", {}).items()}
     views = []
     watched: list[tuple[Recognizer | None, tuple[str, str]]] = [(r, (r.region, r.prompt)) for r in recognizers]
-    watched = watched or [(None, key) for key in table.series]
+    watched = watched or [(None, key) for key in (table.series if keys is None else keys)]
     for recognizer, (region, prompt) in watched:
         series = table.get(region, prompt)
         if recognizer is not None:
@@ -226,7 +260,9 @@ def drawing_of_series(
         Region.from_box(name, box, f"{table.path}: run.json regions.{name}")
         for name, box in meta.get("regions", {}).items()
     )
-    return Drawing(at, regions, scores, sma, tuple(views), meta.get("semantic") is True, float(span_s))
+    shown = tuple(views)
+    strip = data_range(shown) if y_range is None else y_range
+    return Drawing(at, regions, scores, sma, shown, meta.get("semantic") is True, float(span_s), strip)
 
 
 # -- layout ----------------------------------------------------------------------------------------
@@ -252,13 +288,16 @@ class Layout:
     thickness: int
     texts: tuple[Text, ...]
     swatches: tuple[tuple[tuple[int, int, int, int], tuple[int, int, int]], ...]  # (box, colour) legend keys
-    plot: tuple[int, int, int, int]  # the curve area: y0 is P = 1, y1 - 1 is P = 0
+    plot: tuple[int, int, int, int]  # the curve area: y0 is the top of y_range, y1 - 1 its bottom
     t_range: tuple[float, float]
     colours: tuple[tuple[int, int, int], ...]  # of each series, in the drawing's order
+    y_range: tuple[float, float] = UNIT_RANGE
 
     def y_of(self, value: float) -> int:
         x0, y0, x1, y1 = self.plot
-        return int(round(y0 + (1.0 - min(1.0, max(0.0, value))) * (y1 - 1 - y0)))
+        lo, hi = self.y_range
+        share = (min(hi, max(lo, value)) - lo) / (hi - lo)
+        return int(round(y0 + (1.0 - share) * (y1 - 1 - y0)))
 
     def x_of(self, t: float) -> int:
         x0, _, x1, _ = self.plot
@@ -325,7 +364,7 @@ def layout(frame_width: int, frame_height: int, drawing: Drawing) -> Layout:
     thickness = max(1, int(round(0.8 * unit)))
     line, margin = LINE * unit, MARGIN * unit
     series = drawing.series
-    colours = tuple(PALETTE[i % len(PALETTE)] for i in range(len(series)))
+    colours = series_colours(len(series))
     texts: list[Text] = []
 
     def put(text: str, x: float, row_top: float, colour=TEXT, align="left") -> Text:
@@ -359,7 +398,8 @@ def layout(frame_width: int, frame_height: int, drawing: Drawing) -> Layout:
     swatch = int(round(line * 0.6))
     name_x = margin + swatch + margin
     name_width = int(right - name_x)
-    put("series (colour of its box)", name_x, top, MUTED)
+    shared_box = len({s.region for s in series}) < len(series)  # a box drawn once, in its first series' colour
+    put("series (colour of its curve)" if shared_box else "series (colour of its box)", name_x, top, MUTED)
     for column_right, header_text, _ in starts:
         put(header_text, column_right, top, MUTED, align="right")
     swatches = []
@@ -382,12 +422,12 @@ def layout(frame_width: int, frame_height: int, drawing: Drawing) -> Layout:
     top += line
     put("thin: P(positive)   thick: SMA   dashed: threshold   bar: event", margin, top, MUTED)
     top += line + margin
-    axis_width = _text_size("0.5", font_scale, thickness)[0]
+    axis_width = max(_text_size(label, font_scale, thickness)[0] for _, label in _y_ticks(drawing.y_range))
     _, cap, _ = _text_size("0", font_scale, thickness)
     plot = (int(round(margin * 2 + axis_width)), int(round(top + cap / 2)), int(round(width - margin * 2)), 0)
     plot = (plot[0], plot[1], plot[2], int(round(plot[1] + STRIP * unit)))
-    for value, label in ((1.0, "1"), (0.5, "0.5"), (0.0, "0")):
-        y = plot[1] + (1.0 - value) * (plot[3] - 1 - plot[1])
+    for share, label in _y_ticks(drawing.y_range):
+        y = plot[1] + (1.0 - share) * (plot[3] - 1 - plot[1])
         put(label, plot[0] - margin, y - line / 2, MUTED, align="right")
     hi = max(drawing.t, drawing.span_s)
     lo = hi - drawing.span_s
@@ -415,7 +455,17 @@ def layout(frame_width: int, frame_height: int, drawing: Drawing) -> Layout:
         plot=plot,
         t_range=(lo, hi),
         colours=colours,
+        y_range=drawing.y_range,
     )
+
+
+def _y_ticks(y_range: tuple[float, float]) -> list[tuple[float, str]]:
+    """(share of the strip's height, label) at its bottom, middle and top: 0, 0.5, 1 on the 0-1 axis."""
+    lo, hi = y_range
+    if (lo, hi) == UNIT_RANGE:
+        return [(1.0, "1"), (0.5, "0.5"), (0.0, "0")]
+    digits = max(2, 1 - math.floor(math.log10(max(hi - lo, 1e-9))) + 1)  # labels that differ from one another
+    return [(share, f"{lo + share * (hi - lo):.{digits}f}") for share in (1.0, 0.5, 0.0)]
 
 
 # -- drawing ---------------------------------------------------------------------------------------
@@ -455,10 +505,11 @@ def draw_overlay(frame_bgr: np.ndarray, drawing: Drawing) -> np.ndarray:
             int(round((region.y + region.h) * s)),
         )
         own = [n for n, item in enumerate(drawing.series) if item.region == region.name]
-        for depth, number in enumerate(own or [-1]):  # nested outlines: one per series that watches the box
-            colour = plan.colours[number] if number >= 0 else OTHER_REGION
-            fired = number >= 0 and drawing.series[number].detected_at is not None
-            _outline(picture, box, depth * stripe, stripe * (2 if fired else 1), colour)
+        # once per box, in the colour of its first series (44 candidates on one box drew 44 nested outlines);
+        # doubled where one of its series fired
+        colour = plan.colours[own[0]] if own else OTHER_REGION
+        fired = any(drawing.series[n].detected_at is not None for n in own)
+        _outline(picture, box, 0, stripe * (2 if fired else 1), colour)
     for box, colour in plan.swatches:
         cv2.rectangle(canvas, box[:2], (box[2] - 1, box[3] - 1), colour, -1)
     for text in plan.texts:  # on the solid panel: no outline needed, nothing to smear
@@ -469,8 +520,9 @@ def draw_overlay(frame_bgr: np.ndarray, drawing: Drawing) -> np.ndarray:
 
 def _draw_curves(canvas: np.ndarray, plan: Layout, drawing: Drawing) -> None:
     px0, py0, px1, py1 = plan.plot
-    for value in (0.0, 0.5, 1.0):
-        y = plan.y_of(value)
+    lo, hi = plan.y_range
+    for share in (0.0, 0.5, 1.0):
+        y = plan.y_of(lo + share * (hi - lo))
         cv2.line(canvas, (px0, y), (px1 - 1, y), GRID, 1)
     cv2.line(canvas, (px0, py0), (px0, py1 - 1), GRID, 1)
     thin, thick = max(1, int(round(plan.unit))), max(2, int(round(2.5 * plan.unit)))

@@ -338,7 +338,8 @@ def test_plot_names_an_adhoc_prompt_by_its_sentence_as_the_view_does(views, tmp_
     figure.plot_series(views[(640, 480)]["run"] / "series.csv", tmp_path / "pot.png", region="pot")
     assert not any("adhoc:" in label for label in legends), legends
     assert "'Melted liquid butter' @ pot (SMA 10)" in legends
-    assert any(re.fullmatch(r"(BEST )?'Melted liquid butter' slope -?[0-9.]+", label) for label in legends), legends
+    slope = r"[+-][0-9]\.[0-9]{3}e[+-][0-9]{2}/s"  # four significant digits at any scale
+    assert any(re.fullmatch(rf"(BEST )?'Melted liquid butter' slope {slope}", label) for label in legends), legends
     assert "vaporization:b @ full (SMA 10)" in legends
 
 
