@@ -1,6 +1,7 @@
 """The prompt lab's costs: what `run` pays to keep its embeddings, and how fast new sentences are tried.
 
-    python -m benchmarks.lab [--pairs 200] [--seconds 30]     # standalone; the suite runs it too (test_lab.py)
+    python -m benchmarks.lab [--pairs 200] [--big-pairs 1000] [--seconds 30] [--only-sentences]
+                                                              # standalone; the suite runs it too (test_lab.py)
 
 1. `run` with embeddings on vs off: the same int8 two-region, four-change run over the benchmark video, the two
    taking turns (3 rounds each), samples per second compared within this run.
@@ -9,8 +10,13 @@
    - `cookstate rescore RUN --prompts paper.toml` (the paper's 16 pairs) as a fresh process, wall time beyond
      Python's own start-up (`python -c pass`, measured beside it); median of 3;
    - scoring alone (TextSide.score_embeddings) per pair, median of 20;
-3. New sentences: N pairs never embedded before through the text tower (per sentence), then ranked on the
-   stored run (`rank_candidates`).
+3. New sentences, each a fresh `cookstate select` process on 4 such stored runs (each the real embeddings
+   rolled by another offset), with a sentence cache of its own (COOKSTATE_CACHE_DIR in a temporary folder):
+   - N new pairs (default 200) cold: every sentence through the text tower; then warm: the same command in a
+     new process, every sentence from the cache (goals: <= 20 s cold, <= 2 s warm);
+   - one new pair on one 5-minute run, warm (its sentences cached by a first call): median of 3 (<= 0.5 s);
+   - M pairs (default 1000) cold, peak RSS of the process (<= 1 GB);
+   - the text tower alone: sentences per second at 1 and 2 threads (96 new sentences, after one batch).
 Random weights: speed only.
 """
 
@@ -18,11 +24,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -47,22 +55,23 @@ def _run_rate(model, video: Path, out: Path, store: bool) -> float:
     return result.samples / seconds
 
 
-def _five_minute_run(source_run: Path, folder: Path) -> Path:
-    """A 3000-sample stored run made of a real run's embeddings repeated, written by rescore itself."""
+def _five_minute_run(source_run: Path, folder: Path, name: str = "five", shift: int = 0) -> Path:
+    """A 3000-sample stored run made of a real run's embeddings repeated (rolled by `shift` samples, so
+    several such runs differ), written by rescore itself."""
     from cookstate.runtime.rescore import rescore
     from cookstate.runtime.storedrun import EMBEDDINGS, Embeddings
     from cookstate.runtime.textside import TextSide
 
     real = Embeddings.load(source_run)
     repeats = -(-FIVE_MINUTES // len(real.t))
-    array = np.ascontiguousarray(np.tile(real.array, (repeats, 1, 1))[:FIVE_MINUTES])
-    scratch = folder / "tiled"
+    array = np.ascontiguousarray(np.roll(np.tile(real.array, (repeats, 1, 1))[:FIVE_MINUTES], shift, axis=0))
+    scratch = folder / f"tiled-{name}"
     scratch.mkdir(parents=True)
     array.astype("<f4").tofile(scratch / EMBEDDINGS)
     tiled = Embeddings(scratch, array, np.round(np.arange(FIVE_MINUTES) / 10.0, 6), real.regions, real.meta)
     text = TextSide.open(real.meta["model_dir"])
-    rescore(tiled, text, PROMPTS, folder / "five")
-    return folder / "five"
+    rescore(tiled, text, PROMPTS, folder / name)
+    return folder / name
 
 
 def _median_wall(command: list[str], rounds: int = 3) -> float:
@@ -74,7 +83,106 @@ def _median_wall(command: list[str], rounds: int = 3) -> float:
     return statistics.median(times)
 
 
-def lab(model_folder: Path, video: Path, pairs: int = 200) -> dict:
+MAX_RSS = """
+import resource, sys
+from cookstate.runtime.cli import main
+code = main(sys.argv[1:])
+print(f"maxrss_kb={resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}", file=sys.stderr)
+sys.exit(code)
+"""
+
+
+def _candidates_file(path: Path, pairs: int, tag: str) -> Path:
+    """`pairs` new sentence pairs in paper.toml's shape; `tag` makes them new to any cache."""
+    lines = ["[lab]"]
+    for i in range(pairs):
+        lines.append(
+            f'p{i} = {{ positive = "A pot of water, {tag} state {i}", negative = "A cold pot, {tag} state {i}" }}'
+        )
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _select(args: list[str], cache: Path) -> tuple[float, int, str]:
+    """Wall seconds, peak RSS (kB) and stderr of `cookstate select ARGS` as a new process with that cache."""
+    env = {**os.environ, "COOKSTATE_CACHE_DIR": str(cache)}
+    started = time.perf_counter()
+    done = subprocess.run(
+        [sys.executable, "-c", MAX_RSS, "select", *args], capture_output=True, text=True, env=env, check=False
+    )
+    wall = time.perf_counter() - started
+    if done.returncode != 0:
+        raise RuntimeError(f"select {' '.join(args)} failed:\n{done.stderr[-3000:]}")
+    rss = int(done.stderr.rsplit("maxrss_kb=", 1)[1].split()[0])
+    return wall, rss, done.stderr
+
+
+def _tower_rate(model_folder: Path, threads: int, sentences: int = 96) -> float:
+    """Sentences per second through the text tower alone, loaded and warmed by one batch first."""
+    from cookstate.runtime.manifest import read_manifest
+    from cookstate.runtime.text import TEXT_BATCH, TextEncoder
+
+    encoder = TextEncoder(model_folder, read_manifest(model_folder), threads)
+    encoder.encode([f"warm-up sentence {i}" for i in range(TEXT_BATCH)])
+    batch = [f"A pot at {threads}-thread state {i}" for i in range(sentences)]
+    started = time.perf_counter()
+    for first in range(0, sentences, TEXT_BATCH):
+        encoder.encode(batch[first : first + TEXT_BATCH])
+    return sentences / (time.perf_counter() - started)
+
+
+def sentence_goals(model_folder: Path, runs: list[Path], folder: Path, pairs: int, big_pairs: int) -> dict:
+    """Part 3 (see the module's docstring): the issue's goals for new sentences, each in a new process."""
+    tag = f"{os.getpid()}-{time.time_ns()}"  # never seen by any cache
+    refs = [str(run) for run in runs]
+    python_only = _median_wall([sys.executable, "-c", "pass"])
+    small = _candidates_file(folder / "lab-small.toml", pairs, f"s{tag}")
+    cache = folder / "sentence-cache"
+    cold, cold_rss, said = _select([*refs, "--prompts", str(small), "--top", "10"], cache)
+    if f"embedded {2 * pairs} new sentences" not in said:
+        raise RuntimeError(f"the cold select did not embed every sentence: {said[-2000:]}")
+    warm, warm_rss, said = _select([*refs, "--prompts", str(small), "--top", "10"], cache)
+    if f"{2 * pairs} sentences from the sentence cache" not in said:
+        raise RuntimeError(f"the warm select did not find every sentence in the cache: {said[-2000:]}")
+    pair = ["--positive", f"Water at a rolling boil {tag}", "--negative", f"Water standing still {tag}"]
+    _select([refs[0], *pair], cache)  # embeds the pair's two sentences
+    one_pair = statistics.median(_select([refs[0], *pair], cache)[0] for _ in range(3))
+    big = _candidates_file(folder / "lab-big.toml", big_pairs, f"b{tag}")
+    big_wall, big_rss, _ = _select([*refs, "--prompts", str(big), "--top", "10"], folder / "big-cache")
+    return {
+        "references": len(runs),
+        "samples_per_reference": FIVE_MINUTES,
+        "python_startup_s": round(python_only, 3),
+        "pairs": pairs,
+        "cold_s": round(cold, 2),
+        "cold_ms_per_sentence": round(1000 * cold / (2 * pairs), 1),
+        "warm_s": round(warm, 3),
+        "cold_rss_mb": round(cold_rss / 1024, 1),
+        "warm_rss_mb": round(warm_rss / 1024, 1),
+        "one_pair_warm_s": round(one_pair, 3),
+        "big_pairs": big_pairs,
+        "big_cold_s": round(big_wall, 1),
+        "big_rss_mb": round(big_rss / 1024, 1),
+        "tower_sentences_per_s": {str(n): round(_tower_rate(model_folder, n), 1) for n in (1, 2)},
+    }
+
+
+@contextmanager
+def _private_cache(folder: Path):
+    """This process's sentence cache in `folder`: the in-process figures are of the text tower, and the
+    user's own cache (~/.cache/cookstate) is neither read nor filled."""
+    before = os.environ.get("COOKSTATE_CACHE_DIR")
+    os.environ["COOKSTATE_CACHE_DIR"] = str(folder)
+    try:
+        yield
+    finally:
+        if before is None:
+            del os.environ["COOKSTATE_CACHE_DIR"]
+        else:
+            os.environ["COOKSTATE_CACHE_DIR"] = before
+
+
+def lab(model_folder: Path, video: Path, pairs: int = 200, big_pairs: int = 1000, only_sentences: bool = False) -> dict:
     from cookstate.embeddings import PAPER_PROMPTS
     from cookstate.runtime.model import Model
     from cookstate.runtime.prompts import PromptPair
@@ -82,10 +190,18 @@ def lab(model_folder: Path, video: Path, pairs: int = 200) -> dict:
     from cookstate.runtime.storedrun import Embeddings
     from cookstate.runtime.textside import TextSide
 
-    result: dict = {"model": str(model_folder), "video": str(video)}
-    with tempfile.TemporaryDirectory(prefix="cookstate-lab-") as tmp:
+    from .environment import machine_info
+
+    result: dict = {"model": str(model_folder), "video": str(video), "machine": machine_info()}
+    result["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    with tempfile.TemporaryDirectory(prefix="cookstate-lab-") as tmp, _private_cache(Path(tmp) / "cache"):
         folder = Path(tmp)
         model = Model(model_folder, precision="int8", threads=1)
+        if only_sentences:
+            _run_rate(model, video, folder / "run-on", store=True)
+            runs = [_five_minute_run(folder / "run-on", folder, f"five-{k}", 250 * k) for k in range(4)]
+            result["sentences"] = sentence_goals(model_folder, runs, folder, pairs, big_pairs)
+            return result
         rates: dict[str, list[float]] = {"on": [], "off": []}
         for _ in range(3):
             for mode in ("on", "off"):
@@ -137,17 +253,42 @@ def lab(model_folder: Path, video: Path, pairs: int = 200) -> dict:
             "total_s": round(embedded + ranked, 2),
             "ranked_rows": len(rows),
         }
+        runs = [five, *(_five_minute_run(folder / "run-on", folder, f"five-{k}", 250 * k) for k in range(1, 4))]
+        result["sentences"] = sentence_goals(model_folder, runs, folder, pairs, big_pairs)
     return result
 
 
+def sentences_markdown(new: dict) -> list[str]:
+    rates = new["tower_sentences_per_s"]
+    refs = f"{new['references']} stored 5-min runs"
+    return [
+        f"| {new['pairs']} new pairs on {refs}, cold (`select`, a new process, every sentence through the "
+        f"text tower) | {new['cold_s']} s ({new['cold_ms_per_sentence']} ms a sentence) | ≤ 20 s |",
+        f"| the same, warm (a new process, every sentence from the sentence cache) | {new['warm_s']} s | ≤ 2 s |",
+        f"| one new pair on one 5-min run, warm (`select --positive --negative`) | {new['one_pair_warm_s']} s "
+        "| ≤ 0.5 s |",
+        f"| {new['big_pairs']} new pairs on {refs}, cold: peak RSS (wall) | {new['big_rss_mb']} MB "
+        f"({new['big_cold_s']} s) | ≤ 1 GB |",
+        f"| text tower alone, sentences/s at 1 / 2 threads | {rates['1']} / {rates['2']} | |",
+        f"| Python's own start-up, in each wall time above | {new['python_startup_s']} s | |",
+    ]
+
+
 def markdown(result: dict) -> str:
+    header = [
+        "## Prompt lab (random weights: speed only)",
+        "",
+        f"{result['machine']['cpu']}, {result['machine']['cores_usable']} cores usable, {result['date']}",
+        "",
+        "| measure | value | goal |",
+        "|---|---:|---|",
+    ]
+    if "run" not in result:  # --only-sentences
+        return "\n".join([*header, *sentences_markdown(result["sentences"]), ""])
     run, re, new = result["run"], result["rescore"], result["new_sentences"]
     return "\n".join(
         [
-            "## Prompt lab (random weights: speed only)",
-            "",
-            "| measure | value | goal |",
-            "|---|---:|---|",
+            *header,
             f"| `run` int8 2 regions, embeddings on / off (samples/s) | {run['samples_per_s_embeddings_on']} / "
             f"{run['samples_per_s_embeddings_off']} ({run['cost_percent']:+.2f} % cost) | ≤ 2 % |",
             f"| stored 5-min run: {re['samples']} samples × {re['regions']} regions | {re['embeddings_mb']} MB | |",
@@ -156,6 +297,7 @@ def markdown(result: dict) -> str:
             f"| scoring alone, per pair ({re['samples']} samples) | {re['scoring_ms_per_pair']} ms | ≤ 1 ms |",
             f"| {new['pairs']} new pairs: text tower | {new['text_tower_s']} s ({new['ms_per_sentence']} ms per "
             f"sentence), ranked in {new['rank_s']} s | ≤ 60 s total |",
+            *sentences_markdown(result["sentences"]),
             "",
         ]
     )
@@ -166,11 +308,15 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(prog="python -m benchmarks.lab", description=__doc__)
     parser.add_argument("--pairs", type=int, default=200, help="new sentence pairs to embed and rank (default 200)")
+    parser.add_argument("--big-pairs", type=int, default=1000, help="new pairs of the memory goal (default 1000)")
     parser.add_argument("--seconds", type=int, default=30, help="seconds of the benchmark video (10 fps)")
+    parser.add_argument(
+        "--only-sentences", action="store_true", help="part 3 only: new sentences, cold and warm, RSS, tower rate"
+    )
     args = parser.parse_args(argv)
     folder, _ = ensure_model(cache_dir())
     video = ensure_video(args.seconds * 10, cache_dir())
-    result = lab(folder, video, args.pairs)
+    result = lab(folder, video, args.pairs, args.big_pairs, args.only_sentences)
     print(json.dumps(result, indent=2))
     print(markdown(result))
     return 0

@@ -10,10 +10,12 @@ from .lab import lab
 
 
 def test_prompt_lab(benchmark, bench_model, bench_video, bench_settings, bench_results):
-    result = benchmark.pedantic(
-        lab, args=(bench_model, bench_video, bench_settings["lab_pairs"]), rounds=1, iterations=1
-    )
+    pairs = bench_settings["lab_pairs"]
+    result = benchmark.pedantic(lab, args=(bench_model, bench_video, pairs, 5 * pairs), rounds=1, iterations=1)
     bench_results["lab"] = result
     assert result["rescore"]["samples"] == 3000 and result["rescore"]["pairs"] == 16
     assert result["new_sentences"]["ranked_rows"] == 2 * bench_settings["lab_pairs"]
     assert result["run"]["samples_per_s_embeddings_on"] > 0 and result["run"]["samples_per_s_embeddings_off"] > 0
+    new = result["sentences"]  # lab.py checks that cold embedded every sentence and warm found every one cached
+    assert new["references"] == 4 and new["pairs"] == pairs and new["big_pairs"] == 5 * pairs
+    assert new["warm_s"] > 0 and new["big_rss_mb"] > 0 and set(new["tower_sentences_per_s"]) == {"1", "2"}

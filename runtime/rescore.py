@@ -130,10 +130,10 @@ def rank_candidates(runs: Sequence[Embeddings], text: TextSide, prompts: Sequenc
     for run, name in zip(runs, names):
         scores = run_scores(run, text, prompts)
         for region in regions:
-            r = run.regions.index(region)
+            # float64 as a float() per value gave it (exact), 3000 x 2 x 200 values: 2 s -> 0.05 s
+            values = np.ascontiguousarray(scores.p_pos[:, run.regions.index(region), :].T, dtype=np.float64)
             for k, label in enumerate(scores.prompts):
-                values = np.array([float(v) for v in scores.p_pos[:, r, k]])
-                slopes.setdefault((region, label), {})[name] = la_slope(run.t, values)
+                slopes.setdefault((region, label), {})[name] = la_slope(run.t, values[k])
     rows: list[dict[str, Any]] = []
     for (region, prompt), by_reference in slopes.items():
         worst = min(by_reference, key=lambda name: by_reference[name])  # the first of equal ones, in given order

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -180,9 +181,27 @@ def test_select_ranks_candidates_by_the_worst_reference(tiny_folder, videos, tmp
         slopes = fitted[(row["region"], row["prompt"])]
         assert row["slope"] == pytest.approx(min(slopes), rel=1e-9, abs=1e-12)
         assert row["mean_slope"] == pytest.approx(np.mean(slopes), rel=1e-9, abs=1e-12)
+        assert list(row["slopes"]) == [str(ref) for ref in refs]  # labelled by reference, in the order given
+        for ref, slope in zip(refs, slopes):
+            assert row["slopes"][str(ref)] == pytest.approx(slope, rel=1e-9, abs=1e-12)
+        assert row["worst"] == str(refs[int(np.argmin(slopes))])
     assert [r["slope"] for r in rows] == sorted((r["slope"] for r in rows), reverse=True)
-    text = cli("select", *refs, "--prompts", candidates)
+    text = cli("select", *refs, "--prompts", candidates, "--prompt", "vaporization:a")
     assert text.returncode == 0 and "worst slope" in text.stdout and text.stdout.count("<- best") == 2
+    table = [line for line in text.stdout.splitlines() if line.startswith(("entire", "contents"))]
+    assert len(table) == 8
+    for line, row in zip(table, rows):  # four significant digits at any scale, and the worst reference named
+        cells = line.split()
+        assert float(cells[2]) == pytest.approx(row["slope"], rel=1e-3) and re.fullmatch(
+            r"[+-]\d\.\d{3}e[+-]\d\d", cells[2]
+        )
+        assert cells[4] == Path(row["worst"]).name
+    top = cli("select", *refs, "--prompts", candidates, "--prompt", "vaporization:a", "--json", "--top", "3")
+    assert top.returncode == 0 and json.loads(top.stdout) == rows[:3]
+    shown = cli("select", *refs, "--prompts", candidates, "--prompt", "vaporization:a", "--top", "3")
+    assert shown.stdout.count("\nentire") + shown.stdout.count("\ncontents") == 3 and "5 more rows" in shown.stdout
+    twice = cli("select", refs[0], refs[0] / "series.csv", "--prompts", candidates)
+    assert twice.returncode == 2 and "given twice" in twice.stderr
 
 
 def test_a_candidate_that_reuses_a_folders_name_with_other_sentences_is_refused(tiny_folder, videos, tmp_path):
