@@ -13,7 +13,8 @@ from .files import atomic_write_bytes, sha256_file
 from .manifest import read_manifest, verify_files, write_manifest
 from .outfolder import hold_folder
 from .prompts import load_prompt_file, manifest_rows
-from .text import TextEncoder
+from .sentencecache import SentenceCache, TowerUse
+from .text import embed_through_cache
 from .tokenizer import library_versions
 
 
@@ -31,12 +32,17 @@ def _embed_prompt_file(folder: Path, prompts_file: str | Path, threads: int | st
     manifest = read_manifest(folder)  # read again under the lock: another embed may have changed it
     verify_files(folder, manifest)
     sets = load_prompt_file(prompts_file)
-    encoder = TextEncoder(folder, manifest, threads)
+    # every sentence of the file through the sentence cache: one tower load for those not in it
+    texts = [text for styles in sets.values() for _, _, text in manifest_rows(styles)]
+    vectors: dict[str, np.ndarray] = {}
+    embed_through_cache(
+        folder, manifest, lambda: threads, texts, SentenceCache(dim=int(manifest["embed_dim"])), vectors, TowerUse()
+    )
     (folder / "prompts").mkdir(exist_ok=True)
     written, superseded = [], []
     for change, styles in sets.items():
         rows = manifest_rows(styles)
-        embeddings = encoder([text for _, _, text in rows])
+        embeddings = np.stack([vectors[text] for _, _, text in rows]).astype(np.float32)
         buffer = io.BytesIO()
         np.save(buffer, embeddings)
         data = buffer.getvalue()

@@ -20,6 +20,7 @@ from __future__ import annotations
 import os
 import sqlite3
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -49,6 +50,16 @@ def cache_dir() -> Path:
     xdg = os.environ.get("XDG_CACHE_HOME")
     base = Path(xdg).expanduser() if xdg and Path(xdg).is_absolute() else Path.home() / ".cache"
     return base / "cookstate"
+
+
+@dataclass
+class TowerUse:
+    """What embed_through_cache did: sentences through the text tower (and its seconds, loading included),
+    and sentences found in the sentence cache."""
+
+    embedded: int = 0
+    from_cache: int = 0
+    tower_s: float = 0.0
 
 
 class SentenceCache:

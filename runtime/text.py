@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
 from .errors import CookstateError
 from .files import check_text
 from .manifest import verify_files
+from .sentencecache import SentenceCache, TowerUse
 from .session import make_session
 from .tokenizer import ClipTokenizer, library_versions, vocab_sha256
 
@@ -82,3 +84,57 @@ def warn_if_cut(sentence: str, length: int, context: int) -> None:
             f"{context}-token context; the text tower sees only its first {context - 2} tokens",
             file=sys.stderr,
         )
+
+
+def embed_through_cache(
+    folder: str | Path,
+    manifest: dict,
+    threads: Callable[[], int | str],
+    sentences: Sequence[str],
+    cache: SentenceCache,
+    into: dict[str, np.ndarray],
+    use: TowerUse,
+) -> None:
+    """Puts each sentence's embedding into `into`: from the sentence cache (sentencecache.py) where it is
+    there, else from the text tower, loaded only then (`threads()` read then) and dropped after. The tower's
+    batches go into the cache as each is done, so an interrupt keeps every batch before it."""
+    from .tokenizer import clean_text  # ftfy and regex: only where a sentence is new to this process
+
+    tower = tower_key(manifest)
+    if tower is None:  # no usable text tower: TextEncoder says why
+        TextEncoder(folder, manifest, threads())
+        raise CookstateError(f"{folder} cannot embed new sentences")  # not reached: it raised
+    context = int(manifest["text_encoder"]["context_length"])
+    cleaned = {s: clean_text(s) for s in dict.fromkeys(sentences)}
+    found = cache.lookup(tower, cleaned.values())
+    todo = []
+    for sentence, key in cleaned.items():
+        hit = found.get(key)
+        if hit is None:
+            todo.append(sentence)
+            continue
+        warn_if_cut(sentence, hit[0], context)
+        into[sentence] = hit[1]
+        use.from_cache += 1
+    if not todo:
+        return
+    started, before = time.perf_counter(), use.tower_s
+    encoder = TextEncoder(folder, manifest, threads())
+    with _progress(len(todo) if len(todo) > TEXT_BATCH else 0) as bar:
+        for first in range(0, len(todo), TEXT_BATCH):
+            batch = todo[first : first + TEXT_BATCH]
+            vectors, lengths = encoder.encode(batch)
+            into.update(zip(batch, vectors))
+            cache.store(tower, [(cleaned[s], n, v) for s, n, v in zip(batch, lengths, vectors)])
+            use.embedded += len(batch)
+            use.tower_s = before + time.perf_counter() - started
+            bar.update(len(batch))
+
+
+def _progress(total: int):
+    """A bar with an ETA on a terminal (tqdm leaves itself out where stderr is no TTY); none for one batch."""
+    from tqdm import tqdm
+
+    return tqdm(
+        total=total, desc="cookstate: text tower", unit=" sentences", disable=None if total else True, file=sys.stderr
+    )

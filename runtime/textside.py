@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import sys
 import threading
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -20,18 +19,9 @@ from .files import check_text
 from .limits import DEFAULT_THREADS
 from .manifest import RANDOM_WEIGHTS_WARNING, read_manifest, verify_files
 from .prompts import PromptPair, prompt_label, split_name
-from .sentencecache import SentenceCache
+from .sentencecache import SentenceCache, TowerUse
 
 _warned_random: set[str] = set()
-
-
-def _progress(total: int):
-    """A bar with an ETA on a terminal (tqdm leaves itself out where stderr is no TTY); none for one batch."""
-    from tqdm import tqdm
-
-    return tqdm(
-        total=total, desc="cookstate: text tower", unit=" sentences", disable=None if total else True, file=sys.stderr
-    )
 
 
 def degree_of_change(cos_pos: np.ndarray, cos_neg: np.ndarray, logit_scale: float) -> np.ndarray:
@@ -76,10 +66,7 @@ class TextSide:
         self._threads = threads  # the text tower runs with the image encoder's count, read when it is built
         self._rows = self._load_prompt_sets()
         self._sentences: dict[str, np.ndarray] = {}
-        self.sentences_embedded = 0  # by the text tower in this process, and the seconds it took
-        self.text_tower_s = 0.0
-        self._tower_s_before = 0.0
-        self.sentences_from_cache = 0  # found in the persistent sentence cache instead
+        self.use = TowerUse()
         self.cache = SentenceCache(dim=int(manifest["embed_dim"]))
         self._matrices: dict[tuple, np.ndarray] = {}
         self._embedding = threading.RLock()
@@ -183,37 +170,23 @@ class TextSide:
         return np.stack([self._sentences[s] for s in sentences])
 
     def _embed_missing(self, missing: list[str]) -> None:
-        from .text import TEXT_BATCH, TextEncoder, tower_key, warn_if_cut
-        from .tokenizer import clean_text  # ftfy and regex: only where a sentence is new to this process
+        from .text import embed_through_cache
 
-        tower = tower_key(self.manifest)
-        if tower is None:  # no usable text tower: TextEncoder says why
-            TextEncoder(self.folder, self.manifest, self._threads())
-            raise CookstateError(f"{self.folder} cannot embed new sentences")  # not reached: it raised
-        context = int(self.manifest["text_encoder"]["context_length"])
-        cleaned = {s: clean_text(s) for s in missing}
-        found = self.cache.lookup(tower, cleaned.values())
-        for sentence in missing:
-            hit = found.get(cleaned[sentence])
-            if hit is not None:
-                warn_if_cut(sentence, hit[0], context)
-                self._sentences[sentence] = hit[1]
-                self.sentences_from_cache += 1
-        todo = [s for s in missing if s not in self._sentences]
-        if not todo:
-            return
-        started = time.perf_counter()
-        encoder = TextEncoder(self.folder, self.manifest, self._threads())
-        with _progress(len(todo) if len(todo) > TEXT_BATCH else 0) as bar:
-            for first in range(0, len(todo), TEXT_BATCH):
-                batch = todo[first : first + TEXT_BATCH]
-                vectors, lengths = encoder.encode(batch)
-                self._sentences.update(zip(batch, vectors))
-                self.cache.store(tower, [(cleaned[s], n, v) for s, n, v in zip(batch, lengths, vectors)])
-                self.sentences_embedded += len(batch)
-                self.text_tower_s = time.perf_counter() - started + self._tower_s_before
-                bar.update(len(batch))
-        self._tower_s_before = self.text_tower_s
+        embed_through_cache(self.folder, self.manifest, self._threads, missing, self.cache, self._sentences, self.use)
+
+    @property
+    def sentences_embedded(self) -> int:
+        """By the text tower in this process (`text_tower_s`: the seconds it took, its loading included)."""
+        return self.use.embedded
+
+    @property
+    def sentences_from_cache(self) -> int:
+        """Found in the persistent sentence cache instead."""
+        return self.use.from_cache
+
+    @property
+    def text_tower_s(self) -> float:
+        return self.use.tower_s
 
     def prompt_matrix(self, prompts: Sequence[str | PromptPair]) -> np.ndarray:
         """(D, 2P) text embeddings, columns pos_0, neg_0, pos_1, ...; raises for an unknown prompt."""
