@@ -257,7 +257,8 @@ def _say_text_tower(text) -> None:
         print(
             f"cookstate: embedded {text.sentences_embedded} new sentences with the text tower in "
             f"{text.text_tower_s:.2f} s ({1000 * text.text_tower_s / text.sentences_embedded:.0f} ms per sentence, "
-            f"its loading included); kept in the sentence cache {text.cache.path}",
+            "its loading included); "
+            + (f"kept in the sentence cache {text.cache.path}" if text.cache.usable else "the sentence cache is off"),
             file=sys.stderr,
         )
     if text.sentences_from_cache:

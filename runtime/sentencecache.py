@@ -70,9 +70,17 @@ class SentenceCache:
         self.path = self.folder / CACHE_FILE
         self.dim = dim  # a stored vector of another length is ignored (and re-embedded), never returned
         self._db: sqlite3.Connection | None = None
+        self._pid = os.getpid()
         self._broken = False
 
+    @property
+    def usable(self) -> bool:
+        """False once the cache was found unusable (and warned about): embeddings are then kept in memory."""
+        return not self._broken
+
     def _connect(self) -> sqlite3.Connection | None:
+        if self._pid != os.getpid():  # a forked child never uses its parent's connection (SQLite forbids it)
+            self._db, self._pid = None, os.getpid()
         if self._db is not None or self._broken:
             return self._db
         try:

@@ -13,7 +13,6 @@ from .errors import CookstateError
 from .files import check_text
 from .manifest import verify_files
 from .sentencecache import SentenceCache, TowerUse
-from .session import make_session
 from .tokenizer import ClipTokenizer, library_versions, vocab_sha256
 
 TEXT_BATCH = 16  # sentences per text-tower call (see __call__)
@@ -36,6 +35,8 @@ class TextEncoder:
             raise CookstateError(f"{folder}: its text encoder expects another tokenizer than cookstate's CLIP BPE")
         verify_files(folder, manifest, [facts["file"]])
         self.tokenizer = ClipTokenizer(context_length=int(facts["context_length"]))
+        from .session import make_session  # onnxruntime: only where a sentence is new to every cache
+
         self._session = make_session(Path(folder) / facts["file"], threads)
         self._input_name = self._session.get_inputs()[0].name
 

@@ -616,7 +616,9 @@ def test_every_writer_creates_its_missing_parent_folders(tmp_path):
     assert json.loads(out.read_text())["threshold"] == pytest.approx(0.2)  # the SMA of 0.0 .. 0.4
 
 
-def test_a_second_embed_into_one_model_folder_is_refused_while_the_first_writes(tiny_folder, copy_folder, tmp_path):
+def test_a_second_embed_into_one_model_folder_is_refused_while_the_first_writes(
+    tiny_folder, copy_folder, tmp_path, fresh_sentence_cache
+):
     import time
 
     folder = copy_folder(tiny_folder)

@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import run_torch_free
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from cookstate.runtime import text as text_module
 from cookstate.runtime.sentencecache import CACHE_FILE, SentenceCache, cache_dir
@@ -168,3 +170,68 @@ def test_the_cache_class_keeps_towers_apart_and_ignores_vectors_of_another_width
     assert cache.lookup("tower-a", ["boiling water"])["boiling water"][1].tolist() == [0, 1, 2, 3]
     assert cache.lookup("tower-b", ["boiling water"]) == {}  # three values where the tower gives four
     assert cache.lookup("tower-c", ["boiling water"]) == {}
+
+
+def test_select_and_rescore_in_new_processes_read_what_an_earlier_one_embedded(
+    tiny_folder, tmp_path, fresh_sentence_cache
+):
+    from conftest import cli, make_video
+
+    video = make_video(tmp_path / "v.avi", seconds=1.0)
+    assert cli("run", tiny_folder, video, "--prompt", "melting:b", "--out", tmp_path / "r").returncode == 0
+    pair = ["--positive", "Butter melting in a hot pan", "--negative", "A cold block of butter"]
+    first = cli("select", tmp_path / "r", *pair, torch_free=True)
+    assert first.returncode == 0 and "embedded 2 new sentences" in first.stderr, first.stderr
+    again = cli("select", tmp_path / "r", *pair, torch_free=True)
+    assert again.returncode == 0 and "embedded" not in again.stderr
+    assert "2 sentences from the sentence cache" in again.stderr and again.stdout == first.stdout
+    rescored = cli("rescore", tmp_path / "r", *pair, "--out", tmp_path / "b", torch_free=True)
+    assert rescored.returncode == 0 and "embedded" not in rescored.stderr, rescored.stderr
+
+
+def test_a_progress_bar_with_an_eta_on_a_terminal_and_none_elsewhere(tiny_folder, fresh_sentence_cache):
+    import os
+    import pty
+
+    code = f"""
+from cookstate.runtime.textside import TextSide
+TextSide.open({str(tiny_folder)!r}, threads=1).embed_sentences([f"A pot on the stove, {{i}}" for i in range(80)])
+"""
+    leader, follower = pty.openpty()
+    process = subprocess.Popen([sys.executable, "-c", code], stderr=follower, stdout=subprocess.DEVNULL)
+    os.close(follower)
+    shown = b""
+    while True:
+        try:
+            chunk = os.read(leader, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not chunk:
+            break
+        shown += chunk
+    assert process.wait(timeout=120) == 0
+    os.close(leader)
+    text = shown.decode("utf-8", "replace")
+    assert "cookstate: text tower" in text and "80/80" in text and "sentences/s" in text, text
+    assert "<" in text  # tqdm's elapsed<remaining: the ETA
+    piped = subprocess.run(
+        [sys.executable, "-c", code.replace("{i}", "{i} again")], capture_output=True, text=True, timeout=120
+    )
+    assert piped.returncode == 0 and "text tower" not in piped.stderr  # a log file gets no bar
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    st.dictionaries(
+        st.text(min_size=1, max_size=80), st.lists(st.floats(-1, 1, width=32), min_size=4, max_size=4), max_size=30
+    )
+)
+def test_any_sentence_text_round_trips_through_the_cache_file(tmp_path, rows):
+    """Quotes, NULs, emoji, lone surrogates aside (check_text refuses those before the cache), any key."""
+    rows = {k: v for k, v in rows.items() if k.encode("utf-8", "surrogatepass").decode("utf-8", "ignore") == k}
+    folder = tmp_path / f"c{abs(hash(tuple(rows)))}"
+    SentenceCache(folder, dim=4).store("tower", [(k, 3, np.array(v, np.float32)) for k, v in rows.items()])
+    found = SentenceCache(folder, dim=4).lookup("tower", [*rows, "never stored"])
+    assert set(found) == set(rows)
+    for key, vector in rows.items():
+        assert found[key][0] == 3 and found[key][1].tolist() == np.array(vector, np.float32).tolist()
