@@ -134,6 +134,7 @@ def _tower_rate(model_folder: Path, threads: int, sentences: int = 96) -> float:
 def sentence_goals(model_folder: Path, runs: list[Path], folder: Path, pairs: int, big_pairs: int) -> dict:
     """Part 3 (see the module's docstring): the issue's goals for new sentences, each in a new process."""
     tag = f"{os.getpid()}-{time.time_ns()}"  # never seen by any cache
+    load_before = os.getloadavg()[0]
     refs = [str(run) for run in runs]
     python_only = _median_wall([sys.executable, "-c", "pass"])
     small = _candidates_file(folder / "lab-small.toml", pairs, f"s{tag}")
@@ -150,6 +151,8 @@ def sentence_goals(model_folder: Path, runs: list[Path], folder: Path, pairs: in
     big = _candidates_file(folder / "lab-big.toml", big_pairs, f"b{tag}")
     big_wall, big_rss, _ = _select([*refs, "--prompts", str(big), "--top", "10"], folder / "big-cache")
     return {
+        # other processes' load on this machine's cores, before and after: what the wall times shared
+        "load_average_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
         "references": len(runs),
         "samples_per_reference": FIVE_MINUTES,
         "python_startup_s": round(python_only, 3),
@@ -271,6 +274,7 @@ def sentences_markdown(new: dict) -> list[str]:
         f"({new['big_cold_s']} s) | ≤ 1 GB |",
         f"| text tower alone, sentences/s at 1 / 2 threads | {rates['1']} / {rates['2']} | |",
         f"| Python's own start-up, in each wall time above | {new['python_startup_s']} s | |",
+        f"| machine load (1-min average) before / after | {' / '.join(map(str, new.get('load_average_1min', [])))} | |",
     ]
 
 

@@ -97,7 +97,7 @@ def plot_series(
             sentence = meta.get("prompts", {}).get(prompt, {}).get("positive", "")
             shown_text = sentence if len(sentence) <= 40 else sentence[:39] + "…"
             name = _shown(prompt, meta)  # an ad-hoc prompt's name is its sentence already
-            sentence_shown = f" “{shown_text}”" if name == prompt else ""
+            sentence_shown = f" “{shown_text}”" if name == prompt and sentence else ""  # none: no empty quotes
             label = f"{'BEST ' if row['best'] else ''}{name}{sentence_shown} slope {row['slope']:+.3e}/s"
             curve = smoothed(s.p_pos, window, discrete)
             axis.plot(s.t, curve, lw=3 if row["best"] else 1.2, label=label, color=colours[number])

@@ -61,7 +61,7 @@ def test_the_top_eight_by_slope_in_distinct_colours_on_the_curves_and_the_frame(
     curves = [label for label in seen["labels"] if label.startswith(("BEST ", "lab:"))]
     expected = list(reversed(prompts))[:8]  # the steepest first
     assert [c.removeprefix("BEST ").split(" ")[0] for c in curves] == expected
-    assert curves[0].startswith("BEST ") and "slope +4.300e-03/s" in curves[0]
+    assert curves[0] == "BEST lab:p43 slope +4.300e-03/s"  # no sentence in run.json: no empty quotes
     assert len({seen["colours"][label] for label in curves}) == 8
     drawing = seen["drawing"]
     assert [s.shown for s in drawing.series] == expected
