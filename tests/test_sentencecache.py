@@ -190,14 +190,18 @@ def test_select_and_rescore_in_new_processes_read_what_an_earlier_one_embedded(
 
 
 def test_a_progress_bar_with_an_eta_on_a_terminal_and_none_elsewhere(tiny_folder, fresh_sentence_cache):
+    import fcntl
     import os
     import pty
+    import struct
+    import termios
 
     code = f"""
 from cookstate.runtime.textside import TextSide
 TextSide.open({str(tiny_folder)!r}, threads=1).embed_sentences([f"A pot on the stove, {{i}}" for i in range(80)])
 """
     leader, follower = pty.openpty()
+    fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 30, 120, 0, 0))  # a terminal's size (tqdm's width)
     process = subprocess.Popen([sys.executable, "-c", code], stderr=follower, stdout=subprocess.DEVNULL)
     os.close(follower)
     shown = b""
