@@ -307,8 +307,6 @@ def _print_ranking(rows: list[dict], semantic, references: list[str], sentences:
 
 
 def cmd_select(args) -> int:
-    from .experiment import rank_prompts
-
     inputs = [Path(str(i)) for i in args.inputs]
     if len(inputs) == 2 and (inputs[0] / "manifest.json").is_file():  # MODEL_DIR VIDEO: score first
         if args.out is None:
@@ -347,6 +345,8 @@ def cmd_select(args) -> int:
         semantic = text.semantic
         sentences = {p.name: p.positive for p in prompts if not isinstance(p, str)}
     else:
+        from .experiment import rank_prompts  # OpenCV and Pillow with it: not for candidates on stored runs
+
         table = _table(inputs[0])
         rows = rank_prompts(table)
         references = [str(inputs[0])]

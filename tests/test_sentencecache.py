@@ -187,6 +187,15 @@ def test_select_and_rescore_in_new_processes_read_what_an_earlier_one_embedded(
     assert "2 sentences from the sentence cache" in again.stderr and again.stdout == first.stdout
     rescored = cli("rescore", tmp_path / "r", *pair, "--out", tmp_path / "b", torch_free=True)
     assert rescored.returncode == 0 and "embedded" not in rescored.stderr, rescored.stderr
+    # warm, the prompt lab needs neither the text tower's runtime nor the frame path's libraries (start-up time)
+    code = f"""
+import sys
+from cookstate.runtime.cli import main
+assert main({["select", str(tmp_path / "r"), *pair]!r}) == 0
+print(sorted(m for m in ("onnxruntime", "cv2", "PIL") if m in sys.modules))
+"""
+    light = run_torch_free(code)
+    assert light.returncode == 0 and light.stdout.strip().endswith("[]"), light.stdout + light.stderr
 
 
 def test_a_progress_bar_with_an_eta_on_a_terminal_and_none_elsewhere(tiny_folder, fresh_sentence_cache):
