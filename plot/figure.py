@@ -60,7 +60,8 @@ def plot_series(
 ) -> Path:
     """The paper's figure. With `region`: the `top` prompts by LA slope on that region, one curve each (their
     SMA), each in its own colour (the frame's too), the steepest drawn boldest and marked best, so a person
-    sees why one sentence wins. The y-axes follow the values drawn; `unit_range` fixes them to 0-1."""
+    sees why one sentence wins, and the frame panel's strip follows their values. `unit_range`: both y-axes
+    from 0 to 1."""
     if top < 1:
         raise CookstateError(f"plot shows the top K prompts with K ≥ 1, got {top}")
     table = read_series(series_path)
@@ -143,9 +144,9 @@ def plot_series(
         ax.set_title(f"{label}: {t:.1f} s", fontsize=9)
         if image is not None:  # the debug view of that sample, as the run's overlay drew it; full size beside
             keys = list(shown) if ranked is not None else None  # the same top K as the curves, in their order
-            drawing = drawing_of_series(
-                table, t, [rec] if rec else [], keys=keys, y_range=UNIT_RANGE if unit_range else None
-            )
+            # candidates: a strip that follows their values; otherwise the view exactly as the run's overlay drew it
+            y_range = None if ranked is not None and not unit_range else UNIT_RANGE
+            drawing = drawing_of_series(table, t, [rec] if rec else [], keys=keys, y_range=y_range)
             view = draw_overlay(image, drawing)
             full = out.with_name(f"{out.stem}-{label}.png")
             if not cv2.imwrite(str(full), view):

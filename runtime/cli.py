@@ -846,7 +846,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--region", metavar="NAME", help="compare the prompts scored on this region, best by LA slope marked"
     )
     p.add_argument("--top", type=COUNT, default=8, metavar="K", help="with --region: the K best by slope (default 8)")
-    p.add_argument("--unit-range", action="store_true", help="y from 0 to 1 (default: the range of the values drawn)")
+    p.add_argument(
+        "--unit-range",
+        action="store_true",
+        help="y from 0 to 1 (default: the curves' range; with --region, the frame's strip too)",
+    )
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_plot, writes=("out", "file"))
 
