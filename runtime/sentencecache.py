@@ -11,8 +11,9 @@ sentences that clean alike have the same ids, so the same embedding).
 SQLite's WAL mode lets two processes share the file: readers never wait, writers take turns (``timeout``).
 Each batch is committed as soon as the text tower returns it, so Ctrl-C or a kill keeps every batch before
 it, and a crash mid-commit leaves the last committed state (SQLite's journal). A cache that cannot be used
-(a read-only or full disk, a corrupt file, a network filesystem without locks) is said once, as a warning,
-and the embeddings are then kept in memory only: the cache speeds the work up, it never stops it.
+(an unwritable folder or a full disk, a file that is no SQLite database) is said once, as a warning, and
+the embeddings are then kept in memory only: the cache speeds the work up, it never stops it. WAL needs its
+processes on one machine: the cache folder belongs on a local disk, not a network filesystem.
 """
 
 from __future__ import annotations
