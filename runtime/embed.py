@@ -13,17 +13,19 @@ from .files import atomic_write_bytes, sha256_file
 from .manifest import read_manifest, verify_files, write_manifest
 from .outfolder import hold_folder
 from .prompts import ROLES, load_prompt_file, manifest_rows
-from .text import TextEncoder
+from .sentencecache import SentenceCache, TowerUse
+from .text import embed_through_cache
 from .tokenizer import library_versions
 
 
-def _merged_set(folder: Path, entry: dict | None, styles: dict, encoder) -> tuple[list[list[str]], np.ndarray]:
+def _merged_set(
+    folder: Path, entry: dict | None, styles: dict, vectors: dict[str, np.ndarray]
+) -> tuple[list[list[str]], np.ndarray]:
     """The rows and embeddings of a set after embedding `styles` into it: the styles the file defines are
     embedded (replacing theirs, where they were); the set's other styles stay, with the embeddings they
     have (a file that defines vaporization.b only must not drop vaporization.a, c and d)."""
     new_rows = manifest_rows(styles)
-    vectors = encoder([text for _, _, text in new_rows])
-    rows = {(style, role): (text, vector) for (style, role, text), vector in zip(new_rows, vectors)}
+    rows = {(style, role): (text, vectors[text]) for style, role, text in new_rows}
     order = [style for style, _, _ in new_rows]
     if entry is not None:
         old = np.load(folder / entry["file"], allow_pickle=False)  # verified against the manifest above
@@ -48,11 +50,16 @@ def _embed_prompt_file(folder: Path, prompts_file: str | Path, threads: int | st
     manifest = read_manifest(folder)  # read again under the lock: another embed may have changed it
     verify_files(folder, manifest)
     sets = load_prompt_file(prompts_file)
-    encoder = TextEncoder(folder, manifest, threads)
+    # every sentence of the file through the sentence cache: one tower load for those not in it
+    texts = [text for styles in sets.values() for _, _, text in manifest_rows(styles)]
+    vectors: dict[str, np.ndarray] = {}
+    embed_through_cache(
+        folder, manifest, lambda: threads, texts, SentenceCache(dim=int(manifest["embed_dim"])), vectors, TowerUse()
+    )
     (folder / "prompts").mkdir(exist_ok=True)
     written, superseded = [], []
     for change, styles in sets.items():
-        rows, embeddings = _merged_set(folder, manifest["prompt_sets"].get(change), styles, encoder)
+        rows, embeddings = _merged_set(folder, manifest["prompt_sets"].get(change), styles, vectors)
         buffer = io.BytesIO()
         np.save(buffer, embeddings)
         data = buffer.getvalue()

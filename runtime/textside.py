@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import sys
 import threading
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -16,9 +15,11 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .errors import CookstateError
+from .files import check_text
 from .limits import DEFAULT_THREADS
 from .manifest import RANDOM_WEIGHTS_WARNING, read_manifest, verify_files
 from .prompts import PromptPair, prompt_label, split_name, unique_prompts
+from .sentencecache import SentenceCache, TowerUse
 
 _warned_random: set[str] = set()
 
@@ -65,8 +66,8 @@ class TextSide:
         self._threads = threads  # the text tower runs with the image encoder's count, read when it is built
         self._rows = self._load_prompt_sets()
         self._sentences: dict[str, np.ndarray] = {}
-        self.sentences_embedded = 0  # by the text tower in this process, and the seconds it took
-        self.text_tower_s = 0.0
+        self.use = TowerUse()
+        self.cache = SentenceCache(dim=int(manifest["embed_dim"]))
         self._matrices: dict[tuple, np.ndarray] = {}
         self._embedding = threading.RLock()
         if not self.semantic and str(folder) not in _warned_random:  # once per folder and process
@@ -153,22 +154,39 @@ class TextSide:
             return self._embed_sentences(sentences)
 
     def _embed_sentences(self, sentences: Sequence[str]) -> np.ndarray:
-        """L2-normalised text embeddings (N, D), cached by sentence.
+        """L2-normalised text embeddings (N, D): from this process's memory, else the sentence cache shared by
+        every process of this user (sentencecache.py), else the text tower, whose batches go into that cache
+        as each is done, so an interrupted encode keeps every batch before it.
 
         The text tower is loaded for the sentences not yet cached and dropped when they are embedded:
         held, it would more than double the RSS of a process that scores frames for hours. A new sentence
         later (e.g. sent to the ROS node) loads it again: 0.3 s (tiny) to 2 s (ViT-B-32) measured here.
         """
         missing = [s for s in dict.fromkeys(sentences) if s not in self._sentences]
+        for sentence in missing:  # here, not only in the tower: a cached sentence is checked alike
+            check_text(sentence, "a prompt sentence")
         if missing:
-            from .text import TextEncoder
-
-            started = time.perf_counter()
-            encoder = TextEncoder(self.folder, self.manifest, self._threads())
-            self._sentences.update(zip(missing, encoder(missing)))
-            self.text_tower_s += time.perf_counter() - started  # loading the tower included
-            self.sentences_embedded += len(missing)
+            self._embed_missing(missing)
         return np.stack([self._sentences[s] for s in sentences])
+
+    def _embed_missing(self, missing: list[str]) -> None:
+        from .text import embed_through_cache
+
+        embed_through_cache(self.folder, self.manifest, self._threads, missing, self.cache, self._sentences, self.use)
+
+    @property
+    def sentences_embedded(self) -> int:
+        """By the text tower in this process (`text_tower_s`: the seconds it took, its loading included)."""
+        return self.use.embedded
+
+    @property
+    def sentences_from_cache(self) -> int:
+        """Found in the persistent sentence cache instead."""
+        return self.use.from_cache
+
+    @property
+    def text_tower_s(self) -> float:
+        return self.use.tower_s
 
     def prompt_matrix(self, prompts: Sequence[str | PromptPair]) -> np.ndarray:
         """(D, 2P) text embeddings, columns pos_0, neg_0, pos_1, ...; raises for an unknown prompt."""

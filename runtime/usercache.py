@@ -1,7 +1,9 @@
-"""The user's cache folder, for what cookstate measures once and reuses (int8 verdicts per model and CPU).
+"""The user's cache folder, for what cookstate computes once and reuses: sentence embeddings per text tower
+(sentencecache.py) and int8 verdicts per model and CPU (imageencoder.py).
 
-$COOKSTATE_CACHE_DIR where set, else $XDG_CACHE_HOME/cookstate, else ~/.cache/cookstate: not the model
-folder, which may be read-only on a robot. Deleting the folder is always safe: what is in it is measured again.
+$COOKSTATE_CACHE_DIR where set, else $XDG_CACHE_HOME/cookstate (an absolute XDG_CACHE_HOME only, as the XDG
+spec says), else ~/.cache/cookstate: not the model folder, which may be read-only on a robot. Deleting the
+folder is always safe: what was in it is computed again.
 """
 
 from __future__ import annotations
@@ -9,10 +11,13 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+ENV_DIR = "COOKSTATE_CACHE_DIR"
+
 
 def cache_dir() -> Path:
-    explicit = os.environ.get("COOKSTATE_CACHE_DIR")
-    if explicit:
-        return Path(explicit)
+    moved = os.environ.get(ENV_DIR)
+    if moved:
+        return Path(moved).expanduser()
     xdg = os.environ.get("XDG_CACHE_HOME")
-    return (Path(xdg) if xdg else Path.home() / ".cache") / "cookstate"
+    base = Path(xdg).expanduser() if xdg and Path(xdg).is_absolute() else Path.home() / ".cache"
+    return base / "cookstate"

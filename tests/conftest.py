@@ -7,19 +7,13 @@ a tiny config); they prove machinery and numerics, never recognition.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-
-# The user cache folder (int8 verdicts per model and CPU) of this test session, for every process it starts:
-# never the home folder's, and empty at the start, so each session checks int8 on its own CPU again.
-os.environ["COOKSTATE_CACHE_DIR"] = tempfile.mkdtemp(prefix="cookstate-test-cache-")
 
 TINY_CONFIG = {
     "embed_dim": 64,
@@ -51,6 +45,25 @@ def cli(*args: str, torch_free: bool = False, timeout: int = 600) -> subprocess.
     if torch_free:
         return run_torch_free(code, timeout=timeout)
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def private_sentence_cache(tmp_path_factory):
+    """The persistent sentence cache (runtime/sentencecache.py) in a folder of this session, for every test and
+    every process a test starts: no test reads or writes the user's ~/.cache."""
+    folder = tmp_path_factory.mktemp("sentence-cache")
+    patch = pytest.MonkeyPatch()
+    patch.setenv("COOKSTATE_CACHE_DIR", str(folder))
+    yield folder
+    patch.undo()
+
+
+@pytest.fixture
+def fresh_sentence_cache(tmp_path, monkeypatch) -> Path:
+    """An empty sentence cache for one test (that counts what the text tower embeds)."""
+    folder = tmp_path / "sentence-cache"
+    monkeypatch.setenv("COOKSTATE_CACHE_DIR", str(folder))
+    return folder
 
 
 @pytest.fixture(scope="session")
