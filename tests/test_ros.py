@@ -664,7 +664,9 @@ def test_a_node_slower_than_its_pace_warns_in_its_log_stats_and_diagnostics(ros,
     assert warnings, output
     logged_at = float(warnings[0].split("[", 2)[2].split("]")[0])  # rospy: [WARN] [epoch seconds]: ...
     assert logged_at - wall_began < 15.0, warnings[0]
-    assert f"the SMA of 10 samples spans {10 / float(values['scored_hz']):.2g}" in status["message"]
+    spans = re.search(r"the SMA of 10 samples spans ([0-9.e+-]+) s", status["message"])
+    # the message's rate is the unrounded one, the key-value's is rounded to 3 digits
+    assert spans and float(spans[1]) == pytest.approx(10 / float(values["scored_hz"]), rel=2e-2), status["message"]
     assert "the SMA of 10 samples spans" in warnings[0] and "not 0.01 s" in warnings[0], warnings[0]
     assert len(warnings) <= 1 + (time.monotonic() - began) / 10  # throttled: once per 10 s at most
 
