@@ -15,7 +15,7 @@ def test_random_weights_say_so_everywhere(tiny_config, tmp_path, photos):
     assert result.returncode == 0, result.stderr
     assert "random weights" in result.stderr
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["semantic"] is False and manifest["weights"] == {"source": "random"}
+    assert manifest["semantic"] is False and manifest["weights"] == {"source": "random", "seed": 0}  # --seed, default 0
     assert "random weights" in manifest["warning"]
     assert manifest["text_encoder"] is None and not (out / "text_encoder.onnx").exists()
     scored = cli("score", out, photos[0], "--prompt", "vaporization:b", "--json")
