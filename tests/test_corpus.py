@@ -300,8 +300,7 @@ def test_ctrl_c_stops_every_worker_and_leaves_no_run_the_cache_takes_for_complet
         time.sleep(0.2)
     workers = _children(driver.pid)
     assert workers, "the driver started no worker processes"
-    time.sleep(0.5)
-    driver.send_signal(signal.SIGINT)
+    driver.send_signal(signal.SIGINT)  # at once: a tiny model encodes a 60-s bag in well under a second
     stopped = time.monotonic()
     stdout, stderr = driver.communicate(timeout=60)
     took = time.monotonic() - stopped
@@ -319,10 +318,12 @@ def test_ctrl_c_stops_every_worker_and_leaves_no_run_the_cache_takes_for_complet
     assert "interrupted" in statuses.values()
     record = json.loads((out / "corpus.json").read_text())
     assert [r["name"] for r in record["recordings"]] == ["long0", "long1", "long2", "long3"]
-    for entry in record["recordings"][:2]:  # cut mid-recording: what its run.json holds, one attempt
+    started = [entry for entry in record["recordings"] if (out / entry["name"] / "run.json").exists()]
+    assert started[:2] == record["recordings"][:2]  # the two that were running at the signal
+    for entry in started:  # cut mid-recording (or done before the signal): what its run.json holds, one attempt
         meta = json.loads((out / entry["name"] / "run.json").read_text())
         assert entry["attempts"] == 1 and entry["samples"] == meta["samples"] > 0, entry
-    for entry in record["recordings"][2:]:  # never started: not "encoded"
+    for entry in record["recordings"][len(started) :]:  # never started: not "encoded"
         assert (entry["status"], entry["verdict"], entry["attempts"]) == ("interrupted", "not started", 0), entry
     again = _encode(tiny_folder, [long_bags], out, "--workers", "2")
     assert again.returncode == 0, again.stderr

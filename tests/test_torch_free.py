@@ -56,21 +56,36 @@ def test_export_without_torch_says_how_to_install(tmp_path):
 
 def test_runtime_sources_import_only_the_allowed_libraries():
     """Every import statement in runtime/, also those inside functions: numpy, onnxruntime, cv2, PIL,
-    regex and ftfy (the tokenizer), the standard library, the runtime itself and its prompt data. The CLI
-    alone may reach the exporter and the plots, lazily, for the commands that need those extras."""
+    regex and ftfy (the tokenizer), tqdm (progress bars), the standard library, the runtime itself and its prompt data. The CLI
+    alone may reach the exporter, the plots and the lab's page, lazily, for the commands that need those extras."""
     import ast
     import sys
     from pathlib import Path
 
     import cookstate.runtime
 
-    allowed = {"numpy", "onnxruntime", "cv2", "PIL", "tomli", "regex", "ftfy"} | set(sys.stdlib_module_names)
-    cli_extras = {"cookstate.export.exporter", "cookstate.export.demo", "cookstate.plot"}
+    # tqdm: the progress bars of text encoding and `encode` (a small dependency of the runtime)
+    allowed = {"numpy", "onnxruntime", "cv2", "PIL", "tomli", "regex", "ftfy", "tqdm"} | set(sys.stdlib_module_names)
+    cli_extras = {
+        "cookstate.export.exporter",
+        "cookstate.export.demo",
+        "cookstate.plot",
+        "cookstate.lab.server",  # the `lab` extra (Starlette, uvicorn)
+        "cookstate.lab.session",
+    }
     # the `ros` extra and ROS 1 itself, and the `cluster` extra (Ray), each in the one module that adapts it,
     # imported lazily
     ros_extras = {
         "bags.py": {"rosbags"},
-        "rosnode.py": {"rospy", "sensor_msgs", "std_msgs", "std_srvs"},
+        "rosnode.py": {
+            "rospy",
+            "rosgraph",
+            "sensor_msgs",
+            "std_msgs",
+            "std_srvs",
+            "diagnostic_updater",
+            "diagnostic_msgs",
+        },
         "raycluster.py": {"ray"},
     }
     folder = Path(cookstate.runtime.__file__).parent

@@ -375,8 +375,8 @@ def test_a_live_stream_that_stops_is_an_error_with_the_csv_kept(tiny_folder, vid
     assert code == 1 and "stopped delivering frames" in capsys.readouterr().err
     t = next(iter(read_series(tmp_path / "s" / "series.csv").series.values())).t
     # at most one sample per 10 Hz tick of the time the clip took to arrive (more than 4 s on a busy machine),
-    # and most of the clip's 40 ticks scored
-    assert 30 <= len(t) <= int(t[-1] * 10) + 1
+    # and most of the clip's 40 ticks scored; a frame up to 0.3 of a tick before a tick is on it (CameraTicks)
+    assert 30 <= len(t) <= int((t[-1] + 0.03) * 10) + 1
 
 
 def test_select_scores_a_video_directly(tiny_folder, videos, tmp_path, ref_run):
