@@ -23,6 +23,7 @@ Random weights: speed only.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import statistics
@@ -67,8 +68,12 @@ def _five_minute_run(source_run: Path, folder: Path, name: str = "five", shift: 
     array = np.ascontiguousarray(np.roll(np.tile(real.array, (repeats, 1, 1))[:FIVE_MINUTES], shift, axis=0))
     scratch = folder / f"tiled-{name}"
     scratch.mkdir(parents=True)
-    array.astype("<f4").tofile(scratch / EMBEDDINGS)
-    tiled = Embeddings(scratch, array, np.round(np.arange(FIVE_MINUTES) / 10.0, 6), real.regions, real.meta)
+    data = array.astype("<f4").tobytes()
+    (scratch / EMBEDDINGS).write_bytes(data)
+    # run.json records the embeddings file as written (length and sha256, checked where it is read): this one's
+    written = {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+    meta = {**real.meta, "samples": FIVE_MINUTES, "embeddings": {**real.meta["embeddings"], **written}}
+    tiled = Embeddings(scratch, array, np.round(np.arange(FIVE_MINUTES) / 10.0, 6), real.regions, meta)
     text = TextSide.open(real.meta["model_dir"])
     rescore(tiled, text, PROMPTS, folder / name)
     return folder / name
