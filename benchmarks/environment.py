@@ -24,17 +24,6 @@ PACKAGES = (
 )
 
 
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as handle:
-            for line in handle:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def _memory_gb() -> float | None:
     try:
         with open("/proc/meminfo", encoding="utf-8") as handle:
@@ -55,7 +44,7 @@ def machine_info() -> dict:
 
     return {
         "cpu": this_cpu().describe(),  # the model, cores and vector features: beside every figure
-        "cpu_model": _cpu_model(),
+        "cpu_model": this_cpu().model,
         "cores": os.cpu_count(),
         "cores_usable": usable,
         "memory_gb": _memory_gb(),

@@ -34,6 +34,7 @@ from cookstate.runtime.imageencoder import (
     CHECK_IMAGES,
     MIN_INT8_COSINE,
     cosines_to,
+    encode_one_by_one,
     preprocess_check_images,
 )
 from cookstate.runtime.manifest import FORMAT, RANDOM_WEIGHTS_WARNING, write_manifest
@@ -712,10 +713,7 @@ def _int8_encoder(work: Path, images: np.ndarray, preprocessor, model_name: str,
     log("quantising the image tower to int8 (dynamic, signed 7-bit weights per channel, MatMul/Gemm) ...")
     patched = quantize_int8(work / IMAGE_FP32, work / IMAGE_INT8)
     inputs = preprocess_check_images(images, preprocessor)
-    fp32_session = make_session(work / IMAGE_FP32, threads=2)
-    name = fp32_session.get_inputs()[0].name
-    expected = np.concatenate([fp32_session.run(None, {name: inputs[i : i + 1]})[0] for i in range(len(inputs))])
-    del fp32_session
+    expected = encode_one_by_one(make_session(work / IMAGE_FP32, threads=2), inputs)
     cosine = float(np.min(cosines_to(make_session(work / IMAGE_INT8, threads=2), inputs, expected)))
     cpu = this_cpu().describe()
     log(f"  int8 vs fp32 embedding cosine (min over {len(images)} check images, on {cpu}): {cosine:.5f}")

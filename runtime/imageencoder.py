@@ -78,12 +78,18 @@ def preprocess_check_images(images: np.ndarray, preprocess: Preprocessor) -> np.
     return np.concatenate([preprocess(np.ascontiguousarray(image), [region]).copy() for image in images])
 
 
+def encode_one_by_one(session: ort.InferenceSession, inputs: np.ndarray) -> np.ndarray:
+    """Each input encoded in a run of its own, as a frame's crop is: the exporter's fp32 embeddings of the check
+    images and the runtime's int8 check are made the same way."""
+    name = session.get_inputs()[0].name
+    return np.concatenate([session.run(None, {name: inputs[i : i + 1]})[0] for i in range(len(inputs))])
+
+
 def cosines_to(session: ort.InferenceSession, inputs: np.ndarray, expected: np.ndarray) -> np.ndarray:
     """Each input's embedding by `session` against its expected one, one input a run (dynamic int8 takes one
     activation scale a run, so a batch of check images would judge another encoding than a frame's). A
     non-finite embedding counts as -1."""
-    name = session.get_inputs()[0].name
-    got = np.concatenate([session.run(None, {name: inputs[i : i + 1]})[0] for i in range(len(inputs))])
+    got = encode_one_by_one(session, inputs)
     with np.errstate(all="ignore"):
         cosine = np.sum(got * expected, axis=1) / (np.linalg.norm(got, axis=1) * np.linalg.norm(expected, axis=1))
     return np.where(np.isfinite(cosine), cosine, -1.0)
