@@ -28,26 +28,21 @@ import numpy as np
 from cookstate.runtime.cpu import this_cpu
 from cookstate.runtime.errors import CookstateError
 from cookstate.runtime.files import sha256_file
-from cookstate.runtime.imageencoder import (
-    CHECK_EMBEDDINGS,
-    CHECK_FOLDER,
-    CHECK_IMAGES,
-    MIN_INT8_COSINE,
-    cosines_to,
-    encode_one_by_one,
-    preprocess_check_images,
-)
+from cookstate.runtime.imageencoder import CHECK_EMBEDDINGS, CHECK_IMAGES, cosines_to, preprocess_check_images
+from cookstate.runtime.int8check import CHECK_FOLDER, MIN_INT8_COSINE, encode_one_by_one, row_cosines
 from cookstate.runtime.manifest import FORMAT, RANDOM_WEIGHTS_WARNING, write_manifest
 from cookstate.runtime.preprocess import Preprocessor, Region
 from cookstate.runtime.prompts import ROLES, default_prompt_file, load_prompt_file, manifest_rows
 from cookstate.runtime.session import make_session
 from cookstate.runtime.sources import read_image
+from cookstate.runtime.text import TEXT_CHECK_EMBEDDINGS, TEXT_CHECK_TOKENS
 
 OPSET = 17
 PARITY_TOLERANCE = 1e-4  # max |ONNX - torch| of an L2-normalised embedding
 IMAGE_FP32 = "image_encoder.onnx"
 IMAGE_INT8 = "image_encoder.int8.onnx"
 TEXT_FP32 = "text_encoder.onnx"
+TEXT_INT8 = "text_encoder.int8.onnx"
 
 
 def _torch():
@@ -528,9 +523,9 @@ def patch_embedding_as_matmul(model) -> bool:
 
 
 def quantize_int8(fp32_path: Path, int8_path: Path) -> bool:
-    """The int8 encoder by INT8_RECIPE; True where the patch embedding was quantised too."""
+    """The int8 image encoder by INT8_RECIPE; True where the patch embedding was quantised too."""
     import onnx
-    from onnxruntime.quantization import QuantType, quantize_dynamic
+    from onnxruntime.quantization import QuantType
 
     model = onnx.load(str(fp32_path))
     patched = patch_embedding_as_matmul(model)
@@ -539,6 +534,44 @@ def quantize_int8(fp32_path: Path, int8_path: Path) -> bool:
     del model
     # MatMul/Gemm only, signed weights: int8 convolutions and unsigned weights are slower on CPUs here;
     # reduce_range per channel: accurate without VNNI too (INT8_RECIPE)
+    try:
+        _quantize_dynamic(source, int8_path, QuantType.QInt8, reduce_range=True)
+    finally:
+        source.unlink(missing_ok=True)
+    return patched
+
+
+# The text tower's int8 (TEXT_INT8_RECIPE): 8-bit unsigned weights per output channel. onnxruntime multiplies u8
+# by u8 in 16-bit lanes summed into 32 bits on every x86 CPU, so no sum saturates without VNNI either. The
+# image tower's 7-bit signed weights reach only cosine 0.9977 on a text tower (random ViT-B-32, 64 sentences,
+# one a run; 8-bit signed 0.9991 but saturating without VNNI; u8 0.9992), and a text tower runs 12 layers on 77
+# tokens where the image tower runs them on 50 patches. CPU-ms per sentence at 1 thread, same run, AVX-512 VNNI
+# EPYC under load ~3: fp32 94, u8 55, 7-bit s8 28 (benchmarks/lab.py measures the sentences per second).
+TEXT_INT8_RECIPE = "dynamic, QUInt8 8-bit weights per channel, MatMul/Gemm, one sentence a run"
+# The sentences the runtime checks the text tower's int8 with on its own CPU, after the prompt file's first ones:
+# a cut at the context, punctuation and digits, accents, a single word.
+TEXT_CHECK_SENTENCES = (
+    "a photo of water in a steel pot on a gas stove that is slowly coming to a rolling boil with large bubbles "
+    "breaking at the surface and white steam rising from it while the glass lid rattles and the blue flame below "
+    "is turned down to medium, seen from above by the robot's camera in a bright kitchen with tiled walls, a "
+    "wooden spoon resting on the rim and a timer ringing on the counter beside a bowl of raw pasta",
+    "Egg white: 100% set (not runny), 3 min at 180 °C!",
+    "crème brûlée, golden-brown and caramelised",
+    "onions",
+)
+TEXT_CHECK_FROM_PROMPTS = 28  # the prompt file's first sentences: 32 check sentences in all, ~2 s once per CPU
+
+
+def quantize_text_int8(fp32_path: Path, int8_path: Path) -> None:
+    """The int8 text encoder by TEXT_INT8_RECIPE."""
+    from onnxruntime.quantization import QuantType
+
+    _quantize_dynamic(fp32_path, int8_path, QuantType.QUInt8, reduce_range=False)
+
+
+def _quantize_dynamic(source: Path, int8_path: Path, weight_type, reduce_range: bool) -> None:
+    from onnxruntime.quantization import quantize_dynamic
+
     root = logging.getLogger()
     level = root.level
     root.setLevel(logging.ERROR)  # it advises pre-processing on the root logger; measured unnecessary here
@@ -547,14 +580,12 @@ def quantize_int8(fp32_path: Path, int8_path: Path) -> bool:
             str(source),
             str(int8_path),
             op_types_to_quantize=["MatMul", "Gemm"],
-            weight_type=QuantType.QInt8,
+            weight_type=weight_type,
             per_channel=True,
-            reduce_range=True,
+            reduce_range=reduce_range,
         )
     finally:
         root.setLevel(level)
-        source.unlink(missing_ok=True)
-    return patched
 
 
 def reparameterized(model):
@@ -749,6 +780,35 @@ def _int8_encoder(work: Path, images: np.ndarray, preprocessor, model_name: str,
     }
 
 
+def _text_int8_encoder(work: Path, tokens: np.ndarray, log) -> dict:
+    """The text encoder's int8 entry (TEXT_INT8_RECIPE) with the check sentences' tokens and fp32 embeddings the
+    runtime checks it with on its own CPU (text.py); where it is below MIN_INT8_COSINE on this CPU already, no
+    int8 graph is kept and the entry says why."""
+    log("quantising the text tower to int8 (dynamic, unsigned 8-bit weights per channel, MatMul/Gemm) ...")
+    quantize_text_int8(work / TEXT_FP32, work / TEXT_INT8)
+    expected = encode_one_by_one(make_session(work / TEXT_FP32, threads=2), tokens)
+    got = encode_one_by_one(make_session(work / TEXT_INT8, threads=2), tokens)
+    cosine = float(np.min(row_cosines(got, expected)))
+    cpu = this_cpu().describe()
+    log(f"  int8 vs fp32 text embedding cosine (min over {len(tokens)} check sentences, on {cpu}): {cosine:.5f}")
+    if cosine < MIN_INT8_COSINE:
+        (work / TEXT_INT8).unlink()
+        reason = f"int8 reached cosine {cosine:.5f} < {MIN_INT8_COSINE} to fp32 on the check sentences on {cpu}"
+        log(f"cookstate: note: --quantize int8 leaves the text tower in fp32: {reason}")
+        return {"quantized": False, "reason": reason, "min_cosine_vs_fp32": cosine}
+    (work / CHECK_FOLDER).mkdir(exist_ok=True)
+    np.save(work / TEXT_CHECK_TOKENS, tokens.astype(np.int64))
+    np.save(work / TEXT_CHECK_EMBEDDINGS, expected.astype(np.float32))
+    return {
+        "file": TEXT_INT8,
+        "quantized": True,
+        "min_cosine_vs_fp32": cosine,
+        "checked_on_cpu": cpu,
+        "check": {"tokens": TEXT_CHECK_TOKENS, "fp32_embeddings": TEXT_CHECK_EMBEDDINGS, "min_cosine": MIN_INT8_COSINE},
+        "recipe": TEXT_INT8_RECIPE,
+    }
+
+
 def export_model(
     model_name: str,
     out_dir: str | Path,
@@ -863,6 +923,10 @@ def export_model(
             _export_tower(text_tower, tokens[:2], work / TEXT_FP32, "tokens", f"the {model_name} text tower")
             text_facts["max_abs_diff_vs_torch"] = _check_parity("text encoder", work / TEXT_FP32, text_tower, tokens)
             log(f"  ONNX vs torch text embeddings: max abs diff {text_facts['max_abs_diff_vs_torch']:.2e}")
+            if quantize == "int8":
+                checked = list(dict.fromkeys(sentences))[:TEXT_CHECK_FROM_PROMPTS] + list(TEXT_CHECK_SENTENCES)
+                check_tokens = tokenizer(checked).numpy().astype(np.int64)
+                text_facts["int8"] = _text_int8_encoder(work, check_tokens, log)
 
         (work / "prompts").mkdir()
         manifest_sets = {}

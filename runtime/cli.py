@@ -285,8 +285,9 @@ def _text_side(args, runs):
 
 def _say_text_tower(text) -> None:
     if text.sentences_embedded:
+        tower = text.text_encoder
         print(
-            f"cookstate: embedded {text.sentences_embedded} new sentences with the text tower in "
+            f"cookstate: embedded {text.sentences_embedded} new sentences with the {tower.precision} text tower in "
             f"{text.text_tower_s:.2f} s ({1000 * text.text_tower_s / text.sentences_embedded:.0f} ms per sentence, "
             "its loading included); "
             + (f"kept in the sentence cache {text.cache.path}" if text.cache.usable else "the sentence cache is off"),
@@ -317,6 +318,9 @@ def _print_ranking(rows: list[dict], semantic, references: list[str], sentences:
     if semantic is False:
         print("# random weights: slopes prove the machinery, not which prompt recognises the change")
     shown = {r["prompt"]: shown_prompt(r["prompt"], sentences.get(r["prompt"])) for r in rows}
+    if any(r.get("text") == "int8 screen" for r in rows):
+        print("# --text-int8: rows marked [int8 screen] were ranked by the int8 text tower only; the others by fp32")
+    mark = {id(r): "  [int8 screen]" if r.get("text") == "int8 screen" else "" for r in rows}
     width = max([22, *(len(s) for s in shown.values())])
     if len(references) > 1:
         labels = _reference_labels(references)
@@ -326,13 +330,13 @@ def _print_ranking(rows: list[dict], semantic, references: list[str], sentences:
             best = "  <- best" if r["best"] else ""
             print(
                 f"{r['region']:<12} {shown[r['prompt']]:<{width}} {_slope(r['slope']):>11} "
-                f"{_slope(r['mean_slope']):>11}  {labels[r['worst']]}{best}"
+                f"{_slope(r['mean_slope']):>11}  {labels[r['worst']]}{best}{mark[id(r)]}"
             )
     else:
         print(f"{'region':<12} {'prompt':<{width}} {'LA slope /s':>11}")
         for r in rows:
             best = "  <- best" if r["best"] else ""
-            print(f"{r['region']:<12} {shown[r['prompt']]:<{width}} {_slope(r['slope']):>11}{best}")
+            print(f"{r['region']:<12} {shown[r['prompt']]:<{width}} {_slope(r['slope']):>11}{best}{mark[id(r)]}")
     if hidden:
         print(f"# {hidden} more rows not shown (--top)")
 
@@ -380,7 +384,15 @@ def cmd_select(args) -> int:
         runs = [Embeddings.load(path) for path in inputs]
         text = _text_side(args, runs)
         prompts = _candidate_prompts(args, text) or text.prompt_names
-        rows = rank_candidates(runs, text, prompts)
+        if args.text_int8:
+            from .rescore import screen_then_rank
+            from .textside import TextSide
+
+            screen = TextSide.open(text.folder, threads=args.threads, text_precision="int8")
+            rows = screen_then_rank(runs, text, screen, prompts, top=args.top or 10)
+            _say_text_tower(screen)
+        else:
+            rows = rank_candidates(runs, text, prompts)
         references = [str(run.folder) for run in runs]  # the keys of each row's `slopes`
         _say_text_tower(text)
         semantic = text.semantic
@@ -400,7 +412,8 @@ def cmd_select(args) -> int:
         across = ("mean_slope", "slopes", "worst") if len(inputs) > 1 else ()  # one: its slope is the slope
         _print_json(
             [
-                {key: r[key] for key in ("region", "prompt", "slope", *across) if key in r} | {"semantic": semantic}
+                {key: r[key] for key in ("region", "prompt", "slope", *across, "text") if key in r}
+                | {"semantic": semantic}
                 for r in rows
             ]
         )
@@ -815,6 +828,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.add_argument("--top", type=COUNT, metavar="K", help="show the K best rows only (default: every row)")
     candidate_args(p)
+    p.add_argument(
+        "--text-int8",
+        action="store_true",
+        help="screen new candidates with the int8 text tower (export with --quantize int8; fewer CPU-ms a sentence, "
+        "see benchmarks/lab.py), then rank the best again with fp32: per region the top K (--top, default 10) and "
+        "every row that could still reach them are fp32's, the rest say 'int8 screen'. The int8 tower is checked "
+        "on this CPU first; where it is not accurate here, fp32 ranks everything",
+    )
     video_args(p, False)
     _add_model_args(p)
     p.set_defaults(func=cmd_select, writes=("out", "folder"))

@@ -131,6 +131,13 @@ def check_manifest(path: Path, manifest: dict[str, Any]) -> None:
         for name in ("sot_token_id", "eot_token_id", "pad_token_id"):
             if name in text:
                 read(text, f"text_encoder.{name}", check_int, minimum=0)
+        if "int8" in text:  # --quantize int8: the int8 text graph and its check sentences (text.py)
+            entry = read(text, "text_encoder.int8", check_dict)
+            if read(entry, "text_encoder.int8.quantized", check_bool):
+                read(entry, "text_encoder.int8.file", file_name)
+                check = read(entry, "text_encoder.int8.check", check_dict)
+                for name in ("tokens", "fp32_embeddings"):
+                    read(check, f"text_encoder.int8.check.{name}", file_name)
 
     for change, entry in read(manifest, "prompt_sets", check_dict).items():
         where = f"prompt_sets.{change}"

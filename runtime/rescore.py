@@ -21,7 +21,7 @@ import numpy as np
 from .errors import CookstateError
 from .limits import DEFAULT_THREADS
 from .outfolder import claim_output
-from .prompts import PromptPair, load_prompt_file, unique_prompts
+from .prompts import PromptPair, load_prompt_file, prompt_label, unique_prompts
 from .runrecord import PromptSet, RunRecord
 from .series import DEFAULT_WINDOW, check_window, la_slope, sma
 from .seriesfile import SERIES, Series, SeriesTable, SeriesWriter, write_run_meta
@@ -76,6 +76,8 @@ def _rescored(embeddings: Embeddings, text: TextSide, prompts: Sequence[str | Pr
             len(embeddings.t),
             rescored_from=str(embeddings.folder.absolute()),
             rescored=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            # the text graph that embedded sentences given directly (int8 only where it held on this CPU)
+            **({"text_encoder": text.text_encoder.record()} if text.text_encoder is not None else {}),
         )
         .to_meta()
     )
@@ -184,3 +186,44 @@ def rank_candidates(runs: Sequence[Embeddings], text: TextSide, prompts: Sequenc
         row["best"] = row["region"] not in seen
         seen.add(row["region"])
     return rows
+
+
+SCREEN_MARGIN = 2.0  # how many times the largest int8-vs-fp32 slope change seen may hide a row below the line
+
+
+def screen_then_rank(
+    runs: Sequence[Embeddings],
+    exact: TextSide,
+    screen: TextSide,
+    prompts: Sequence[str | PromptPair],
+    top: int = 10,
+) -> list[dict]:
+    """rank_candidates with the int8 text tower as a screen: every candidate is ranked with `screen`'s
+    embeddings, then the best are ranked again with `exact`'s (fp32). int8 text embeddings move a slope by a
+    few percent, enough to swap close candidates (ViT-B-32, random weights: 7-15 %), so the rows a person
+    reads come from fp32: per region, the top `top` by int8 are re-ranked, then every row whose int8 slope
+    could still reach that region's top `top` (within SCREEN_MARGIN times the largest change seen among the
+    re-ranked rows), until none is left. Rows ranked by the screen only follow, each with `"text": "int8
+    screen"`; the others have `"text": "fp32"`."""
+    screened = rank_candidates(runs, screen, prompts)
+    by_label = {prompt_label(p): p for p in unique_prompts(prompts)}
+    regions = list(dict.fromkeys(row["region"] for row in screened))
+    confirmed: list[str] = []
+    exact_rows: list[dict] = []
+    wanted = [row["prompt"] for region in regions for row in [r for r in screened if r["region"] == region][:top]]
+    while wanted:
+        confirmed += [p for p in dict.fromkeys(wanted) if p not in confirmed]
+        exact_rows = rank_candidates(runs, exact, [by_label[p] for p in confirmed])
+        exact_slope = {(r["region"], r["prompt"]): r["slope"] for r in exact_rows}
+        change = max(abs(r["slope"] - exact_slope[(r["region"], r["prompt"])]) for r in screened
+                     if r["prompt"] in confirmed)  # fmt: skip
+        wanted = []
+        for region in regions:
+            mine = [r["slope"] for r in exact_rows if r["region"] == region]
+            line = mine[min(top, len(mine)) - 1]
+            wanted += [r["prompt"] for r in screened if r["region"] == region and r["prompt"] not in confirmed
+                       and r["slope"] + SCREEN_MARGIN * change >= line]  # fmt: skip
+    for row in exact_rows:
+        row["text"] = "fp32"
+    rest = [dict(row, best=False, text="int8 screen") for row in screened if row["prompt"] not in confirmed]
+    return exact_rows + rest

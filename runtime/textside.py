@@ -10,7 +10,7 @@ import sys
 import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
@@ -20,6 +20,9 @@ from .limits import DEFAULT_THREADS
 from .manifest import RANDOM_WEIGHTS_WARNING, read_manifest, verify_files
 from .prompts import PromptPair, prompt_label, split_name, unique_prompts
 from .sentencecache import SentenceCache, TowerUse
+
+if TYPE_CHECKING:
+    from .int8check import EncoderChoice
 
 _warned_random: set[str] = set()
 
@@ -57,8 +60,10 @@ class FrameScores:
 class TextSide:
     """Prompt sets of a verified model folder and the sentences embedded since, cached by text."""
 
-    def __init__(self, folder: Path, manifest: dict, threads: Callable[[], int | str]):
+    def __init__(self, folder: Path, manifest: dict, threads: Callable[[], int | str], text_precision: str = "fp32"):
         self.folder = folder
+        self.text_precision = text_precision  # "int8": the int8 text graph where it holds on this CPU (text.py)
+        self.text_encoder: "EncoderChoice | None" = None  # the text graph that embedded this process's sentences
         self.manifest = manifest
         self.model_id: str = manifest["model_id"]  # every key read here was checked by read_manifest
         self.logit_scale = float(manifest["logit_scale"])
@@ -75,12 +80,13 @@ class TextSide:
             print(f"cookstate: WARNING: {folder}: {RANDOM_WEIGHTS_WARNING}", file=sys.stderr)
 
     @classmethod
-    def open(cls, folder: str | Path, threads: int | str = DEFAULT_THREADS) -> "TextSide":
-        """The text side alone: the manifest and prompt files verified, no image encoder loaded or hashed."""
+    def open(cls, folder: str | Path, threads: int | str = DEFAULT_THREADS, text_precision: str = "fp32") -> "TextSide":
+        """The text side alone: the manifest and prompt files verified, no image encoder loaded or hashed.
+        `text_precision="int8"`: new sentences through the int8 text graph where it holds on this CPU."""
         folder = Path(folder)
         manifest = read_manifest(folder)
         verify_files(folder, manifest, [entry["file"] for entry in manifest["prompt_sets"].values()])
-        return cls(folder, manifest, lambda: threads)
+        return cls(folder, manifest, lambda: threads, text_precision)
 
     def _load_prompt_sets(self) -> dict[str, np.ndarray]:
         dim = self.manifest["embed_dim"]
@@ -172,7 +178,16 @@ class TextSide:
     def _embed_missing(self, missing: list[str]) -> None:
         from .text import embed_through_cache
 
-        embed_through_cache(self.folder, self.manifest, self._threads, missing, self.cache, self._sentences, self.use)
+        self.text_encoder = embed_through_cache(
+            self.folder,
+            self.manifest,
+            self._threads,
+            missing,
+            self.cache,
+            self._sentences,
+            self.use,
+            self.text_precision,
+        )
 
     @property
     def sentences_embedded(self) -> int:

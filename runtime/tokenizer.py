@@ -32,6 +32,7 @@ from .files import sha256_file
 
 DEFAULT_CONTEXT_LENGTH = 77
 _N_MERGES = 49152 - 256 - 2  # merges CLIP uses: lines 1 .. 48894 of the vocabulary file
+VOCAB_SIZE = 2 * 256 + _N_MERGES + 2  # bytes, bytes ending a word, the merges, <start_of_text> and <end_of_text>
 _SOT = "<start_of_text>"
 _EOT = "<end_of_text>"
 _WORD_END = "</w>"
