@@ -50,6 +50,12 @@ def model_folder_problem(folder: Path) -> str | None:
 
         if manifest["image_encoder"]["int8"].get("recipe") != INT8_RECIPE:
             return "its int8 encoder was made by an older recipe"
+        from cookstate.export.exporter import TEXT_INT8_RECIPE
+
+        if (manifest.get("text_encoder") or {}).get("int8", {}).get("recipe", TEXT_INT8_RECIPE) != TEXT_INT8_RECIPE:
+            return "its int8 text encoder was made by an older recipe"
+        if "int8" not in (manifest.get("text_encoder") or {}):
+            return "no int8 text encoder (exported before the text tower had one)"
         changes = {name.split(":")[0] for name in PROMPTS}
         if not changes <= set(manifest.get("prompt_sets", {})):
             return "prompt sets missing"

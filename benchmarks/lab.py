@@ -16,7 +16,9 @@
      new process, every sentence from the cache (goals: <= 20 s cold, <= 2 s warm);
    - one new pair on one 5-minute run, warm (its sentences cached by a first call): median of 3 (<= 0.5 s);
    - M pairs (default 1000) cold, peak RSS of the process (<= 1 GB);
-   - the text tower alone: sentences per second at 1 and 2 threads (96 new sentences, after one batch).
+   - the same N new pairs cold with `--text-int8` (the int8 text tower screens, fp32 ranks the best again);
+   - the text tower alone, fp32 and int8: sentences per second at 1 and 2 threads (96 new sentences, after one
+     batch).
 Random weights: speed only.
 """
 
@@ -122,18 +124,26 @@ def _select(args: list[str], cache: Path) -> tuple[float, int, str]:
     return wall, rss, done.stderr
 
 
-def _tower_rate(model_folder: Path, threads: int, sentences: int = 96) -> float:
-    """Sentences per second through the text tower alone, loaded and warmed by one batch first."""
+def _tower_rate(model_folder: Path, threads: int, precision: str = "fp32", sentences: int = 96) -> dict:
+    """Sentences per second through the text tower alone (wall and CPU), loaded and warmed by one batch first;
+    `precision` "int8" is the int8 graph where it holds on this CPU (the record says which ran)."""
     from cookstate.runtime.manifest import read_manifest
-    from cookstate.runtime.text import TEXT_BATCH, TextEncoder
+    from cookstate.runtime.text import TEXT_BATCH, TextEncoder, choose_text_tower
 
-    encoder = TextEncoder(model_folder, read_manifest(model_folder), threads)
+    manifest = read_manifest(model_folder)
+    choice = choose_text_tower(model_folder, manifest, precision, threads)
+    encoder = TextEncoder(model_folder, manifest, threads, choice)
     encoder.encode([f"warm-up sentence {i}" for i in range(TEXT_BATCH)])
-    batch = [f"A pot at {threads}-thread state {i}" for i in range(sentences)]
-    started = time.perf_counter()
+    batch = [f"A pot at {threads}-thread {precision} state {i}" for i in range(sentences)]
+    started, cpu = time.perf_counter(), time.process_time()
     for first in range(0, sentences, TEXT_BATCH):
         encoder.encode(batch[first : first + TEXT_BATCH])
-    return sentences / (time.perf_counter() - started)
+    wall, cpu = time.perf_counter() - started, time.process_time() - cpu
+    return {
+        "sentences_per_s": round(sentences / wall, 1),
+        "cpu_ms_per_sentence": round(1000 * cpu / sentences, 1),
+        "ran": choice.precision,
+    }
 
 
 def sentence_goals(model_folder: Path, runs: list[Path], folder: Path, pairs: int, big_pairs: int) -> dict:
@@ -153,6 +163,10 @@ def sentence_goals(model_folder: Path, runs: list[Path], folder: Path, pairs: in
     pair = ["--positive", f"Water at a rolling boil {tag}", "--negative", f"Water standing still {tag}"]
     _select([refs[0], *pair], cache)  # embeds the pair's two sentences
     one_pair = statistics.median(_select([refs[0], *pair], cache)[0] for _ in range(3))
+    screened = _candidates_file(folder / "lab-screened.toml", pairs, f"i{tag}")
+    screen_args = [*refs, "--prompts", str(screened), "--top", "10", "--text-int8"]
+    screened_cold, _, said = _select(screen_args, folder / "screen-cache")
+    int8_ran = f"embedded {2 * pairs} new sentences with the int8 text tower" in said
     big = _candidates_file(folder / "lab-big.toml", big_pairs, f"b{tag}")
     big_wall, big_rss, _ = _select([*refs, "--prompts", str(big), "--top", "10"], folder / "big-cache")
     return {
@@ -171,7 +185,10 @@ def sentence_goals(model_folder: Path, runs: list[Path], folder: Path, pairs: in
         "big_pairs": big_pairs,
         "big_cold_s": round(big_wall, 1),
         "big_rss_mb": round(big_rss / 1024, 1),
-        "tower_sentences_per_s": {str(n): round(_tower_rate(model_folder, n), 1) for n in (1, 2)},
+        # select --text-int8: every sentence through the int8 text tower, the best re-ranked with fp32
+        "screened_cold_s": round(screened_cold, 2),
+        "screened_int8_ran": int8_ran,
+        "tower": {p: {str(n): _tower_rate(model_folder, n, p) for n in (1, 2)} for p in ("fp32", "int8")},
     }
 
 
@@ -267,17 +284,30 @@ def lab(model_folder: Path, video: Path, pairs: int = 200, big_pairs: int = 1000
 
 
 def sentences_markdown(new: dict) -> list[str]:
-    rates = new["tower_sentences_per_s"]
+    tower = new["tower"]
+
+    def rates(precision: str) -> str:
+        one, two = tower[precision]["1"], tower[precision]["2"]
+        ran = "" if one["ran"] == precision else f" (ran {one['ran']}: int8 did not hold on this CPU)"
+        return (
+            f"{one['sentences_per_s']} / {two['sentences_per_s']} ({one['cpu_ms_per_sentence']} / "
+            f"{two['cpu_ms_per_sentence']} CPU-ms a sentence){ran}"
+        )
+
     refs = f"{new['references']} stored 5-min runs"
+    screened = "" if new["screened_int8_ran"] else " (the int8 text tower did not hold here: fp32 ranked all)"
     return [
         f"| {new['pairs']} new pairs on {refs}, cold (`select`, a new process, every sentence through the "
         f"text tower) | {new['cold_s']} s ({new['cold_ms_per_sentence']} ms a sentence) | ≤ 20 s |",
+        f"| the same with `--text-int8` (int8 screen, the best ranked again with fp32), cold | "
+        f"{new['screened_cold_s']} s{screened} | ≤ 20 s |",
         f"| the same, warm (a new process, every sentence from the sentence cache) | {new['warm_s']} s | ≤ 2 s |",
         f"| one new pair on one 5-min run, warm (`select --positive --negative`) | {new['one_pair_warm_s']} s "
         "| ≤ 0.5 s |",
         f"| {new['big_pairs']} new pairs on {refs}, cold: peak RSS (wall) | {new['big_rss_mb']} MB "
         f"({new['big_cold_s']} s) | ≤ 1 GB |",
-        f"| text tower alone, sentences/s at 1 / 2 threads | {rates['1']} / {rates['2']} | |",
+        f"| fp32 text tower alone, sentences/s at 1 / 2 threads | {rates('fp32')} | |",
+        f"| int8 text tower alone (one sentence a run), sentences/s at 1 / 2 threads | {rates('int8')} | |",
         f"| Python's own start-up, in each wall time above | {new['python_startup_s']} s | |",
         f"| machine load (1-min average) before / after | {' / '.join(map(str, new.get('load_average_1min', [])))} | |",
     ]

@@ -18,4 +18,5 @@ def test_prompt_lab(benchmark, bench_model, bench_video, bench_settings, bench_r
     assert result["run"]["samples_per_s_embeddings_on"] > 0 and result["run"]["samples_per_s_embeddings_off"] > 0
     new = result["sentences"]  # lab.py checks that cold embedded every sentence and warm found every one cached
     assert new["references"] == 4 and new["pairs"] == pairs and new["big_pairs"] == 5 * pairs
-    assert new["warm_s"] > 0 and new["big_rss_mb"] > 0 and set(new["tower_sentences_per_s"]) == {"1", "2"}
+    assert new["warm_s"] > 0 and new["big_rss_mb"] > 0 and new["screened_cold_s"] > 0
+    assert {p: set(by_threads) for p, by_threads in new["tower"].items()} == {"fp32": {"1", "2"}, "int8": {"1", "2"}}
