@@ -20,4 +20,4 @@ fi
 . .venv/bin/activate
 python -m pip install --quiet --upgrade pip
 python -m pip install --quiet "torch==${TORCH_VERSION:-2.14.1}" "torchvision==${TORCHVISION_VERSION:-0.29.1}"
-python -m pip install --quiet ".[export,plot,dev,ros,cluster,lab]"
+python -m pip install --quiet ".[export,plot,dev,ros,cluster,lab,docs]"

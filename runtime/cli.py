@@ -108,7 +108,7 @@ def _add_model_args(p, prompts: bool = True, image_encoder: bool = True) -> None
         help="onnxruntime threads: a whole number, or auto (default: measures 1 and 2 at start-up; on a live "
         "source or the node, the fewest that keep the pace, judged on the real samples and re-tried beside the stream)"
         if image_encoder
-        else "onnxruntime threads of the text tower, for sentences given directly",
+        else "onnxruntime threads of the text tower, for sentences given directly (default auto)",
     )
     if image_encoder:
         p.add_argument(
@@ -766,7 +766,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("embed", help="add prompt sets to a model folder, torch-free")
     p.add_argument("model_dir")
     p.add_argument("--prompts", required=True, metavar="FILE")
-    p.add_argument("--threads", type=THREADS, default=DEFAULT_THREADS)
+    p.add_argument("--threads", type=THREADS, default=DEFAULT_THREADS, help="text tower threads (default auto)")
     p.set_defaults(func=cmd_embed, writes=("model_dir", "folder"))
 
     def video_args(p, out_required: bool, recognizers: bool = False):
@@ -784,7 +784,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="score a video into DIR/series.csv")
     p.add_argument("model_dir")
     p.add_argument("video")
-    p.add_argument("--window", type=WINDOW, default=DEFAULT_WINDOW)
+    p.add_argument(
+        "--window", type=WINDOW, default=DEFAULT_WINDOW, help=f"SMA window in samples (default {DEFAULT_WINDOW})"
+    )
     p.add_argument("--recognizer", action="append", metavar="FILE", help="also watch for this change")
     p.add_argument(
         "--overlay", metavar="VIDEO", help="also write the sampled frames with boxes, scores and events drawn on them"
@@ -838,13 +840,21 @@ def build_parser() -> argparse.ArgumentParser:
         )
 
     p = sub.add_parser("calibrate", help="threshold = SMA at the annotated time -> recognizer.json")
-    p.add_argument("series", metavar="SERIES_CSV")
+    p.add_argument("series", metavar="RUN_DIR|SERIES_CSV", help="a stored run's folder, or its series.csv")
     p.add_argument("--at", type=FINITE, required=True, metavar="SECONDS", help="annotated change time")
     p.add_argument("--region", required=True)
     p.add_argument("--prompt", help="default: the best by LA slope for that region")
-    p.add_argument("--window", type=WINDOW, default=DEFAULT_WINDOW)
+    p.add_argument(
+        "--window", type=WINDOW, default=DEFAULT_WINDOW, help=f"SMA window in samples (default {DEFAULT_WINDOW})"
+    )
     p.add_argument("--discrete", action="store_true", help="snapshot data: no SMA")
-    p.add_argument("--ignore-first", type=NON_NEGATIVE, default=0.0, metavar="SECONDS")
+    p.add_argument(
+        "--ignore-first",
+        type=NON_NEGATIVE,
+        default=0.0,
+        metavar="SECONDS",
+        help="no detection before this time, stored in the recognizer (default 0)",
+    )
     full_window_arg(p, default=True)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_calibrate, writes=("out", "file"))
@@ -889,7 +899,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--region", action="append", metavar="NAME=x,y,w,h")
     p.add_argument("--rate", type=RATE, help="samples per second (default 10)")
     p.add_argument("--topic", metavar="NAME", help="image topic of the bags (default: each bag's only image topic)")
-    p.add_argument("--window", type=WINDOW, default=DEFAULT_WINDOW)
+    p.add_argument(
+        "--window", type=WINDOW, default=DEFAULT_WINDOW, help=f"SMA window in samples (default {DEFAULT_WINDOW})"
+    )
     p.add_argument("--out", required=True, metavar="CORPUS_DIR")
     p.add_argument("--retries", type=_number_type("a whole number ≥ 0", integer=True, minimum=0), default=2,
                    help="times a recording whose worker died is encoded again (default 2)")  # fmt: skip
@@ -907,7 +919,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_evaluate, writes=("out", "folder"))
 
     p = sub.add_parser("plot", help="the paper's figure: P(positive), SMA, threshold, annotated/detected frames")
-    p.add_argument("series", metavar="SERIES_CSV")
+    p.add_argument("series", metavar="RUN_DIR|SERIES_CSV", help="a stored run's folder, or its series.csv")
     p.add_argument("--recognizer")
     p.add_argument("--annotated", type=FINITE, metavar="SECONDS")
     p.add_argument("--video", help="video to take the frames from (default: the one run.json names)")
@@ -944,16 +956,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prompts", action="append", metavar="FILE.toml", help="candidates to rank (paper.toml's shape)")
     p.add_argument("--out", default="recognizers", metavar="DIR", help="where Save writes (default ./recognizers)")
     p.add_argument("--window", type=WINDOW, help="SMA window (default: the first run's)")
-    p.add_argument("--host", default="127.0.0.1", help="address to listen on; off loopback the URL carries a token")
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to listen on (default 127.0.0.1); off loopback the URL carries a token",
+    )
     p.add_argument("--port", type=_number_type("a port from 0 to 65535", integer=True, minimum=0, maximum=65535),
                    default=8765, help="0: any free port (default 8765)")  # fmt: skip
     p.add_argument("--open", action="store_true", help="open the page in the default browser")
-    p.add_argument("--threads", type=THREADS, default=DEFAULT_THREADS)
+    p.add_argument("--threads", type=THREADS, default=DEFAULT_THREADS, help="text tower threads (default auto)")
     p.set_defaults(func=cmd_lab, writes=("out", "folder"))
 
     p = sub.add_parser("demo", help="export (random weights if none can be had), make a sample, score it")
-    p.add_argument("--out", default="cookstate-demo")
-    p.add_argument("--threads", type=THREADS, default=DEFAULT_THREADS)
+    p.add_argument("--out", default="cookstate-demo", metavar="DIR", help="where it writes (default cookstate-demo)")
+    p.add_argument("--threads", type=THREADS, default=DEFAULT_THREADS, help="onnxruntime threads (default auto)")
     p.set_defaults(func=cmd_demo, writes=("out", "folder"))
     return parser
 
