@@ -223,8 +223,7 @@ def test_readme_is_short_and_its_test_command_is_ci_s():
     assert len(readme.splitlines()) <= 200
     commands = [words for b in blocks(ROOT / "README.md") if b.lang == "bash" for words in shell_commands(b.source)]
     assert ["bash", "test.sh"] in commands, "the README's two commands include `bash test.sh`"
-    ci = [shlex.split(line, comments=True) for line in (ROOT / ".ci" / "run").read_text().splitlines()]
-    assert ["bash", "test.sh"] in ci, ".ci/run runs the README's test command"
+    assert ["bash", "test.sh"] in shell_commands((ROOT / ".ci" / "run").read_text()), ".ci/run runs the README's test"
 
 
 # --- running the examples -------------------------------------------------------------------------------------
