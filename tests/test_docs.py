@@ -229,9 +229,20 @@ def test_readme_is_short_and_its_test_command_is_ci_s():
 # --- running the examples -------------------------------------------------------------------------------------
 
 
+def file_blocks() -> dict[str, Block]:
+    """The files the docs show a reader writing (`<!-- file: NAME -->`), by name: one name, one file."""
+    files: dict[str, Block] = {}
+    for block in all_blocks():
+        if block.file:
+            assert block.file not in files, f"{block.where}: {block.file} is shown at {files[block.file].where} too"
+            files[block.file] = block
+    return files
+
+
 def page_seconds(page: Path) -> float:
-    """Recordings as long as the latest time the page names (annotated times), plus some."""
+    """Recordings as long as the latest time the page, or a file it uses, names (annotated times), plus some."""
     text = page.read_text(encoding="utf-8")
+    text += "".join(b.source for name, b in file_blocks().items() if name in text)
     times = [float(t) for t in re.findall(r"(?:--at|--annotated|annotated\s*=)\s*([0-9]+(?:\.[0-9]+)?)", text)]
     return max(times, default=5.0) + 5.0
 
@@ -294,9 +305,11 @@ def recordings(tmp_path_factory) -> Recordings:
 
 
 def recordings_named(block: Block) -> list[str]:
-    """The recordings a block reads: every name with a recording's suffix that is not an output (--overlay)."""
+    """The recordings a block reads, itself or through a file it names (a plan): every name with a recording's
+    suffix that is not an output (--overlay)."""
     outputs = set(re.findall(r"--overlay\s+(\S+)", block.source))
-    names = [name for name in RECORDING.findall(block.source) if name not in outputs]
+    text = block.source + "".join(b.source for name, b in file_blocks().items() if name in block.source)
+    names = [name for name in RECORDING.findall(text) if name not in outputs]
     if re.search(r"(?<![\w/])bags/", block.source):
         names += ["bags/pot-1.bag", "bags/pot-2.bag"]
     return list(dict.fromkeys(names))
@@ -314,10 +327,9 @@ def test_examples_run(page, tmp_path, tiny_folder, recordings, monkeypatch):
 
     cv2.imwrite(str(work / "pot.png"), draw_pot_frame(8.0, np.random.default_rng(1)))
     page_blocks = blocks(page)
-    for block in page_blocks:
-        if block.file:
-            (work / block.file).parent.mkdir(parents=True, exist_ok=True)
-            (work / block.file).write_text(block.source, encoding="utf-8")
+    for name, block in file_blocks().items():
+        (work / name).parent.mkdir(parents=True, exist_ok=True)
+        (work / name).write_text(block.source, encoding="utf-8")
     seconds = page_seconds(page)
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
     monkeypatch.chdir(work)
