@@ -281,12 +281,11 @@ class Recordings:
         if key not in self.made:
             from bagmaker import EPOCH_NS, write_bag
 
-            compressed = "jpeg" if topic.endswith("/compressed") else None
-            name = topic.removesuffix("/compressed") if compressed else topic
+            compressed = "jpeg" if topic.endswith("/compressed") else None  # as image_transport names it
             frames = [(EPOCH_NS + i * 1_000_000_000 // VIDEO_FPS, f) for i, f in enumerate(self.frames(seconds))]
             path = self.folder / f"bag-{len(self.made)}{suffix}"
             kind = "ros1" if suffix == ".bag" else "mcap-file"
-            self.made[key] = write_bag(path, frames, kind=kind, topic=name, compressed=compressed)
+            self.made[key] = write_bag(path, frames, kind=kind, topic=topic, compressed=compressed)
         return self.made[key]
 
     def place(self, name: str, into: Path, seconds: float, topic: str) -> None:
