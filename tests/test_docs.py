@@ -355,3 +355,32 @@ def test_examples_run(page, tmp_path, tiny_folder, recordings, monkeypatch):
         else:
             # compiled at its own lines of its page, so a traceback points into the page
             exec(compile("\n" * block.line + block.source, str(block.page), "exec"), namespace)
+
+
+def test_the_command_reference_is_the_parser_s_help():
+    """docs/hooks/cli_reference.py renders every subcommand's --help into the reference page: each subcommand
+    appears with the options its parser has (a flag renamed in the code is renamed on the page)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("cli_reference", ROOT / "docs" / "hooks" / "cli_reference.py")
+    hook = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hook)
+    page = (ROOT / "docs" / "reference" / "commands.md").read_text(encoding="utf-8")
+    assert hook.MARKER in page
+    rendered = hook.on_page_markdown(page, None, None, None)
+    assert hook.MARKER not in rendered
+    for name, parser in subparsers().items():
+        section = rendered.split(f"### `cookstate {name}`", 1)[1].split("### `cookstate ", 1)[0]
+        for action in parser._actions:
+            for option in action.option_strings:
+                assert option in section, f"{option} of {name} is missing from the rendered reference"
+    calibrate = rendered.split("### `cookstate calibrate`", 1)[1].split("### `cookstate ", 1)[0]
+    assert "RUN_DIR|SERIES_CSV" in calibrate and "(default 10)" in calibrate
+
+
+def test_readme_links_point_at_files_that_exist():
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    links = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", readme)
+    assert links
+    missing = [link for link in links if "://" not in link and not (ROOT / link).exists()]
+    assert not missing, f"README links to files that do not exist: {missing}"
