@@ -1,5 +1,5 @@
 """The debug view (`run --overlay`, the ROS node's ~debug_image): the frame, and under it the numbers and the
-curves of each series, laid out for any frame size. The README's three pictures are made here, from bags."""
+curves of each series, laid out for any frame size. The docs' three pictures are made here, from bags."""
 
 from __future__ import annotations
 
@@ -121,7 +121,7 @@ def _record_view(model: Model, bag: Path, out: Path, recognizers, regions) -> tu
 def views(random_folder, tmp_path_factory):
     """For each size: the debug view of a recorded bag, as `run --overlay` draws it, with two recognisers — the
     ad-hoc sentence on the pot, calibrated at 20 s (so it fires), and the full frame's vaporization:b with a
-    threshold over its highest SMA (so it does not). Writes the README's pictures (the last frame)."""
+    threshold over its highest SMA (so it does not). Writes the docs' pictures (the last frame)."""
     model = Model(random_folder)
     folder = tmp_path_factory.mktemp("views")
     made = {}
@@ -428,12 +428,13 @@ def test_start_clears_the_curve_and_a_drawing_taken_before_it_keeps_its_own(rand
     assert len(before.series[0].history) == 5 and np.array_equal(draw_overlay(frame, before), drawn)
 
 
-def test_the_readme_shows_the_views_the_suite_draws(views):
-    readme = (REPO / "README.md").read_text()
+def test_the_docs_show_the_views_the_suite_draws(views):
+    page = (REPO / "docs" / "robot.md").read_text()  # On the robot > The debug view; the README shows 640x480
     for width, height in SIZES:
         path = DOCS / f"{width}x{height}.png"
-        assert f"]({path.relative_to(REPO).as_posix()})" in readme
+        assert f"]({path.relative_to(REPO / 'docs').as_posix()})" in page
         assert cv2.imread(str(path)).shape[1] == max(640, width)
+    assert "](docs/debug-view/640x480.png)" in (REPO / "README.md").read_text()
 
 
 def test_an_overlay_under_a_file_is_refused_before_work(tiny_folder, tmp_path):
