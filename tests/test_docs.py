@@ -384,3 +384,17 @@ def test_readme_links_point_at_files_that_exist():
     assert links
     missing = [link for link in links if "://" not in link and not (ROOT / link).exists()]
     assert not missing, f"README links to files that do not exist: {missing}"
+
+
+def test_the_docs_development_extras_are_setup_dev_s():
+    """Where the docs name the development install (the extras with `dev`), it is the one setup-dev.sh runs."""
+    (installed,) = re.findall(r'"\.\[([\w,]+)\]"', (ROOT / "setup-dev.sh").read_text())
+    named = [
+        (page, extras)
+        for page in PAGES
+        for extras in re.findall(r'"\.\[([\w,]+)\]"', page.read_text(encoding="utf-8"))
+        if "dev" in extras.split(",")
+    ]
+    assert named
+    for page, extras in named:
+        assert set(extras.split(",")) == set(installed.split(",")), f"{page.relative_to(ROOT)}: .[{extras}]"
