@@ -167,6 +167,7 @@ def sentence_goals(model_folder: Path, runs: list[Path], folder: Path, pairs: in
     screen_args = [*refs, "--prompts", str(screened), "--top", "10", "--text-int8"]
     screened_cold, _, said = _select(screen_args, folder / "screen-cache")
     int8_ran = f"embedded {2 * pairs} new sentences with the int8 text tower" in said
+    confirmed = int(said.split("--text-int8: ", 1)[1].split()[0]) if "--text-int8: " in said else None
     big = _candidates_file(folder / "lab-big.toml", big_pairs, f"b{tag}")
     big_wall, big_rss, _ = _select([*refs, "--prompts", str(big), "--top", "10"], folder / "big-cache")
     return {
@@ -188,6 +189,7 @@ def sentence_goals(model_folder: Path, runs: list[Path], folder: Path, pairs: in
         # select --text-int8: every sentence through the int8 text tower, the best re-ranked with fp32
         "screened_cold_s": round(screened_cold, 2),
         "screened_int8_ran": int8_ran,
+        "screened_confirmed_pairs": confirmed,  # ranked again with fp32 (the rest could not reach the top 10)
         "tower": {p: {str(n): _tower_rate(model_folder, n, p) for n in (1, 2)} for p in ("fp32", "int8")},
     }
 
@@ -300,7 +302,8 @@ def sentences_markdown(new: dict) -> list[str]:
         f"| {new['pairs']} new pairs on {refs}, cold (`select`, a new process, every sentence through the "
         f"text tower) | {new['cold_s']} s ({new['cold_ms_per_sentence']} ms a sentence) | ≤ 20 s |",
         f"| the same with `--text-int8` (int8 screen, the best ranked again with fp32), cold | "
-        f"{new['screened_cold_s']} s{screened} | ≤ 20 s |",
+        f"{new['screened_cold_s']} s ({new['screened_confirmed_pairs']} pairs ranked again with fp32){screened} | "
+        "≤ 20 s |",
         f"| the same, warm (a new process, every sentence from the sentence cache) | {new['warm_s']} s | ≤ 2 s |",
         f"| one new pair on one 5-min run, warm (`select --positive --negative`) | {new['one_pair_warm_s']} s "
         "| ≤ 0.5 s |",

@@ -391,6 +391,12 @@ def cmd_select(args) -> int:
             screen = TextSide.open(text.folder, threads=args.threads, text_precision="int8")
             rows = screen_then_rank(runs, text, screen, prompts, top=args.top or 10)
             _say_text_tower(screen)
+            confirmed = len({r["prompt"] for r in rows if r["text"] == "fp32"})
+            print(
+                f"cookstate: --text-int8: {confirmed} of {len({r['prompt'] for r in rows})} candidates ranked again "
+                "with the fp32 text tower (the rest could not reach the top rows)",
+                file=sys.stderr,
+            )
         else:
             rows = rank_candidates(runs, text, prompts)
         references = [str(run.folder) for run in runs]  # the keys of each row's `slopes`

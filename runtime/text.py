@@ -124,9 +124,14 @@ class TextEncoder:
         self.choice = choice or choose_text_tower(folder, manifest, "fp32")
         verify_files(folder, manifest, [self.choice.file])
         self.tokenizer = ClipTokenizer(context_length=int(facts["context_length"]))
-        from .session import make_session  # onnxruntime: only where a sentence is new to every cache
+        from .session import UNMEASURED_AUTO_THREADS, check_threads, make_session, usable_cores
 
-        self._session = make_session(Path(folder) / self.choice.file, threads)
+        count = check_threads(threads)  # onnxruntime: only where a sentence is new to every cache
+        count = min(UNMEASURED_AUTO_THREADS, usable_cores()) if isinstance(count, str) else count
+        # int8 runs one sentence at a time, which one thread does well and a second barely speeds up: instead,
+        # `count` sentences run at once, each on one thread (onnxruntime runs them concurrently, GIL released)
+        self._parallel = count if self.choice.precision == "int8" else 1
+        self._session = make_session(Path(folder) / self.choice.file, 1 if self._parallel > 1 else count)
         self._input_name = self._session.get_inputs()[0].name
 
     def __call__(self, sentences: Sequence[str]) -> np.ndarray:
@@ -146,10 +151,18 @@ class TextEncoder:
         # took 3.5 GB, ~2.7 MB a sentence for ViT-B-32) and cost a third of one sentence per call here (34 vs
         # 107 ms a sentence). Dynamic int8 takes one activation scale per run: one sentence a run.
         step = TEXT_BATCH if self.choice.precision == "fp32" else 1
-        chunks = [
-            self._session.run(None, {self._input_name: tokens[start : start + step]})[0]
-            for start in range(0, len(tokens), step)
-        ]
+
+        def run(start: int) -> np.ndarray:
+            return self._session.run(None, {self._input_name: tokens[start : start + step]})[0]
+
+        starts = range(0, len(tokens), step)
+        if self._parallel > 1 and len(starts) > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(self._parallel, thread_name_prefix="cookstate-text") as pool:
+                chunks = list(pool.map(run, starts))
+        else:
+            chunks = [run(start) for start in starts]
         embeddings = np.concatenate(chunks).astype(np.float32) if chunks else np.zeros((0, 0), np.float32)
         return embeddings, lengths
 
