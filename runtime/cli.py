@@ -341,6 +341,30 @@ def _print_ranking(rows: list[dict], semantic, references: list[str], sentences:
         print(f"# {hidden} more rows not shown (--top)")
 
 
+def _video_flags(args) -> list[tuple[str, object]]:
+    """The flags of commands that encode a video, with what was given: none of them applies to a stored run."""
+    return [
+        ("--int8", args.int8),
+        ("--require-int8", args.require_int8),
+        ("--max-pixels", args.max_pixels),
+        ("--live", args.live),
+        ("--topic", args.topic),
+        ("--out", args.out),
+        ("--timeout", args.timeout),
+        ("--overwrite", args.overwrite),
+    ]
+
+
+def _refuse_unused(flags: list[tuple[str, object]], applies_to: str, source: str) -> None:
+    """A flag given where it would do nothing is refused, naming it, rather than silently dropped."""
+    ignored = [flag for flag, given in flags if given]
+    if ignored:
+        raise CookstateError(
+            f"{', '.join(ignored)} appl{'ies' if len(ignored) == 1 else 'y'} to {applies_to}; {source}: "
+            f"drop {', '.join(ignored)}"
+        )
+
+
 def cmd_select(args) -> int:
     inputs = [Path(str(i)) for i in args.inputs]
     if len(inputs) == 2 and (inputs[0] / "manifest.json").is_file():  # MODEL_DIR VIDEO: score first
@@ -348,6 +372,9 @@ def cmd_select(args) -> int:
             raise CookstateError("select MODEL_DIR VIDEO needs --out DIR for the series it records")
         from .run import record_series
 
+        if args.text_int8:
+            raise CookstateError("--text-int8 screens candidates on stored runs; select MODEL_DIR VIDEO scores the "
+                                 "video's prompts as they are: drop --text-int8")  # fmt: skip
         args.model_dir, args.video = inputs
         model = _model(args)
         prompts = _prompts(args, model) or model.prompt_names
@@ -368,16 +395,18 @@ def cmd_select(args) -> int:
         inputs = [Path(args.out)]
         args.prompts = args.prompt = args.positive = None  # scored just now: rank that series as it is
     else:  # stored runs or a series: no frame is encoded, so the image encoder's flags would be ignored
-        ignored = [flag for flag, given in (("--int8", args.int8), ("--require-int8", args.require_int8),
-                   ("--max-pixels", args.max_pixels),
-                   ("--region", args.region), ("--live", args.live), ("--topic", args.topic), ("--out", args.out),
-                   ("--timeout", args.timeout), ("--overwrite", args.overwrite)) if given]  # fmt: skip
-        if ignored:
-            raise CookstateError(
-                f"{', '.join(ignored)} appl{'ies' if len(ignored) == 1 else 'y'} to select MODEL_DIR VIDEO, which "
-                f"encodes a video; {inputs[0]} is a stored run or series: drop {', '.join(ignored)}"
-            )
-    if args.prompts or args.prompt or args.positive or len(inputs) > 1:  # candidates on stored embeddings
+        _refuse_unused(
+            [*_video_flags(args), ("--region", args.region), ("--rate", args.rate != DEFAULT_RATE_HZ)],
+            "select MODEL_DIR VIDEO, which encodes a video",
+            f"{inputs[0]} is a stored run or series",
+        )
+    candidates = bool(args.prompts or args.prompt or args.positive or len(inputs) > 1)
+    if args.text_int8 and not candidates:
+        raise CookstateError(
+            "--text-int8 screens candidate sentences on stored runs (--prompts FILE, --positive/--negative, or "
+            f"several runs); {inputs[0]} is ranked by the series it holds: drop --text-int8"
+        )
+    if candidates:  # candidates on stored embeddings
         from .rescore import rank_candidates
         from .storedrun import Embeddings
 
@@ -486,6 +515,18 @@ def cmd_detect(args) -> int:
         not args.live and not is_bag(source_path) and (source_path.suffix.lower() == ".csv" or source_path.is_dir())
     )
     if source_is_series:
+        from .limits import DEFAULT_THREADS
+
+        _refuse_unused(
+            [
+                *_video_flags(args),
+                ("--model", args.model),
+                ("--rate", args.rate),
+                ("--threads", args.threads != DEFAULT_THREADS),
+            ],  # fmt: skip
+            "detect on a video, a bag or a live source, which it encodes",
+            f"{source_path} is a stored run or series, scored already",
+        )
         table = _table(source_path)
         recognizer.check_model(table.meta.get("model"), f"the model that scored {table.path}")
         if table.meta.get("rate_hz") is not None:  # a series made by hand says no rate
@@ -831,6 +872,10 @@ def build_parser() -> argparse.ArgumentParser:
         "select",
         help="rank prompts by LA slope: RUN_DIR... [--prompts FILE] on stored embeddings, SERIES_CSV, "
         "or MODEL_DIR VIDEO --out DIR",
+        description="Rank prompts by LA slope. --int8, --require-int8, --max-pixels, --region, --rate, --live, "
+        "--topic, --out, --overwrite and --timeout apply to MODEL_DIR VIDEO only (it encodes the video); "
+        "--prompts, --positive/--negative, --model and --text-int8 to stored runs. A flag that does nothing for "
+        "the inputs given is refused.",
     )
     p.add_argument("inputs", nargs="+", metavar="RUN_DIR|SERIES_CSV|MODEL_DIR VIDEO")
     p.add_argument("--json", action="store_true")
@@ -888,7 +933,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("detect", help="first time the SMA reaches the threshold")
     p.add_argument("recognizer")
-    p.add_argument("input", metavar="VIDEO|BAG|SERIES_CSV")
+    p.add_argument("input", metavar="VIDEO|BAG|RUN_DIR|SERIES_CSV")
     p.add_argument("--model", metavar="MODEL_DIR", help="default: the folder the recognizer was calibrated with")
     p.add_argument("--json", action="store_true")
     p.add_argument("--ignore-first", type=NON_NEGATIVE, metavar="SECONDS")
