@@ -2,7 +2,7 @@
 # Creates .venv (if missing) with everything the exporter, the tests and the benchmarks need.
 # torch and torchvision are installed first and pinned: on the machines this project is developed on,
 # pip takes exactly these from local files, where an unpinned resolve may fetch a multi-GB build.
-# Where Debian's ROS 1 packages are installed (see the README), the venv is made by Debian's own python3
+# Where Debian's ROS 1 packages are installed (see docs/getting-started.md), the venv is made by Debian's own python3
 # with --system-site-packages, the only interpreter that sees rospy, so the ROS tests run too.
 set -euo pipefail
 cd "$(dirname "$0")"
