@@ -156,10 +156,11 @@ def tower_row(model: str, encodes: int, photos: list[str]) -> dict:
     return row
 
 
-def markdown(rows: list[dict], when: str) -> str:
+def markdown(rows: list[dict], when: str, cpu: str = "this machine", load: tuple | None = None) -> str:
+    at_load = f", load average {load[0]:.1f} at the end" if load else ""
     lines = [
-        f"Measured {when} on this machine (random weights: speed and memory only), CPU-ms per 2-crop encode "
-        "(median, process CPU time), 1 thread / 2 threads.",
+        f"Measured {when} on {cpu}{at_load} (`python -m benchmarks.towers`; random weights: speed and memory only), "
+        "CPU-ms per 2-crop encode (median, process CPU time), 1 thread / 2 threads.",
         "",
         "| tower | family | ImageNet 0-shot (tag, source) | fp32 CPU-ms 1t / 2t | int8 recipe | int8 CPU-ms 1t / 2t "
         "| cos int8 vs fp32 | size MB fp32 / int8 | peak RSS MiB int8 1t | 10 Hz x 2 regions on 1 core |",
@@ -197,12 +198,14 @@ def main(argv: list[str] | None = None) -> int:
         for model in args.models:
             print(f"{model} ...", file=sys.stderr, flush=True)
             rows.append(tower_row(model, args.encodes, photos))
+    from benchmarks.environment import machine_info
+
     load = os.getloadavg()
+    machine = machine_info()
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(
-        json.dumps({"measured": when, "load_avg_at_end": load, "weights": "random", "rows": rows}, indent=2)
-    )
-    table = markdown(rows, when)
+    record = {"measured": when, "machine": machine, "load_avg_at_end": load, "weights": "random", "rows": rows}
+    args.out.write_text(json.dumps(record, indent=2))
+    table = markdown(rows, when, machine["cpu"], load)
     args.out.with_suffix(".md").write_text(table)
     print(table)
     return 0
