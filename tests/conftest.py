@@ -47,6 +47,25 @@ def cli(*args: str, torch_free: bool = False, timeout: int = 600) -> subprocess.
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout)
 
 
+def cli_in_process(*args: str) -> subprocess.CompletedProcess:
+    """`cookstate ARGS` as main() in this process, its stdout and stderr captured, its exit status returned as
+    a process's would be (argparse's usage errors included). For what a command does and says, where a fresh
+    process adds only its start-up (seconds for `export`, which imports torch). An exception main() lets out
+    fails the test, as its traceback would. Signals, start-up and torch-free processes keep `cli`."""
+    import contextlib
+    import io
+
+    from cookstate.runtime.cli import main
+
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        try:
+            code = main(list(map(str, args)))
+        except SystemExit as exc:  # argparse: --help 0, a usage error 2
+            code = exc.code if isinstance(exc.code, int) else 1
+    return subprocess.CompletedProcess(["cookstate", *map(str, args)], code, stdout.getvalue(), stderr.getvalue())
+
+
 @pytest.fixture(scope="session", autouse=True)
 def private_sentence_cache(tmp_path_factory):
     """The persistent sentence cache (runtime/sentencecache.py) in a folder of this session, for every test and
@@ -141,6 +160,22 @@ def tiny_folder(tmp_path_factory, tiny_config, tiny_checkpoint) -> Path:
     out = tmp_path_factory.mktemp("models") / "tiny"
     result = cli(
         "export", "--model-config", tiny_config, "--checkpoint", tiny_checkpoint, "--out", out, "--quantize", "int8"
+    )
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+@pytest.fixture(scope="session")
+def untrained_tiny_folder(tmp_path_factory, tiny_config) -> Path:
+    """The tiny model with untrained weights (CLIP's initial logit scale), int8 too: its p_pos sit mid-range,
+    not within 1e-5 of 1 as the trained-looking tiny model's do, so comparing scores bit for bit sees every bit
+    of a difference, as ViT-B-32's random weights do, at a fraction of their encode. Exported in this process:
+    the fixtures above prove the command."""
+    folder = tmp_path_factory.mktemp("untrained")
+    checkpoint = _write_checkpoint("cookstate-tiny", folder / "untrained.safetensors", seed=5)
+    out = folder / "model"
+    result = cli_in_process(
+        "export", "--model-config", tiny_config, "--checkpoint", checkpoint, "--out", out, "--quantize", "int8"
     )
     assert result.returncode == 0, result.stderr
     return out

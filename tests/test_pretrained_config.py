@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import _write_checkpoint, cli
+from conftest import _write_checkpoint, cli_in_process
 from PIL import Image
 
 from cookstate.runtime.model import Model
@@ -29,7 +29,7 @@ def test_a_checkpoint_gets_its_tags_preprocessing_and_is_warned_without_it(mobil
     from open_clip.transform import PreprocessCfg, image_transform_v2
 
     common = ("export", "--model", "MobileCLIP2-S0", "--checkpoint", mobileclip2_checkpoint, "--no-text-encoder")
-    plain = cli(*common, "--out", tmp_path / "plain")
+    plain = cli_in_process(*common, "--out", tmp_path / "plain")
     assert plain.returncode == 0, plain.stderr
     assert "WARNING: every pretrained tag open_clip knows for MobileCLIP2-S0" in plain.stderr
     assert "dfndr2b" in plain.stderr and "--pretrained-config TAG" in plain.stderr
@@ -37,7 +37,7 @@ def test_a_checkpoint_gets_its_tags_preprocessing_and_is_warned_without_it(mobil
     assert manifest["preprocess"]["mean"] == pytest.approx(OPENAI_MEAN)  # what the warning is about
     assert manifest["weights"]["preprocessing"].startswith("architecture defaults")
 
-    tagged = cli(*common, "--pretrained-config", "dfndr2b", "--out", tmp_path / "tagged")
+    tagged = cli_in_process(*common, "--pretrained-config", "dfndr2b", "--out", tmp_path / "tagged")
     assert tagged.returncode == 0, tagged.stderr
     assert "every pretrained tag" not in tagged.stderr
     manifest = json.loads((tmp_path / "tagged" / "manifest.json").read_text())
@@ -79,7 +79,7 @@ def test_a_json_pretrained_config_sets_every_mode_and_quick_gelu(tiny_config, tm
     config.write_text(json.dumps(data))
     checkpoint = _write_checkpoint("cookstate-tiny", tmp_path / "tiny.pt", seed=4)
     out = tmp_path / "m"
-    result = cli(
+    result = cli_in_process(
         "export",
         "--model-config",
         tiny_config,
@@ -134,7 +134,7 @@ def test_a_json_pretrained_config_sets_every_mode_and_quick_gelu(tiny_config, tm
     ids=["unknown-tag", "tag-twice", "unknown-model"],
 )
 def test_what_export_cannot_use_is_one_clear_error(tmp_path, args, expected):
-    result = cli("export", *args, "--out", tmp_path / "m")
+    result = cli_in_process("export", *args, "--out", tmp_path / "m")
     assert result.returncode == 2, result.stderr
     for text in expected:
         assert text in result.stderr, result.stderr
@@ -168,7 +168,7 @@ def test_a_bad_pretrained_config_file_is_refused_naming_it(tmp_path, content, ex
 def test_a_pretrained_config_of_another_image_size_is_refused(tiny_config, tmp_path):
     config = tmp_path / "mine.json"
     config.write_text(json.dumps({"size": 224}))
-    result = cli(
+    result = cli_in_process(
         "export",
         "--model-config",
         tiny_config,
@@ -187,7 +187,7 @@ def test_a_pretrained_config_of_another_image_size_is_refused(tiny_config, tmp_p
 
 
 def test_a_checkpoint_of_another_architecture_names_what_to_pass(tiny_checkpoint, tmp_path):
-    result = cli("export", "--model", "ViT-B-16", "--checkpoint", tiny_checkpoint, "--out", tmp_path / "m")
+    result = cli_in_process("export", "--model", "ViT-B-16", "--checkpoint", tiny_checkpoint, "--out", tmp_path / "m")
     assert result.returncode == 2
     assert "does not load into ViT-B-16" in result.stderr and "Pass the --model the checkpoint was trained as" in (
         result.stderr

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import cli, make_video
+from conftest import cli, cli_in_process, make_video
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -333,11 +333,14 @@ def test_rescore_and_select_on_stored_runs_refuse_the_image_encoders_flags(tiny_
 
 
 def test_export_of_random_weights_is_seeded(tiny_config, tmp_path):
+    """In one process, torch's generator goes on between the exports: one that did not seed would give two ids
+    for seed 3 (fresh processes would each start it at torch's fixed default and hide that)."""
+
     def model_id(seed: str | None) -> str:
         out = tmp_path / f"m-{seed}-{len(list(tmp_path.iterdir()))}"
         extra = ["--seed", seed] if seed is not None else []
         ok(
-            cli(
+            cli_in_process(
                 "export",
                 "--model-config",
                 tiny_config,
@@ -353,7 +356,7 @@ def test_export_of_random_weights_is_seeded(tiny_config, tmp_path):
 
     assert model_id("3") == model_id("3") != model_id("4")
     assert model_id(None) == model_id("0")
-    refused = cli("export", "--model-config", tiny_config, "--checkpoint", tmp_path / "no.pt", "--seed", "1",
+    refused = cli_in_process("export", "--model-config", tiny_config, "--checkpoint", tmp_path / "no.pt", "--seed", "1",
                   "--out", tmp_path / "z")  # fmt: skip
     assert refused.returncode == 2 and "--seed applies to random weights" in refused.stderr
 
