@@ -59,14 +59,16 @@ def rescored(run_dir, out, *prompts):
 
 
 @pytest.mark.parametrize("precision", ["fp32", "int8"])
-def test_rescore_gives_a_fresh_runs_series_bit_for_bit(vitb32_folder, videos, tmp_path, precision):
+def test_rescore_gives_a_fresh_runs_series_bit_for_bit(untrained_tiny_folder, videos, tmp_path, precision):
+    """Rescoring is machinery (stored embeddings, the text side): the untrained tiny model's mid-range scores
+    show any difference in their bits; ViT-B-32 itself is proven in test_parity.py."""
     extra = ["--int8"] if precision == "int8" else []
-    fresh = run(vitb32_folder, videos["ref"], tmp_path / "fresh", *extra)
+    fresh = run(untrained_tiny_folder, videos["ref"], tmp_path / "fresh", *extra)
     again = rescored(fresh, tmp_path / "again", *PROMPTS)
     assert (again / "series.csv").read_bytes() == (fresh / "series.csv").read_bytes()
     # another prompt set on the stored run equals a fresh run with that set
     other = ["--prompt", "maillard:b", "--positive", "Boiling water", "--negative", "Still water"]
-    direct = cli("run", vitb32_folder, videos["ref"], *REGIONS, *other, "--out", tmp_path / "direct", *extra)
+    direct = cli("run", untrained_tiny_folder, videos["ref"], *REGIONS, *other, "--out", tmp_path / "direct", *extra)
     assert direct.returncode == 0, direct.stderr
     new = rescored(fresh, tmp_path / "new", *other)
     assert (new / "series.csv").read_bytes() == (tmp_path / "direct" / "series.csv").read_bytes()
