@@ -2,7 +2,7 @@
 
     python -m benchmarks.run                 # full: 200 frames per configuration, 3 cold starts each,
                                              # 30 s per live 10 Hz guest run (benchmarks/guest.py)
-    python -m benchmarks.run --ci            # CI: 30 frames, 1 cold start, 5 s guest runs; fails under 10 fps
+    python -m benchmarks.run --ci            # CI: 20 frames, 1 cold start, 5 s guest runs; fails under 10 fps
                                              # (int8, 2t)
     python -m benchmarks.run --frames 100 --out /tmp/bench.json [-- -k int8]
 
@@ -30,9 +30,11 @@ def main(argv: list[str] | None = None) -> int:
         prog="python -m benchmarks.run", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument(
-        "--ci", action="store_true", help="short form: 30 frames, 1 cold start, 10 breakdown frames, 5 s guest runs"
+        "--ci",
+        action="store_true",
+        help="short form: 20 frames, 1 cold start, 5 breakdown frames, 5 s guest runs, 10 new sentence pairs",
     )
-    parser.add_argument("--frames", type=int, help="timed frames per configuration (default 200; --ci 30)")
+    parser.add_argument("--frames", type=int, help="timed frames per configuration (default 200; --ci 20)")
     parser.add_argument(
         "--cold-runs", type=int, help="fresh processes per cold-start configuration (default 3; --ci 1)"
     )
@@ -46,11 +48,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("pytest_args", nargs=argparse.REMAINDER, help="after --: extra pytest arguments")
     args = parser.parse_args(argv)
 
-    frames = args.frames or (30 if args.ci else 200)
+    # --ci: the gate is a median, of 20 frames after 5 warm-up ones (last CI run, 30 frames: int8 2t median
+    # 62.5 ms against the gate's 100 ms); each fp32 or torch frame costs ~0.25 s, 10 fewer save ~10 s.
+    frames = args.frames or (20 if args.ci else 200)
     cold_runs = args.cold_runs or (1 if args.ci else 3)
-    breakdown = 10 if args.ci else 30
+    breakdown = 5 if args.ci else 30
     guest_seconds = 5 if args.ci else 30  # benchmarks.guest: per configuration and load
-    lab_pairs = 20 if args.ci else 200  # benchmarks.lab: new sentence pairs through the text tower
+    lab_pairs = 10 if args.ci else 200  # benchmarks.lab: new sentence pairs through the text tower (5x for RSS)
     corpus_seconds = 5 if args.ci else 60  # benchmarks.scaleout: seconds of each of its 8 recordings
     raw = args.out.with_suffix(".raw.json")
     args.out.parent.mkdir(parents=True, exist_ok=True)
