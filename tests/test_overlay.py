@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import skimage.data
 from bagmaker import EPOCH_NS, write_bag
-from conftest import _write_checkpoint, cli, make_video
+from conftest import _write_checkpoint, cli, cli_in_process, make_video
 
 from cookstate.runtime import run as run_module
 from cookstate.runtime.model import Model
@@ -42,14 +42,19 @@ RATE_HZ, SECONDS = 10.0, 32.0  # longer than the strip's 30 s: the view has scro
 BUTTER = PromptPair.adhoc("Melted liquid butter", "Unmelted solid butter")
 
 
-def _frames(path):
+def _frames(path) -> tuple[int, np.ndarray, np.ndarray]:
+    """A video's frame count, its first and its last frame, every frame decoded (a 1080p view's 320 frames
+    kept whole would be ~3 GB)."""
     capture = cv2.VideoCapture(str(path))
-    frames = []
+    count, first, last = 0, None, None
     while True:
         ok, image = capture.read()
         if not ok:
-            return frames
-        frames.append(image)
+            capture.release()
+            return count, first, last
+        count += 1
+        first = image if first is None else first
+        last = image
 
 
 def _photo(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -87,7 +92,7 @@ def random_folder(tmp_path_factory, tiny_config):
     folder = tmp_path_factory.mktemp("random")
     checkpoint = _write_checkpoint("cookstate-tiny", folder / "untrained.safetensors", seed=4)
     out = folder / "model"
-    result = cli("export", "--model-config", tiny_config, "--checkpoint", checkpoint, "--out", out)
+    result = cli_in_process("export", "--model-config", tiny_config, "--checkpoint", checkpoint, "--out", out)
     assert result.returncode == 0, result.stderr
     return out
 
@@ -367,11 +372,11 @@ def test_the_strip_follows_the_scores_flat_for_a_still_pot_moving_for_a_changing
 @pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
 def test_the_overlay_video_has_the_canvas_size_and_every_sample(views, size):
     drawn, video, meta = views[size]["drawn"], views[size]["video"], views[size]["meta"]
-    frames = _frames(video)
+    count, _, last = _frames(video)
     canvas = drawn.last[2]
-    assert len(frames) == drawn.count == meta["samples"] == SECONDS * RATE_HZ
-    assert frames[-1].shape == canvas.shape
-    assert np.abs(frames[-1].astype(int) - canvas).mean() < 6  # the drawn canvas, through the codec
+    assert count == drawn.count == meta["samples"] == SECONDS * RATE_HZ
+    assert last.shape == canvas.shape
+    assert np.abs(last.astype(int) - canvas).mean() < 6  # the drawn canvas, through the codec
 
 
 def test_a_small_frame_is_drawn_larger_and_the_video_of_run_overlay_is_the_canvas(random_folder, tmp_path):
@@ -383,13 +388,13 @@ def test_a_small_frame_is_drawn_larger_and_the_video_of_run_overlay_is_the_canva
         "--out", tmp_path / "r",
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
-    frames = _frames(out)
-    assert len(frames) == json.loads((tmp_path / "r" / "run.json").read_text())["samples"] == SECONDS * RATE_HZ
+    count, first, _ = _frames(out)
+    assert count == json.loads((tmp_path / "r" / "run.json").read_text())["samples"] == SECONDS * RATE_HZ
     scale = picture_scale(176, 144)
     assert scale == pytest.approx(480 / 144)
-    assert frames[0].shape[1] == 640 and frames[0].shape[0] > round(144 * scale)  # the panel under the picture
+    assert first.shape[1] == 640 and first.shape[0] > round(144 * scale)  # the panel under the picture
     # the picture: the frame's pixels, grown; under it the solid panel
-    below = frames[0][int(round(144 * scale)) + 4 :, :, :].reshape(-1, 3).astype(int)
+    below = first[int(round(144 * scale)) + 4 :, :, :].reshape(-1, 3).astype(int)
     assert (np.abs(below - PANEL).max(axis=1) < 12).mean() > 0.6
 
 
