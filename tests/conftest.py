@@ -56,13 +56,17 @@ def cli_in_process(*args: str) -> subprocess.CompletedProcess:
     import io
 
     from cookstate.runtime.cli import main
+    from cookstate.runtime.decode import max_pixels, set_max_pixels
 
     stdout, stderr = io.StringIO(), io.StringIO()
+    limit = max_pixels()  # --max-pixels sets it for the process: it must not outlive this command
     with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
         try:
             code = main(list(map(str, args)))
         except SystemExit as exc:  # argparse: --help 0, a usage error 2
             code = exc.code if isinstance(exc.code, int) else 1
+        finally:
+            set_max_pixels(limit)
     return subprocess.CompletedProcess(["cookstate", *map(str, args)], code, stdout.getvalue(), stderr.getvalue())
 
 
@@ -157,8 +161,9 @@ def vitb32_folder(tmp_path_factory, vitb32_checkpoint, photos) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_folder(tmp_path_factory, tiny_config, tiny_checkpoint) -> Path:
+    """The tiny model, int8 too, exported in this process (vitb32_folder proves the command)."""
     out = tmp_path_factory.mktemp("models") / "tiny"
-    result = cli(
+    result = cli_in_process(
         "export", "--model-config", tiny_config, "--checkpoint", tiny_checkpoint, "--out", out, "--quantize", "int8"
     )
     assert result.returncode == 0, result.stderr
@@ -195,18 +200,37 @@ def copy_folder(tmp_path):
 
 
 def make_video(
-    path: Path, seconds: float = 3.0, fps: float = 30.0, size=(320, 240), fourcc: str = "MJPG", seed: int = 0
+    path: Path,
+    seconds: float = 3.0,
+    fps: float = 30.0,
+    size=(320, 240),
+    fourcc: str = "MJPG",
+    seed: int = 0,
+    noise_fields: int | None = None,
 ) -> Path:
-    """A real encoded video (OpenCV writer) whose brightness ramps, so scores change over time."""
+    """A real encoded video (OpenCV writer) whose brightness ramps, so scores change over time.
+
+    `noise_fields`: the sensor noise repeats after that many frames (the brightness still ramps over the whole
+    video, and every frame is as costly to decode). Drawing the noise is most of the cost of making a video,
+    so a long one whose length is the point (a run still busy when a test acts) is made several times faster;
+    its first `noise_fields` frames are those of the video without it."""
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, size)
     assert writer.isOpened()
     rng = np.random.default_rng(seed)
     frames = int(round(seconds * fps))
+    fields: list[np.ndarray] = []
     for index in range(frames):
         level = int(40 + 180 * index / max(1, frames - 1))
         frame = np.full((size[1], size[0], 3), level, np.uint8)
         cv2.circle(frame, (size[0] // 2, size[1] // 2), size[1] // 3, (30, 60, 200 - level // 2), -1)
-        frame = np.clip(frame + rng.normal(0, 4, frame.shape), 0, 255).astype(np.uint8)
+        if noise_fields is None or len(fields) < noise_fields:
+            # whole numbers: uint8(clip(v + n)) == clip(v + floor(n)) for a whole v, in a quarter of the time
+            noise = np.floor(rng.normal(0, 4, frame.shape)).astype(np.int16)
+            if noise_fields is not None:
+                fields.append(noise)
+        else:
+            noise = fields[index % noise_fields]
+        frame = np.clip(frame.astype(np.int16) + noise, 0, 255).astype(np.uint8)
         writer.write(frame)
     writer.release()
     return path

@@ -37,8 +37,10 @@ FLAGS = [*REGIONS, *PROMPTS, "--threads", "1", "--int8"]
 TIMESTAMPS = ("started", "finished")
 
 
-def _bag(path: Path, seconds: float, seed: int) -> Path:
-    video = make_video(path.with_suffix(".avi"), seconds=seconds, fps=10, size=(160, 120), seed=seed)
+def _bag(path: Path, seconds: float, seed: int, noise_fields: int | None = None) -> Path:
+    video = make_video(
+        path.with_suffix(".avi"), seconds=seconds, fps=10, size=(160, 120), seed=seed, noise_fields=noise_fields
+    )
     write_bag(path, video_frames(video))
     video.unlink()
     return path
@@ -58,7 +60,7 @@ def long_bags(tmp_path_factory) -> Path:
     """Four 60-second bags: long enough to be killed or interrupted mid-recording."""
     folder = tmp_path_factory.mktemp("longbags")
     for number in range(4):
-        _bag(folder / f"long{number}.bag", 60.0, seed=10 + number)
+        _bag(folder / f"long{number}.bag", 60.0, seed=10 + number, noise_fields=30)
     return folder
 
 

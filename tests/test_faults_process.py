@@ -28,7 +28,7 @@ def videos(tmp_path_factory):
     folder = tmp_path_factory.mktemp("videos")
     return {
         # long enough that a run is still scoring while a test starts a second process beside it
-        "long": make_video(folder / "long.avi", seconds=300.0, fps=10, size=(160, 120), seed=7),
+        "long": make_video(folder / "long.avi", seconds=300.0, fps=10, size=(160, 120), seed=7, noise_fields=30),
         "short": make_video(folder / "short.avi", seconds=2.0, fps=10, size=(160, 120), seed=8),
     }
 

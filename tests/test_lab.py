@@ -14,7 +14,7 @@ import urllib.parse
 from pathlib import Path
 
 import pytest
-from conftest import _write_checkpoint, cli, make_video
+from conftest import _write_checkpoint, cli, cli_in_process, make_video
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -39,7 +39,7 @@ def tiny_folder(tmp_path_factory, tiny_config):
     as every model here is, so the page must say so."""
     checkpoint = _write_checkpoint("cookstate-tiny", tmp_path_factory.mktemp("ckpt") / "random.safetensors", seed=7)
     out = tmp_path_factory.mktemp("models") / "tiny-random"
-    result = cli("export", "--model-config", tiny_config, "--checkpoint", checkpoint, "--out", out)
+    result = cli_in_process("export", "--model-config", tiny_config, "--checkpoint", checkpoint, "--out", out)
     assert result.returncode == 0, result.stderr
     assert json.loads((out / "manifest.json").read_text())["semantic"] is False
     return out
@@ -53,7 +53,7 @@ def lab_runs(tmp_path_factory, tiny_folder):
     for name, seconds, seed in (("reference", 3.0, 3), ("second", 2.0, 4), ("third", 4.0, 5)):
         video = make_video(folder / f"{name}.avi", seconds=seconds, fps=30, seed=seed)
         out = folder / name
-        result = cli("run", tiny_folder, video, *REGIONS, "--prompt", "vaporization:b", "--out", out)
+        result = cli_in_process("run", tiny_folder, video, *REGIONS, "--prompt", "vaporization:b", "--out", out)
         assert result.returncode == 0, result.stderr
         runs.append(out)
     candidates = folder / "candidates.toml"

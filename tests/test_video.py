@@ -41,7 +41,7 @@ def videos(tmp_path_factory):
         "mp4": make_video(folder / "ref.mp4", seconds=2.0, fps=30, fourcc="mp4v", seed=2),
         "same": make_video(folder / "same.avi", seconds=3.0, fps=30, seed=3),
         "other": make_video(folder / "other.avi", seconds=5.0, fps=25, seed=4),
-        "long": make_video(folder / "long.avi", seconds=60.0, fps=30, seed=5),
+        "long": make_video(folder / "long.avi", seconds=60.0, fps=30, seed=5, noise_fields=30),
     }
 
 
