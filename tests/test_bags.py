@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 from bagmaker import EPOCH_NS, image_message, video_frames, write_bag
-from conftest import cli, make_video
+from conftest import cli_in_process, make_video
 
 from cookstate.runtime.errors import CookstateError
 from cookstate.runtime.rosimage import to_bgr
@@ -49,7 +49,7 @@ def bags(tmp_path_factory, frames) -> dict[str, Path]:
 
 
 def run(model, source, out, *extra):
-    result = cli("run", model, source, *REGIONS, *PROMPTS, "--out", out, *extra)
+    result = cli_in_process("run", model, source, *REGIONS, *PROMPTS, "--out", out, *extra)
     assert result.returncode == 0, result.stderr
     return (out / "series.csv").read_bytes()
 
@@ -137,9 +137,9 @@ def test_compressed_photographs_score_as_the_same_jpeg_files_do(tiny_folder, pho
     bag = write_bag(
         tmp_path / "photos.bag", frames, "ros1", topic="/k4a/rgb/image_rect_color/compressed", compressed="jpeg"
     )
-    result = cli("run", tiny_folder, bag, "--prompt", "melting:b", "--out", tmp_path / "r")
+    result = cli_in_process("run", tiny_folder, bag, "--prompt", "melting:b", "--out", tmp_path / "r")
     assert result.returncode == 0, result.stderr
-    scored = cli("score", tiny_folder, *jpegs, "--prompt", "melting:b", "--json")
+    scored = cli_in_process("score", tiny_folder, *jpegs, "--prompt", "melting:b", "--json")
     expected = [json.loads(line)["p_pos"] for line in scored.stdout.splitlines()]
     series = read_series(tmp_path / "r").get("full", "melting:b")
     assert series.t.tolist() == pytest.approx([k / 10 for k in range(8)])
@@ -186,13 +186,13 @@ def test_a_raw_image_whose_data_is_short_is_refused_naming_the_topic():
 def test_several_image_topics_need_topic_and_an_unknown_topic_lists_them(tiny_folder, frames, tmp_path):
     bag = write_bag(tmp_path / "two.bag", frames[:6], "ros1", extra_topics=[("/head/compressed", "jpeg")])
     for extra, words in (([], "needs --topic"), (["--topic", "/nope"], "no image topic /nope")):
-        result = cli("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / "o", *extra)
+        result = cli_in_process("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / "o", *extra)
         assert result.returncode == 2, result.stderr
         assert words in result.stderr
         assert f"{TOPIC} (sensor_msgs/msg/Image, 6 messages)" in result.stderr
         assert "/head/compressed (sensor_msgs/msg/CompressedImage, 6 messages)" in result.stderr
         assert "Traceback" not in result.stderr and not (tmp_path / "o").exists()
-    result = cli("run", tiny_folder, bag, *PROMPTS, "--topic", "/head/compressed", "--out", tmp_path / "ok")
+    result = cli_in_process("run", tiny_folder, bag, *PROMPTS, "--topic", "/head/compressed", "--out", tmp_path / "ok")
     assert result.returncode == 0, result.stderr
 
 
@@ -202,7 +202,7 @@ def test_several_image_topics_need_topic_and_an_unknown_topic_lists_them(tiny_fo
 )
 def test_an_unsupported_encoding_is_refused_before_work(tiny_folder, frames, tmp_path, options, named):
     bag = write_bag(tmp_path / "odd.bag", frames[:3], "ros1", **options)
-    result = cli("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / "o")
+    result = cli_in_process("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / "o")
     assert result.returncode == 2 and TOPIC in result.stderr and named in result.stderr
     assert "Traceback" not in result.stderr and not (tmp_path / "o").exists()
 
@@ -214,7 +214,7 @@ def test_a_bag_damaged_in_the_middle_keeps_the_frames_read(tiny_folder, bags, tm
     data[start : start + 200] = bytes(200)
     damaged = tmp_path / "damaged.bag"
     damaged.write_bytes(bytes(data))
-    result = cli("run", tiny_folder, damaged, *PROMPTS, "--out", tmp_path / "d")
+    result = cli_in_process("run", tiny_folder, damaged, *PROMPTS, "--out", tmp_path / "d")
     assert result.returncode == 1, result.stderr
     assert "damaged.bag is damaged" in result.stderr and "Traceback" not in result.stderr
     meta = json.loads((tmp_path / "d" / "run.json").read_text())
@@ -230,7 +230,7 @@ def test_undecodable_messages_first_and_mid_bag_are_skipped_counted_and_warned_a
 ):
     """As live frames are: each bad frame leaves its tick to the next frame; the run completes."""
     bag = write_bag(tmp_path / "bad.bag", frames, "ros1", compressed=compressed, garbled={0, 3, 4})
-    result = cli("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / "r")
+    result = cli_in_process("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / "r")
     assert result.returncode == 0, result.stderr
     assert result.stderr.count("cannot be decoded; skipped") == 1 and TOPIC in result.stderr
     meta = json.loads((tmp_path / "r" / "run.json").read_text())
@@ -246,14 +246,14 @@ def test_a_topic_that_turns_to_garbage_ends_the_run_naming_it_and_one_of_garbage
     from cookstate.runtime.sampling import UNDECODABLE_IN_A_ROW
 
     bag = write_bag(tmp_path / "turns.bag", frames, "ros1", compressed="jpeg", garbled=range(30, 90))
-    result = cli("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / "r")
+    result = cli_in_process("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / "r")
     assert result.returncode == 1, result.stderr
     meta = json.loads((tmp_path / "r" / "run.json").read_text())
     assert meta["status"] == "error" and TOPIC in meta["error"]
     assert f"its last {UNDECODABLE_IN_A_ROW} frames in a row could not be decoded" in meta["error"]
     assert meta["samples"] == 10 and meta["undecodable"] == UNDECODABLE_IN_A_ROW
     garbage = write_bag(tmp_path / "garbage.bag", frames, "ros1", compressed="jpeg", garbled=range(90))
-    result = cli("run", tiny_folder, garbage, *PROMPTS, "--out", tmp_path / "g")
+    result = cli_in_process("run", tiny_folder, garbage, *PROMPTS, "--out", tmp_path / "g")
     assert result.returncode == 2 and TOPIC in result.stderr and "cannot be decoded" in result.stderr
     assert not (tmp_path / "g").exists()
 
@@ -265,15 +265,15 @@ def test_a_bag_that_cannot_be_opened_fails_before_work(tiny_folder, bags, tmp_pa
     garbage = tmp_path / "garbage.mcap"
     garbage.write_bytes(b"\x89MCAP0\r\n" + bytes(100))
     for bag in (cut, garbage):
-        result = cli("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / bag.stem)
+        result = cli_in_process("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / bag.stem)
         assert result.returncode == 2 and f"cannot open bag {bag}" in result.stderr
         assert "Traceback" not in result.stderr and not (tmp_path / bag.stem).exists()
-    assert "rosbag reindex" in cli("run", tiny_folder, cut, *PROMPTS, "--out", tmp_path / "x").stderr
+    assert "rosbag reindex" in cli_in_process("run", tiny_folder, cut, *PROMPTS, "--out", tmp_path / "x").stderr
 
 
 def test_zero_stamps_fall_back_to_receive_time_with_one_warning(tiny_folder, frames, tmp_path):
     bag = write_bag(tmp_path / "zero.bag", frames, "ros1", zero_stamps=True)
-    result = cli("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / "z")
+    result = cli_in_process("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / "z")
     assert result.returncode == 0, result.stderr
     assert result.stderr.count("header stamps are zero") == 1
     meta = json.loads((tmp_path / "z" / "run.json").read_text())
@@ -284,7 +284,7 @@ def test_zero_stamps_fall_back_to_receive_time_with_one_warning(tiny_folder, fra
 def test_zero_and_backward_stamps_mid_bag_are_dropped_counted_and_said(tiny_folder, frames, tmp_path):
     odd = {9: 0, 21: frames[5][0]}  # on ticks 0.3 s and 0.7 s: a zero stamp, and one from before the frame kept last
     bag = write_bag(tmp_path / "odd.bag", frames, "ros1", header_stamps=odd)
-    result = cli("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / "o")
+    result = cli_in_process("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / "o")
     assert result.returncode == 0, result.stderr
     assert "dropped messages: 1 with a zero header stamp, 1 stamped before the frame kept last" in result.stderr
     meta = json.loads((tmp_path / "o" / "run.json").read_text())
@@ -295,7 +295,7 @@ def test_zero_and_backward_stamps_mid_bag_are_dropped_counted_and_said(tiny_fold
 
 
 def test_a_topic_given_for_a_video_is_refused(tiny_folder, video, tmp_path):
-    result = cli("run", tiny_folder, video, *PROMPTS, "--topic", TOPIC, "--out", tmp_path / "o")
+    result = cli_in_process("run", tiny_folder, video, *PROMPTS, "--topic", TOPIC, "--out", tmp_path / "o")
     assert result.returncode == 2 and "--topic" in result.stderr and "not a bag" in result.stderr
 
 
@@ -320,13 +320,15 @@ def test_without_the_ros_extra_a_bag_names_the_pip_command(tiny_folder, bags, tm
 
 def test_select_calibrate_detect_on_a_bag_as_on_a_video(tiny_folder, bags, tmp_path):
     compressed = TOPIC + "/compressed"
-    result = cli("select", tiny_folder, bags["ros1-jpeg"], "--topic", compressed, *REGIONS, "--out", tmp_path / "s")
+    result = cli_in_process(
+        "select", tiny_folder, bags["ros1-jpeg"], "--topic", compressed, *REGIONS, "--out", tmp_path / "s"
+    )
     assert result.returncode == 0, result.stderr
     assert "<- best" in result.stdout
     series = read_series(tmp_path / "s")
     prompt = "melting:b"
     recognizer = tmp_path / "r.json"
-    result = cli(
+    result = cli_in_process(
         "calibrate",
         tmp_path / "s" / "series.csv",
         "--at",
@@ -339,9 +341,9 @@ def test_select_calibrate_detect_on_a_bag_as_on_a_video(tiny_folder, bags, tmp_p
         recognizer,
     )
     assert result.returncode == 0, result.stderr
-    offline = cli("detect", recognizer, tmp_path / "s" / "series.csv", "--json")
-    on_bag = cli("detect", recognizer, bags["ros1-jpeg"], "--topic", compressed, "--json")
-    on_ros2 = cli("detect", recognizer, bags["db3-jpeg"], "--json")
+    offline = cli_in_process("detect", recognizer, tmp_path / "s" / "series.csv", "--json")
+    on_bag = cli_in_process("detect", recognizer, bags["ros1-jpeg"], "--topic", compressed, "--json")
+    on_ros2 = cli_in_process("detect", recognizer, bags["db3-jpeg"], "--json")
     assert on_bag.returncode == offline.returncode == on_ros2.returncode, on_bag.stderr
     assert json.loads(on_bag.stdout) == json.loads(offline.stdout) == json.loads(on_ros2.stdout)
     expected = next(
@@ -377,10 +379,10 @@ def test_evaluate_plans_take_bags_with_a_topic_key(tiny_folder, bags, tmp_path):
             """
         )
     )
-    result = cli("evaluate", plan, "--out", tmp_path / "e", "--json")
+    result = cli_in_process("evaluate", plan, "--out", tmp_path / "e", "--json")
     assert result.returncode == 0, result.stderr
     assert result.stderr.count(": encoding: ") == 3
-    again = cli("evaluate", plan, "--out", tmp_path / "e", "--json")
+    again = cli_in_process("evaluate", plan, "--out", tmp_path / "e", "--json")
     assert again.returncode == 0 and "encoding" not in again.stderr  # every bag's series is reused
     assert again.stderr.count(": reused: ") == 3
     assert json.loads(again.stdout) == json.loads(result.stdout)
@@ -445,13 +447,13 @@ def test_a_bag_whose_frame_size_changes_is_scored_on_each_whole_frame(tiny_folde
     images = [rng.integers(0, 255, (h, w, 3), dtype=np.uint8) for h, w in sizes]
     frames = [(EPOCH_NS + i * 100_000_000, image) for i, image in enumerate(images)]
     bag = write_bag(tmp_path / "sizes.bag", frames, "ros1")
-    result = cli("run", tiny_folder, bag, "--prompt", "melting:b", "--out", tmp_path / "full")
+    result = cli_in_process("run", tiny_folder, bag, "--prompt", "melting:b", "--out", tmp_path / "full")
     assert result.returncode == 0, result.stderr
     series = read_series(tmp_path / "full").get("full", "melting:b")
     model = Model(tiny_folder)
     expected = [float(model.score(image, None, ["melting:b"]).p_pos[0, 0]) for image in images]
     assert list(series.p_pos) == expected  # every frame whole, at its own size
-    boxed = cli(
+    boxed = cli_in_process(
         "run", tiny_folder, bag, "--prompt", "melting:b", "--region", "pot=0,0,60,40", "--out", tmp_path / "box"
     )
     assert boxed.returncode == 0, boxed.stderr

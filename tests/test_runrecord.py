@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import cli, cli_in_process, make_video
+from conftest import cli_in_process, make_video
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -38,7 +38,7 @@ def videos(tmp_path_factory):
         "b": make_video(folder / "b.avi", seconds=2.0, fps=30, seed=22),
         "long": make_video(folder / "long.avi", seconds=3.0, fps=30, seed=23),
         # long enough that a tiny model on a quiet machine is still at it after --timeout 1 (~1 ms a sample)
-        "slow": make_video(folder / "slow.avi", seconds=300.0, fps=10, seed=24),
+        "slow": make_video(folder / "slow.avi", seconds=300.0, fps=10, seed=24, noise_fields=30),
     }
 
 
@@ -55,13 +55,13 @@ def meta_of(folder: Path) -> dict:
 def test_a_rescored_interrupted_run_is_encoded_again_not_reused(tiny_folder, videos, tmp_path):
     corpus = tmp_path / "c"
     # a run cut short (here by --timeout) into the folder encode would use, then rescored into itself
-    ok(cli("run", tiny_folder, videos["slow"], *FLAGS, "--out", corpus / "slow", "--timeout", "1"))
+    ok(cli_in_process("run", tiny_folder, videos["slow"], *FLAGS, "--out", corpus / "slow", "--timeout", "1"))
     cut = meta_of(corpus / "slow")
     assert cut["status"] == "timeout" and 0 < cut["samples"] < 3000
-    ok(cli("rescore", corpus / "slow", *PROMPTS, "--out", corpus / "slow"))
+    ok(cli_in_process("rescore", corpus / "slow", *PROMPTS, "--out", corpus / "slow"))
     rescored = meta_of(corpus / "slow")
     assert rescored["status"] == "timeout" and rescored["samples"] == cut["samples"]  # not "complete"
-    encoded = ok(cli("encode", videos["slow"], "--model", tiny_folder, *FLAGS, "--out", corpus))
+    encoded = ok(cli_in_process("encode", videos["slow"], "--model", tiny_folder, *FLAGS, "--out", corpus))
     assert "encoding: its run ended 'timeout', not complete" in encoded.stderr
     assert meta_of(corpus / "slow")["status"] == "complete" and meta_of(corpus / "slow")["samples"] == 3000
 
@@ -74,7 +74,7 @@ def test_a_rescore_of_a_run_still_being_written_is_no_complete_run(tiny_folder, 
         series = tmp_path / "r" / "series.csv"
         while writer.poll() is None and not (series.exists() and series.read_text().count("\n") > 20):
             time.sleep(0.05)
-        ok(cli("rescore", tmp_path / "r", *PROMPTS, "--out", tmp_path / "copy"))
+        ok(cli_in_process("rescore", tmp_path / "r", *PROMPTS, "--out", tmp_path / "copy"))
     finally:
         writer.kill()
         writer.communicate()
@@ -128,17 +128,17 @@ def test_judge_keys_on_sentences_embeddings_and_the_encoder_that_ran(tmp_path):
 def test_a_redefined_sentence_is_rescored_equal_to_a_fresh_run(tiny_folder, copy_folder, videos, tmp_path):
     model = copy_folder(tiny_folder)
     corpus = tmp_path / "c"
-    ok(cli("encode", videos["a"], "--model", model, *FLAGS, "--out", corpus))
+    ok(cli_in_process("encode", videos["a"], "--model", model, *FLAGS, "--out", corpus))
     redefined = tmp_path / "cat.toml"
     redefined.write_text('[vaporization]\nb = { positive = "A photo of a cat", negative = "A photo of a dog" }\n')
-    ok(cli("embed", model, "--prompts", redefined))
-    again = ok(cli("encode", videos["a"], "--model", model, *FLAGS, "--out", corpus))
+    ok(cli_in_process("embed", model, "--prompts", redefined))
+    again = ok(cli_in_process("encode", videos["a"], "--model", model, *FLAGS, "--out", corpus))
     assert "rescored" in again.stderr and "A photo of a cat" in again.stderr, again.stderr
     assert meta_of(corpus / "a")["prompts"]["vaporization:b"]["positive"] == "A photo of a cat"
-    fresh = ok(cli("run", model, videos["a"], *FLAGS, "--out", tmp_path / "fresh"))
+    fresh = ok(cli_in_process("run", model, videos["a"], *FLAGS, "--out", tmp_path / "fresh"))
     assert fresh.returncode == 0
     assert (corpus / "a" / "series.csv").read_bytes() == (tmp_path / "fresh" / "series.csv").read_bytes()
-    third = ok(cli("encode", videos["a"], "--model", model, *FLAGS, "--out", corpus))
+    third = ok(cli_in_process("encode", videos["a"], "--model", model, *FLAGS, "--out", corpus))
     assert "reused" in third.stderr
 
 
@@ -150,7 +150,7 @@ def test_embed_of_one_style_keeps_the_sets_other_styles(tiny_folder, copy_folder
     kept = {name: before.prompt_matrix([name]).copy() for name in styles}
     one = tmp_path / "one.toml"
     one.write_text('[vaporization]\nb = { positive = "A photo of a cat", negative = "A photo of a dog" }\n')
-    ok(cli("embed", model, "--prompts", one))
+    ok(cli_in_process("embed", model, "--prompts", one))
     after = TextSide.open(model)  # verifies every prompt file against the manifest
     assert [n for n in after.prompt_names if n.startswith("vaporization:")] == styles
     assert after.prompt_sentences("vaporization:b").positive == "A photo of a cat"
@@ -162,15 +162,19 @@ def test_embed_of_one_style_keeps_the_sets_other_styles(tiny_folder, copy_folder
 
 def test_repeated_prompts_are_one_prompt_everywhere_and_leave_readable_runs(tiny_folder, videos, tmp_path):
     run_dir = tmp_path / "r"
-    ok(cli("run", tiny_folder, videos["a"], *FLAGS, "--out", run_dir))
+    ok(cli_in_process("run", tiny_folder, videos["a"], *FLAGS, "--out", run_dir))
     twice = ["--prompt", "vaporization:b", "--prompt", "vaporization:b"]
-    ok(cli("rescore", run_dir, *twice, "--out", tmp_path / "b"))
+    ok(cli_in_process("rescore", run_dir, *twice, "--out", tmp_path / "b"))
     table = read_series(tmp_path / "b")
     assert sorted(table.series) == [("contents", "vaporization:b"), ("entire", "vaporization:b")]
     assert list(meta_of(tmp_path / "b")["prompts"]) == ["vaporization:b"]
-    ok(cli("select", tmp_path / "b"))
-    ok(cli("calibrate", tmp_path / "b" / "series.csv", "--at", "1", "--region", "entire", "--out", tmp_path / "r.json"))
-    ok(cli("select", run_dir, *twice))
+    ok(cli_in_process("select", tmp_path / "b"))
+    ok(
+        cli_in_process(
+            "calibrate", tmp_path / "b" / "series.csv", "--at", "1", "--region", "entire", "--out", tmp_path / "r.json"
+        )
+    )
+    ok(cli_in_process("select", run_dir, *twice))
     # a name and a pair of that name are one prompt; two pairs of one name with other sentences are refused
     text = TextSide.open(tiny_folder)
     pair = text.prompt_sentences("vaporization:b")
@@ -207,9 +211,9 @@ annotated = 1.0
 video = "{videos["b"]}"
 annotated = 1.0
 """)
-    first = ok(cli("evaluate", plan, "--out", tmp_path / "e", "--json"))
+    first = ok(cli_in_process("evaluate", plan, "--out", tmp_path / "e", "--json"))
     for _ in range(2):
-        again = ok(cli("evaluate", plan, "--out", tmp_path / "e", "--json"))
+        again = ok(cli_in_process("evaluate", plan, "--out", tmp_path / "e", "--json"))
         assert again.stderr.count("reused") == 2 and json.loads(again.stdout) == json.loads(first.stdout)
     assert list(meta_of(tmp_path / "e" / "reference")["prompts"]) == ["vaporization:b", "melting:a"]
 
@@ -218,7 +222,7 @@ annotated = 1.0
 def test_a_swapped_or_edited_embeddings_file_is_refused_naming_it(tiny_folder, videos, tmp_path):
     runs = {name: tmp_path / name for name in ("a", "b", "long")}
     for name, folder in runs.items():
-        ok(cli("run", tiny_folder, videos[name], *FLAGS, "--out", folder))
+        ok(cli_in_process("run", tiny_folder, videos[name], *FLAGS, "--out", folder))
     path = runs["a"] / EMBEDDINGS
     own = path.read_bytes()
     values = np.frombuffer(own, "<f4")
@@ -233,7 +237,7 @@ def test_a_swapped_or_edited_embeddings_file_is_refused_naming_it(tiny_folder, v
     assert Embeddings.load(runs["a"]).array.shape == (20, 2, 64)
     for what, data in edits.items():
         path.write_bytes(data)
-        refused = cli("rescore", runs["a"], *PROMPTS, "--out", tmp_path / f"x-{what}")
+        refused = cli_in_process("rescore", runs["a"], *PROMPTS, "--out", tmp_path / f"x-{what}")
         assert refused.returncode == 2, (what, refused.stderr)
         assert str(path) in refused.stderr and "Traceback" not in refused.stderr, (what, refused.stderr)
         assert not (tmp_path / f"x-{what}" / "series.csv").exists()
@@ -257,12 +261,12 @@ def test_two_recordings_of_one_file_name_both_survive_and_one_file_named_three_w
         (tmp_path / folder).mkdir()
         shutil.copy(videos[video], tmp_path / folder / "x.avi")
     corpus = tmp_path / "c"
-    ok(cli("encode", tmp_path / "d1" / "x.avi", "--model", tiny_folder, *FLAGS, "--out", corpus))
-    second = ok(cli("encode", tmp_path / "d2" / "x.avi", "--model", tiny_folder, *FLAGS, "--out", corpus))
+    ok(cli_in_process("encode", tmp_path / "d1" / "x.avi", "--model", tiny_folder, *FLAGS, "--out", corpus))
+    second = ok(cli_in_process("encode", tmp_path / "d2" / "x.avi", "--model", tiny_folder, *FLAGS, "--out", corpus))
     assert "changed" not in second.stderr, second.stderr
     sources = {meta_of(f)["source_file"]["path"] for f in corpus.iterdir() if (f / "run.json").is_file()}
     assert sources == {str(tmp_path / "d1" / "x.avi"), str(tmp_path / "d2" / "x.avi")}
-    again = ok(cli("encode", tmp_path / "d1" / "x.avi", "--model", tiny_folder, *FLAGS, "--out", corpus))
+    again = ok(cli_in_process("encode", tmp_path / "d1" / "x.avi", "--model", tiny_folder, *FLAGS, "--out", corpus))
     assert "reused" in again.stderr and "encoding" not in again.stderr
     # vids/t.avi, vids/../vids/t.avi and a link to it: one recording, encoded once
     vids = tmp_path / "vids"
@@ -270,7 +274,7 @@ def test_two_recordings_of_one_file_name_both_survive_and_one_file_named_three_w
     shutil.copy(videos["a"], vids / "t.avi")
     os.symlink(vids / "t.avi", tmp_path / "link.avi")
     names = [vids / "t.avi", tmp_path / "vids" / ".." / "vids" / "t.avi", tmp_path / "link.avi"]
-    once = ok(cli("encode", *names, "--model", tiny_folder, *FLAGS, "--out", tmp_path / "one"))
+    once = ok(cli_in_process("encode", *names, "--model", tiny_folder, *FLAGS, "--out", tmp_path / "one"))
     assert once.stderr.count("encoding") == 1, once.stderr
     assert [p.name for p in (tmp_path / "one").iterdir() if p.is_dir()] == ["t"]
 
@@ -280,7 +284,7 @@ def test_a_folder_of_3gp_files_is_encoded(tiny_folder, videos, tmp_path):
     folder.mkdir()
     for name in ("a", "b"):
         shutil.copy(videos[name], folder / f"{name}.3gp")  # the container is probed, not the name
-    result = ok(cli("encode", folder, "--model", tiny_folder, *FLAGS, "--out", tmp_path / "c"))
+    result = ok(cli_in_process("encode", folder, "--model", tiny_folder, *FLAGS, "--out", tmp_path / "c"))
     assert result.stderr.count("encoding") == 2
     assert {p.name for p in (tmp_path / "c").iterdir() if (p / "run.json").is_file()} == {"a", "b"}
     assert all(meta_of(tmp_path / "c" / n)["status"] == "complete" for n in ("a", "b"))
@@ -308,7 +312,7 @@ def test_two_encodes_of_one_corpus_keep_each_others_entries_and_the_folders_word
     assert set(entries) == {"p", "q"} and entries["p"]["samples"] == entries["q"]["samples"] == 39
     # a driver that lost a recording another driver completed meanwhile lists it as its folder says
     summary = CorpusSummary()
-    ok(cli("run", tiny_folder, videos["a"], *FLAGS, "--out", tmp_path / "a"))
+    ok(cli_in_process("run", tiny_folder, videos["a"], *FLAGS, "--out", tmp_path / "a"))
     lost = {"name": "a", "path": str(videos["a"]), "folder": str(tmp_path / "a"), "status": "error",
             "samples": 0, "error": "worker process died", "verdict": "encoded"}  # fmt: skip
     write_corpus_record(record, CorpusSummary(recordings=[lost], began=summary.began))
@@ -323,13 +327,13 @@ def test_two_encodes_of_one_corpus_keep_each_others_entries_and_the_folders_word
 # -- flags that did nothing ------------------------------------------------------------------------------
 def test_rescore_and_select_on_stored_runs_refuse_the_image_encoders_flags(tiny_folder, videos, tmp_path):
     run_dir = tmp_path / "r"
-    ok(cli("run", tiny_folder, videos["a"], *FLAGS, "--out", run_dir))
+    ok(cli_in_process("run", tiny_folder, videos["a"], *FLAGS, "--out", run_dir))
     for flag in (["--int8"], ["--max-pixels", "1000"]):
-        refused = cli("rescore", run_dir, *PROMPTS, "--out", tmp_path / "x", *flag)
+        refused = cli_in_process("rescore", run_dir, *PROMPTS, "--out", tmp_path / "x", *flag)
         assert refused.returncode == 2 and f"unrecognized arguments: {flag[0]}" in refused.stderr
-        refused = cli("select", run_dir, *PROMPTS, *flag)
+        refused = cli_in_process("select", run_dir, *PROMPTS, *flag)
         assert refused.returncode == 2 and flag[0] in refused.stderr and "select MODEL_DIR VIDEO" in refused.stderr
-    ok(cli("rescore", run_dir, *PROMPTS, "--out", tmp_path / "y", "--threads", "1"))  # the text tower's
+    ok(cli_in_process("rescore", run_dir, *PROMPTS, "--out", tmp_path / "y", "--threads", "1"))  # the text tower's
 
 
 def test_export_of_random_weights_is_seeded(tiny_config, tmp_path):

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from bagmaker import video_frames, write_bag
-from conftest import cli, make_video
+from conftest import cli_in_process, make_video
 
 from benchmarks.mjpeg import MjpegServer, pot_frames
 from cookstate.runtime.errors import CookstateError
@@ -42,18 +42,18 @@ def videos(tmp_path_factory):
     return {
         "ref": make_video(folder / "ref.avi", seconds=3.0, fps=30, seed=3),
         "other": make_video(folder / "other.avi", seconds=2.0, fps=30, seed=4),
-        "long": make_video(folder / "long.avi", seconds=60.0, fps=10, size=(320, 240), seed=5),
+        "long": make_video(folder / "long.avi", seconds=60.0, fps=10, size=(320, 240), seed=5, noise_fields=30),
     }
 
 
 def run(model, source, out, *extra):
-    result = cli("run", model, source, *REGIONS, *PROMPTS, "--out", out, *extra)
+    result = cli_in_process("run", model, source, *REGIONS, *PROMPTS, "--out", out, *extra)
     assert result.returncode == 0, result.stderr
     return out
 
 
 def rescored(run_dir, out, *prompts):
-    result = cli("rescore", run_dir, *(prompts or PROMPTS), "--out", out)
+    result = cli_in_process("rescore", run_dir, *(prompts or PROMPTS), "--out", out)
     assert result.returncode == 0, result.stderr
     return out
 
@@ -68,7 +68,9 @@ def test_rescore_gives_a_fresh_runs_series_bit_for_bit(untrained_tiny_folder, vi
     assert (again / "series.csv").read_bytes() == (fresh / "series.csv").read_bytes()
     # another prompt set on the stored run equals a fresh run with that set
     other = ["--prompt", "maillard:b", "--positive", "Boiling water", "--negative", "Still water"]
-    direct = cli("run", untrained_tiny_folder, videos["ref"], *REGIONS, *other, "--out", tmp_path / "direct", *extra)
+    direct = cli_in_process(
+        "run", untrained_tiny_folder, videos["ref"], *REGIONS, *other, "--out", tmp_path / "direct", *extra
+    )
     assert direct.returncode == 0, direct.stderr
     new = rescored(fresh, tmp_path / "new", *other)
     assert (new / "series.csv").read_bytes() == (tmp_path / "direct" / "series.csv").read_bytes()
@@ -116,7 +118,7 @@ def test_bags_and_live_streams_store_runs_that_rescore_to_their_series(tiny_fold
     assert meta["topic"] and meta["source_file"]["size"] > 0 and len(meta["source_file"]["sha256"]) == 64
     assert (rescored(from_bag, tmp_path / "bag2") / "series.csv").read_bytes() == (from_bag / "series.csv").read_bytes()
     with MjpegServer(pot_frames(320, 240, count=30), fps=30) as camera:
-        live = cli(
+        live = cli_in_process(
             "run", tiny_folder, camera.url, "--live", *REGIONS, *PROMPTS, "--timeout", "3", "--out", tmp_path / "live"
         )
     assert live.returncode == 0, live.stderr
@@ -128,7 +130,7 @@ def test_bags_and_live_streams_store_runs_that_rescore_to_their_series(tiny_fold
 
 def test_rescore_refuses_another_models_embeddings_naming_both(tiny_folder, vitb32_folder, videos, tmp_path):
     fresh = run(tiny_folder, videos["other"], tmp_path / "r")
-    result = cli("rescore", fresh, "--model", vitb32_folder, *PROMPTS, "--out", tmp_path / "x")
+    result = cli_in_process("rescore", fresh, "--model", vitb32_folder, *PROMPTS, "--out", tmp_path / "x")
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert str(fresh) in result.stderr and str(vitb32_folder) in result.stderr and "--model" in result.stderr
     assert not (tmp_path / "x" / "series.csv").exists()
@@ -137,7 +139,7 @@ def test_rescore_refuses_another_models_embeddings_naming_both(tiny_folder, vitb
 def test_no_embeddings_stores_none_and_rescore_says_why(tiny_folder, videos, tmp_path):
     fresh = run(tiny_folder, videos["other"], tmp_path / "r", "--no-embeddings")
     assert not (fresh / EMBEDDINGS).exists() and "embeddings" not in json.loads((fresh / "run.json").read_text())
-    result = cli("rescore", fresh, *PROMPTS, "--out", tmp_path / "x")
+    result = cli_in_process("rescore", fresh, *PROMPTS, "--out", tmp_path / "x")
     assert result.returncode == 2 and "--no-embeddings" in result.stderr and str(fresh) in result.stderr
 
 
@@ -167,7 +169,7 @@ def test_select_ranks_candidates_by_the_worst_reference(tiny_folder, videos, tmp
     candidates = tmp_path / "candidates.toml"
     candidates.write_text(CANDIDATES)
     refs = [run(tiny_folder, videos[name], tmp_path / name) for name in ("ref", "other")]
-    result = cli("select", *refs, "--prompts", candidates, "--prompt", "vaporization:a", "--json")
+    result = cli_in_process("select", *refs, "--prompts", candidates, "--prompt", "vaporization:a", "--json")
     assert result.returncode == 0, result.stderr
     rows = json.loads(result.stdout)
     assert len(rows) == 2 * 4 and all(row["semantic"] is True for row in rows)
@@ -176,7 +178,9 @@ def test_select_ranks_candidates_by_the_worst_reference(tiny_folder, videos, tmp
     names = ["boil:plain", "boil:rolling", "butter:b", "vaporization:a"]
     for ref in refs:
         assert (
-            cli("rescore", ref, "--prompts", candidates, "--prompt", "vaporization:a", "--out", ref / "all").returncode
+            cli_in_process(
+                "rescore", ref, "--prompts", candidates, "--prompt", "vaporization:a", "--out", ref / "all"
+            ).returncode
             == 0
         )
     fitted = {}
@@ -194,7 +198,7 @@ def test_select_ranks_candidates_by_the_worst_reference(tiny_folder, videos, tmp
             assert row["slopes"][str(ref)] == pytest.approx(slope, rel=1e-9, abs=1e-12)
         assert row["worst"] == str(refs[int(np.argmin(slopes))])
     assert [r["slope"] for r in rows] == sorted((r["slope"] for r in rows), reverse=True)
-    text = cli("select", *refs, "--prompts", candidates, "--prompt", "vaporization:a")
+    text = cli_in_process("select", *refs, "--prompts", candidates, "--prompt", "vaporization:a")
     assert text.returncode == 0 and "worst slope" in text.stdout and text.stdout.count("<- best") == 2
     table = [line for line in text.stdout.splitlines() if line.startswith(("entire", "contents"))]
     assert len(table) == 8
@@ -204,11 +208,11 @@ def test_select_ranks_candidates_by_the_worst_reference(tiny_folder, videos, tmp
             r"[+-]\d\.\d{3}e[+-]\d\d", cells[2]
         )
         assert cells[4] == Path(row["worst"]).name
-    top = cli("select", *refs, "--prompts", candidates, "--prompt", "vaporization:a", "--json", "--top", "3")
+    top = cli_in_process("select", *refs, "--prompts", candidates, "--prompt", "vaporization:a", "--json", "--top", "3")
     assert top.returncode == 0 and json.loads(top.stdout) == rows[:3]
-    shown = cli("select", *refs, "--prompts", candidates, "--prompt", "vaporization:a", "--top", "3")
+    shown = cli_in_process("select", *refs, "--prompts", candidates, "--prompt", "vaporization:a", "--top", "3")
     assert shown.stdout.count("\nentire") + shown.stdout.count("\ncontents") == 3 and "5 more rows" in shown.stdout
-    twice = cli("select", refs[0], refs[0] / "series.csv", "--prompts", candidates)
+    twice = cli_in_process("select", refs[0], refs[0] / "series.csv", "--prompts", candidates)
     assert twice.returncode == 2 and "given twice" in twice.stderr
 
 
@@ -216,7 +220,7 @@ def test_a_candidate_that_reuses_a_folders_name_with_other_sentences_is_refused(
     candidates = tmp_path / "c.toml"
     candidates.write_text('[vaporization]\nb = { positive = "Hot soup", negative = "Cold soup" }\n')
     ref = run(tiny_folder, videos["other"], tmp_path / "r")
-    result = cli("select", ref, "--prompts", candidates)
+    result = cli_in_process("select", ref, "--prompts", candidates)
     assert result.returncode == 2 and "vaporization:b" in result.stderr and "another name" in result.stderr
 
 
@@ -237,14 +241,14 @@ annotated = 1.0
 """
     (tmp_path / "unknown.avi").write_bytes(videos["other"].read_bytes())
     plan.write_text(body.replace("PROMPTS", '["vaporization:a", "vaporization:b"]'))
-    first = cli("evaluate", plan, "--out", tmp_path / "e", "--json")
+    first = cli_in_process("evaluate", plan, "--out", tmp_path / "e", "--json")
     assert first.returncode == 0, first.stderr
     assert first.stderr.count("encoding") == 2
     plan.write_text(body.replace("PROMPTS", '["melting:a", "melting:b", "maillard:b"]'))
-    second = cli("evaluate", plan, "--out", tmp_path / "e", "--json")
+    second = cli_in_process("evaluate", plan, "--out", tmp_path / "e", "--json")
     assert second.returncode == 0, second.stderr
     assert "encoding" not in second.stderr and second.stderr.count("rescored") == 2
-    fresh = cli("evaluate", plan, "--out", tmp_path / "fresh", "--json")  # everything encoded anew
+    fresh = cli_in_process("evaluate", plan, "--out", tmp_path / "fresh", "--json")  # everything encoded anew
     assert json.loads(second.stdout) == json.loads(fresh.stdout)
     for folder in ("reference", "unknown-1"):
         assert (tmp_path / "e" / folder / "series.csv").read_bytes() == (
@@ -252,7 +256,7 @@ annotated = 1.0
         ).read_bytes()
     # a recording replaced by another one of the same name is encoded again, and the log says why
     (tmp_path / "unknown.avi").write_bytes(videos["ref"].read_bytes())
-    third = cli("evaluate", plan, "--out", tmp_path / "e", "--json")
+    third = cli_in_process("evaluate", plan, "--out", tmp_path / "e", "--json")
     assert third.returncode == 0, third.stderr
     assert "unknown-1" in third.stderr and "changed size" in third.stderr and third.stderr.count("encoding") == 1
     reference = read_series(tmp_path / "e" / "reference")
@@ -274,7 +278,7 @@ annotated = 2.0
 video = "{tmp_path / "missing.avi"}"
 annotated = 1.0
 """)
-    result = cli("evaluate", plan, "--out", tmp_path / "e")
+    result = cli_in_process("evaluate", plan, "--out", tmp_path / "e")
     assert result.returncode == 2 and "missing.avi does not exist" in result.stderr
     assert not (tmp_path / "e" / "reference" / "series.csv").exists()
 
@@ -348,10 +352,10 @@ def test_signals_at_random_moments_never_leave_embeddings_that_disagree_with_the
 def test_plot_compares_the_candidates_of_one_region(tiny_folder, videos, tmp_path):
     fresh = run(tiny_folder, videos["ref"], tmp_path / "r")
     every = rescored(fresh, tmp_path / "all", "--prompts", str(Path(__file__).parents[1] / "embeddings" / "paper.toml"))
-    result = cli("plot", every, "--region", "contents", "--annotated", "2", "--out", tmp_path / "c.png")
+    result = cli_in_process("plot", every, "--region", "contents", "--annotated", "2", "--out", tmp_path / "c.png")
     assert result.returncode == 0, result.stderr
     import cv2
 
     assert cv2.imread(str(tmp_path / "c.png")) is not None
-    wrong = cli("plot", every, "--region", "lid", "--out", tmp_path / "d.png")
+    wrong = cli_in_process("plot", every, "--region", "lid", "--out", tmp_path / "d.png")
     assert wrong.returncode == 2 and "'lid'" in wrong.stderr and "contents" in wrong.stderr
