@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import cli, make_video
+from conftest import cli_in_process, make_video
 
 from cookstate.runtime.seriesfile import read_series
 
@@ -48,7 +48,7 @@ def videos(tmp_path_factory):
 @pytest.fixture(scope="module")
 def ref_run(tiny_folder, videos, tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "ref"
-    result = cli("run", tiny_folder, videos["ref"], *REGIONS, *PROMPTS, "--out", out)
+    result = cli_in_process("run", tiny_folder, videos["ref"], *REGIONS, *PROMPTS, "--out", out)
     assert result.returncode == 0, result.stderr
     return out
 
@@ -57,7 +57,7 @@ def ref_run(tiny_folder, videos, tmp_path_factory):
 def test_run_samples_a_30fps_video_at_10hz(tiny_folder, videos, tmp_path, video, ref_run):
     out = ref_run if video == "ref" else tmp_path / "run"
     if video != "ref":
-        assert cli("run", tiny_folder, videos[video], *REGIONS, *PROMPTS, "--out", out).returncode == 0
+        assert cli_in_process("run", tiny_folder, videos[video], *REGIONS, *PROMPTS, "--out", out).returncode == 0
     seconds = 4.0 if video == "ref" else 2.0
     rows = read_rows(out / "series.csv")
     assert list(rows[0]) == ["t", "region", "prompt", "p_pos", "sma"]
@@ -70,12 +70,17 @@ def test_run_samples_a_30fps_video_at_10hz(tiny_folder, videos, tmp_path, video,
 
 
 def test_run_twice_gives_the_same_csv(tiny_folder, videos, ref_run, tmp_path):
-    assert cli("run", tiny_folder, videos["ref"], *REGIONS, *PROMPTS, "--out", tmp_path / "again").returncode == 0
+    assert (
+        cli_in_process("run", tiny_folder, videos["ref"], *REGIONS, *PROMPTS, "--out", tmp_path / "again").returncode
+        == 0
+    )
     assert (tmp_path / "again" / "series.csv").read_bytes() == (ref_run / "series.csv").read_bytes()
 
 
 def test_rate_follows_timestamps_not_frame_counts(tiny_folder, videos, tmp_path):
-    result = cli("run", tiny_folder, videos["other"], "--prompt", "melting:b", "--rate", "4", "--out", tmp_path / "r")
+    result = cli_in_process(
+        "run", tiny_folder, videos["other"], "--prompt", "melting:b", "--rate", "4", "--out", tmp_path / "r"
+    )
     assert result.returncode == 0, result.stderr
     times = [float(r["t"]) for r in read_rows(tmp_path / "r" / "series.csv")]
     # 25 fps, 5 s, 4 Hz: for each tick k/4 s, the first frame whose timestamp is at or after it
@@ -96,7 +101,7 @@ def test_truncated_video_gives_a_clear_error_and_the_csv_of_what_was_read(tiny_f
     data = videos["ref"].read_bytes()
     truncated = tmp_path / "truncated.avi"
     truncated.write_bytes(data[: len(data) // 2])
-    result = cli("run", tiny_folder, truncated, *PROMPTS, "--out", tmp_path / "t")
+    result = cli_in_process("run", tiny_folder, truncated, *PROMPTS, "--out", tmp_path / "t")
     assert result.returncode == 1
     assert "truncated.avi" in result.stderr and "truncated or damaged" in result.stderr
     table = read_series(tmp_path / "t" / "series.csv")
@@ -108,14 +113,14 @@ def test_truncated_video_gives_a_clear_error_and_the_csv_of_what_was_read(tiny_f
 def test_unreadable_video_and_bad_region_fail_before_any_work(tiny_folder, videos, tmp_path):
     garbage = tmp_path / "garbage.mp4"
     garbage.write_bytes(b"\x00" * 5000)
-    result = cli("run", tiny_folder, garbage, *PROMPTS, "--out", tmp_path / "g")
+    result = cli_in_process("run", tiny_folder, garbage, *PROMPTS, "--out", tmp_path / "g")
     assert result.returncode == 2 and "garbage.mp4" in result.stderr
-    result = cli(
+    result = cli_in_process(
         "run", tiny_folder, videos["ref"], "--region", "pot=200,100,300,300", *PROMPTS, "--out", tmp_path / "b"
     )
     assert result.returncode == 2 and "region 'pot'" in result.stderr and "320x240" in result.stderr
     assert not (tmp_path / "b").exists()
-    result = cli("run", tiny_folder, videos["ref"], "--prompt", "nope:x", "--out", tmp_path / "p")
+    result = cli_in_process("run", tiny_folder, videos["ref"], "--prompt", "nope:x", "--out", tmp_path / "p")
     assert result.returncode == 2 and "nope:x" in result.stderr and not (tmp_path / "p").exists()
 
 
@@ -153,7 +158,7 @@ def test_ctrl_c_leaves_a_valid_csv(tiny_folder, videos, tmp_path):
 
 
 def test_select_ranks_by_least_squares_slope(ref_run):
-    result = cli("select", ref_run / "series.csv", "--json")
+    result = cli_in_process("select", ref_run / "series.csv", "--json")
     assert result.returncode == 0, result.stderr
     ranking = json.loads(result.stdout)
     table = read_series(ref_run / "series.csv")
@@ -162,13 +167,13 @@ def test_select_ranks_by_least_squares_slope(ref_run):
     for row in ranking:
         assert row["slope"] == pytest.approx(expected[(row["region"], row["prompt"])], rel=1e-7, abs=1e-12)
     assert [r["slope"] for r in ranking] == sorted((r["slope"] for r in ranking), reverse=True)
-    text = cli("select", ref_run / "series.csv").stdout
+    text = cli_in_process("select", ref_run / "series.csv").stdout
     assert text.count("<- best") == 2 and "random weights" not in text  # checkpoint weights: semantic
 
 
 def test_calibrate_detect_agree_with_the_definitions(ref_run, videos, tiny_folder, tmp_path):
     recognizer_path = tmp_path / "r.json"
-    result = cli(
+    result = cli_in_process(
         "calibrate",
         ref_run / "series.csv",
         "--at",
@@ -197,29 +202,32 @@ def test_calibrate_detect_agree_with_the_definitions(ref_run, videos, tiny_folde
     # a detection needs a full window: from the 10th sample on
     expected = next((tt for i, (tt, s) in enumerate(zip(t, loop_sma)) if i >= 9 and s >= recognizer["threshold"]), None)
 
-    from_csv = cli("detect", recognizer_path, ref_run / "series.csv", "--json")
+    from_csv = cli_in_process("detect", recognizer_path, ref_run / "series.csv", "--json")
     assert from_csv.returncode == 0, from_csv.stderr
     answer = json.loads(from_csv.stdout)
     assert answer["detected"] is True and answer["t"] == pytest.approx(expected)
 
-    from_video = cli("detect", recognizer_path, videos["ref"], "--json")  # model folder from the recognizer
+    from_video = cli_in_process("detect", recognizer_path, videos["ref"], "--json")  # model folder from the recognizer
     assert from_video.returncode == 0, from_video.stderr
     assert json.loads(from_video.stdout)["t"] == pytest.approx(expected)
 
     never = dict(recognizer, threshold=2.0)
     (tmp_path / "never.json").write_text(json.dumps(never))
-    result = cli("detect", tmp_path / "never.json", ref_run / "series.csv", "--json")
+    result = cli_in_process("detect", tmp_path / "never.json", ref_run / "series.csv", "--json")
     assert result.returncode == 1 and json.loads(result.stdout) == {"detected": False, "t": None, "semantic": True}
 
 
 def test_calibrate_defaults_to_the_best_prompt_and_supports_discrete(ref_run, tmp_path):
     assert (
-        cli("calibrate", ref_run, "--at", "1.0", "--region", "contents", "--out", tmp_path / "b.json").returncode == 0
+        cli_in_process(
+            "calibrate", ref_run, "--at", "1.0", "--region", "contents", "--out", tmp_path / "b.json"
+        ).returncode
+        == 0
     )
-    best = [r for r in json.loads(cli("select", ref_run, "--json").stdout) if r["region"] == "contents"][0]
+    best = [r for r in json.loads(cli_in_process("select", ref_run, "--json").stdout) if r["region"] == "contents"][0]
     assert json.loads((tmp_path / "b.json").read_text())["prompt"] == best["prompt"]
     assert (
-        cli(
+        cli_in_process(
             "calibrate",
             ref_run,
             "--at",
@@ -259,7 +267,7 @@ name = "different power"
 video = "{videos["other"]}"
 annotated = 3.0
 """)
-    result = cli("evaluate", plan, "--out", tmp_path / "eval", "--json")
+    result = cli_in_process("evaluate", plan, "--out", tmp_path / "eval", "--json")
     assert result.returncode == 0, result.stderr
     rows = json.loads(result.stdout)
     assert len(rows) == 4  # 2 regions x 2 unknown videos
@@ -280,7 +288,7 @@ annotated = 3.0
         assert row["detected"] == pytest.approx(detected) if detected is not None else row["detected"] is None
         if detected is not None:
             assert row["diff"] == pytest.approx(abs(detected - row["annotated"]))
-    table = cli("evaluate", plan, "--out", tmp_path / "eval")  # second time reuses the series
+    table = cli_in_process("evaluate", plan, "--out", tmp_path / "eval")  # second time reuses the series
     assert table.returncode == 0 and "scoring" not in table.stderr
     assert "same power Diff (s)" in table.stdout and "different power Diff (s)" in table.stdout
 
@@ -290,10 +298,17 @@ def test_plot_writes_the_figure_and_flags_random_weights(ref_run, tmp_path):
 
     import cv2
 
-    assert cli("calibrate", ref_run, "--at", "2.0", "--region", "entire", "--out", tmp_path / "r.json").returncode == 0
+    assert (
+        cli_in_process(
+            "calibrate", ref_run, "--at", "2.0", "--region", "entire", "--out", tmp_path / "r.json"
+        ).returncode
+        == 0
+    )
 
     def plot(run, name):
-        result = cli("plot", run / "series.csv", "--recognizer", tmp_path / "r.json", "--out", tmp_path / name)
+        result = cli_in_process(
+            "plot", run / "series.csv", "--recognizer", tmp_path / "r.json", "--out", tmp_path / name
+        )
         assert result.returncode == 0, result.stderr
         image = cv2.imread(str(tmp_path / name))
         title = image[:30, 100:800]  # the band above the axes
@@ -380,16 +395,18 @@ def test_a_live_stream_that_stops_is_an_error_with_the_csv_kept(tiny_folder, vid
 
 
 def test_select_scores_a_video_directly(tiny_folder, videos, tmp_path, ref_run):
-    result = cli("select", tiny_folder, videos["ref"], *REGIONS, *PROMPTS, "--out", tmp_path / "sel", "--json")
+    result = cli_in_process(
+        "select", tiny_folder, videos["ref"], *REGIONS, *PROMPTS, "--out", tmp_path / "sel", "--json"
+    )
     assert result.returncode == 0, result.stderr
     direct = json.loads(result.stdout)
-    from_csv = json.loads(cli("select", ref_run / "series.csv", "--json").stdout)
+    from_csv = json.loads(cli_in_process("select", ref_run / "series.csv", "--json").stdout)
     assert direct == from_csv  # same video, same model: the same ranking, to the last digit
 
 
 def test_run_with_recognizer_and_prompts_records_all_of_them(tiny_folder, videos, ref_run, tmp_path):
     assert (
-        cli(
+        cli_in_process(
             "calibrate",
             ref_run,
             "--at",
@@ -403,7 +420,7 @@ def test_run_with_recognizer_and_prompts_records_all_of_them(tiny_folder, videos
         ).returncode
         == 0
     )
-    result = cli(
+    result = cli_in_process(
         "run",
         tiny_folder,
         videos["same"],
@@ -446,20 +463,20 @@ def test_bad_recognizer_and_plan_files_give_clear_errors(ref_run, tmp_path, vide
             }
         )
     )
-    result = cli("detect", bad, ref_run / "series.csv")
+    result = cli_in_process("detect", bad, ref_run / "series.csv")
     assert result.returncode == 2 and "bad.json" in result.stderr and "threshold" in result.stderr
     plan = tmp_path / "plan.toml"
     plan.write_text(
         f'prompts = ["melting:b"]\nregions = [1, 2]\n[reference]\nvideo = "{videos["ref"]}"\nannotated = 1\n'
     )
-    result = cli("evaluate", plan, "--out", tmp_path / "e")
+    result = cli_in_process("evaluate", plan, "--out", tmp_path / "e")
     assert result.returncode == 2 and "plan.toml" in result.stderr and "Traceback" not in result.stderr
     plan.write_text(
         f'prompts = ["melting:b"]\n[regions]\nall = [0, 0, 100, 100]\n[reference]\nvideo = "{videos["ref"]}"\n'
         f'annotated = 1\n[[unknown]]\nvideo = "a/x.avi"\nannotated = 1\n[[unknown]]\nvideo = "b/x.avi"\n'
         "annotated = 2\n"
     )
-    result = cli("evaluate", plan, "--out", tmp_path / "e")
+    result = cli_in_process("evaluate", plan, "--out", tmp_path / "e")
     assert result.returncode == 2 and "distinct names" in result.stderr
 
 
@@ -469,10 +486,10 @@ def test_a_recognizer_calibrated_at_half_a_hertz_sets_the_rate_and_warns_at_anot
     video = make_video(tmp_path / "slow.avi", seconds=12.0, fps=10, seed=5)
     common = ["--region", "entire=20,10,280,220", "--prompt", "melting:b"]
     for rate in ("0.5", "1"):
-        scored = cli("run", tiny_folder, video, *common, "--rate", rate, "--out", tmp_path / f"at{rate}")
+        scored = cli_in_process("run", tiny_folder, video, *common, "--rate", rate, "--out", tmp_path / f"at{rate}")
         assert scored.returncode == 0, scored.stderr
     recognizer = tmp_path / "slow.json"
-    made = cli(
+    made = cli_in_process(
         "calibrate",
         tmp_path / "at0.5" / "series.csv",
         "--at",
@@ -487,9 +504,9 @@ def test_a_recognizer_calibrated_at_half_a_hertz_sets_the_rate_and_warns_at_anot
     assert made.returncode == 0, made.stderr
     assert json.loads(recognizer.read_text())["rate_hz"] == 0.5
 
-    default = cli("detect", recognizer, video, "--json")
+    default = cli_in_process("detect", recognizer, video, "--json")
     assert "calibrated at" not in default.stderr, default.stderr
-    run_default = cli("run", tiny_folder, video, "--recognizer", recognizer, "--out", tmp_path / "r0")
+    run_default = cli_in_process("run", tiny_folder, video, "--recognizer", recognizer, "--out", tmp_path / "r0")
     assert run_default.returncode in (0, 1) and "calibrated at" not in run_default.stderr, run_default.stderr
     assert json.loads((tmp_path / "r0" / "run.json").read_text())["rate_hz"] == 0.5  # the recogniser's rate
     said = "was calibrated at 0.5 Hz, where its window of 2 samples spans 4 s; --rate 1 samples at 1 Hz, where it spans 2 s"
@@ -497,9 +514,9 @@ def test_a_recognizer_calibrated_at_half_a_hertz_sets_the_rate_and_warns_at_anot
         ("detect", recognizer, video, "--rate", "1", "--json"),
         ("run", tiny_folder, video, "--recognizer", recognizer, "--rate", "1", "--out", tmp_path / "r1"),
     ):
-        result = cli(*args)
+        result = cli_in_process(*args)
         assert f"WARNING: the recognizer for 'melting:b' on entire {said}" in result.stderr, result.stderr
-    stored = cli("detect", recognizer, tmp_path / "at1" / "series.csv")
+    stored = cli_in_process("detect", recognizer, tmp_path / "at1" / "series.csv")
     assert "samples at 1 Hz, where it spans 2 s" in stored.stderr and "the series" in stored.stderr, stored.stderr
 
 
