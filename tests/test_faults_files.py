@@ -15,7 +15,7 @@ import unicodedata
 
 import numpy as np
 import pytest
-from conftest import cli, make_video
+from conftest import cli_in_process, make_video
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -153,7 +153,7 @@ def test_valid_variants_of_the_manifest_still_load(broken_manifest, tiny_folder)
 )
 def test_cli_refuses_a_bad_manifest_with_exit_2_and_no_traceback(broken_manifest, photos, path, value, expected):
     folder = broken_manifest(path, value)
-    result = cli("score", folder, photos[0], "--prompt", "melting:b", "--json")
+    result = cli_in_process("score", folder, photos[0], "--prompt", "melting:b", "--json")
     assert result.returncode == 2, result.stderr
     assert "manifest.json" in result.stderr and expected in result.stderr
     assert "Traceback" not in result.stderr and result.stdout == ""
@@ -278,7 +278,7 @@ def test_detect_refuses_a_bad_recognizer_with_exit_2(tmp_path, key, value):
     series = write_hand_made_series(tmp_path / "run", model="0123456789abcdef")
     data = dict(GOOD_RECOGNIZER, **{key: value})
     (tmp_path / "r.json").write_text(json.dumps(data))
-    result = cli("detect", tmp_path / "r.json", series, "--json")
+    result = cli_in_process("detect", tmp_path / "r.json", series, "--json")
     assert result.returncode == 2 and "r.json" in result.stderr and key in result.stderr, result.stderr
     assert "Traceback" not in result.stderr and result.stdout == ""
 
@@ -297,10 +297,10 @@ def test_detect_on_a_series_of_another_model_is_refused_naming_both(tmp_path):
     recognizer = dict(GOOD_RECOGNIZER, window=1, ignore_first=0.0)
     (tmp_path / "r.json").write_text(json.dumps(recognizer))
     same = write_hand_made_series(tmp_path / "same", model=recognizer["model"])
-    result = cli("detect", tmp_path / "r.json", same, "--json")
+    result = cli_in_process("detect", tmp_path / "r.json", same, "--json")
     assert result.returncode == 0 and json.loads(result.stdout) == {"detected": True, "t": 0.2, "semantic": True}
     other = write_hand_made_series(tmp_path / "other", model="fedcba9876543210")
-    result = cli("detect", tmp_path / "r.json", other, "--json")
+    result = cli_in_process("detect", tmp_path / "r.json", other, "--json")
     assert result.returncode == 2 and result.stdout == ""
     assert "0123456789ab" in result.stderr and "fedcba987654" in result.stderr and str(other) in result.stderr
 
@@ -322,13 +322,13 @@ def test_calibrated_recognizer_finds_its_model_after_the_folder_moves(tiny_folde
     shutil.copytree(tiny_folder, site / "model")
     video = make_video(site / "pot.avi", seconds=1.0)
     monkeypatch.chdir(site)  # relative paths on the command line, as a user types them
-    assert cli("run", "model", "pot.avi", "--prompt", "melting:b", "--out", "run").returncode == 0
-    result = cli("calibrate", "run", "--at", "0.5", "--region", "full", "--out", "r.json")
+    assert cli_in_process("run", "model", "pot.avi", "--prompt", "melting:b", "--out", "run").returncode == 0
+    result = cli_in_process("calibrate", "run", "--at", "0.5", "--region", "full", "--out", "r.json")
     assert result.returncode == 0, result.stderr
     assert json.loads((site / "r.json").read_text())["model_dir"] == "model"
     moved = shutil.move(site, tmp_path / "robot")
     monkeypatch.chdir(tmp_path)
-    result = cli("detect", f"{moved}/r.json", f"{moved}/{video.name}", "--json")  # no --model: from the file
+    result = cli_in_process("detect", f"{moved}/r.json", f"{moved}/{video.name}", "--json")  # no --model: from the file
     assert result.returncode in (0, 1) and json.loads(result.stdout)["detected"] in (True, False), result.stderr
 
 
@@ -345,7 +345,7 @@ def test_non_finite_numbers_in_a_series_are_refused_naming_the_line(tmp_path, co
     with pytest.raises(CookstateError, match=rf"series\.csv, line 3: {column} is "):
         read_series(path)
     if bad == "nan":
-        result = cli("select", path, "--json")
+        result = cli_in_process("select", path, "--json")
         assert result.returncode == 2 and "line 3" in result.stderr and "Traceback" not in result.stderr
 
 
@@ -443,7 +443,9 @@ def test_a_hand_made_series_with_a_line_break_in_a_quoted_name_is_refused_naming
 def test_run_refuses_a_line_separator_in_a_region_name_before_any_work(tiny_folder, tmp_path):
     video = make_video(tmp_path / "v.avi", seconds=0.5)
     out = tmp_path / "out"
-    result = cli("run", tiny_folder, video, "--region", "pot\u2028lid=0,0,50,50", "--prompt", "melting:b", "--out", out)
+    result = cli_in_process(
+        "run", tiny_folder, video, "--region", "pot\u2028lid=0,0,50,50", "--prompt", "melting:b", "--out", out
+    )
     assert result.returncode == 2 and "Traceback" not in result.stderr
     assert "region name 'pot\\u2028lid' contains U+2028 LINE SEPARATOR" in result.stderr
     assert not out.exists()
@@ -462,7 +464,9 @@ def test_run_refuses_an_argument_that_is_not_utf8_before_any_work(tiny_folder, t
 
 
 def test_adhoc_sentence_with_a_vertical_tab_is_refused_saying_which_character(tiny_folder, photos):
-    result = cli("score", tiny_folder, photos[0], "--positive", "Boiling\vwater", "--negative", "Still water")
+    result = cli_in_process(
+        "score", tiny_folder, photos[0], "--positive", "Boiling\vwater", "--negative", "Still water"
+    )
     assert result.returncode == 2 and "U+000B LINE TABULATION" in result.stderr and "positive" in result.stderr
 
 
@@ -560,7 +564,7 @@ def test_a_good_plan_loads(tmp_path):
 def test_absurd_numbers_are_refused_at_parsing_naming_the_flag(tmp_path, flag, value):
     """Each used to pass and fail later with a traceback (deque(maxlen=1e22) overflowed, a 1e307 Hz tick count
     overflowed after 18 s of video, a 1e300 s wait overflowed)."""
-    result = cli(
+    result = cli_in_process(
         "run", tmp_path / "model", tmp_path / "v.avi", "--prompt", "melting:b", flag, value, "--out", tmp_path / "o"
     )
     assert result.returncode == 2 and flag in result.stderr and "Traceback" not in result.stderr, result.stderr
@@ -599,7 +603,7 @@ def test_detect_on_a_hand_made_series_says_the_weights_are_unknown_not_semantic(
             {"model": None, "region": "pot", "prompt": "melting:b", "window": 1, "threshold": 0.5, "discrete": False}
         )
     )
-    result = cli("detect", recognizer, series, "--json")
+    result = cli_in_process("detect", recognizer, series, "--json")
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout) == {"detected": True, "t": 0.5, "semantic": None}  # unknown, not true
     assert "unknown" in result.stderr and "not a recognition result" in result.stderr
@@ -611,7 +615,7 @@ def test_every_writer_creates_its_missing_parent_folders(tmp_path):
         "t,region,prompt,p_pos,sma\n" + "".join(f"{i / 10},pot,melting:b,0.{i},0.{i}\n" for i in range(9))
     )
     out = tmp_path / "new" / "dir" / "r.json"
-    result = cli("calibrate", series, "--at", "0.4", "--region", "pot", "--out", out)
+    result = cli_in_process("calibrate", series, "--at", "0.4", "--region", "pot", "--out", out)
     assert result.returncode == 0, result.stderr  # was exit 1 naming a temporary file
     assert json.loads(out.read_text())["threshold"] == pytest.approx(0.2)  # the SMA of 0.0 .. 0.4
 
@@ -635,7 +639,7 @@ def test_a_second_embed_into_one_model_folder_is_refused_while_the_first_writes(
     while not (lock.exists() and lock.read_text().strip() == str(first.pid)):
         assert first.poll() is None and time.monotonic() < deadline, "the first embed never took the folder"
         time.sleep(0.01)
-    second = cli("embed", folder, "--prompts", few)
+    second = cli_in_process("embed", folder, "--prompts", few)
     assert first.wait(timeout=300) == 0, first.stderr.read()
     assert second.returncode == 2 and f"being written by another cookstate process (pid {first.pid})" in second.stderr
     model = Model(folder)  # the folder the first embed finished is whole
@@ -650,10 +654,10 @@ def test_calibrate_on_random_weights_says_so_and_detect_names_the_override_for_a
     )
     (tmp_path / "run" / "run.json").write_text(json.dumps({"semantic": False, "status": "complete"}))
     out = tmp_path / "r.json"
-    result = cli("calibrate", series, "--at", "0.4", "--region", "pot", "--out", out)
+    result = cli_in_process("calibrate", series, "--at", "0.4", "--region", "pot", "--out", out)
     assert result.returncode == 0 and "random weights" in result.stderr
     data = json.loads(out.read_text())
     data["model_dir"] = str(tmp_path / "gone" / "vit-b-32")  # as after copying the recognizer to another PC
     out.write_text(json.dumps(data))
-    result = cli("detect", out, tmp_path / "video.mp4")
+    result = cli_in_process("detect", out, tmp_path / "video.mp4")
     assert result.returncode == 2 and "--model" in result.stderr and "gone" in result.stderr

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import skimage.data
 from bagmaker import EPOCH_NS, write_bag
-from conftest import _write_checkpoint, cli, cli_in_process, make_video
+from conftest import _write_checkpoint, cli_in_process, make_video
 
 from cookstate.runtime import run as run_module
 from cookstate.runtime.model import Model
@@ -383,7 +383,7 @@ def test_a_small_frame_is_drawn_larger_and_the_video_of_run_overlay_is_the_canva
     """Through the CLI, from a 176x144 bag: a 640-wide view whose picture is the frame scaled 3.33 times."""
     bag = _bag(tmp_path / "small.bag", 176, 144)
     out = tmp_path / "drawn.avi"
-    result = cli(
+    result = cli_in_process(
         "run", random_folder, bag, "--prompt", "melting:b", "--region", "pot=35,14,96,108", "--overlay", out,
         "--out", tmp_path / "r",
     )  # fmt: skip
@@ -445,7 +445,7 @@ def test_an_overlay_under_a_file_is_refused_before_work(tiny_folder, tmp_path):
     video = make_video(tmp_path / "pot.avi", seconds=1.0, fps=30)
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    result = cli(
+    result = cli_in_process(
         "run", tiny_folder, video, "--prompt", "melting:b", "--overlay", blocker / "o.avi", "--out", tmp_path / "r"
     )
     assert result.returncode == 2 and "--overlay" in result.stderr and not (tmp_path / "r").exists()
@@ -499,11 +499,11 @@ def test_plot_writes_each_marked_frame_as_the_debug_view_beside_the_figure(rando
 
     video = make_video(tmp_path / "pot.avi", seconds=3.0, fps=30, seed=3)
     run = tmp_path / "run"
-    assert cli("run", random_folder, video, "--prompt", "melting:b", "--out", run).returncode == 0
+    assert cli_in_process("run", random_folder, video, "--prompt", "melting:b", "--out", run).returncode == 0
     recognizer = tmp_path / "r.json"
-    calibrated = cli("calibrate", run, "--at", "2.0", "--region", "full", "--out", recognizer)
+    calibrated = cli_in_process("calibrate", run, "--at", "2.0", "--region", "full", "--out", recognizer)
     assert calibrated.returncode == 0, calibrated.stderr
-    drawn = cli("plot", run / "series.csv", "--recognizer", recognizer, "--out", tmp_path / "fig.png")
+    drawn = cli_in_process("plot", run / "series.csv", "--recognizer", recognizer, "--out", tmp_path / "fig.png")
     assert drawn.returncode == 0, drawn.stderr
     annotated = cv2.imread(str(tmp_path / "fig-annotated.png"))
     rec = Recognizer.load(recognizer)

@@ -238,19 +238,19 @@ def test_a_last_frame_cut_short_is_dropped_like_a_cut_last_line(tmp_path, capsys
 
 
 def test_calibrate_warns_when_the_annotation_falls_before_a_full_window_and_detect_can_undo_it(tmp_path):
-    from conftest import cli
+    from conftest import cli_in_process
 
     series = _series_file(tmp_path / "series.csv", [round(0.1 * i, 6) for i in range(40)], pairs=(("pot", "p"),))
-    early = cli("calibrate", series, "--at", "0.4", "--region", "pot", "--out", tmp_path / "early.json")
+    early = cli_in_process("calibrate", series, "--at", "0.4", "--region", "pot", "--out", tmp_path / "early.json")
     assert early.returncode == 0, early.stderr
     assert "falls before the reference's first full window of 10 samples (t=0.90 s)" in early.stderr
     assert "only 5 samples" in early.stderr
-    late = cli("calibrate", series, "--at", "2.0", "--region", "pot", "--out", tmp_path / "late.json")
+    late = cli_in_process("calibrate", series, "--at", "2.0", "--region", "pot", "--out", tmp_path / "late.json")
     assert late.returncode == 0 and "full window" not in late.stderr
     # the series rises from the first sample, so the early threshold (mean of 5) is reached only at the 10th
     # sample with a full window, and at the 5th without
-    full = cli("detect", tmp_path / "early.json", series, "--json")
-    partial = cli("detect", tmp_path / "early.json", series, "--json", "--no-full-window")
+    full = cli_in_process("detect", tmp_path / "early.json", series, "--json")
+    partial = cli_in_process("detect", tmp_path / "early.json", series, "--json", "--no-full-window")
     assert full.returncode == 0 and partial.returncode == 0, full.stderr + partial.stderr
     import json
 
