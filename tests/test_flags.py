@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from conftest import cli, make_video
+from conftest import cli_in_process, make_video
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -28,11 +28,11 @@ def stored(tmp_path_factory, tiny_folder):
     folder = tmp_path_factory.mktemp("flags")
     video = make_video(folder / "ref.avi", seconds=3.0, fps=10, seed=7)
     run = folder / "run"
-    result = cli("run", tiny_folder, video, "--region", "pot=40,30,240,180", "--prompt", "vaporization:a",
+    result = cli_in_process("run", tiny_folder, video, "--region", "pot=40,30,240,180", "--prompt", "vaporization:a",
                  "--out", run)  # fmt: skip
     assert result.returncode == 0, result.stderr
     recognizer = folder / "boil.json"
-    result = cli("calibrate", run, "--at", "1.5", "--region", "pot", "--out", recognizer)
+    result = cli_in_process("calibrate", run, "--at", "1.5", "--region", "pot", "--out", recognizer)
     assert result.returncode == 0, result.stderr
     return {"folder": folder, "video": video, "run": run, "recognizer": recognizer, "model": tiny_folder}
 
@@ -47,19 +47,19 @@ def test_detect_on_a_stored_run_refuses_every_flag_of_a_video(stored, flags):
         flags = [f for f in flags if f != "--live"]
         if not flags:
             return
-    result = cli("detect", stored["recognizer"], stored["run"], *extra)
+    result = cli_in_process("detect", stored["recognizer"], stored["run"], *extra)
     assert result.returncode == 2, result.stderr
     assert all(flag in result.stderr for flag in flags) and "drop" in result.stderr
     assert not (stored["folder"] / "elsewhere").exists()
 
 
 def test_detect_takes_a_run_folder_as_its_series(stored):
-    by_folder = cli("detect", stored["recognizer"], stored["run"], "--json")
-    by_file = cli("detect", stored["recognizer"], stored["run"] / "series.csv", "--json")
+    by_folder = cli_in_process("detect", stored["recognizer"], stored["run"], "--json")
+    by_file = cli_in_process("detect", stored["recognizer"], stored["run"] / "series.csv", "--json")
     assert by_folder.returncode in (0, 1) and by_folder.returncode == by_file.returncode, by_folder.stderr
     assert json.loads(by_folder.stdout) == json.loads(by_file.stdout)
     for flag, value in (("--model", str(stored["model"])), ("--rate", "5"), ("--threads", "1")):
-        refused = cli("detect", stored["recognizer"], stored["run"], flag, value)
+        refused = cli_in_process("detect", stored["recognizer"], stored["run"], flag, value)
         assert refused.returncode == 2 and f"{flag} applies to detect on a video" in refused.stderr, refused.stderr
 
 
@@ -73,8 +73,13 @@ def test_select_refuses_what_does_nothing_for_its_inputs(stored):
         ([model, video, "--out", stored["folder"] / "scored", "--text-int8"], "--text-int8 screens candidates"),
     ]
     for args, message in cases:
-        result = cli("select", *args)
+        result = cli_in_process("select", *args)
         assert result.returncode == 2 and message in result.stderr, (args, result.stderr)
     assert not (stored["folder"] / "scored").exists()
     # what does apply still works
-    assert cli("select", run, "--positive", "Boiling water", "--negative", "Still water", "--text-int8").returncode == 0
+    assert (
+        cli_in_process(
+            "select", run, "--positive", "Boiling water", "--negative", "Still water", "--text-int8"
+        ).returncode
+        == 0
+    )

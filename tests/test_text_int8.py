@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import cli, make_video
+from conftest import cli_in_process, make_video
 
 from cookstate.runtime.files import sha256_file
 from cookstate.runtime.int8check import MIN_INT8_COSINE
@@ -202,7 +202,7 @@ def _stored_runs(folder: Path, tmp_path: Path, *extra: str) -> list[Embeddings]:
     for seed in (11, 12):
         video = make_video(tmp_path / f"ref{seed}.avi", seconds=6.0, fps=10, seed=seed)
         out = tmp_path / f"run{seed}"
-        result = cli("run", folder, video, "--region", "pot=40,30,240,180", "--region", "rim=0,0,320,60",
+        result = cli_in_process("run", folder, video, "--region", "pot=40,30,240,180", "--region", "rim=0,0,320,60",
                      "--prompt", "vaporization:a", "--out", out, *extra)  # fmt: skip
         assert result.returncode == 0, result.stderr
         runs.append(Embeddings.load(out))
@@ -246,8 +246,8 @@ def test_select_text_int8_shows_fp32s_top_rows_and_marks_the_screened_ones(tiny_
     lines = [f'[c{i}]\na = {{ positive = "{p}", negative = "{n}" }}' for i, (p, n) in enumerate(_candidates(24))]
     candidates.write_text("\n".join(lines) + "\n")
     args = ["select", *(run.folder for run in runs), "--prompts", candidates, "--json"]
-    plain = cli(*args)
-    screened = cli(*args, "--text-int8", "--top", "3")
+    plain = cli_in_process(*args)
+    screened = cli_in_process(*args, "--text-int8", "--top", "3")
     assert plain.returncode == 0 and screened.returncode == 0, plain.stderr + screened.stderr
     want, got = json.loads(plain.stdout), json.loads(screened.stdout)
     assert len(got) == 3 and all(row["text"] == "fp32" for row in got)
@@ -256,6 +256,6 @@ def test_select_text_int8_shows_fp32s_top_rows_and_marks_the_screened_ones(tiny_
     # the fp32 embeddings of the re-ranked candidates came from the plain select's cache entries
     assert "new sentences with the int8 text tower" in screened.stderr, screened.stderr
     assert "sentences from the sentence cache" in screened.stderr
-    table = cli(*args[:-1], "--text-int8")
+    table = cli_in_process(*args[:-1], "--text-int8")
     assert table.returncode == 0, table.stderr
     assert "[int8 screen]" in table.stdout and "ranked by the int8 text tower only" in table.stdout
