@@ -17,8 +17,8 @@
    - one new pair on one 5-minute run, warm (its sentences cached by a first call): median of 3 (<= 0.5 s);
    - M pairs (default 1000) cold, peak RSS of the process (<= 1 GB);
    - the same N new pairs cold with `--text-int8` (the int8 text tower screens, fp32 ranks the best again);
-   - the text tower alone, fp32 and int8: sentences per second at 1 and 2 threads (96 new sentences, after one
-     batch).
+   - the text tower alone, fp32 and int8: sentences per second at 1 and 2 threads (96 new sentences, 32 in
+     the short form of CI, after one batch).
 Random weights: speed only.
 """
 
@@ -163,6 +163,7 @@ def sentence_goals(model_folder: Path, runs: list[Path], folder: Path, pairs: in
     pair = ["--positive", f"Water at a rolling boil {tag}", "--negative", f"Water standing still {tag}"]
     _select([refs[0], *pair], cache)  # embeds the pair's two sentences
     one_pair = statistics.median(_select([refs[0], *pair], cache)[0] for _ in range(3))
+    tower_sentences = min(96, max(32, 2 * pairs))  # the tower alone: 96 sentences, 32 in the short form (CI)
     screened = _candidates_file(folder / "lab-screened.toml", pairs, f"i{tag}")
     screen_args = [*refs, "--prompts", str(screened), "--top", "10", "--text-int8"]
     screened_cold, _, said = _select(screen_args, folder / "screen-cache")
@@ -190,7 +191,10 @@ def sentence_goals(model_folder: Path, runs: list[Path], folder: Path, pairs: in
         "screened_cold_s": round(screened_cold, 2),
         "screened_int8_ran": int8_ran,
         "screened_confirmed_pairs": confirmed,  # ranked again with fp32 (the rest could not reach the top 10)
-        "tower": {p: {str(n): _tower_rate(model_folder, n, p) for n in (1, 2)} for p in ("fp32", "int8")},
+        "tower": {
+            p: {str(n): _tower_rate(model_folder, n, p, tower_sentences) for n in (1, 2)} for p in ("fp32", "int8")
+        },
+        "tower_sentences": tower_sentences,
     }
 
 

@@ -173,7 +173,7 @@ def test_select_ranks_candidates_by_the_worst_reference(tiny_folder, videos, tmp
     assert result.returncode == 0, result.stderr
     rows = json.loads(result.stdout)
     assert len(rows) == 2 * 4 and all(row["semantic"] is True for row in rows)
-    assert "new sentences with the text tower" in result.stderr and "ms per sentence" in result.stderr
+    assert "new sentences with the fp32 text tower" in result.stderr and "ms per sentence" in result.stderr
     # an independent check: rescore each reference with every candidate and fit the slopes with numpy
     names = ["boil:plain", "boil:rolling", "butter:b", "vaporization:a"]
     for ref in refs:

@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import cli, run_torch_free
+from conftest import cli, cli_in_process, run_torch_free
 
 from cookstate.runtime.model import Model
 from cookstate.runtime.text import TextEncoder
@@ -304,13 +304,11 @@ assert not heavy, heavy
 
 def test_model_without_text_tower_explains(tiny_config, tmp_path):
     out = tmp_path / "m"
-    assert (
-        cli(
-            "export", "--model-config", tiny_config, "--pretrained", "none", "--out", out, "--no-text-encoder"
-        ).returncode
-        == 0
+    exported = cli_in_process(
+        "export", "--model-config", tiny_config, "--pretrained", "none", "--out", out, "--no-text-encoder"
     )
-    result = cli("score", out, "x.png", "--positive", "a", "--negative", "b")
+    assert exported.returncode == 0, exported.stderr
+    result = cli_in_process("score", out, "x.png", "--positive", "a", "--negative", "b")
     assert result.returncode == 2 and "no text encoder" in result.stderr
 
 

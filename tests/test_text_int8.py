@@ -5,7 +5,6 @@ embeddings, and (on a real ViT-B-32 text tower, random weights) keeping fp32's t
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -165,24 +164,27 @@ def test_on_a_cpu_without_vnni_the_text_recipe_holds_and_8_bit_signed_weights_ar
     assert qemu, "qemu-x86_64 is needed to emulate a CPU without VNNI: apt-get install qemu-user (as .ci/run does)"
     signed = copy_folder(tiny_folder)
     _eight_bit_signed(signed)
+    # one emulated process (its start-up is most of the cost), each folder's verdict in a cache folder of its own
     code = (
-        "import json, sys\nfrom cookstate.runtime.manifest import read_manifest\n"
+        "import json, os, sys\nfrom cookstate.runtime.manifest import read_manifest\n"
         "from cookstate.runtime.text import choose_text_tower\n"
-        "folder = sys.argv[1]\n"
-        "print(json.dumps(choose_text_tower(folder, read_manifest(folder), 'int8', 1).record()))\n"
+        "for name, folder, cache in zip(sys.argv[1::3], sys.argv[2::3], sys.argv[3::3]):\n"
+        "    os.environ['COOKSTATE_CACHE_DIR'] = cache\n"
+        "    print(name, json.dumps(choose_text_tower(folder, read_manifest(folder), 'int8', 1).record()))\n"
     )
-    verdicts = {}
-    for name, folder in (("recipe", tiny_folder), ("8-bit signed", signed)):
-        env = {**os.environ, "COOKSTATE_CACHE_DIR": str(tmp_path / f"cache-{name}")}
-        result = subprocess.run([qemu, "-cpu", "Haswell", sys.executable, "-c", code, str(folder)],
-                                capture_output=True, text=True, env=env, timeout=600)  # fmt: skip
-        assert result.returncode == 0, result.stderr[-2000:]
-        verdicts[name] = json.loads(result.stdout.splitlines()[-1])
+    folders = {"recipe": tiny_folder, "8-bit-signed": signed}
+    argv = [str(part) for name, folder in folders.items() for part in (name, folder, tmp_path / f"cache-{name}")]
+    result = subprocess.run([qemu, "-cpu", "Haswell", sys.executable, "-c", code, *argv],
+                            capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert result.returncode == 0, result.stderr[-2000:]
+    lines = [line.split(" ", 1) for line in result.stdout.splitlines() if line.split(" ", 1)[0] in folders]
+    verdicts = {name: json.loads(record) for name, record in lines}
+    assert set(verdicts) == set(folders), result.stdout
     print({name: record["min_cosine_vs_fp32"] for name, record in verdicts.items()})
     assert verdicts["recipe"]["precision"] == "int8"
     assert verdicts["recipe"]["min_cosine_vs_fp32"] >= MIN_INT8_COSINE
-    assert verdicts["8-bit signed"]["precision"] == "fp32"
-    assert verdicts["8-bit signed"]["min_cosine_vs_fp32"] < MIN_INT8_COSINE
+    assert verdicts["8-bit-signed"]["precision"] == "fp32"
+    assert verdicts["8-bit-signed"]["min_cosine_vs_fp32"] < MIN_INT8_COSINE
 
 
 def _candidates(count: int) -> list[tuple[str, str]]:
