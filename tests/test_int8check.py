@@ -260,20 +260,23 @@ def test_on_a_cpu_without_vnni_the_recipe_holds_and_an_8_bit_one_is_caught(tiny_
     quantize_dynamic(str(tmp_path / "patched.onnx"), str(eight_bit / "image_encoder.int8.onnx"),
                      op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8)  # fmt: skip
     _rewrite(eight_bit, "image_encoder.int8.onnx")
-    code = (
-        "import json, sys\nfrom cookstate.runtime.model import Model\n"
-        "print(json.dumps(Model(sys.argv[1], precision='int8', threads=1).encoder_record()))\n"
+    # one emulated process (its start-up is most of the cost), each folder's verdict in a cache folder of its own
+    folders = {"recipe": tiny_folder, "8-bit": eight_bit}
+    code = "import json, os\nfrom cookstate.runtime.model import Model\n" + "".join(
+        f"os.environ['COOKSTATE_CACHE_DIR'] = {str(tmp_path / f'cache-{name}')!r}\n"
+        f"print({name!r}, json.dumps(Model({str(folder)!r}, precision='int8', threads=1).encoder_record()))\n"
+        for name, folder in folders.items()
     )
-    verdicts = {}
-    for name, folder in (("recipe", tiny_folder), ("8-bit", eight_bit)):
-        result = _in_qemu_without_vnni(code.replace("sys.argv[1]", repr(str(folder))), tmp_path / f"cache-{name}")
-        assert result.returncode == 0, result.stderr[-2000:]
-        verdicts[name] = json.loads(result.stdout.splitlines()[-1]), result.stderr
-    print({name: record["min_cosine_vs_fp32"] for name, (record, _) in verdicts.items()})
-    recipe, _ = verdicts["recipe"]
+    result = _in_qemu_without_vnni(code, tmp_path / "cache")
+    assert result.returncode == 0, result.stderr[-2000:]
+    lines = [line.split(" ", 1) for line in result.stdout.splitlines() if line.split(" ", 1)[0] in folders]
+    verdicts = {name: json.loads(record) for name, record in lines}
+    assert set(verdicts) == set(folders), result.stdout
+    print({name: record["min_cosine_vs_fp32"] for name, record in verdicts.items()})
+    recipe = verdicts["recipe"]
     assert recipe["precision"] == "int8" and recipe["min_cosine_vs_fp32"] >= MIN_INT8_COSINE
-    caught, stderr = verdicts["8-bit"]
+    caught = verdicts["8-bit"]
     assert caught["precision"] == "fp32" and caught["min_cosine_vs_fp32"] < MIN_INT8_COSINE
-    assert sum("fp32 graph instead" in line for line in stderr.splitlines()) == 1
+    assert sum("fp32 graph instead" in line for line in result.stderr.splitlines()) == 1
     # on this host's own CPU the same 8-bit file may well pass: what is accurate depends on the CPU
     print("on this CPU:", Model(eight_bit, precision="int8", threads=1).encoder_record()["min_cosine_vs_fp32"])
