@@ -28,8 +28,8 @@ import numpy as np
 from cookstate.runtime.cpu import this_cpu
 from cookstate.runtime.errors import CookstateError
 from cookstate.runtime.files import sha256_file
-from cookstate.runtime.imageencoder import CHECK_EMBEDDINGS, CHECK_IMAGES, cosines_to, preprocess_check_images
-from cookstate.runtime.int8check import CHECK_FOLDER, MIN_INT8_COSINE, encode_one_by_one, row_cosines
+from cookstate.runtime.imageencoder import CHECK_EMBEDDINGS, CHECK_IMAGES, preprocess_check_images
+from cookstate.runtime.int8check import CHECK_FOLDER, MIN_INT8_COSINE, cosines_to, encode_one_by_one
 from cookstate.runtime.manifest import FORMAT, RANDOM_WEIGHTS_WARNING, write_manifest
 from cookstate.runtime.preprocess import Preprocessor, Region
 from cookstate.runtime.prompts import ROLES, default_prompt_file, load_prompt_file, manifest_rows
@@ -787,8 +787,7 @@ def _text_int8_encoder(work: Path, tokens: np.ndarray, log) -> dict:
     log("quantising the text tower to int8 (dynamic, unsigned 8-bit weights per channel, MatMul/Gemm) ...")
     quantize_text_int8(work / TEXT_FP32, work / TEXT_INT8)
     expected = encode_one_by_one(make_session(work / TEXT_FP32, threads=2), tokens)
-    got = encode_one_by_one(make_session(work / TEXT_INT8, threads=2), tokens)
-    cosine = float(np.min(row_cosines(got, expected)))
+    cosine = float(np.min(cosines_to(make_session(work / TEXT_INT8, threads=2), tokens, expected)))
     cpu = this_cpu().describe()
     log(f"  int8 vs fp32 text embedding cosine (min over {len(tokens)} check sentences, on {cpu}): {cosine:.5f}")
     if cosine < MIN_INT8_COSINE:

@@ -11,7 +11,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 
 from .cpu import this_cpu
 from .errors import CookstateError
@@ -21,10 +20,9 @@ from .int8check import (
     EncoderChoice,
     below_gate,
     check_fp32_embeddings,
-    encode_one_by_one,
-    judge,
+    cosines_to,
+    int8_verdict,
     load_array,
-    row_cosines,
     say_once,
 )
 from .int8check import check_files as _check_files
@@ -61,13 +59,6 @@ def preprocess_check_images(images: np.ndarray, preprocess: Preprocessor) -> np.
     """The check images as the encoder takes them, through the runtime's own preprocessing."""
     region = full_region(images.shape[2], images.shape[1])
     return np.concatenate([preprocess(np.ascontiguousarray(image), [region]).copy() for image in images])
-
-
-def cosines_to(session: ort.InferenceSession, inputs: np.ndarray, expected: np.ndarray) -> np.ndarray:
-    """Each input's embedding by `session` against its expected one, one input a run (dynamic int8 takes one
-    activation scale a run, so a batch of check images would judge another encoding than a frame's). A
-    non-finite embedding counts as -1."""
-    return row_cosines(encode_one_by_one(session, inputs), expected)
 
 
 def open_image_encoder(
@@ -119,7 +110,7 @@ def open_image_encoder(
         session = EncoderSession(folder / entry["file"], threads, probe)
         return cosines_to(session.session, inputs, expected)
 
-    verdict = judge(manifest, entry["file"], checks, measure)
+    verdict = int8_verdict(manifest, entry["file"], checks, measure)
     if verdict.holds:
         if session is None:
             session = EncoderSession(folder / entry["file"], threads, probe)

@@ -75,6 +75,12 @@ def encode_one_by_one(session: "ort.InferenceSession", inputs: np.ndarray) -> np
     return np.concatenate([session.run(None, {name: inputs[i : i + 1]})[0] for i in range(len(inputs))])
 
 
+def cosines_to(session: "ort.InferenceSession", inputs: np.ndarray, expected: np.ndarray) -> np.ndarray:
+    """Each input's embedding by `session`, one input a run, against its expected (fp32) one: how both towers and
+    the exporter judge an int8 graph. A non-finite embedding counts as -1."""
+    return row_cosines(encode_one_by_one(session, inputs), expected)
+
+
 @dataclass(frozen=True)
 class EncoderChoice:
     """The encoder a tower runs: its precision and file, what was asked for, and why."""
@@ -110,7 +116,7 @@ class Verdict:
         return self.min_cosine >= MIN_INT8_COSINE
 
 
-def judge(manifest: dict, int8_file: str, checks: list[str], measure: Callable[[], np.ndarray]) -> Verdict:
+def int8_verdict(manifest: dict, int8_file: str, checks: list[str], measure: Callable[[], np.ndarray]) -> Verdict:
     """The verdict on an int8 graph on this CPU: an earlier start's, where this CPU kind cached one, else
     `measure()`'s cosines (each check input's, int8 against its stored fp32 embedding), cached for the next."""
     path = _verdict_path(manifest, int8_file, checks)

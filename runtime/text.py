@@ -23,10 +23,9 @@ from .int8check import (
     below_gate,
     check_files,
     check_fp32_embeddings,
-    encode_one_by_one,
-    judge,
+    cosines_to,
+    int8_verdict,
     load_array,
-    row_cosines,
     say_once,
 )
 from .manifest import verify_files
@@ -106,9 +105,9 @@ def choose_text_tower(
         tokens, expected = load_text_check(folder, entry, int(facts["context_length"]), int(manifest["embed_dim"]))
         from .session import make_session
 
-        return row_cosines(encode_one_by_one(make_session(folder / entry["file"], threads), tokens), expected)
+        return cosines_to(make_session(folder / entry["file"], threads), tokens, expected)
 
-    verdict = judge(manifest, entry["file"], checks, measure)
+    verdict = int8_verdict(manifest, entry["file"], checks, measure)
     if not verdict.holds:
         return fp32(below_gate("text tower", folder, verdict, "sentences"), verdict.min_cosine, verdict.checked)
     on_what = f"{verdict.inputs} check sentences on this CPU ({this_cpu().describe()})"
@@ -124,10 +123,12 @@ class TextEncoder:
         self.choice = choice or choose_text_tower(folder, manifest, "fp32")
         verify_files(folder, manifest, [self.choice.file])
         self.tokenizer = ClipTokenizer(context_length=int(facts["context_length"]))
-        from .session import UNMEASURED_AUTO_THREADS, check_threads, make_session, usable_cores
+        from .session import (  # onnxruntime: only where a sentence is new to every cache
+            make_session,
+            unmeasured_threads,
+        )
 
-        count = check_threads(threads)  # onnxruntime: only where a sentence is new to every cache
-        count = min(UNMEASURED_AUTO_THREADS, usable_cores()) if isinstance(count, str) else count
+        count = unmeasured_threads(threads)
         # int8 runs one sentence at a time, which one thread does well and a second barely speeds up: instead,
         # `count` sentences run at once, each on one thread (onnxruntime runs them concurrently, GIL released)
         self._parallel = count if self.choice.precision == "int8" else 1
