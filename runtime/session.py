@@ -98,12 +98,16 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
-def make_session(path: str | Path, threads: int | str = DEFAULT_THREADS) -> ort.InferenceSession:
-    """A session at a fixed thread count; "auto" here (an unmeasured one-off session) is
-    UNMEASURED_AUTO_THREADS where that many cores are usable."""
+def unmeasured_threads(threads: int | str) -> int:
+    """The count a session that is not measured runs at: "auto" is UNMEASURED_AUTO_THREADS where that many
+    cores are usable."""
     threads = check_threads(threads)
-    if threads == AUTO:
-        threads = min(UNMEASURED_AUTO_THREADS, usable_cores())
+    return min(UNMEASURED_AUTO_THREADS, usable_cores()) if threads == AUTO else int(threads)
+
+
+def make_session(path: str | Path, threads: int | str = DEFAULT_THREADS) -> ort.InferenceSession:
+    """A session at a fixed thread count (unmeasured_threads: "auto" here is a one-off session's count)."""
+    threads = unmeasured_threads(threads)
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
