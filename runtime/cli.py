@@ -829,6 +829,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=THREADS, default=DEFAULT_THREADS, help="text tower threads (default auto)")
     p.set_defaults(func=cmd_embed, writes=("model_dir", "folder"))
 
+    def window_arg(p, what: str = "SMA window in samples") -> None:
+        p.add_argument("--window", type=WINDOW, default=DEFAULT_WINDOW, help=f"{what} (default {DEFAULT_WINDOW})")
+
     def video_args(p, out_required: bool, recognizers: bool = False):
         p.add_argument("--region", action="append", metavar="NAME=x,y,w,h")
         if recognizers:
@@ -844,9 +847,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="score a video into DIR/series.csv")
     p.add_argument("model_dir")
     p.add_argument("video")
-    p.add_argument(
-        "--window", type=WINDOW, default=DEFAULT_WINDOW, help=f"SMA window in samples (default {DEFAULT_WINDOW})"
-    )
+    window_arg(p)
     p.add_argument("--recognizer", action="append", metavar="FILE", help="also watch for this change")
     p.add_argument(
         "--overlay", metavar="VIDEO", help="also write the sampled frames with boxes, scores and events drawn on them"
@@ -916,9 +917,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--at", type=FINITE, required=True, metavar="SECONDS", help="annotated change time")
     p.add_argument("--region", required=True)
     p.add_argument("--prompt", help="default: the best by LA slope for that region")
-    p.add_argument(
-        "--window", type=WINDOW, default=DEFAULT_WINDOW, help=f"SMA window in samples (default {DEFAULT_WINDOW})"
-    )
+    window_arg(p)
     p.add_argument("--discrete", action="store_true", help="snapshot data: no SMA")
     p.add_argument(
         "--ignore-first",
@@ -971,9 +970,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--region", action="append", metavar="NAME=x,y,w,h")
     p.add_argument("--rate", type=RATE, help="samples per second (default 10)")
     p.add_argument("--topic", metavar="NAME", help="image topic of the bags (default: each bag's only image topic)")
-    p.add_argument(
-        "--window", type=WINDOW, default=DEFAULT_WINDOW, help=f"SMA window in samples (default {DEFAULT_WINDOW})"
-    )
+    window_arg(p)
     p.add_argument("--out", required=True, metavar="CORPUS_DIR")
     p.add_argument("--retries", type=_number_type("a whole number ≥ 0", integer=True, minimum=0), default=2,
                    help="times a recording whose worker died is encoded again (default 2)")  # fmt: skip
@@ -1017,7 +1014,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recognizer", action="append", metavar="FILE", help="watch for this change (repeatable)")
     p.add_argument("--region", action="append", metavar="NAME=x,y,w,h")
     p.add_argument("--rate", type=RATE, help=f"samples per second by header stamp; {RATE_OF_RECOGNIZERS}")
-    p.add_argument("--window", type=WINDOW, default=DEFAULT_WINDOW, help="SMA window of ~sma (default 10)")
+    window_arg(p, "SMA window of ~sma")
     p.add_argument("--transport", choices=["raw", "compressed"], default="raw", help="image_transport (default raw)")
     _add_model_args(p)
     p.set_defaults(func=cmd_ros, ros_arguments=[])
