@@ -82,11 +82,24 @@ def private_sentence_cache(tmp_path_factory):
 
 
 @pytest.fixture
-def fresh_sentence_cache(tmp_path, monkeypatch) -> Path:
-    """An empty sentence cache for one test (that counts what the text tower embeds)."""
+def fresh_cache(tmp_path, monkeypatch) -> Path:
+    """An empty cache folder (usercache.py: the sentence cache and the int8 verdicts) for one test, here and in
+    the processes it starts: for a test that counts what the text tower embeds or which int8 check ran."""
     folder = tmp_path / "sentence-cache"
     monkeypatch.setenv("COOKSTATE_CACHE_DIR", str(folder))
     return folder
+
+
+def record_file(folder: Path, name: str, data: bytes | None = None) -> None:
+    """Replace a model file (or keep it as changed) and record its new sha256, as an export that made it would."""
+    from cookstate.runtime.files import sha256_file
+    from cookstate.runtime.manifest import read_manifest, write_manifest
+
+    if data is not None:
+        (folder / name).write_bytes(data)
+    manifest = read_manifest(folder)
+    manifest["files"][name] = sha256_file(folder / name)
+    write_manifest(folder, manifest)
 
 
 @pytest.fixture(scope="session")

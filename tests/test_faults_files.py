@@ -621,7 +621,7 @@ def test_every_writer_creates_its_missing_parent_folders(tmp_path):
 
 
 def test_a_second_embed_into_one_model_folder_is_refused_while_the_first_writes(
-    tiny_folder, copy_folder, tmp_path, fresh_sentence_cache
+    tiny_folder, copy_folder, tmp_path, fresh_cache
 ):
     import time
 

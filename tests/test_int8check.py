@@ -15,26 +15,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import cli, make_video, run_torch_free
+from conftest import cli, make_video, record_file, run_torch_free
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cookstate.runtime.cpu import read_cpuinfo, this_cpu
 from cookstate.runtime.errors import CookstateError
-from cookstate.runtime.files import sha256_file
 from cookstate.runtime.imageencoder import CHECK_IMAGES, MIN_INT8_COSINE
 from cookstate.runtime.manifest import read_manifest, write_manifest
 from cookstate.runtime.model import Model
 from cookstate.runtime.preprocess import Region
-
-
-def _rewrite(folder: Path, name: str, data: bytes | None = None) -> None:
-    """Replace a model file (or keep it) and record its new sha256, as an export that made it would."""
-    if data is not None:
-        (folder / name).write_bytes(data)
-    manifest = read_manifest(folder)
-    manifest["files"][name] = sha256_file(folder / name)
-    write_manifest(folder, manifest)
 
 
 def _wrong_scales(folder: Path, seed: int = 0) -> None:
@@ -55,15 +45,7 @@ def _wrong_scales(folder: Path, seed: int = 0) -> None:
             changed += 1
     assert changed >= 4, "the int8 graph has no weight scales to spoil"
     onnx.save(model, str(path))
-    _rewrite(folder, path.name)
-
-
-@pytest.fixture
-def cache(tmp_path, monkeypatch) -> Path:
-    """A cache folder of this test's own, here and in the processes it starts."""
-    folder = tmp_path / "cache"
-    monkeypatch.setenv("COOKSTATE_CACHE_DIR", str(folder))
-    return folder
+    record_file(folder, path.name)
 
 
 def test_the_cpu_is_described_by_its_vector_features():
@@ -93,15 +75,15 @@ def test_any_cpuinfo_is_described_and_vnni_is_named_missing_exactly_when_absent(
     assert ("16 bits" in cpu.int8_note()) == (bool(flags) and not cpu.has_int8_dot_product)
 
 
-def test_an_accurate_int8_encoder_is_checked_here_once_then_its_cached_verdict_is_used(tiny_folder, cache):
+def test_an_accurate_int8_encoder_is_checked_here_once_then_its_cached_verdict_is_used(tiny_folder, fresh_cache):
     first = Model(tiny_folder, precision="int8", threads=1).encoder_record()
     assert first["precision"] == "int8" and first["requested"] == "int8" and first["checked"] == "here"
     assert first["min_cosine_vs_fp32"] >= MIN_INT8_COSINE and this_cpu().describe() in first["reason"]
-    assert len(list((cache / "int8-verdicts").glob("*.json"))) == 1
+    assert len(list((fresh_cache / "int8-verdicts").glob("*.json"))) == 1
     second = Model(tiny_folder, precision="int8", threads=1).encoder_record()
     assert second["checked"] == "cached" and second["min_cosine_vs_fp32"] == first["min_cosine_vs_fp32"]
     # a damaged verdict is measured again, not trusted
-    next((cache / "int8-verdicts").glob("*.json")).write_text("{not json")
+    next((fresh_cache / "int8-verdicts").glob("*.json")).write_text("{not json")
     assert Model(tiny_folder, precision="int8", threads=1).encoder_record()["checked"] == "here"
     # fp32 asked for: nothing checked
     assert Model(tiny_folder, precision="fp32", threads=1).encoder_record()["precision"] == "fp32"
@@ -115,7 +97,7 @@ def test_an_unwritable_cache_folder_only_costs_the_check_at_each_start(tiny_fold
         assert Model(tiny_folder, precision="int8", threads=1).encoder_record()["checked"] == "here"
 
 
-def test_vitb32_int8_matches_fp32_on_real_photographs_checked_at_run_time(vitb32_folder, photos, cache):
+def test_vitb32_int8_matches_fp32_on_real_photographs_checked_at_run_time(vitb32_folder, photos, fresh_cache):
     """Done when: on real frames, int8 matches fp32 to >= 0.999, checked at run time, on whichever CPU this is."""
     cpu = this_cpu()
     print(f"checking ViT-B-32 int8 on {cpu.describe()} ({cpu.int8_note()})")
@@ -134,7 +116,7 @@ def test_vitb32_int8_matches_fp32_on_real_photographs_checked_at_run_time(vitb32
 
 
 def test_an_inaccurate_int8_encoder_warns_once_runs_fp32_and_run_json_says_so(
-    tiny_folder, copy_folder, tmp_path, cache
+    tiny_folder, copy_folder, tmp_path, fresh_cache
 ):
     """Done when: a folder whose int8 graph is inaccurate on this CPU warns once and runs fp32, and run.json says so."""
     folder = copy_folder(tiny_folder)
@@ -164,7 +146,7 @@ def test_an_inaccurate_int8_encoder_warns_once_runs_fp32_and_run_json_says_so(
     assert {json.loads(line)["encoder"] for line in again.stdout.splitlines()} == {"fp32"}
 
 
-def test_require_int8_refuses_an_int8_encoder_that_is_inaccurate_here(tiny_folder, copy_folder, tmp_path, cache):
+def test_require_int8_refuses_an_int8_encoder_that_is_inaccurate_here(tiny_folder, copy_folder, tmp_path, fresh_cache):
     folder = copy_folder(tiny_folder)
     _wrong_scales(folder, seed=1)
     still = tmp_path / "pot.png"
@@ -177,7 +159,7 @@ def test_require_int8_refuses_an_int8_encoder_that_is_inaccurate_here(tiny_folde
         Model(folder, precision="int8", require_int8=True)
 
 
-def test_an_int8_entry_that_is_the_fp32_graph_runs_fp32_and_says_why(tiny_folder, copy_folder, cache):
+def test_an_int8_entry_that_is_the_fp32_graph_runs_fp32_and_says_why(tiny_folder, copy_folder, fresh_cache):
     folder = copy_folder(tiny_folder)
     manifest = read_manifest(folder)
     manifest["image_encoder"]["int8"] = {
@@ -194,7 +176,7 @@ def test_an_int8_entry_that_is_the_fp32_graph_runs_fp32_and_says_why(tiny_folder
         Model(folder, precision="int8", require_int8=True)
 
 
-def test_an_older_export_without_check_images_runs_int8_unchecked_and_says_so(tiny_folder, copy_folder, cache):
+def test_an_older_export_without_check_images_runs_int8_unchecked_and_says_so(tiny_folder, copy_folder, fresh_cache):
     folder = copy_folder(tiny_folder)
     manifest = read_manifest(folder)
     del manifest["image_encoder"]["int8"]["check"]
@@ -218,15 +200,15 @@ def test_an_older_export_without_check_images_runs_int8_unchecked_and_says_so(ti
         ("edited", "does not match its sha256"),
     ],
 )
-def test_damaged_check_images_are_refused_naming_the_file(tiny_folder, copy_folder, cache, damage, message):
+def test_damaged_check_images_are_refused_naming_the_file(tiny_folder, copy_folder, fresh_cache, damage, message):
     folder = copy_folder(tiny_folder)
     path = folder / CHECK_IMAGES
     if damage == "shape":
         buffer = path.with_suffix(".tmp.npy")
         np.save(buffer, np.zeros((2, 5, 5, 3), np.uint8))
-        _rewrite(folder, CHECK_IMAGES, buffer.read_bytes())
+        record_file(folder, CHECK_IMAGES, buffer.read_bytes())
     elif damage == "not-npy":
-        _rewrite(folder, CHECK_IMAGES, b"these are not images")
+        record_file(folder, CHECK_IMAGES, b"these are not images")
     else:
         path.write_bytes(path.read_bytes()[:-10] + bytes(10))
     with pytest.raises(CookstateError, match=message) as error:
@@ -259,7 +241,7 @@ def test_on_a_cpu_without_vnni_the_recipe_holds_and_an_8_bit_one_is_caught(tiny_
     onnx.save(graph, str(tmp_path / "patched.onnx"))
     quantize_dynamic(str(tmp_path / "patched.onnx"), str(eight_bit / "image_encoder.int8.onnx"),
                      op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8)  # fmt: skip
-    _rewrite(eight_bit, "image_encoder.int8.onnx")
+    record_file(eight_bit, "image_encoder.int8.onnx")
     # one emulated process (its start-up is most of the cost), each folder's verdict in a cache folder of its own
     folders = {"recipe": tiny_folder, "8-bit": eight_bit}
     code = "import json, os\nfrom cookstate.runtime.model import Model\n" + "".join(

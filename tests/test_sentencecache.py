@@ -56,31 +56,29 @@ def test_the_tests_never_touch_the_users_cache(private_sentence_cache):
     assert cache_dir() == private_sentence_cache
 
 
-def test_a_sentence_embedded_in_one_process_is_read_by_the_next_bit_for_bit(tiny_folder, fresh_sentence_cache):
+def test_a_sentence_embedded_in_one_process_is_read_by_the_next_bit_for_bit(tiny_folder, fresh_cache):
     sentences = ["Water boiling hard in a pot", "Still water in a pot", "Melted butter"]
     first, _ = _embed_in_new_process(tiny_folder, sentences)
-    assert first["embedded"] == 3 and first["cached"] == 0 and _rows(fresh_sentence_cache) == 3
+    assert first["embedded"] == 3 and first["cached"] == 0 and _rows(fresh_cache) == 3
     second, _ = _embed_in_new_process(tiny_folder, [*sentences, "A new one"])
     assert second["embedded"] == 1 and second["cached"] == 3
     third, _ = _embed_in_new_process(tiny_folder, sentences)
     assert third == {"embedded": 0, "cached": 3, "digest": first["digest"]}  # the same bytes as the tower's
 
 
-def test_sentences_that_clean_alike_share_an_entry_and_each_tower_has_its_own(
-    tiny_folder, vitb32_folder, fresh_sentence_cache
-):
+def test_sentences_that_clean_alike_share_an_entry_and_each_tower_has_its_own(tiny_folder, vitb32_folder, fresh_cache):
     tiny = TextSide.open(tiny_folder, threads=1)
     tiny.embed_sentences(["Boiling  water", "boiling water", "BOILING WATER &amp; steam"])
-    assert _rows(fresh_sentence_cache) == 2  # open_clip's cleaning: spaces and case do not make new ids
+    assert _rows(fresh_cache) == 2  # open_clip's cleaning: spaces and case do not make new ids
     other = TextSide.open(tiny_folder, threads=1)
     other.embed_sentences(["  Boiling water", "boiling water & steam"])
     assert other.sentences_embedded == 0 and other.sentences_from_cache == 2
     big = TextSide.open(vitb32_folder, threads=1)
     vector = big.embed_sentences(["boiling water"])
-    assert big.sentences_embedded == 1 and vector.shape == (1, 512) and _rows(fresh_sentence_cache) == 3
+    assert big.sentences_embedded == 1 and vector.shape == (1, 512) and _rows(fresh_cache) == 3
 
 
-def test_ctrl_c_keeps_every_batch_encoded_before_it(tiny_folder, fresh_sentence_cache, monkeypatch):
+def test_ctrl_c_keeps_every_batch_encoded_before_it(tiny_folder, fresh_cache, monkeypatch):
     sentences = [f"A pot at state {i}" for i in range(3 * text_module.TEXT_BATCH + 5)]
     encode = text_module.TextEncoder.encode
     calls = []
@@ -94,7 +92,7 @@ def test_ctrl_c_keeps_every_batch_encoded_before_it(tiny_folder, fresh_sentence_
     monkeypatch.setattr(text_module.TextEncoder, "encode", interrupted_on_the_third_batch)
     with pytest.raises(KeyboardInterrupt):
         TextSide.open(tiny_folder, threads=1).embed_sentences(sentences)
-    assert _rows(fresh_sentence_cache) == 2 * text_module.TEXT_BATCH
+    assert _rows(fresh_cache) == 2 * text_module.TEXT_BATCH
     monkeypatch.setattr(text_module.TextEncoder, "encode", encode)
     again = TextSide.open(tiny_folder, threads=1)
     vectors = again.embed_sentences(sentences)
@@ -104,7 +102,7 @@ def test_ctrl_c_keeps_every_batch_encoded_before_it(tiny_folder, fresh_sentence_
     assert np.array_equal(vectors, fresh)
 
 
-def test_two_processes_embedding_at_once_share_the_cache(tiny_folder, fresh_sentence_cache):
+def test_two_processes_embedding_at_once_share_the_cache(tiny_folder, fresh_cache):
     first = [f"Soup at stage {i}" for i in range(300)]
     second = [f"Soup at stage {i}" for i in range(150, 450)]  # half of them the same
     code = [EMBED_AND_REPORT.format(folder=str(tiny_folder), sentences=s) for s in (first, second)]
@@ -116,8 +114,8 @@ def test_two_processes_embedding_at_once_share_the_cache(tiny_folder, fresh_sent
     for process, (_, err) in zip(processes, outputs):
         assert process.returncode == 0, err
         assert "WARNING" not in err, err  # no "database is locked": the writers took turns
-    assert _rows(fresh_sentence_cache) == 450
-    with sqlite3.connect(fresh_sentence_cache / CACHE_FILE) as db:
+    assert _rows(fresh_cache) == 450
+    with sqlite3.connect(fresh_cache / CACHE_FILE) as db:
         assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     text = TextSide.open(tiny_folder, threads=1)
     cached = text.embed_sentences(sorted(set(first + second)))
@@ -146,10 +144,10 @@ def test_an_unusable_cache_is_warned_about_once_and_the_sentences_are_still_embe
     assert vectors.shape == (2, 64) and np.isfinite(vectors).all() and first.sentences_embedded == 2
 
 
-def test_a_damaged_row_is_embedded_again_and_replaced(tiny_folder, fresh_sentence_cache):
+def test_a_damaged_row_is_embedded_again_and_replaced(tiny_folder, fresh_cache):
     text = TextSide.open(tiny_folder, threads=1)
     good = text.embed_sentences(["Boiling water"])
-    with sqlite3.connect(fresh_sentence_cache / CACHE_FILE) as db:
+    with sqlite3.connect(fresh_cache / CACHE_FILE) as db:
         db.execute("UPDATE sentences SET vector = ?", (b"\x00\x00\xc0\x7f" * 64,))  # NaN everywhere
     again = TextSide.open(tiny_folder, threads=1)
     assert np.array_equal(again.embed_sentences(["Boiling water"]), good) and again.sentences_embedded == 1
@@ -172,9 +170,7 @@ def test_the_cache_class_keeps_towers_apart_and_ignores_vectors_of_another_width
     assert cache.lookup("tower-c", ["boiling water"]) == {}
 
 
-def test_select_and_rescore_in_new_processes_read_what_an_earlier_one_embedded(
-    tiny_folder, tmp_path, fresh_sentence_cache
-):
+def test_select_and_rescore_in_new_processes_read_what_an_earlier_one_embedded(tiny_folder, tmp_path, fresh_cache):
     from conftest import cli, make_video
 
     video = make_video(tmp_path / "v.avi", seconds=1.0)
@@ -198,7 +194,7 @@ print(sorted(m for m in ("onnxruntime", "cv2", "PIL") if m in sys.modules))
     assert light.returncode == 0 and light.stdout.strip().endswith("[]"), light.stdout + light.stderr
 
 
-def test_a_progress_bar_with_an_eta_on_a_terminal_and_none_elsewhere(tiny_folder, fresh_sentence_cache):
+def test_a_progress_bar_with_an_eta_on_a_terminal_and_none_elsewhere(tiny_folder, fresh_cache):
     import fcntl
     import os
     import pty

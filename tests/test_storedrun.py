@@ -165,7 +165,7 @@ def test_a_damaged_embeddings_file_is_refused_and_extra_bytes_are_ignored(tiny_f
         Embeddings.load(fresh)
 
 
-def test_select_ranks_candidates_by_the_worst_reference(tiny_folder, videos, tmp_path, fresh_sentence_cache):
+def test_select_ranks_candidates_by_the_worst_reference(tiny_folder, videos, tmp_path, fresh_cache):
     candidates = tmp_path / "candidates.toml"
     candidates.write_text(CANDIDATES)
     refs = [run(tiny_folder, videos[name], tmp_path / name) for name in ("ref", "other")]

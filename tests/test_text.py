@@ -127,7 +127,7 @@ def test_adhoc_sentences_equal_exported_prompt_sets(vitb32_folder, photos):
         assert b[key] == pytest.approx(a[key], abs=2e-5), key
 
 
-def test_adhoc_embeddings_are_cached_by_text(tiny_folder, monkeypatch, fresh_sentence_cache):
+def test_adhoc_embeddings_are_cached_by_text(tiny_folder, monkeypatch, fresh_cache):
     from cookstate.runtime import text
 
     batches = []
@@ -143,9 +143,7 @@ def test_adhoc_embeddings_are_cached_by_text(tiny_folder, monkeypatch, fresh_sen
         model.adhoc_pair("", "Still water")
 
 
-def test_text_tower_is_released_after_embedding_and_reloaded_for_new_sentences(
-    tiny_folder, monkeypatch, fresh_sentence_cache
-):
+def test_text_tower_is_released_after_embedding_and_reloaded_for_new_sentences(tiny_folder, monkeypatch, fresh_cache):
     import gc
     import weakref
 
@@ -187,7 +185,7 @@ print(rss_mib())
 """
 
 
-def test_rss_after_embedding_is_lower_than_with_the_tower_loaded(tiny_folder, fresh_sentence_cache):
+def test_rss_after_embedding_is_lower_than_with_the_tower_loaded(tiny_folder, fresh_cache):
     """Each state in a fresh process; the gap must be at least half the tower's file size."""
 
     def rss_after(hold: bool) -> float:
@@ -385,7 +383,7 @@ def test_a_sentences_embedding_does_not_depend_on_the_sentences_embedded_beside_
     assert np.array_equal(together, alone)
 
 
-def test_embedding_many_sentences_keeps_memory_flat(vitb32_folder, fresh_sentence_cache):
+def test_embedding_many_sentences_keeps_memory_flat(vitb32_folder, fresh_cache):
     """One text-tower batch of every sentence took ~2.7 MB a sentence (600 pairs: 3.5 GB); in chunks, 100
     sentences add less than half of the 270 MB one batch of 100 would."""
     code = f"""

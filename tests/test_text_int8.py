@@ -12,9 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import cli_in_process, make_video
+from conftest import cli_in_process, make_video, record_file
 
-from cookstate.runtime.files import sha256_file
 from cookstate.runtime.int8check import MIN_INT8_COSINE
 from cookstate.runtime.manifest import read_manifest, write_manifest
 from cookstate.runtime.rescore import rank_candidates
@@ -31,20 +30,6 @@ SENTENCES = [
 ]
 
 
-@pytest.fixture
-def cache(tmp_path, monkeypatch) -> Path:
-    """A cache folder of this test's own (sentences and int8 verdicts), here and in the processes it starts."""
-    folder = tmp_path / "cache"
-    monkeypatch.setenv("COOKSTATE_CACHE_DIR", str(folder))
-    return folder
-
-
-def _rewrite(folder: Path, name: str) -> None:
-    manifest = read_manifest(folder)
-    manifest["files"][name] = sha256_file(folder / name)
-    write_manifest(folder, manifest)
-
-
 def _eight_bit_signed(folder: Path) -> None:
     """The text graph quantised as the image tower is but with 8-bit signed weights: accurate with VNNI, its
     16-bit pair sums saturate without (issue 26's fault)."""
@@ -52,7 +37,7 @@ def _eight_bit_signed(folder: Path) -> None:
 
     quantize_dynamic(str(folder / "text_encoder.onnx"), str(folder / "text_encoder.int8.onnx"),
                      op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8, per_channel=True)  # fmt: skip
-    _rewrite(folder, "text_encoder.int8.onnx")
+    record_file(folder, "text_encoder.int8.onnx")
 
 
 def test_the_export_keeps_an_int8_text_tower_with_its_check_sentences(tiny_folder):
@@ -71,7 +56,7 @@ def test_the_export_keeps_an_int8_text_tower_with_its_check_sentences(tiny_folde
     assert np.array_equal(got, embeddings)
 
 
-def test_int8_text_is_checked_here_once_then_cached_and_embeds_apart_from_fp32(tiny_folder, cache):
+def test_int8_text_is_checked_here_once_then_cached_and_embeds_apart_from_fp32(tiny_folder, fresh_cache):
     int8 = TextSide.open(tiny_folder, threads=1, text_precision="int8")
     vectors = int8.embed_sentences(SENTENCES)
     record = int8.text_encoder.record()
@@ -89,7 +74,7 @@ def test_int8_text_is_checked_here_once_then_cached_and_embeds_apart_from_fp32(t
     assert np.min(np.sum(exact * vectors, axis=1)) > 0.99  # close, not the gate: these are not the check sentences
 
 
-def test_an_int8_sentence_does_not_depend_on_the_sentences_beside_it(tiny_folder, cache):
+def test_an_int8_sentence_does_not_depend_on_the_sentences_beside_it(tiny_folder, fresh_cache):
     """Dynamic int8 takes one activation scale per run, so int8 embeds one sentence a run: the sentence cache
     by text holds, and a candidate scores the same whatever it was embedded with."""
     manifest = read_manifest(tiny_folder)
@@ -101,13 +86,13 @@ def test_an_int8_sentence_does_not_depend_on_the_sentences_beside_it(tiny_folder
     assert np.array_equal(together, alone)
 
 
-def test_an_int8_text_tower_inaccurate_here_warns_once_and_fp32_embeds(tiny_folder, copy_folder, tmp_path, cache):
+def test_an_int8_text_tower_inaccurate_here_warns_once_and_fp32_embeds(tiny_folder, copy_folder, tmp_path, fresh_cache):
     folder = copy_folder(tiny_folder)
     # the check's fp32 embeddings spoiled: any int8 graph now misses them, on any CPU
     rng = np.random.default_rng(0)
     spoiled = rng.normal(size=np.load(folder / TEXT_CHECK_EMBEDDINGS).shape).astype(np.float32)
     np.save(folder / TEXT_CHECK_EMBEDDINGS, spoiled)
-    _rewrite(folder, TEXT_CHECK_EMBEDDINGS)
+    record_file(folder, TEXT_CHECK_EMBEDDINGS)
     code = (
         "import sys\nfrom cookstate.runtime.textside import TextSide\n"
         f"for _ in range(2):\n    t = TextSide.open({str(folder)!r}, threads=1, text_precision='int8')\n"
@@ -126,7 +111,7 @@ def test_an_int8_text_tower_inaccurate_here_warns_once_and_fp32_embeds(tiny_fold
     assert np.array_equal(fell_back.embed_sentences(SENTENCES), exact)
 
 
-def test_a_folder_without_an_int8_text_tower_runs_fp32_and_says_why(tiny_folder, copy_folder, cache, capsys):
+def test_a_folder_without_an_int8_text_tower_runs_fp32_and_says_why(tiny_folder, copy_folder, fresh_cache, capsys):
     folder = copy_folder(tiny_folder)
     manifest = read_manifest(folder)
     del manifest["text_encoder"]["int8"]
@@ -146,10 +131,10 @@ def test_a_folder_without_an_int8_text_tower_runs_fp32_and_says_why(tiny_folder,
         (lambda a: a + 50000, "must hold int64 token ids"),
     ],
 )
-def test_damaged_check_sentences_are_refused_naming_the_file(tiny_folder, copy_folder, cache, damage, message):
+def test_damaged_check_sentences_are_refused_naming_the_file(tiny_folder, copy_folder, fresh_cache, damage, message):
     folder = copy_folder(tiny_folder)
     np.save(folder / TEXT_CHECK_TOKENS, damage(np.load(folder / TEXT_CHECK_TOKENS)))
-    _rewrite(folder, TEXT_CHECK_TOKENS)
+    record_file(folder, TEXT_CHECK_TOKENS)
     with pytest.raises(Exception, match=message) as raised:
         choose_text_tower(folder, read_manifest(folder), "int8")
     assert str(folder / TEXT_CHECK_TOKENS) in str(raised.value)
@@ -211,7 +196,7 @@ def _stored_runs(folder: Path, tmp_path: Path, *extra: str) -> list[Embeddings]:
     return runs
 
 
-def test_screening_with_int8_text_keeps_fp32s_top_10_in_order_on_vitb32(vitb32_folder, tmp_path, cache):
+def test_screening_with_int8_text_keeps_fp32s_top_10_in_order_on_vitb32(vitb32_folder, tmp_path, fresh_cache):
     """The issue's rank rule on ViT-B-32's real text tower (random weights: slopes prove the machinery, not which
     sentence recognises a change), 40 candidate pairs on two stored runs. int8 text embeddings alone move slopes
     enough to swap close candidates (printed); select --text-int8 ranks the best again with fp32, so its top 10
@@ -242,7 +227,7 @@ def test_screening_with_int8_text_keeps_fp32s_top_10_in_order_on_vitb32(vitb32_f
         assert [r["best"] for r in got] == [r["best"] for r in want]
 
 
-def test_select_text_int8_shows_fp32s_top_rows_and_marks_the_screened_ones(tiny_folder, tmp_path, cache):
+def test_select_text_int8_shows_fp32s_top_rows_and_marks_the_screened_ones(tiny_folder, tmp_path, fresh_cache):
     runs = _stored_runs(tiny_folder, tmp_path)
     candidates = tmp_path / "candidates.toml"
     lines = [f'[c{i}]\na = {{ positive = "{p}", negative = "{n}" }}' for i, (p, n) in enumerate(_candidates(24))]
