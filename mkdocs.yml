@@ -22,7 +22,7 @@ nav:
       - Definitions: reference/definitions.md
   - Benchmarks: benchmarks.md
   - Exactness: exactness.md
-# The command reference is rendered from cookstate's own argparse parser (cookstate.runtime.cli.build_parser),
+# The command reference is rendered from cookstate's own argparse parser (cookstate.cli.build_parser),
 # so it cannot drift from the code.
 hooks:
   - docs/hooks/cli_reference.py

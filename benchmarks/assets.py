@@ -32,8 +32,8 @@ def cache_dir() -> Path:
 
 def model_folder_problem(folder: Path) -> str | None:
     """None when `folder` is a usable cached export; otherwise why it is not."""
-    from cookstate.runtime.errors import CookstateError
-    from cookstate.runtime.manifest import read_manifest, verify_files
+    from cookstate.runtime.base.errors import CookstateError
+    from cookstate.runtime.towers.manifest import read_manifest, verify_files
 
     if not (folder / "manifest.json").is_file():
         return "no manifest.json"
@@ -95,7 +95,7 @@ def ensure_model(cache: Path | None = None, log=lambda m: print(m, file=sys.stde
 
 def ensure_video(frames: int, cache: Path | None = None) -> Path:
     """A 640x480 MJPG .avi of the drawn pot, 10 fps, exactly `frames` frames (cached by length)."""
-    from cookstate.runtime.sample import make_sample_video
+    from cookstate.runtime.frames.drawnpot import make_sample_video
 
     cache = cache or cache_dir()
     path = cache / f"pot-640x480-10fps-{frames}f.avi"

@@ -45,8 +45,8 @@ def _timed(work, rounds: int) -> list[tuple[float, float]]:
 def decode_gain(video: Path, rounds: int, rate_hz: float = 10.0) -> dict:
     import cv2
 
-    from cookstate.runtime.sampling import TickRule
-    from cookstate.runtime.sources import VideoSource
+    from cookstate.runtime.frames.sources import VideoSource
+    from cookstate.runtime.frames.ticks import TickRule
 
     kept = {}
 
@@ -88,8 +88,8 @@ def _live_child(url: str, mode: str, seconds: float) -> int:
     """Reads the camera at 10 Hz for `seconds` and prints {samples, cpu_ms_per_sample} as JSON."""
     import cv2
 
-    from cookstate.runtime.sampling import TickRule
-    from cookstate.runtime.sources import VideoSource
+    from cookstate.runtime.frames.sources import VideoSource
+    from cookstate.runtime.frames.ticks import TickRule
 
     samples, first, started = 0, None, time.monotonic()
     if mode == "read":
@@ -148,8 +148,8 @@ def preprocess_cost(rounds: int) -> dict:
     import numpy as np
     from PIL import Image
 
-    from cookstate.runtime.preprocess import Preprocessor, Region, center_crop_offsets, resized_size
-    from cookstate.runtime.sample import draw_pot_frame
+    from cookstate.runtime.frames.drawnpot import draw_pot_frame
+    from cookstate.runtime.towers.preprocess import Preprocessor, Region, center_crop_offsets, resized_size
 
     from .framepath import region_boxes
 
@@ -189,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
         url, mode, seconds = args.live_child
         return _live_child(url, mode, float(seconds))
 
-    from cookstate.runtime.sample import make_sample_video
+    from cookstate.runtime.frames.drawnpot import make_sample_video
 
     report = {"loadavg_start": os.getloadavg()}
     with tempfile.TemporaryDirectory(prefix="cookstate-decode-") as scratch:

@@ -40,7 +40,7 @@ def machine_info() -> dict:
         usable = len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         usable = os.cpu_count()
-    from cookstate.runtime.cpu import this_cpu
+    from cookstate.runtime.towers.cpu import this_cpu
 
     return {
         "cpu": this_cpu().describe(),  # the model, cores and vector features: beside every figure

@@ -30,14 +30,14 @@ TORCH_MODULES = ("torch", "torchvision", "open_clip")
 
 def region_boxes() -> list[tuple[str, tuple[int, int, int, int]]]:
     """The two gaze regions of the drawn 640x480 pot: the entire pot and its contents."""
-    from cookstate.runtime.sample import CONTENTS, POT
+    from cookstate.runtime.frames.drawnpot import CONTENTS, POT
 
     return [("entire", tuple(POT)), ("contents", tuple(CONTENTS))]
 
 
 def prompt_sentences() -> list[tuple[str, str]]:
     """(positive, negative) sentences of PROMPTS, from the project's prompt file (torch-free)."""
-    from cookstate.runtime.prompts import default_prompt_file, load_prompt_file, split_name
+    from cookstate.runtime.towers.prompts import default_prompt_file, load_prompt_file, split_name
 
     sets = load_prompt_file(default_prompt_file())
     pairs = []
@@ -71,10 +71,10 @@ class RuntimePath:
     engine = "runtime"
 
     def __init__(self, folder: str | Path, video: str | Path, precision: str = "int8", threads: int = 2):
-        from cookstate.runtime.model import Model
-        from cookstate.runtime.preprocess import Region
-        from cookstate.runtime.recognizer import Recognizer, Watcher
-        from cookstate.runtime.sources import VideoSource
+        from cookstate.runtime.frames.sources import VideoSource
+        from cookstate.runtime.method.recognizer import Recognizer, Watcher
+        from cookstate.runtime.towers.framepath import Model
+        from cookstate.runtime.towers.preprocess import Region
 
         self.model = Model(folder, precision=precision, threads=threads)
         self.regions = [Region(name, *box) for name, box in region_boxes()]
@@ -298,9 +298,9 @@ def _child(argv: list[str]) -> int:
 
     stamps = {"main": time.time()}
     if args.engine == "runtime":
-        import cookstate.runtime.model  # noqa: F401  (the imports a runtime user pays for)
-        import cookstate.runtime.recognizer  # noqa: F401
-        import cookstate.runtime.sources  # noqa: F401
+        import cookstate.runtime.frames.sources  # noqa: F401
+        import cookstate.runtime.method.recognizer  # noqa: F401
+        import cookstate.runtime.towers.framepath  # noqa: F401  (the imports a runtime user pays for)
 
         stamps["imported"] = time.time()
         path = RuntimePath(args.model, args.video, args.precision, args.threads)

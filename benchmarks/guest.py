@@ -58,7 +58,7 @@ BUSY_LOOP = "while True:\n    pass\n"
 
 def _child(engine: str, threads: str, url: str, model_dir: str, seconds: float, report: str) -> int:
     """One paced run on the live camera; writes what it measured to `report` as JSON."""
-    from cookstate.runtime.sources import VideoSource
+    from cookstate.runtime.frames.sources import VideoSource
 
     from .framepath import PROMPTS, region_boxes
     from .soak import ticks_missed
@@ -79,9 +79,9 @@ def _child(engine: str, threads: str, url: str, model_dir: str, seconds: float, 
     started = (time.monotonic(), time.process_time())
     extra: dict = {}
     if engine == "runtime":
-        from cookstate.runtime.model import Model
-        from cookstate.runtime.preprocess import Region
-        from cookstate.runtime.run import record_series
+        from cookstate.runtime.stored.recording import record_series
+        from cookstate.runtime.towers.framepath import Model
+        from cookstate.runtime.towers.preprocess import Region
 
         model = Model(model_dir, precision="int8", threads=threads_arg)
         loaded = (time.monotonic(), time.process_time())

@@ -45,9 +45,9 @@ FIVE_MINUTES = 3000  # samples at 10 Hz
 
 
 def _run_rate(model, video: Path, out: Path, store: bool) -> float:
-    from cookstate.runtime.preprocess import Region
-    from cookstate.runtime.run import record_series
-    from cookstate.runtime.sources import open_source
+    from cookstate.runtime.frames.sources import open_source
+    from cookstate.runtime.stored.recording import record_series
+    from cookstate.runtime.towers.preprocess import Region
 
     regions = [Region(name, *box) for name, box in REGIONS.items()]
     with open_source(video, 10.0) as source:
@@ -61,9 +61,9 @@ def _run_rate(model, video: Path, out: Path, store: bool) -> float:
 def _five_minute_run(source_run: Path, folder: Path, name: str = "five", shift: int = 0) -> Path:
     """A 3000-sample stored run made of a real run's embeddings repeated (rolled by `shift` samples, so
     several such runs differ), written by rescore itself."""
-    from cookstate.runtime.rescore import rescore
-    from cookstate.runtime.storedrun import EMBEDDINGS, Embeddings
-    from cookstate.runtime.textside import TextSide
+    from cookstate.runtime.stored.embeddingfile import EMBEDDINGS, Embeddings
+    from cookstate.runtime.stored.rescore import rescore
+    from cookstate.runtime.towers.scoring import TextSide
 
     real = Embeddings.load(source_run)
     repeats = -(-FIVE_MINUTES // len(real.t))
@@ -92,7 +92,7 @@ def _median_wall(command: list[str], rounds: int = 3) -> float:
 
 MAX_RSS = """
 import resource, sys
-from cookstate.runtime.cli import main
+from cookstate.cli import main
 code = main(sys.argv[1:])
 print(f"maxrss_kb={resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}", file=sys.stderr)
 sys.exit(code)
@@ -127,8 +127,8 @@ def _select(args: list[str], cache: Path) -> tuple[float, int, str]:
 def _tower_rate(model_folder: Path, threads: int, precision: str = "fp32", sentences: int = 96) -> dict:
     """Sentences per second through the text tower alone (wall and CPU), loaded and warmed by one batch first;
     `precision` "int8" is the int8 graph where it holds on this CPU (the record says which ran)."""
-    from cookstate.runtime.manifest import read_manifest
-    from cookstate.runtime.text import TEXT_BATCH, TextEncoder, choose_text_tower
+    from cookstate.runtime.towers.manifest import read_manifest
+    from cookstate.runtime.towers.texttower import TEXT_BATCH, TextEncoder, choose_text_tower
 
     manifest = read_manifest(model_folder)
     choice = choose_text_tower(model_folder, manifest, precision, threads)
@@ -215,11 +215,11 @@ def _private_cache(folder: Path):
 
 def lab(model_folder: Path, video: Path, pairs: int = 200, big_pairs: int = 1000, only_sentences: bool = False) -> dict:
     from cookstate.embeddings import PAPER_PROMPTS
-    from cookstate.runtime.model import Model
-    from cookstate.runtime.prompts import PromptPair
-    from cookstate.runtime.rescore import candidates_from_files, rank_candidates
-    from cookstate.runtime.storedrun import Embeddings
-    from cookstate.runtime.textside import TextSide
+    from cookstate.runtime.stored.embeddingfile import Embeddings
+    from cookstate.runtime.stored.rescore import candidates_from_files, rank_candidates
+    from cookstate.runtime.towers.framepath import Model
+    from cookstate.runtime.towers.prompts import PromptPair
+    from cookstate.runtime.towers.scoring import TextSide
 
     from .environment import machine_info
 
@@ -247,7 +247,7 @@ def lab(model_folder: Path, video: Path, pairs: int = 200, big_pairs: int = 1000
         five = _five_minute_run(folder / "run-on", folder)
         size = (five / "embeddings.f32").stat().st_size
         python_only = _median_wall([sys.executable, "-c", "pass"])
-        command = [sys.executable, "-m", "cookstate.runtime.cli", "rescore", str(five), "--prompts", str(PAPER_PROMPTS)]
+        command = [sys.executable, "-m", "cookstate.cli", "rescore", str(five), "--prompts", str(PAPER_PROMPTS)]
         wall = _median_wall([*command, "--out", str(folder / "again"), "--overwrite"])
         text = TextSide.open(model_folder)
         stored = Embeddings.load(five)

@@ -33,7 +33,7 @@ CHROMIUM = "/usr/bin/chromium"
 
 def _serve(runs: list[Path], model: Path, out: Path) -> tuple[subprocess.Popen, str]:
     args = ["lab", *map(str, runs), "--model", str(model), "--out", str(out), "--port", "0"]
-    code = f"import sys\nfrom cookstate.runtime.cli import main\nsys.exit(main({args!r}))"
+    code = f"import sys\nfrom cookstate.cli import main\nsys.exit(main({args!r}))"
     process = subprocess.Popen(
         [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True
     )
@@ -46,7 +46,7 @@ def _serve(runs: list[Path], model: Path, out: Path) -> tuple[subprocess.Popen, 
 
 
 def _add(page, positive: str, negative: str, curves: int, hide: bool = True) -> dict:
-    from cookstate.runtime.prompts import PromptPair
+    from cookstate.runtime.towers.prompts import PromptPair
 
     label = PromptPair.adhoc(positive, negative).name
     page.get_by_test_id("positive").fill(positive)
@@ -71,7 +71,7 @@ def _add(page, positive: str, negative: str, curves: int, hide: bool = True) -> 
 def measure(model: Path, video: Path, runs: int, rounds: int) -> dict:
     from playwright.sync_api import sync_playwright
 
-    from cookstate.runtime.model import Model
+    from cookstate.runtime.towers.framepath import Model
 
     from .lab import FIVE_MINUTES, _five_minute_run, _run_rate
 

@@ -41,7 +41,7 @@ def read_frame_number(image: np.ndarray) -> int:
 
 def pot_frames(width: int = 640, height: int = 480, count: int = 60, seed: int = 0) -> list[np.ndarray]:
     """A short loop of the drawn pot (cookstate's sample) to serve over and over."""
-    from cookstate.runtime.sample import draw_pot_frame
+    from cookstate.runtime.frames.drawnpot import draw_pot_frame
 
     rng = np.random.default_rng(seed)
     frames = []

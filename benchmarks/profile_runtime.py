@@ -5,7 +5,7 @@
 Uses the benchmark's cached random-weight ViT-B-32 folder and video (run the benchmark once first,
 or it exports them). Variants are timed interleaved (A B A B ...) so drift on a shared machine hits
 them alike; medians in ms. The ONNX variants build their own onnxruntime sessions with the options of
-cookstate.runtime.session.make_session plus one change each; nothing in the runtime is modified.
+cookstate.runtime.towers.ortsession.make_session plus one change each; nothing in the runtime is modified.
 Random weights: speed and memory are real, recognition is not measured.
 """
 
@@ -56,8 +56,8 @@ def preprocess_parts(folder: Path, frame, rounds: int) -> dict:
     import numpy as np
     from PIL import Image
 
-    from cookstate.runtime.model import Model
-    from cookstate.runtime.preprocess import Region
+    from cookstate.runtime.towers.framepath import Model
+    from cookstate.runtime.towers.preprocess import Region
 
     model = Model(folder, precision="int8", threads=2)
     pre = model.preprocess
@@ -89,8 +89,8 @@ def _target(size, short):
 
 
 def encode_variants(folder: Path, frame, rounds: int, precision: str) -> dict:
-    from cookstate.runtime.model import Model
-    from cookstate.runtime.preprocess import Region
+    from cookstate.runtime.towers.framepath import Model
+    from cookstate.runtime.towers.preprocess import Region
 
     model = Model(folder, precision=precision, threads=2)
     regions = [Region(n, *box) for n, box in region_boxes()]

@@ -38,7 +38,7 @@ GOAL_MEDIAN_MS = 100.0
 
 
 def _jpegs(width: int, height: int, count: int = 30) -> list[bytes]:
-    from cookstate.runtime.sample import draw_pot_frame
+    from cookstate.runtime.frames.drawnpot import draw_pot_frame
 
     rng = np.random.default_rng(0)
     frames = [cv2.resize(draw_pot_frame(8.0 + k / 30, rng), (width, height)) for k in range(count)]
@@ -126,7 +126,7 @@ def run(small_s: float, large_s: float, log=lambda m: print(m, file=sys.stderr, 
 
     model_dir, _ = ensure_model(log=log)
     with tempfile.TemporaryDirectory(prefix="cookstate-ros-bench-") as scratch:
-        from cookstate.runtime.recognizer import Recognizer
+        from cookstate.runtime.method.recognizer import Recognizer
 
         recognizer = Path(scratch) / "fires.json"
         # fires on the first sample after each arming (full_window off: not only once a window is full)
@@ -139,7 +139,7 @@ def run(small_s: float, large_s: float, log=lambda m: print(m, file=sys.stderr, 
                 "1920x1080": (1920, 1080, large_s),
             }.items():
                 x, y, w, h = width // 8, height // 8, width * 3 // 4, height * 3 // 4
-                command = [sys.executable, "-m", "cookstate.runtime.cli", "ros", str(model_dir)]
+                command = [sys.executable, "-m", "cookstate.cli", "ros", str(model_dir)]
                 command += ["--recognizer", str(recognizer), "--region", f"pot={x},{y},{w},{h}", "--int8"]
                 command += ["--transport", "compressed", "image:=/camera/rgb/image_rect_color"]
                 node_log = Path(scratch) / f"node-{name}.log"

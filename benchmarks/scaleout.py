@@ -37,8 +37,9 @@ def _stored_bytes(corpus: Path) -> dict:
 
 
 def scaleout(model_folder: Path, video: Path, recordings: int = 8) -> dict:
-    from cookstate.runtime.corpus import EncodeSettings, encode_corpus, pairs_in, recordings_in
-    from cookstate.runtime.preprocess import Region
+    from cookstate.runtime.stored.corpus import encode_corpus, pairs_in, recordings_in
+    from cookstate.runtime.stored.encodejob import EncodeSettings
+    from cookstate.runtime.towers.preprocess import Region
 
     settings = EncodeSettings(
         str(model_folder), "int8", 1, tuple(Region(n, *b) for n, b in REGIONS.items()), PROMPTS, 10.0

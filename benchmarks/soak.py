@@ -42,10 +42,10 @@ def _child(url: str, model_dir: str, out_dir: str, seconds: float, delays_path: 
     """The run, as `cookstate run MODEL URL --live --int8 --timeout S` does it, timing each sample."""
     import resource
 
-    from cookstate.runtime.model import Model
-    from cookstate.runtime.preprocess import Region
-    from cookstate.runtime.run import record_series
-    from cookstate.runtime.sources import VideoSource
+    from cookstate.runtime.frames.sources import VideoSource
+    from cookstate.runtime.stored.recording import record_series
+    from cookstate.runtime.towers.framepath import Model
+    from cookstate.runtime.towers.preprocess import Region
 
     from .framepath import PROMPTS, region_boxes
 
@@ -88,7 +88,7 @@ def _percentile(values: list[float], q: float) -> float:
 def answered_ticks(times: list[float], rate_hz: float, camera_fps: float) -> list[int]:
     """The tick each live sample answers: its frame may arrive up to ON_TICK_SHARE_OF_FRAME of the camera's
     frame interval before it."""
-    from cookstate.runtime.sampling import ON_TICK_SHARE_OF_FRAME
+    from cookstate.runtime.frames.ticks import ON_TICK_SHARE_OF_FRAME
 
     early = ON_TICK_SHARE_OF_FRAME * min(1 / camera_fps, 1 / rate_hz)
     return [math.floor((t + early) * rate_hz + 1e-9) for t in times]
@@ -119,7 +119,7 @@ def rss_drift(samples: list[tuple[float, float]], seconds: float) -> dict:
 
 
 def soak(minutes: float, model_dir: Path, log=lambda m: print(m, file=sys.stderr, flush=True)) -> dict:
-    from cookstate.runtime.seriesfile import read_series
+    from cookstate.runtime.stored.seriescsv import read_series
 
     from .environment import machine_info
     from .mjpeg import MjpegServer, pot_frames

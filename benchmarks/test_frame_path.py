@@ -108,8 +108,8 @@ def _parity(reference: ReferencePath, folder, video, bench_results: dict) -> Non
     same frame alike; this shows the two paths do the same work (it does not fail the run)."""
     import cv2
 
-    from cookstate.runtime.model import Model
-    from cookstate.runtime.preprocess import Region
+    from cookstate.runtime.towers.framepath import Model
+    from cookstate.runtime.towers.preprocess import Region
 
     capture = cv2.VideoCapture(str(video))
     ok, frame = capture.read()

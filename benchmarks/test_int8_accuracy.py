@@ -18,8 +18,8 @@ def test_int8_vs_fp32_on_photographs(bench_model, bench_results):
     import cv2
     from skimage import data
 
-    from cookstate.runtime.model import Model
-    from cookstate.runtime.preprocess import full_region
+    from cookstate.runtime.towers.framepath import Model
+    from cookstate.runtime.towers.preprocess import full_region
 
     fp32 = Model(bench_model, precision="fp32", threads=2)
     int8 = Model(bench_model, precision="int8", threads=2)

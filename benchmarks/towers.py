@@ -45,8 +45,8 @@ ONE_CORE_AT_10HZ_MS = 100.0  # CPU-ms per 2-crop encode that one core has per fr
 MEASURE = r"""
 import json, statistics, sys, time
 import cv2, numpy as np
-from cookstate.runtime.model import Model
-from cookstate.runtime.preprocess import Region
+from cookstate.runtime.towers.framepath import Model
+from cookstate.runtime.towers.preprocess import Region
 folder, precision, threads, encodes, photos = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5:]
 model = Model(folder, precision=precision, threads=threads)
 rng = np.random.default_rng(0)
@@ -77,7 +77,7 @@ def export(model: str, folder: Path) -> Path:
     command = [
         sys.executable,
         "-m",
-        "cookstate.runtime.cli",
+        "cookstate.cli",
         "export",
         "--model",
         model,

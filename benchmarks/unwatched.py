@@ -19,10 +19,10 @@ import time
 import numpy as np
 
 from benchmarks.environment import machine_info
-from cookstate.runtime.model import Model
-from cookstate.runtime.monitor import Monitor
-from cookstate.runtime.preprocess import Region
-from cookstate.runtime.recognizer import Recognizer
+from cookstate.runtime.method.recognizer import Recognizer
+from cookstate.runtime.robot.monitor import Monitor
+from cookstate.runtime.towers.framepath import Model
+from cookstate.runtime.towers.preprocess import Region
 
 EPOCH_NS = 1_765_000_000 * 10**9
 

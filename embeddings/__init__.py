@@ -1,4 +1,4 @@
-"""Prompt sets shipped with cookstate (data only; the loader is cookstate.runtime.prompts)."""
+"""Prompt sets shipped with cookstate (data only; the loader is cookstate.runtime.towers.prompts)."""
 
 from pathlib import Path
 

@@ -12,8 +12,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cookstate.runtime.errors import CookstateError
-from cookstate.runtime.sample import CONTENTS, POT, SAMPLE_BOIL_AT, SAMPLE_SECONDS, draw_pot_frame, make_sample_video
+from cookstate.runtime.base.errors import CookstateError
+from cookstate.runtime.frames.drawnpot import (
+    CONTENTS,
+    POT,
+    SAMPLE_BOIL_AT,
+    SAMPLE_SECONDS,
+    draw_pot_frame,
+    make_sample_video,
+)
 
 from .exporter import export_model
 
@@ -30,12 +37,12 @@ def _export(folder: Path, log) -> None:
 
 
 def run_demo(out: str | Path, threads: int = 2, log=lambda m: print(m, file=sys.stderr)) -> dict:
-    from cookstate.runtime.experiment import rank_prompts, recognizer_from_table
-    from cookstate.runtime.model import Model
-    from cookstate.runtime.preprocess import Region
-    from cookstate.runtime.run import record_series
-    from cookstate.runtime.seriesfile import read_series
-    from cookstate.runtime.sources import VideoSource
+    from cookstate.runtime.frames.sources import VideoSource
+    from cookstate.runtime.stored.experiment import rank_prompts, recognizer_from_table
+    from cookstate.runtime.stored.recording import record_series
+    from cookstate.runtime.stored.seriescsv import read_series
+    from cookstate.runtime.towers.framepath import Model
+    from cookstate.runtime.towers.preprocess import Region
 
     out = Path(out)
     folder = out / "model"

@@ -25,17 +25,17 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
-from cookstate.runtime.cpu import this_cpu
-from cookstate.runtime.errors import CookstateError
-from cookstate.runtime.files import sha256_file
-from cookstate.runtime.imageencoder import CHECK_EMBEDDINGS, CHECK_IMAGES, preprocess_check_images
-from cookstate.runtime.int8check import CHECK_FOLDER, MIN_INT8_COSINE, cosines_to, encode_one_by_one
-from cookstate.runtime.manifest import FORMAT, RANDOM_WEIGHTS_WARNING, write_manifest
-from cookstate.runtime.preprocess import Preprocessor, Region
-from cookstate.runtime.prompts import ROLES, default_prompt_file, load_prompt_file, manifest_rows
-from cookstate.runtime.session import make_session
-from cookstate.runtime.sources import read_image
-from cookstate.runtime.text import TEXT_CHECK_EMBEDDINGS, TEXT_CHECK_TOKENS
+from cookstate.runtime.base.errors import CookstateError
+from cookstate.runtime.base.files import sha256_file
+from cookstate.runtime.frames.sources import read_image
+from cookstate.runtime.towers.cpu import this_cpu
+from cookstate.runtime.towers.imageencoder import CHECK_EMBEDDINGS, CHECK_IMAGES, preprocess_check_images
+from cookstate.runtime.towers.int8check import CHECK_FOLDER, MIN_INT8_COSINE, cosines_to, encode_one_by_one
+from cookstate.runtime.towers.manifest import FORMAT, RANDOM_WEIGHTS_WARNING, write_manifest
+from cookstate.runtime.towers.ortsession import make_session
+from cookstate.runtime.towers.preprocess import Preprocessor, Region
+from cookstate.runtime.towers.prompts import ROLES, default_prompt_file, load_prompt_file, manifest_rows
+from cookstate.runtime.towers.texttower import TEXT_CHECK_EMBEDDINGS, TEXT_CHECK_TOKENS
 
 OPSET = 17
 PARITY_TOLERANCE = 1e-4  # max |ONNX - torch| of an L2-normalised embedding
@@ -73,8 +73,8 @@ PREPROCESS_KEYS = ("mean", "std", "interpolation", "resize_mode", "fill_color")
 
 def _check_preprocess_values(values: dict, what: str) -> dict:
     """open_clip preprocess keys as a pretrained config or JSON file holds them, checked and normalised."""
-    from cookstate.runtime.files import check_int, check_number
-    from cookstate.runtime.manifest import INTERPOLATIONS, RESIZE_MODES
+    from cookstate.runtime.base.files import check_int, check_number
+    from cookstate.runtime.towers.manifest import INTERPOLATIONS, RESIZE_MODES
 
     checked = {}
     for name in ("mean", "std"):
@@ -102,7 +102,7 @@ def read_pretrained_config(model_name: str, spec: str | Path) -> dict:
     pretrained table (nothing is downloaded), or from a JSON file: open_clip's open_clip_config.json (its
     "preprocess_cfg"), or an object of open_clip preprocess keys (mean, std, interpolation, resize_mode,
     fill_color, optionally size, mode, quick_gelu). Returns {"source", "preprocess", "quick_gelu"}."""
-    from cookstate.runtime.files import check_bool, check_dict, check_known_keys, read_json
+    from cookstate.runtime.base.files import check_bool, check_dict, check_known_keys, read_json
 
     _, open_clip = _torch()
     spec = str(spec)
@@ -675,7 +675,7 @@ def _text_tower_facts(model, tokenizer) -> dict | None:
     """What the runtime's tokenizer must match; None where the model does not use CLIP's BPE."""
     from open_clip.tokenizer import SimpleTokenizer
 
-    from cookstate.runtime.tokenizer import vocab_sha256
+    from cookstate.runtime.towers.tokenizer import vocab_sha256
 
     if type(tokenizer) is not SimpleTokenizer or getattr(tokenizer, "reduction_fn", None) is not None:
         return None

@@ -34,9 +34,9 @@ from starlette.requests import Request
 from starlette.responses import JSONResponse, Response
 from starlette.routing import Route
 
-from cookstate.runtime.errors import CookstateError
+from cookstate.runtime.base.errors import CookstateError
 
-from .session import Lab
+from .labstate import Lab
 
 MAX_BODY = 64 * 1024  # bytes: the largest request is two sentences and a few numbers
 TOKEN_COOKIE = "cookstate_lab_token"

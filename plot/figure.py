@@ -8,14 +8,14 @@ from pathlib import Path
 import cv2
 import matplotlib
 
-from cookstate.runtime.errors import CookstateError
-from cookstate.runtime.manifest import RANDOM_WEIGHTS_WARNING
-from cookstate.runtime.overlay import UNIT_RANGE, draw_overlay, drawing_of_series, series_colours
-from cookstate.runtime.prompts import shown_prompt
-from cookstate.runtime.recognizer import Recognizer
-from cookstate.runtime.series import smoothed
-from cookstate.runtime.seriesfile import read_series
-from cookstate.runtime.sources import frame_at
+from cookstate.runtime.base.errors import CookstateError
+from cookstate.runtime.frames.sources import frame_at
+from cookstate.runtime.method.recognizer import Recognizer
+from cookstate.runtime.method.timeseries import smoothed
+from cookstate.runtime.stored.seriescsv import read_series
+from cookstate.runtime.towers.manifest import RANDOM_WEIGHTS_WARNING
+from cookstate.runtime.towers.prompts import shown_prompt
+from cookstate.runtime.view.debugview import UNIT_RANGE, draw_overlay, drawing_of_series, series_colours
 
 matplotlib.use("Agg")  # files only; a robot PC has no display
 import matplotlib.pyplot as plt  # noqa: E402
@@ -28,7 +28,7 @@ def _shown(prompt: str, meta: dict) -> str:
 
 def _candidates(table, region: str) -> list[dict]:
     """The prompts of one region, best first by LA slope (rank_prompts), `best` on the first."""
-    from cookstate.runtime.experiment import rank_prompts
+    from cookstate.runtime.stored.experiment import rank_prompts
 
     rows = [row for row in rank_prompts(table) if row["region"] == region]
     if not rows:

@@ -41,7 +41,7 @@ def run_torch_free(code: str, cwd: Path | None = None, timeout: int = 300) -> su
 
 def cli(*args: str, torch_free: bool = False, timeout: int = 600) -> subprocess.CompletedProcess:
     """Runs `cookstate ARGS` in a fresh process (optionally one where torch cannot be imported)."""
-    code = f"import sys\nfrom cookstate.runtime.cli import main\nsys.exit(main({list(map(str, args))!r}))"
+    code = f"import sys\nfrom cookstate.cli import main\nsys.exit(main({list(map(str, args))!r}))"
     if torch_free:
         return run_torch_free(code, timeout=timeout)
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout)
@@ -55,8 +55,8 @@ def cli_in_process(*args: str) -> subprocess.CompletedProcess:
     import contextlib
     import io
 
-    from cookstate.runtime.cli import main
-    from cookstate.runtime.decode import max_pixels, set_max_pixels
+    from cookstate.cli import main
+    from cookstate.runtime.frames.decode import max_pixels, set_max_pixels
 
     stdout, stderr = io.StringIO(), io.StringIO()
     limit = max_pixels()  # --max-pixels sets it for the process: it must not outlive this command
@@ -72,7 +72,7 @@ def cli_in_process(*args: str) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="session", autouse=True)
 def private_sentence_cache(tmp_path_factory):
-    """The persistent sentence cache (runtime/sentencecache.py) in a folder of this session, for every test and
+    """The persistent sentence cache (runtime/towers/sentencecache.py) in a folder of this session, for every test and
     every process a test starts: no test reads or writes the user's ~/.cache."""
     folder = tmp_path_factory.mktemp("sentence-cache")
     patch = pytest.MonkeyPatch()
@@ -92,8 +92,8 @@ def fresh_cache(tmp_path, monkeypatch) -> Path:
 
 def record_file(folder: Path, name: str, data: bytes | None = None) -> None:
     """Replace a model file (or keep it as changed) and record its new sha256, as an export that made it would."""
-    from cookstate.runtime.files import sha256_file
-    from cookstate.runtime.manifest import read_manifest, write_manifest
+    from cookstate.runtime.base.files import sha256_file
+    from cookstate.runtime.towers.manifest import read_manifest, write_manifest
 
     if data is not None:
         (folder / name).write_bytes(data)

@@ -15,9 +15,9 @@ import pytest
 from bagmaker import EPOCH_NS, image_message, video_frames, write_bag
 from conftest import cli_in_process, make_video
 
-from cookstate.runtime.errors import CookstateError
-from cookstate.runtime.rosimage import to_bgr
-from cookstate.runtime.seriesfile import read_series
+from cookstate.runtime.base.errors import CookstateError
+from cookstate.runtime.frames.rosimage import to_bgr
+from cookstate.runtime.stored.seriescsv import read_series
 
 TOPIC = "/camera/rgb/image_rect_color"
 PROMPTS = ["--prompt", "vaporization:b", "--prompt", "melting:b"]
@@ -76,7 +76,7 @@ ROS2_FORMATS = [
 
 
 def _frames_of(bag, **options):
-    from cookstate.runtime.bags import BagSource
+    from cookstate.runtime.frames.bags import BagSource
 
     with BagSource(bag, **options) as source:
         return [(f.t, f.index, f.image) for f in source]
@@ -243,7 +243,7 @@ def test_undecodable_messages_first_and_mid_bag_are_skipped_counted_and_warned_a
 def test_a_topic_that_turns_to_garbage_ends_the_run_naming_it_and_one_of_garbage_is_refused(
     tiny_folder, frames, tmp_path
 ):
-    from cookstate.runtime.sampling import UNDECODABLE_IN_A_ROW
+    from cookstate.runtime.frames.ticks import UNDECODABLE_IN_A_ROW
 
     bag = write_bag(tmp_path / "turns.bag", frames, "ros1", compressed="jpeg", garbled=range(30, 90))
     result = cli_in_process("run", tiny_folder, bag, *PROMPTS, "--out", tmp_path / "r")
@@ -308,7 +308,7 @@ def test_without_the_ros_extra_a_bag_names_the_pip_command(tiny_folder, bags, tm
                 if name.split('.')[0] == 'rosbags':
                     raise ImportError('rosbags is not installed (blocked by the test)')
         sys.meta_path.insert(0, _Block())
-        from cookstate.runtime.cli import main
+        from cookstate.cli import main
         sys.exit(main(sys.argv[1:]))
         """
     )
@@ -440,7 +440,7 @@ def test_a_bag_whose_frame_size_changes_is_scored_on_each_whole_frame(tiny_folde
     """`full` is the whole of each message: it was fixed from the first (64x48), so a 640x480 frame was scored
     on its top-left corner and a 32x24 one ended the run. An explicit box that a frame is too small for skips
     that frame, counted and warned about once; the run goes on."""
-    from cookstate.runtime.model import Model
+    from cookstate.runtime.towers.framepath import Model
 
     rng = np.random.default_rng(4)
     sizes = [(48, 64), (480, 640), (24, 32), (480, 640)]

@@ -21,15 +21,10 @@ import ray  # noqa: F401,E402 (the cluster extra: the Ray tests run, never skip)
 from bagmaker import video_frames, write_bag
 from conftest import cli, make_video, run_torch_free
 
-from cookstate.runtime.corpus import (
-    EncodeSettings,
-    encode_corpus,
-    pairs_in,
-    recordings_in,
-    worker_threads,
-)
-from cookstate.runtime.preprocess import Region
-from cookstate.runtime.storedrun import Embeddings
+from cookstate.runtime.stored.corpus import encode_corpus, pairs_in, recordings_in, worker_threads
+from cookstate.runtime.stored.embeddingfile import Embeddings
+from cookstate.runtime.stored.encodejob import EncodeSettings
+from cookstate.runtime.towers.preprocess import Region
 
 REGIONS = ["--region", "entire=10,10,140,100", "--region", "contents=50,40,60,50"]
 PROMPTS = ["--prompt", "vaporization:b", "--prompt", "melting:a"]
@@ -248,7 +243,7 @@ class _NoRay:
         if name.split('.')[0] == 'ray':
             raise ImportError('ray is not installed (blocked by the test)')
 sys.meta_path.insert(0, _NoRay())
-from cookstate.runtime.cli import main
+from cookstate.cli import main
 sys.exit(main(['encode', '{bags}', '--model', '{tiny_folder}', '--region', 'e=0,0,10,10', '--prompt',
                'melting:a', '--out', '{tmp_path / "c"}', '--ray', 'auto']))
 """
@@ -290,7 +285,7 @@ def _children(pid: int) -> list[int]:
 def test_ctrl_c_stops_every_worker_and_leaves_no_run_the_cache_takes_for_complete(tiny_folder, long_bags, tmp_path):
     out = tmp_path / "c"
     code = (
-        "import sys\nfrom cookstate.runtime.cli import main\n"
+        "import sys\nfrom cookstate.cli import main\n"
         f"sys.exit(main({['encode', str(long_bags), '--model', str(tiny_folder), *FLAGS, '--out', str(out), '--workers', '2']!r}))"
     )
     driver = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -377,7 +372,7 @@ def _statuses_of(out: Path) -> dict[str, str]:
 def _encode_on_ray_until_a_run_is_stored(sources, model, out, address) -> subprocess.Popen:
     """`cookstate encode ... --ray ADDRESS` as a driver process of its own, once its first stored run arrived."""
     code = (
-        "import sys\nfrom cookstate.runtime.cli import main\n"
+        "import sys\nfrom cookstate.cli import main\n"
         f"sys.exit(main({['encode', str(sources), '--model', str(model), *FLAGS, '--out', str(out), '--ray', address]!r}))"
     )
     driver = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -404,7 +399,7 @@ def test_ctrl_c_on_ray_kills_every_actor_and_writes_nothing_partial(tiny_folder,
 def test_the_progress_line_says_recordings_samples_rate_and_eta():
     import io
 
-    from cookstate.runtime.corpus import Progress
+    from cookstate.runtime.stored.corpus import Progress
 
     stream = io.StringIO()
     progress = Progress(4, enabled=True, stream=stream)
@@ -424,7 +419,7 @@ def test_the_eta_counts_from_the_known_frame_counts_and_the_first_start():
     """Every recording's samples known before the first is encoded (from the frame counts): the ETA is the
     samples left over the rate since the first start, not a guess from the first recordings; the time
     before the first start (the model loading) is not in the rate."""
-    from cookstate.runtime.corpus import Progress
+    from cookstate.runtime.stored.corpus import Progress
 
     progress = Progress(3, enabled=False, expected={"a": 100, "b": 300, "c": 600})
     assert progress.eta_s(time.monotonic()) is None  # no rate yet
@@ -441,7 +436,7 @@ def test_the_eta_counts_from_the_known_frame_counts_and_the_first_start():
 def test_encode_knows_each_videos_samples_before_encoding(tmp_path):
     from conftest import make_video
 
-    from cookstate.runtime.corpus import EncodeSettings, Recording, expected_samples
+    from cookstate.runtime.stored.encodejob import EncodeSettings, Recording, expected_samples
 
     videos = [make_video(tmp_path / f"{n}.avi", seconds=s, fps=30) for n, s in (("a", 2.0), ("b", 3.0))]
     pairs = [(Recording(p.stem, p), tmp_path / p.stem) for p in videos]
@@ -452,7 +447,7 @@ def test_encode_knows_each_videos_samples_before_encoding(tmp_path):
 def test_workers_die_with_a_driver_killed_outright(tiny_folder, long_bags, tmp_path):
     out = tmp_path / "c"
     code = (
-        "import sys\nfrom cookstate.runtime.cli import main\n"
+        "import sys\nfrom cookstate.cli import main\n"
         f"sys.exit(main({['encode', str(long_bags), '--model', str(tiny_folder), *FLAGS, '--out', str(out), '--workers', '2']!r}))"
     )
     driver = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -518,7 +513,7 @@ def test_losing_the_cluster_mid_run_keeps_what_finished_and_lists_the_rest(tiny_
 
 def _int8_is_fp32_graph(folder: Path) -> None:
     """The manifest of an export whose int8 entry is the fp32 graph by design (FastViT/MobileCLIP towers)."""
-    from cookstate.runtime.manifest import read_manifest, write_manifest
+    from cookstate.runtime.towers.manifest import read_manifest, write_manifest
 
     manifest = read_manifest(folder)
     manifest["image_encoder"]["int8"] = {"file": "image_encoder.onnx", "input": "image", "quantized": False,
@@ -559,8 +554,8 @@ def test_a_ray_worker_that_cannot_load_the_model_says_why_in_one_line(
 
 
 def test_a_ray_model_folder_is_shipped_with_the_fp32_fallback_and_remade_where_damaged(tiny_folder):
-    from cookstate.runtime.corpus import EncodeSettings
-    from cookstate.runtime.raycluster import materialise, model_files
+    from cookstate.runtime.stored.encodejob import EncodeSettings
+    from cookstate.runtime.stored.raycluster import materialise, model_files
 
     int8 = model_files(EncodeSettings(str(tiny_folder), "int8", 1, (), ("melting:b",)))
     assert {"image_encoder.int8.onnx", "image_encoder.onnx", "int8_check/images.npy"} <= set(int8)

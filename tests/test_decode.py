@@ -13,10 +13,10 @@ import pytest
 from conftest import cli
 from PIL import Image
 
-from cookstate.runtime.decode import DEFAULT_MAX_PIXELS, decode_frame, set_max_pixels
-from cookstate.runtime.errors import CookstateError
-from cookstate.runtime.preprocess import Preprocessor, Region
-from cookstate.runtime.sources import read_image
+from cookstate.runtime.base.errors import CookstateError
+from cookstate.runtime.frames.decode import DEFAULT_MAX_PIXELS, decode_frame, set_max_pixels
+from cookstate.runtime.frames.sources import read_image
+from cookstate.runtime.towers.preprocess import Preprocessor, Region
 
 
 def bomb_png(path: Path, side: int = 20000) -> Path:

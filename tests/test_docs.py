@@ -153,7 +153,7 @@ def cookstate_invocations() -> list[tuple[str, list[str]]]:
 def test_every_cookstate_command_line_parses():
     """Run or not, each `cookstate ...` line in the docs is one cookstate's parser accepts (ROS remaps split off
     as the command line splits them), so a renamed flag or a wrong argument shape fails here."""
-    from cookstate.runtime.cli import _split_ros_arguments, build_parser
+    from cookstate.cli import _split_ros_arguments, build_parser
 
     invocations = cookstate_invocations()
     assert len(invocations) > 20
@@ -166,7 +166,7 @@ def test_every_cookstate_command_line_parses():
 
 
 def subparsers() -> dict[str, argparse.ArgumentParser]:
-    from cookstate.runtime.cli import build_parser
+    from cookstate.cli import build_parser
 
     parser = build_parser()
     action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
@@ -255,7 +255,7 @@ class Recordings:
         self.made: dict[tuple, Path] = {}
 
     def frames(self, seconds: float):
-        from cookstate.runtime.sample import draw_pot_frame
+        from cookstate.runtime.frames.drawnpot import draw_pot_frame
 
         count = int(round(seconds * VIDEO_FPS))
         rng = np.random.default_rng(0)
@@ -322,7 +322,7 @@ def runnable_pages() -> list[Path]:
 def test_examples_run(page, tmp_path, tiny_folder, recordings, monkeypatch):
     work = tmp_path / "work"
     shutil.copytree(tiny_folder, work / "models" / "vit-b-32")
-    from cookstate.runtime.sample import draw_pot_frame
+    from cookstate.runtime.frames.drawnpot import draw_pot_frame
 
     cv2.imwrite(str(work / "pot.png"), draw_pot_frame(8.0, np.random.default_rng(1)))
     page_blocks = blocks(page)

@@ -19,15 +19,15 @@ from conftest import cli_in_process, make_video
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cookstate.runtime.errors import CookstateError
-from cookstate.runtime.experiment import EvaluationPlan
-from cookstate.runtime.files import json_text, read_json, write_json
-from cookstate.runtime.manifest import read_manifest
-from cookstate.runtime.model import Model
-from cookstate.runtime.preprocess import Region
-from cookstate.runtime.prompts import PromptPair
-from cookstate.runtime.recognizer import Recognizer
-from cookstate.runtime.seriesfile import SeriesWriter, read_run_meta, read_series, write_run_meta
+from cookstate.runtime.base.errors import CookstateError
+from cookstate.runtime.base.files import json_text, read_json, write_json
+from cookstate.runtime.method.recognizer import Recognizer
+from cookstate.runtime.stored.experiment import EvaluationPlan
+from cookstate.runtime.stored.seriescsv import SeriesWriter, read_run_meta, read_series, write_run_meta
+from cookstate.runtime.towers.framepath import Model
+from cookstate.runtime.towers.manifest import read_manifest
+from cookstate.runtime.towers.preprocess import Region
+from cookstate.runtime.towers.prompts import PromptPair
 
 DELETE = object()
 NAN, INF = float("nan"), float("inf")
@@ -455,7 +455,7 @@ def test_run_refuses_an_argument_that_is_not_utf8_before_any_work(tiny_folder, t
     video = make_video(tmp_path / "v.avi", seconds=0.5)
     out = tmp_path / "out"
     region = b"pot\xff=0,0,50,50"  # Python turns the undecodable byte of argv into the lone surrogate U+DCFF
-    command = [sys.executable, "-m", "cookstate.runtime.cli", "run", str(tiny_folder), str(video), "--region", region]
+    command = [sys.executable, "-m", "cookstate.cli", "run", str(tiny_folder), str(video), "--region", region]
     command += ["--prompt", "melting:b", "--out", str(out)]
     result = subprocess.run(command, capture_output=True, text=True, env=dict(os.environ, LC_ALL="C.UTF-8"))
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
@@ -571,7 +571,7 @@ def test_absurd_numbers_are_refused_at_parsing_naming_the_flag(tmp_path, flag, v
 
 
 def test_a_recognizer_with_an_absurd_window_or_rate_is_refused_naming_the_key(tmp_path):
-    from cookstate.runtime.recognizer import Recognizer
+    from cookstate.runtime.method.recognizer import Recognizer
 
     for key, value in (("window", 10**22), ("rate_hz", 1e307)):
         path = tmp_path / f"{key}.json"
@@ -632,7 +632,7 @@ def test_a_second_embed_into_one_model_folder_is_refused_while_the_first_writes(
     )
     few = tmp_path / "few.toml"
     few.write_text('[other]\na = { positive = "Hot", negative = "Cold" }\n')
-    code = f"import sys\nfrom cookstate.runtime.cli import main\nsys.exit(main(['embed', {str(folder)!r}, '--prompts', {str(many)!r}]))"
+    code = f"import sys\nfrom cookstate.cli import main\nsys.exit(main(['embed', {str(folder)!r}, '--prompts', {str(many)!r}]))"
     first = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
     lock = folder / ".cookstate.lock"
     deadline = time.monotonic() + 60

@@ -16,7 +16,7 @@ import cv2
 import pytest
 from conftest import cli, make_video
 
-from cookstate.runtime.cli import main
+from cookstate.cli import main
 
 PROMPTS = ["--prompt", "melting:b", "--prompt", "maillard:b"]
 REGIONS = ["--region", "a=0,0,100,100", "--region", "b=50,50,100,60"]
@@ -36,7 +36,7 @@ def videos(tmp_path_factory):
 # A video file opened with --live, delivered at 30 frames/s as a camera delivers them
 CAMERA_SPEED = """
 import time
-from cookstate.runtime.sources import VideoSource
+from cookstate.runtime.frames.sources import VideoSource
 _grab = VideoSource._grab
 VideoSource._grab = lambda self: (time.sleep(1 / 30), _grab(self))[1]
 """
@@ -44,7 +44,7 @@ VideoSource._grab = lambda self: (time.sleep(1 / 30), _grab(self))[1]
 
 def start(*args, camera: bool = False) -> subprocess.Popen:
     """`cookstate ARGS` as its own process, so that it really receives the signals a test sends."""
-    code = f"import sys\nfrom cookstate.runtime.cli import main\nsys.exit(main({list(map(str, args))!r}))"
+    code = f"import sys\nfrom cookstate.cli import main\nsys.exit(main({list(map(str, args))!r}))"
     code = (CAMERA_SPEED if camera else "") + code
     return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -388,7 +388,7 @@ def test_a_signal_inside_uninterrupted_work_waits_for_its_end():
     two (seen once in CI: run.json said 10 samples, series.csv held 11 frames) is raised after both."""
     import os
 
-    from cookstate.runtime.signals import interrupt_on_termination, run_to_end, uninterrupted
+    from cookstate.runtime.base.signals import interrupt_on_termination, run_to_end, uninterrupted
 
     done = []
     with interrupt_on_termination():
@@ -424,8 +424,8 @@ def test_what_detect_reports_is_what_the_files_say_whatever_instant_a_signal_com
     """A signal (a KeyboardInterrupt raised where its handler would) between the sample that crosses the
     threshold and its record, or in the thread judging just after it (sample_took): detect's answer and run.json's
     events name the same samples, and series.csv holds the crossing frame exactly when an event names it."""
-    from cookstate.runtime.model import Model
-    from cookstate.runtime.recognizer import Watcher
+    from cookstate.runtime.method.recognizer import Watcher
+    from cookstate.runtime.towers.framepath import Model
 
     short = tmp_path / "short-run"
     assert cli("run", tiny_folder, videos["short"], *REGIONS, *PROMPTS, "--out", short).returncode == 0
@@ -449,7 +449,7 @@ def test_what_detect_reports_is_what_the_files_say_whatever_instant_a_signal_com
     def sample_took(self, seconds, say=None):
         raise KeyboardInterrupt("SIGTERM")
 
-    from cookstate.runtime.sources import VideoSource
+    from cookstate.runtime.frames.sources import VideoSource
 
     grab = VideoSource._grab
     monkeypatch.setattr(VideoSource, "_grab", lambda self: (time.sleep(1 / 30), grab(self))[1])  # camera speed
@@ -492,7 +492,7 @@ def test_a_disk_that_fills_mid_run_ends_it_as_error_with_whole_frames_and_a_run_
     assert str(out / "series.csv") in meta["error"] or str(out / "embeddings.f32") in meta["error"]
     rows = whole_rows(out)
     assert len(rows) % PER_FRAME == 0 and meta["samples"] == len(rows) // PER_FRAME > 0
-    from cookstate.runtime.storedrun import Embeddings
+    from cookstate.runtime.stored.embeddingfile import Embeddings
 
     assert Embeddings.load(out).array.shape[0] == meta["samples"]
     assert not (out / ".run.json.reserve").exists()

@@ -19,9 +19,9 @@ import time
 import pytest
 
 from benchmarks.mjpeg import MjpegServer, pot_frames, read_frame_number
-from cookstate.runtime.framesource import TIMED_OUT
-from cookstate.runtime.recognizer import Recognizer
-from cookstate.runtime.sources import SILENCE_WARNING_S, VideoSource
+from cookstate.runtime.frames.framesource import TIMED_OUT
+from cookstate.runtime.frames.sources import SILENCE_WARNING_S, VideoSource
+from cookstate.runtime.method.recognizer import Recognizer
 
 WIDTH, HEIGHT = 320, 240
 
@@ -42,7 +42,7 @@ def never_fires(tiny_folder, tmp_path):
 
 
 def test_detect_live_times_out_on_time_when_the_stream_stalls_mid_read(frames, never_fires, capsys):
-    from cookstate.runtime.cli import main
+    from cookstate.cli import main
 
     timeout = 2.0
     with MjpegServer(frames, fps=30, stall_after=1.0) as camera:  # then silent, socket open: OpenCV blocks
@@ -55,7 +55,7 @@ def test_detect_live_times_out_on_time_when_the_stream_stalls_mid_read(frames, n
 
 
 def test_run_live_waits_through_a_stall_warns_once_and_ends_as_timeout(tiny_folder, frames, tmp_path, capsys):
-    from cookstate.runtime.cli import main
+    from cookstate.cli import main
 
     out = tmp_path / "run"
     timeout = 1.0 + SILENCE_WARNING_S + 1.5  # a stall long enough for the warning, shorter than the timeout
@@ -85,7 +85,7 @@ def test_run_live_waits_through_a_stall_warns_once_and_ends_as_timeout(tiny_fold
 
 
 def test_a_stream_that_ends_is_an_error_with_its_samples_kept(tiny_folder, frames, tmp_path, capsys):
-    from cookstate.runtime.cli import main
+    from cookstate.cli import main
 
     out = tmp_path / "run"
     with MjpegServer(frames, fps=30, end_after=1.0) as camera:  # closes the connection: end of file
@@ -205,7 +205,7 @@ def test_a_live_camera_at_a_multiple_of_the_rate_gives_every_nth_frame(frames, r
 
 
 def test_undecodable_live_frames_are_skipped_counted_and_warned_about_once(tiny_folder, frames, tmp_path, capsys):
-    from cookstate.runtime.cli import main
+    from cookstate.cli import main
 
     out = tmp_path / "run"
     with GarbledCamera(frames, fps=30, every=2) as camera:
@@ -239,8 +239,8 @@ def test_undecodable_live_frames_are_skipped_counted_and_warned_about_once(tiny_
 
 @pytest.mark.parametrize("good", [0, 15])
 def test_a_live_source_whose_frames_stop_decoding_is_an_error_not_a_silent_wait(frames, good):
-    from cookstate.runtime.errors import CookstateError
-    from cookstate.runtime.sources import UNDECODABLE_IN_A_ROW
+    from cookstate.runtime.base.errors import CookstateError
+    from cookstate.runtime.frames.sources import UNDECODABLE_IN_A_ROW
 
     with GarbledCamera(frames, fps=60, every=1, good=good) as camera:  # OpenCV opens it even with no JPEG at all
         with VideoSource(camera.url, rate_hz=100, live=True) as source:
@@ -282,7 +282,7 @@ def test_thin_regions_within_the_bound_are_open_clips_tensor_bit_for_bit(w, h):
     import open_clip
     from PIL import Image
 
-    from cookstate.runtime.preprocess import Preprocessor, Region
+    from cookstate.runtime.towers.preprocess import Preprocessor, Region
 
     rng = np.random.default_rng(w * 1000 + h)
     frame = rng.integers(0, 256, (h + 10, w + 20, 3), dtype=np.uint8)  # BGR
@@ -319,8 +319,8 @@ def test_resizing_bgr_then_swapping_channels_equals_resizing_rgb():
 def test_a_region_beyond_the_aspect_bound_is_refused_naming_it():
     import numpy as np
 
-    from cookstate.runtime.errors import CookstateError
-    from cookstate.runtime.preprocess import MAX_ASPECT_RATIO, Preprocessor, Region, full_region
+    from cookstate.runtime.base.errors import CookstateError
+    from cookstate.runtime.towers.preprocess import MAX_ASPECT_RATIO, Preprocessor, Region, full_region
 
     preprocess = Preprocessor(PREPROCESS)
     Region("edge", 0, 0, MAX_ASPECT_RATIO * 10, 10).check_inside(640, 480)  # at the bound: fine
@@ -351,8 +351,8 @@ def test_peak_memory_of_thin_shapes_is_bounded_by_the_crop():
 
     code = f"""
 import resource, numpy as np
-from cookstate.runtime.errors import CookstateError
-from cookstate.runtime.preprocess import Preprocessor, Region, full_region
+from cookstate.runtime.base.errors import CookstateError
+from cookstate.runtime.towers.preprocess import Preprocessor, Region, full_region
 preprocess = Preprocessor({PREPROCESS!r})
 frame = np.random.default_rng(0).integers(0, 256, (1100, 1100, 3), dtype=np.uint8)
 def peak_mb():
@@ -407,7 +407,7 @@ class SilentServer:
 
 def test_detect_live_on_a_server_that_never_answers_exits_3_at_its_timeout(never_fires, capsys):
     """The open counts against --timeout: 2 s later for a timeout 2 s longer, never OpenCV's 30 s."""
-    from cookstate.runtime.cli import main
+    from cookstate.cli import main
 
     elapsed = {}
     for timeout in (1.5, 3.5):
@@ -423,7 +423,7 @@ def test_detect_live_on_a_server_that_never_answers_exits_3_at_its_timeout(never
 
 
 def test_sigterm_while_a_stream_opens_exits_130_within_a_second(never_fires):
-    code = "import sys\nfrom cookstate.runtime.cli import main\nsys.exit(main(sys.argv[1:]))"
+    code = "import sys\nfrom cookstate.cli import main\nsys.exit(main(sys.argv[1:]))"
     with SilentServer() as camera:
         process = subprocess.Popen(
             [sys.executable, "-c", code, "detect", str(never_fires), camera.url, "--live", "--timeout", "60"],
@@ -450,8 +450,8 @@ def test_a_live_series_starts_at_0_however_long_the_set_up_took(tiny_folder, fra
     when, on the wall clock, that sample was taken."""
     from datetime import datetime
 
-    from cookstate.runtime.model import Model
-    from cookstate.runtime.run import record_series
+    from cookstate.runtime.stored.recording import record_series
+    from cookstate.runtime.towers.framepath import Model
 
     model = Model(tiny_folder)
     with MjpegServer(frames, fps=30) as camera:

@@ -19,12 +19,12 @@ from conftest import cli, make_video, record_file, run_torch_free
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cookstate.runtime.cpu import read_cpuinfo, this_cpu
-from cookstate.runtime.errors import CookstateError
-from cookstate.runtime.imageencoder import CHECK_IMAGES, MIN_INT8_COSINE
-from cookstate.runtime.manifest import read_manifest, write_manifest
-from cookstate.runtime.model import Model
-from cookstate.runtime.preprocess import Region
+from cookstate.runtime.base.errors import CookstateError
+from cookstate.runtime.towers.cpu import read_cpuinfo, this_cpu
+from cookstate.runtime.towers.framepath import Model
+from cookstate.runtime.towers.imageencoder import CHECK_IMAGES, MIN_INT8_COSINE
+from cookstate.runtime.towers.manifest import read_manifest, write_manifest
+from cookstate.runtime.towers.preprocess import Region
 
 
 def _wrong_scales(folder: Path, seed: int = 0) -> None:
@@ -183,7 +183,7 @@ def test_an_older_export_without_check_images_runs_int8_unchecked_and_says_so(ti
     write_manifest(folder, manifest)
     shutil.rmtree(folder / "int8_check")
     result = run_torch_free(
-        f"from cookstate.runtime.model import Model; import json\n"
+        f"from cookstate.runtime.towers.framepath import Model; import json\n"
         f"print(json.dumps(Model({str(folder)!r}, precision='int8', threads=1).encoder_record()))"
     )
     assert result.returncode == 0, result.stderr
@@ -244,7 +244,7 @@ def test_on_a_cpu_without_vnni_the_recipe_holds_and_an_8_bit_one_is_caught(tiny_
     record_file(eight_bit, "image_encoder.int8.onnx")
     # one emulated process (its start-up is most of the cost), each folder's verdict in a cache folder of its own
     folders = {"recipe": tiny_folder, "8-bit": eight_bit}
-    code = "import json, os\nfrom cookstate.runtime.model import Model\n" + "".join(
+    code = "import json, os\nfrom cookstate.runtime.towers.framepath import Model\n" + "".join(
         f"os.environ['COOKSTATE_CACHE_DIR'] = {str(tmp_path / f'cache-{name}')!r}\n"
         f"print({name!r}, json.dumps(Model({str(folder)!r}, precision='int8', threads=1).encoder_record()))\n"
         for name, folder in folders.items()

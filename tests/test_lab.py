@@ -18,8 +18,8 @@ from conftest import _write_checkpoint, cli, cli_in_process, make_video
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cookstate.runtime.prompts import PromptPair
-from cookstate.runtime.seriesfile import read_series
+from cookstate.runtime.stored.seriescsv import read_series
+from cookstate.runtime.towers.prompts import PromptPair
 
 CHROMIUM = "/usr/bin/chromium"
 REGIONS = ["--region", "entire=20,10,280,220", "--region", "contents=100,70,120,100"]
@@ -65,7 +65,7 @@ class LabServer:
     """`cookstate lab ... --port 0` in its own process; the URL is read from the line it prints."""
 
     def __init__(self, args: list, env: dict | None = None):
-        code = f"import sys\nfrom cookstate.runtime.cli import main\nsys.exit(main({list(map(str, args))!r}))"
+        code = f"import sys\nfrom cookstate.cli import main\nsys.exit(main({list(map(str, args))!r}))"
         self.process = subprocess.Popen(
             [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
         )
@@ -425,7 +425,9 @@ class _Missing:  # as an environment without the extra: `import uvicorn` finds n
             raise ModuleNotFoundError(f"No module named {name!r}", name=name)
 sys.meta_path.insert(0, _Missing())
 """
-    code = f"import sys\nfrom cookstate.runtime.cli import main\nsys.exit(main({['lab', str(runs[0]), '--out', str(tmp_path)]!r}))"
+    code = (
+        f"import sys\nfrom cookstate.cli import main\nsys.exit(main({['lab', str(runs[0]), '--out', str(tmp_path)]!r}))"
+    )
     result = subprocess.run([sys.executable, "-c", block + "\n" + code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 2, result.stderr
     assert "pip install 'cookstate[lab]'" in result.stderr and "Traceback" not in result.stderr
@@ -450,8 +452,8 @@ def test_bad_runs_are_refused_before_serving(lab_runs, tiny_folder, tmp_path):
     ).map("".join)
 )
 def test_any_name_is_refused_or_lands_under_out(tmp_path, name):
-    from cookstate.lab.session import output_path
-    from cookstate.runtime.errors import CookstateError
+    from cookstate.lab.labstate import output_path
+    from cookstate.runtime.base.errors import CookstateError
 
     out = tmp_path / "out"
     (out / "inside").mkdir(parents=True, exist_ok=True)
@@ -478,8 +480,8 @@ def test_a_candidates_file_the_model_refuses_fails_before_serving(lab_runs, tiny
 def test_frames_come_from_the_recording_a_run_names_bags_included(lab_runs, tiny_folder, tmp_path):
     from bagmaker import video_frames, write_bag
 
-    from cookstate.lab.session import Lab
-    from cookstate.runtime.errors import CookstateError
+    from cookstate.lab.labstate import Lab
+    from cookstate.runtime.base.errors import CookstateError
 
     runs, _ = lab_runs
     video = tmp_path / "pot.avi"

@@ -12,19 +12,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cookstate.runtime.errors import CookstateError, UndecodableImage
-from cookstate.runtime.model import Model
-from cookstate.runtime.monitor import Monitor
-from cookstate.runtime.overlay import draw_overlay
-from cookstate.runtime.preprocess import Region
-from cookstate.runtime.recognizer import Recognizer
-from cookstate.runtime.sampling import (
+from cookstate.runtime.base.errors import CookstateError, UndecodableImage
+from cookstate.runtime.frames.ticks import (
     ON_TICK_SHARE_OF_FRAME,
     UNDECODABLE_IN_A_ROW,
     Sampler,
     StampClock,
     UndecodableFrames,
 )
+from cookstate.runtime.method.recognizer import Recognizer
+from cookstate.runtime.robot.monitor import Monitor
+from cookstate.runtime.towers.framepath import Model
+from cookstate.runtime.towers.preprocess import Region
+from cookstate.runtime.view.debugview import draw_overlay
 
 EPOCH = 1_765_000_000 * 10**9
 FRAME = np.random.default_rng(0).integers(0, 256, (240, 320, 3), dtype=np.uint8)

@@ -14,10 +14,17 @@ import skimage.data
 from bagmaker import EPOCH_NS, write_bag
 from conftest import _write_checkpoint, cli_in_process, make_video
 
-from cookstate.runtime import run as run_module
-from cookstate.runtime.model import Model
-from cookstate.runtime.monitor import Monitor
-from cookstate.runtime.overlay import (
+from cookstate.runtime.frames.sources import open_source
+from cookstate.runtime.method.recognizer import Recognizer, Watcher, calibrate
+from cookstate.runtime.method.timeseries import smoothed
+from cookstate.runtime.robot.monitor import Monitor
+from cookstate.runtime.stored import recording as run_module
+from cookstate.runtime.stored.recording import record_series
+from cookstate.runtime.stored.seriescsv import read_series
+from cookstate.runtime.towers.framepath import Model
+from cookstate.runtime.towers.preprocess import Region
+from cookstate.runtime.towers.prompts import PromptPair
+from cookstate.runtime.view.debugview import (
     PANEL,
     RANDOM_WEIGHTS_LABEL,
     WARNING,
@@ -27,13 +34,6 @@ from cookstate.runtime.overlay import (
     layout,
     picture_scale,
 )
-from cookstate.runtime.preprocess import Region
-from cookstate.runtime.prompts import PromptPair
-from cookstate.runtime.recognizer import Recognizer, Watcher, calibrate
-from cookstate.runtime.run import record_series
-from cookstate.runtime.series import smoothed
-from cookstate.runtime.seriesfile import read_series
-from cookstate.runtime.sources import open_source
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS = REPO / "docs" / "debug-view"
@@ -455,10 +455,10 @@ def test_an_overlay_under_a_file_is_refused_before_work(tiny_folder, tmp_path):
 def test_an_overlay_opencv_cannot_write_is_refused_before_work(tiny_folder, tmp_path):
     """The video opens at the first frame (its size is the first canvas's), so record_series tries the writer
     up front: a place OpenCV cannot write (/proc, even for root) costs no work and leaves no run folder."""
-    from cookstate.runtime.errors import CookstateError
-    from cookstate.runtime.model import Model
-    from cookstate.runtime.run import record_series
-    from cookstate.runtime.sources import open_source
+    from cookstate.runtime.base.errors import CookstateError
+    from cookstate.runtime.frames.sources import open_source
+    from cookstate.runtime.stored.recording import record_series
+    from cookstate.runtime.towers.framepath import Model
 
     video = make_video(tmp_path / "pot.avi", seconds=1.0, fps=30)
     with open_source(video) as source, pytest.raises(CookstateError, match="OpenCV cannot write a video there"):
@@ -473,7 +473,7 @@ def test_an_overlay_opencv_cannot_write_is_refused_before_work(tiny_folder, tmp_
 def test_a_drawing_made_afterwards_from_the_files_is_the_one_the_run_drew(views):
     """plot's frames: drawing_of_series rebuilds the last sample's view from series.csv and run.json, and
     draws the very canvas the run's overlay drew, pixel for pixel (same rows, numbers, curves and event)."""
-    from cookstate.runtime.overlay import drawing_of_series
+    from cookstate.runtime.view.debugview import drawing_of_series
 
     view = views[(640, 480)]
     frame, drawing, canvas = view["drawn"].last
@@ -496,7 +496,7 @@ def test_a_drawing_made_afterwards_from_the_files_is_the_one_the_run_drew(views)
 
 def test_plot_writes_each_marked_frame_as_the_debug_view_beside_the_figure(random_folder, tmp_path):
     from cookstate.plot.figure import frame_at
-    from cookstate.runtime.overlay import drawing_of_series
+    from cookstate.runtime.view.debugview import drawing_of_series
 
     video = make_video(tmp_path / "pot.avi", seconds=3.0, fps=30, seed=3)
     run = tmp_path / "run"

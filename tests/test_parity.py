@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from cookstate.runtime.model import Model
-from cookstate.runtime.preprocess import Preprocessor, Region
-from cookstate.runtime.sources import read_image
+from cookstate.runtime.frames.sources import read_image
+from cookstate.runtime.towers.framepath import Model
+from cookstate.runtime.towers.preprocess import Preprocessor, Region
 
 PROMPTS = ["vaporization:b", "melting:b", "denaturation:a", "maillard:d"]
 CROP = Region("contents", 60, 40, 200, 150)  # inside every test photo (smallest is 451x300)
@@ -24,7 +24,7 @@ def open_clip_reference(model_name, checkpoint, photos, region=None):
     model, _, preprocess = open_clip.create_model_and_transforms(model_name, pretrained=str(checkpoint))
     model.eval()
     tokenizer = open_clip.get_tokenizer(model_name)
-    from cookstate.runtime.prompts import default_prompt_file, load_prompt_file
+    from cookstate.runtime.towers.prompts import default_prompt_file, load_prompt_file
 
     sets = load_prompt_file(default_prompt_file())
     pairs = [sets[p.split(":")[0]][p.split(":")[1]] for p in PROMPTS]

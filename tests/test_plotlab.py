@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from conftest import make_video
 
-from cookstate.runtime.overlay import layout
-from cookstate.runtime.seriesfile import SeriesWriter, write_run_meta
+from cookstate.runtime.stored.seriescsv import SeriesWriter, write_run_meta
+from cookstate.runtime.view.debugview import layout
 
 CANDIDATES = 44
 POT = (60, 40, 200, 160)  # x, y, w, h in a 320x240 video

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from cookstate.runtime.preprocess import Preprocessor, Region
-from cookstate.runtime.sources import read_image
+from cookstate.runtime.frames.sources import read_image
+from cookstate.runtime.towers.preprocess import Preprocessor, Region
 
 OPENAI = ([0.48145466, 0.4578275, 0.40821073], [0.26862954, 0.26130258, 0.27577711])
 MOBILECLIP = ([0.0, 0.0, 0.0], [1.0, 1.0, 1.0])  # datacompdr, dfndr2b
@@ -96,7 +96,7 @@ def test_a_folder_exported_before_fill_color_still_loads(tiny_folder, copy_folde
     """Folders from before 'longest' have no preprocess.fill_color: they load and preprocess as before."""
     import json
 
-    from cookstate.runtime.model import Model
+    from cookstate.runtime.towers.framepath import Model
 
     folder = copy_folder(tiny_folder)
     manifest = json.loads((folder / "manifest.json").read_text())

@@ -11,9 +11,9 @@ import torch
 from conftest import _write_checkpoint, cli_in_process
 from PIL import Image
 
-from cookstate.runtime.model import Model
-from cookstate.runtime.preprocess import Region
-from cookstate.runtime.sources import read_image
+from cookstate.runtime.frames.sources import read_image
+from cookstate.runtime.towers.framepath import Model
+from cookstate.runtime.towers.preprocess import Region
 
 OPENAI_MEAN = [0.48145466, 0.4578275, 0.40821073]
 
@@ -156,7 +156,7 @@ def test_what_export_cannot_use_is_one_clear_error(tmp_path, args, expected):
 )
 def test_a_bad_pretrained_config_file_is_refused_naming_it(tmp_path, content, expected):
     from cookstate.export.exporter import read_pretrained_config
-    from cookstate.runtime.errors import CookstateError
+    from cookstate.runtime.base.errors import CookstateError
 
     config = tmp_path / "mine.json"
     config.write_text(json.dumps(content))
@@ -211,7 +211,7 @@ def test_the_checkpoint_warning_names_the_tags_that_preprocess_differently():
 
 def test_a_non_square_tower_is_one_clear_error(tmp_path):
     from cookstate.export.exporter import export_model
-    from cookstate.runtime.errors import CookstateError
+    from cookstate.runtime.base.errors import CookstateError
 
     config = tmp_path / "cookstate-wide.json"
     text = {"context_length": 77, "vocab_size": 49408, "width": 64, "heads": 2, "layers": 2}

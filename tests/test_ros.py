@@ -19,9 +19,9 @@ from bagmaker import video_frames, write_bag
 from conftest import cli, make_video
 
 from benchmarks.roscore import private_roscore
-from cookstate.runtime.model import Model
-from cookstate.runtime.preprocess import Region
-from cookstate.runtime.recognizer import Recognizer
+from cookstate.runtime.method.recognizer import Recognizer
+from cookstate.runtime.towers.framepath import Model
+from cookstate.runtime.towers.preprocess import Region
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -60,7 +60,7 @@ class Node:
     def __init__(self, env, *args, name="cookstate"):
         self.name = name
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "cookstate.runtime.cli", "ros", *map(str, args), f"__name:={name}"],
+            [sys.executable, "-m", "cookstate.cli", "ros", *map(str, args), f"__name:={name}"],
             env=env,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
@@ -565,7 +565,7 @@ def test_without_rospy_the_command_names_the_debian_packages(tiny_folder):
                 if name.split('.')[0] in ('rospy', 'sensor_msgs', 'std_msgs', 'std_srvs'):
                     raise ImportError(f'{name} is not installed (blocked by the test)')
         sys.meta_path.insert(0, _Block())
-        from cookstate.runtime.cli import main
+        from cookstate.cli import main
         sys.exit(main(sys.argv[1:]))
         """
     )
@@ -775,7 +775,7 @@ def test_a_node_whose_roscore_is_gone_ends_non_zero_within_5_s(tiny_folder, tmp_
         [
             sys.executable,
             "-m",
-            "cookstate.runtime.cli",
+            "cookstate.cli",
             "ros",
             str(tiny_folder),
             "--prompt",

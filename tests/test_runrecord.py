@@ -18,12 +18,12 @@ from conftest import cli_in_process, make_video
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cookstate.runtime.errors import CookstateError
-from cookstate.runtime.prompts import PromptPair, unique_prompts
-from cookstate.runtime.runrecord import Prompt, PromptSet, RunRecord, Wanted, judge
-from cookstate.runtime.seriesfile import read_series
-from cookstate.runtime.storedrun import EMBEDDINGS, Embeddings
-from cookstate.runtime.textside import TextSide
+from cookstate.runtime.base.errors import CookstateError
+from cookstate.runtime.stored.embeddingfile import EMBEDDINGS, Embeddings
+from cookstate.runtime.stored.runrecord import Prompt, PromptSet, RunRecord, Wanted, judge
+from cookstate.runtime.stored.seriescsv import read_series
+from cookstate.runtime.towers.prompts import PromptPair, unique_prompts
+from cookstate.runtime.towers.scoring import TextSide
 
 REGIONS = ["--region", "entire=20,10,280,220", "--region", "contents=100,70,120,100"]
 PROMPTS = ["--prompt", "vaporization:b", "--prompt", "melting:a"]
@@ -68,7 +68,7 @@ def test_a_rescored_interrupted_run_is_encoded_again_not_reused(tiny_folder, vid
 
 def test_a_rescore_of_a_run_still_being_written_is_no_complete_run(tiny_folder, videos, tmp_path):
     args = ["run", str(tiny_folder), str(videos["slow"]), *FLAGS, "--out", str(tmp_path / "r")]
-    code = f"import sys\nfrom cookstate.runtime.cli import main\nsys.exit(main({args!r}))"
+    code = f"import sys\nfrom cookstate.cli import main\nsys.exit(main({args!r}))"
     writer = subprocess.Popen([sys.executable, "-c", code], stderr=subprocess.PIPE, text=True)
     try:
         series = tmp_path / "r" / "series.csv"
@@ -97,7 +97,7 @@ def test_a_rescore_keeps_the_status_and_only_a_complete_run_is_taken(status):
 
 
 def test_judge_keys_on_sentences_embeddings_and_the_encoder_that_ran(tmp_path):
-    from cookstate.runtime.storedrun import source_identity
+    from cookstate.runtime.frames.identity import source_identity
 
     video = tmp_path / "v.avi"
     video.write_bytes(b"not really a video, but content all the same")
@@ -293,7 +293,7 @@ def test_a_folder_of_3gp_files_is_encoded(tiny_folder, videos, tmp_path):
 # -- corpus.json: what the folders say, whoever writes it ------------------------------------------------
 WRITER = """
 import sys
-from cookstate.runtime.corpus import CorpusSummary, write_corpus_record
+from cookstate.runtime.stored.corpus import CorpusSummary, write_corpus_record
 path, name = sys.argv[1], sys.argv[2]
 for number in range(40):
     entry = {"name": name, "path": "/x/" + name, "folder": "/nowhere/" + name, "status": "complete",
@@ -303,7 +303,7 @@ for number in range(40):
 
 
 def test_two_encodes_of_one_corpus_keep_each_others_entries_and_the_folders_word(tiny_folder, videos, tmp_path):
-    from cookstate.runtime.corpus import CorpusSummary, write_corpus_record
+    from cookstate.runtime.stored.corpus import CorpusSummary, write_corpus_record
 
     record = tmp_path / "corpus.json"
     writers = [subprocess.Popen([sys.executable, "-c", WRITER, str(record), name]) for name in ("p", "q")]

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from conftest import cli
 
-from cookstate.runtime.errors import CookstateError
-from cookstate.runtime.model import Model
-from cookstate.runtime.preprocess import Region
-from cookstate.runtime.sources import read_image
+from cookstate.runtime.base.errors import CookstateError
+from cookstate.runtime.frames.sources import read_image
+from cookstate.runtime.towers.framepath import Model
+from cookstate.runtime.towers.preprocess import Region
 
 
 @pytest.mark.parametrize("victim", ["prompts/melting.npy", "image_encoder.onnx", "image_encoder.int8.onnx"])

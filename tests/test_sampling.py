@@ -12,9 +12,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cookstate.runtime.errors import UndecodableImage
-from cookstate.runtime.sampling import CameraTicks, Sampler, StampClock, TickRule, UndecodableFrames
-from cookstate.runtime.sources import VideoSource
+from cookstate.runtime.base.errors import UndecodableImage
+from cookstate.runtime.frames.sources import VideoSource
+from cookstate.runtime.frames.ticks import CameraTicks, Sampler, StampClock, TickRule, UndecodableFrames
 
 CLOCKS = [Fraction(1, 1000), Fraction(1, 90_000), Fraction(1, 1_000_000), Fraction(1, 1_000_000_000)]
 

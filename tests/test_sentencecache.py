@@ -1,4 +1,4 @@
-"""The persistent sentence cache (runtime/sentencecache.py): a sentence goes through the text tower once per
+"""The persistent sentence cache (runtime/towers/sentencecache.py): a sentence goes through the text tower once per
 tower, ever; two processes share it; Ctrl-C keeps what was encoded; an unusable cache is warned about once."""
 
 from __future__ import annotations
@@ -14,13 +14,13 @@ from conftest import run_torch_free
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cookstate.runtime import text as text_module
-from cookstate.runtime.sentencecache import CACHE_FILE, SentenceCache, cache_dir
-from cookstate.runtime.textside import TextSide
+from cookstate.runtime.towers import texttower as text_module
+from cookstate.runtime.towers.scoring import TextSide
+from cookstate.runtime.towers.sentencecache import CACHE_FILE, SentenceCache, cache_dir
 
 EMBED_AND_REPORT = """
 import hashlib, json, sys
-from cookstate.runtime.textside import TextSide
+from cookstate.runtime.towers.scoring import TextSide
 text = TextSide.open({folder!r}, threads=1)
 vectors = text.embed_sentences({sentences!r})
 print(json.dumps({{"embedded": text.sentences_embedded, "cached": text.sentences_from_cache,
@@ -186,7 +186,7 @@ def test_select_and_rescore_in_new_processes_read_what_an_earlier_one_embedded(t
     # warm, the prompt lab needs neither the text tower's runtime nor the frame path's libraries (start-up time)
     code = f"""
 import sys
-from cookstate.runtime.cli import main
+from cookstate.cli import main
 assert main({["select", str(tmp_path / "r"), *pair]!r}) == 0
 print(sorted(m for m in ("onnxruntime", "cv2", "PIL") if m in sys.modules))
 """
@@ -202,7 +202,7 @@ def test_a_progress_bar_with_an_eta_on_a_terminal_and_none_elsewhere(tiny_folder
     import termios
 
     code = f"""
-from cookstate.runtime.textside import TextSide
+from cookstate.runtime.towers.scoring import TextSide
 TextSide.open({str(tiny_folder)!r}, threads=1).embed_sentences([f"A pot on the stove, {{i}}" for i in range(80)])
 """
     leader, follower = pty.openpty()

@@ -9,10 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cookstate.runtime.errors import CookstateError
-from cookstate.runtime.recognizer import Recognizer, calibrate
-from cookstate.runtime.series import first_crossing, la_slope, sma, smoothed, threshold_at
-from cookstate.runtime.seriesfile import Series
+from cookstate.runtime.base.errors import CookstateError
+from cookstate.runtime.method.recognizer import Recognizer, calibrate
+from cookstate.runtime.method.timeseries import Series, first_crossing, la_slope, sma, smoothed, threshold_at
 
 
 def loop_sma(values, window):
@@ -200,14 +199,14 @@ def _series_file(path, times, pairs=(("a", "p"), ("b", "p"))):
     ],
 )
 def test_a_series_out_of_order_is_refused_naming_the_line(tmp_path, times, said):
-    from cookstate.runtime.seriesfile import read_series
+    from cookstate.runtime.stored.seriescsv import read_series
 
     with pytest.raises(CookstateError, match=said):
         read_series(_series_file(tmp_path / "series.csv", times))
 
 
 def test_a_series_whose_pairs_are_sampled_at_other_times_is_refused(tmp_path):
-    from cookstate.runtime.seriesfile import read_series
+    from cookstate.runtime.stored.seriescsv import read_series
 
     path = _series_file(tmp_path / "series.csv", [0.0, 0.1, 0.2])
     path.write_text(path.read_text().replace("0.1,b,p", "0.15,b,p"))
@@ -218,8 +217,8 @@ def test_a_series_whose_pairs_are_sampled_at_other_times_is_refused(tmp_path):
 def test_a_reversed_series_no_longer_calibrates_to_a_wrong_threshold(tmp_path):
     """Before the check, a reversed file calibrated at 0.2 s to the last row's SMA; now it is refused, and
     the same rows in order give the SMA at 0.2 s."""
-    from cookstate.runtime.experiment import recognizer_from_table
-    from cookstate.runtime.seriesfile import read_series
+    from cookstate.runtime.stored.experiment import recognizer_from_table
+    from cookstate.runtime.stored.seriescsv import read_series
 
     good = read_series(_series_file(tmp_path / "good.csv", [0.0, 0.1, 0.2, 0.3, 0.4]))
     assert recognizer_from_table(good, 0.2, "a", "p", window=1).threshold == pytest.approx(0.12)
@@ -228,7 +227,7 @@ def test_a_reversed_series_no_longer_calibrates_to_a_wrong_threshold(tmp_path):
 
 
 def test_a_last_frame_cut_short_is_dropped_like_a_cut_last_line(tmp_path, capsys):
-    from cookstate.runtime.seriesfile import read_series
+    from cookstate.runtime.stored.seriescsv import read_series
 
     path = _series_file(tmp_path / "series.csv", [0.0, 0.1, 0.2])
     path.write_text(path.read_text() + "0.3,a,p,0.5,0.5\n")  # one of the frame's two rows, then the disk was full

@@ -17,9 +17,9 @@ import torch
 from conftest import cli
 from PIL import Image
 
-from cookstate.runtime.model import Model
-from cookstate.runtime.preprocess import Region
-from cookstate.runtime.sources import read_image
+from cookstate.runtime.frames.sources import read_image
+from cookstate.runtime.towers.framepath import Model
+from cookstate.runtime.towers.preprocess import Region
 
 NAME = "cookstate-siglip-tiny"
 SIGLIP_TINY = {  # open_clip's ViT-B-16-SigLIP config, shrunk: the same timm trunk, MAP pooling and text tower kind

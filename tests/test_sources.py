@@ -17,9 +17,9 @@ from conftest import make_video
 
 import cookstate.runtime
 from benchmarks.mjpeg import MjpegServer
-from cookstate.runtime.framesource import COMPLETE, TIMED_OUT, FrameSource, SampledFrame, failed
-from cookstate.runtime.sampling import ON_TICK_SHARE_OF_FRAME
-from cookstate.runtime.sources import open_source
+from cookstate.runtime.frames.framesource import COMPLETE, TIMED_OUT, FrameSource, SampledFrame, failed
+from cookstate.runtime.frames.sources import open_source
+from cookstate.runtime.frames.ticks import ON_TICK_SHARE_OF_FRAME
 
 RUNTIME = Path(cookstate.runtime.__file__).parent
 # the modules frames pass through, from a source to a row of series.csv or a ROS message
@@ -151,8 +151,8 @@ class ListOfFrames(FrameSource):
 
 
 def test_a_programs_own_frames_run_through_record_series_as_a_video_of_them_does(tiny_folder, video, tmp_path):
-    from cookstate.runtime.model import Model
-    from cookstate.runtime.run import record_series
+    from cookstate.runtime.stored.recording import record_series
+    from cookstate.runtime.towers.framepath import Model
 
     model = Model(tiny_folder)
     images = [image for _, image in video_frames(video)][::3]  # the frames the tick rule keeps of the video

@@ -18,12 +18,12 @@ from bagmaker import video_frames, write_bag
 from conftest import cli_in_process, make_video
 
 from benchmarks.mjpeg import MjpegServer, pot_frames
-from cookstate.runtime.errors import CookstateError
-from cookstate.runtime.model import Model
-from cookstate.runtime.rescore import rank_candidates, rescore
-from cookstate.runtime.seriesfile import read_series
-from cookstate.runtime.storedrun import EMBEDDINGS, Embeddings
-from cookstate.runtime.textside import TextSide
+from cookstate.runtime.base.errors import CookstateError
+from cookstate.runtime.stored.embeddingfile import EMBEDDINGS, Embeddings
+from cookstate.runtime.stored.rescore import rank_candidates, rescore
+from cookstate.runtime.stored.seriescsv import read_series
+from cookstate.runtime.towers.framepath import Model
+from cookstate.runtime.towers.scoring import TextSide
 
 PROMPTS = ["--prompt", "vaporization:b", "--prompt", "melting:a"]
 REGIONS = ["--region", "entire=20,10,280,220", "--region", "contents=100,70,120,100"]
@@ -97,7 +97,7 @@ def test_stored_embeddings_are_the_encoders_and_score_as_the_frames(tiny_folder,
         ok, frame = capture.read()
         assert ok
         frames.append(frame)
-    from cookstate.runtime.preprocess import Region
+    from cookstate.runtime.towers.preprocess import Region
 
     regions = [Region("entire", 20, 10, 280, 220), Region("contents", 100, 70, 120, 100)]
     assert np.array_equal(stored.array[0], model.encode(frames[0], regions))  # 10 Hz of 30 fps: frames 0, 3, ...
@@ -311,7 +311,7 @@ def test_rescoring_in_place_keeps_the_embeddings_and_a_relinked_run_survives_an_
 # -- interrupted runs ------------------------------------------------------------------------------------
 def _start_run(model, video, out) -> subprocess.Popen:
     args = ["run", str(model), str(video), *REGIONS[:2], *PROMPTS, "--out", str(out), "--threads", "1"]
-    code = f"import sys\nfrom cookstate.runtime.cli import main\nsys.exit(main({args!r}))"
+    code = f"import sys\nfrom cookstate.cli import main\nsys.exit(main({args!r}))"
     return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from conftest import cli, cli_in_process, run_torch_free
 
-from cookstate.runtime.model import Model
-from cookstate.runtime.text import TextEncoder
+from cookstate.runtime.towers.framepath import Model
+from cookstate.runtime.towers.texttower import TextEncoder
 
 SENTENCES = [
     "Boiling and bubbling water",
@@ -70,7 +70,7 @@ def test_one_word_apart_gives_different_embeddings(vitb32_folder):
 def padding_sensitivity(onnx_path, tokenizer) -> float:
     """Max change of the embedding when the padding after the end-of-text token changes. With the causal
     mask the end-of-text position never sees what follows it, so this is ~0; without it, it is not."""
-    from cookstate.runtime.session import make_session
+    from cookstate.runtime.towers.ortsession import make_session
 
     session = make_session(onnx_path, threads=2)
     tokens = tokenizer(["Melted liquid butter", "Boiling and bubbling water"])
@@ -84,7 +84,7 @@ def padding_sensitivity(onnx_path, tokenizer) -> float:
 
 @pytest.mark.parametrize("which", ["vitb32", "tiny"])
 def test_exported_text_tower_keeps_the_causal_mask(which, request):
-    from cookstate.runtime.tokenizer import ClipTokenizer
+    from cookstate.runtime.towers.tokenizer import ClipTokenizer
 
     folder = request.getfixturevalue(f"{which}_folder")
     assert padding_sensitivity(folder / "text_encoder.onnx", ClipTokenizer()) < 1e-5
@@ -96,7 +96,7 @@ def test_the_mask_guard_catches_an_export_without_the_mask(tiny_config, tiny_che
     import torch
 
     from cookstate.export.exporter import _export_onnx, _towers
-    from cookstate.runtime.tokenizer import ClipTokenizer
+    from cookstate.runtime.towers.tokenizer import ClipTokenizer
 
     model = open_clip.create_model("cookstate-tiny", pretrained=str(tiny_checkpoint)).eval()
     model.attn_mask = None
@@ -128,7 +128,7 @@ def test_adhoc_sentences_equal_exported_prompt_sets(vitb32_folder, photos):
 
 
 def test_adhoc_embeddings_are_cached_by_text(tiny_folder, monkeypatch, fresh_cache):
-    from cookstate.runtime import text
+    from cookstate.runtime.towers import texttower as text
 
     batches = []
     embed = text.TextEncoder.encode
@@ -147,7 +147,7 @@ def test_text_tower_is_released_after_embedding_and_reloaded_for_new_sentences(t
     import gc
     import weakref
 
-    from cookstate.runtime import text
+    from cookstate.runtime.towers import texttower as text
 
     encoders = []
     embed = text.TextEncoder.encode
@@ -167,8 +167,8 @@ def test_text_tower_is_released_after_embedding_and_reloaded_for_new_sentences(t
 
 
 RSS_PROBE = """
-from cookstate.runtime.model import Model
-from cookstate.runtime.text import TextEncoder
+from cookstate.runtime.towers.framepath import Model
+from cookstate.runtime.towers.texttower import TextEncoder
 
 def rss_mib():
     with open("/proc/self/status") as status:
@@ -251,7 +251,7 @@ def test_embed_adds_prompt_sets_atomically(tiny_folder, copy_folder, tmp_path):
 
 
 def test_embed_crash_leaves_a_manifest_naming_only_complete_files(tiny_folder, copy_folder, tmp_path, monkeypatch):
-    from cookstate.runtime import embed
+    from cookstate.runtime.towers import addprompts as embed
 
     folder = copy_folder(tiny_folder)
     prompts = tmp_path / "mine.toml"
@@ -282,7 +282,7 @@ def test_adhoc_run_and_detect_without_torch(vitb32_folder, tmp_path):
     video = make_video(tmp_path / "v.avi", seconds=1.5)
     code = f"""
 import json, sys
-from cookstate.runtime.cli import main
+from cookstate.cli import main
 rc = main(['run', {str(vitb32_folder)!r}, {str(video)!r}, '--positive', 'Boiling and bubbling water',
            '--negative', 'Not boiling liquid water', '--int8', '--out', {str(tmp_path / "run")!r}])
 assert rc == 0, rc
@@ -311,9 +311,9 @@ def test_model_without_text_tower_explains(tiny_config, tmp_path):
 
 
 def test_recognizer_with_sentences_in_the_python_api(tiny_folder, photos):
-    from cookstate.runtime.preprocess import Region
-    from cookstate.runtime.recognizer import Recognizer, Watcher
-    from cookstate.runtime.sources import read_image
+    from cookstate.runtime.frames.sources import read_image
+    from cookstate.runtime.method.recognizer import Recognizer, Watcher
+    from cookstate.runtime.towers.preprocess import Region
 
     model = Model(tiny_folder)
     frame = read_image(photos[0])
@@ -372,7 +372,7 @@ def test_detect_with_sentences_instead_of_the_recognizers_prompt(tiny_folder, tm
 def test_a_sentences_embedding_does_not_depend_on_the_sentences_embedded_beside_it(which, request):
     """What makes the text side's cache by sentence sound, and a rescored run equal a fresh one bit for bit:
     embedded alone, in a chunk, or in a chunk's remainder, a sentence gets the same embedding."""
-    from cookstate.runtime.text import TEXT_BATCH, TextEncoder
+    from cookstate.runtime.towers.texttower import TEXT_BATCH, TextEncoder
 
     folder = request.getfixturevalue(f"{which}_folder")
     manifest = json.loads((folder / "manifest.json").read_text())
@@ -388,7 +388,7 @@ def test_embedding_many_sentences_keeps_memory_flat(vitb32_folder, fresh_cache):
     sentences add less than half of the 270 MB one batch of 100 would."""
     code = f"""
 import resource
-from cookstate.runtime.textside import TextSide
+from cookstate.runtime.towers.scoring import TextSide
 text = TextSide.open({str(vitb32_folder)!r})
 text.embed_sentences(["warm up"])
 before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss

@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 from conftest import cli_in_process, make_video, record_file
 
-from cookstate.runtime.int8check import MIN_INT8_COSINE
-from cookstate.runtime.manifest import read_manifest, write_manifest
-from cookstate.runtime.rescore import rank_candidates
-from cookstate.runtime.storedrun import Embeddings
-from cookstate.runtime.text import TEXT_CHECK_EMBEDDINGS, TEXT_CHECK_TOKENS, TextEncoder, choose_text_tower
-from cookstate.runtime.textside import TextSide
+from cookstate.runtime.stored.embeddingfile import Embeddings
+from cookstate.runtime.stored.rescore import rank_candidates
+from cookstate.runtime.towers.int8check import MIN_INT8_COSINE
+from cookstate.runtime.towers.manifest import read_manifest, write_manifest
+from cookstate.runtime.towers.scoring import TextSide
+from cookstate.runtime.towers.texttower import TEXT_CHECK_EMBEDDINGS, TEXT_CHECK_TOKENS, TextEncoder, choose_text_tower
 
 SENTENCES = [
     "Boiling water",
@@ -94,7 +94,7 @@ def test_an_int8_text_tower_inaccurate_here_warns_once_and_fp32_embeds(tiny_fold
     np.save(folder / TEXT_CHECK_EMBEDDINGS, spoiled)
     record_file(folder, TEXT_CHECK_EMBEDDINGS)
     code = (
-        "import sys\nfrom cookstate.runtime.textside import TextSide\n"
+        "import sys\nfrom cookstate.runtime.towers.scoring import TextSide\n"
         f"for _ in range(2):\n    t = TextSide.open({str(folder)!r}, threads=1, text_precision='int8')\n"
         f"    t.embed_sentences({SENTENCES!r})\n"
         "print(t.text_encoder.precision, t.text_encoder.min_cosine_vs_fp32)\n"
@@ -151,8 +151,8 @@ def test_on_a_cpu_without_vnni_the_text_recipe_holds_and_8_bit_signed_weights_ar
     _eight_bit_signed(signed)
     # one emulated process (its start-up is most of the cost), each folder's verdict in a cache folder of its own
     code = (
-        "import json, os, sys\nfrom cookstate.runtime.manifest import read_manifest\n"
-        "from cookstate.runtime.text import choose_text_tower\n"
+        "import json, os, sys\nfrom cookstate.runtime.towers.manifest import read_manifest\n"
+        "from cookstate.runtime.towers.texttower import choose_text_tower\n"
         "for name, folder, cache in zip(sys.argv[1::3], sys.argv[2::3], sys.argv[3::3]):\n"
         "    os.environ['COOKSTATE_CACHE_DIR'] = cache\n"
         "    print(name, json.dumps(choose_text_tower(folder, read_manifest(folder), 'int8', 1).record()))\n"
@@ -201,8 +201,8 @@ def test_screening_with_int8_text_keeps_fp32s_top_10_in_order_on_vitb32(vitb32_f
     sentence recognises a change), 40 candidate pairs on two stored runs. int8 text embeddings alone move slopes
     enough to swap close candidates (printed); select --text-int8 ranks the best again with fp32, so its top 10
     per region is fp32's, in fp32's order."""
-    from cookstate.runtime.prompts import PromptPair
-    from cookstate.runtime.rescore import screen_then_rank
+    from cookstate.runtime.stored.rescore import screen_then_rank
+    from cookstate.runtime.towers.prompts import PromptPair
 
     runs = _stored_runs(vitb32_folder, tmp_path, "--int8")
     pairs = [PromptPair.adhoc(p, n) for p, n in _candidates(40)]

@@ -20,12 +20,11 @@ from conftest import cli, make_video
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import cookstate.runtime.session as session
+import cookstate.runtime.towers.ortsession as session
 from benchmarks.mjpeg import MjpegServer, pot_frames
-from cookstate.runtime.errors import CookstateError
-from cookstate.runtime.model import Model
-from cookstate.runtime.preprocess import Region
-from cookstate.runtime.session import (
+from cookstate.runtime.base.errors import CookstateError
+from cookstate.runtime.towers.framepath import Model
+from cookstate.runtime.towers.ortsession import (
     RETUNE_COOLDOWN_S,
     SLOWDOWN_TO_RETUNE,
     WITHIN_FASTEST,
@@ -34,6 +33,7 @@ from cookstate.runtime.session import (
     Timing,
     pick_threads,
 )
+from cookstate.runtime.towers.preprocess import Region
 
 REGIONS = [Region("entire", 10, 10, 200, 180), Region("contents", 60, 50, 120, 100)]
 
@@ -99,7 +99,7 @@ def test_the_python_api_refuses_a_bad_thread_value_before_reading_the_folder(tmp
 
 
 def test_retune_switches_sessions_without_changing_results(tiny_folder, monkeypatch):
-    import cookstate.runtime.session as session_module
+    import cookstate.runtime.towers.ortsession as session_module
 
     model = Model(tiny_folder, threads="auto")
     fixed = Model(tiny_folder, threads=1)
@@ -266,9 +266,9 @@ def test_the_first_pace_starts_at_the_count_that_fits_and_a_repace_keeps_it_with
 def test_a_live_run_and_the_monitor_tell_the_model_their_pace(tiny_folder, tmp_path):
     """What the pace does, not that it was asked: the encoder is paced at the source's rate and crops and
     starts at the count pick_threads keeps for that pace from its timings."""
-    from cookstate.runtime.monitor import Monitor
-    from cookstate.runtime.run import record_series
-    from cookstate.runtime.sources import VideoSource
+    from cookstate.runtime.frames.sources import VideoSource
+    from cookstate.runtime.robot.monitor import Monitor
+    from cookstate.runtime.stored.recording import record_series
 
     model = Model(tiny_folder, threads="auto")
     encoder = model._encoder
@@ -302,8 +302,8 @@ def test_a_senseless_pace_is_refused_naming_it(tiny_folder, rate_hz, crops):
 def test_a_live_run_reports_each_sample_and_its_seconds_to_the_model(tiny_folder, tmp_path):
     """Every sample (made to take 3 ms or more) is reported with the seconds it took; at 1000 Hz each is
     longer than its 1 ms tick, so the judge counts it late."""
-    from cookstate.runtime.run import record_series
-    from cookstate.runtime.sources import VideoSource
+    from cookstate.runtime.frames.sources import VideoSource
+    from cookstate.runtime.stored.recording import record_series
 
     class CountingModel(Model):
         took: list[float] = []
@@ -333,9 +333,9 @@ def test_one_model_scores_from_two_threads_without_mixing_their_frames(tiny_fold
     """Before the lock, 4 of 50 scores came back with the other thread's frame (one shared batch buffer)."""
     import threading
 
-    from cookstate.runtime.model import Model
-    from cookstate.runtime.preprocess import Region
-    from cookstate.runtime.sources import read_image
+    from cookstate.runtime.frames.sources import read_image
+    from cookstate.runtime.towers.framepath import Model
+    from cookstate.runtime.towers.preprocess import Region
 
     model = Model(tiny_folder, threads=1)
     frames = [read_image(path) for path in photos[:2]]
@@ -645,7 +645,7 @@ def test_the_node_path_reaims_and_reloads_without_a_build_or_a_trial(tiny_folder
     """Issue 22, item 5: samples were lost right after a ~region re-aim. What the node does (monitor.feed,
     then model.sample_took) through re-aims and a ~reload that adds a region: no session is built and
     nothing is timed on the frame path; the reload restarts the judging at the count in use."""
-    from cookstate.runtime.monitor import Monitor
+    from cookstate.runtime.robot.monitor import Monitor
 
     model = Model(tiny_folder, threads="auto")
     encoder = model._encoder
@@ -676,7 +676,7 @@ def test_a_live_run_logs_and_records_each_switch_and_why_it_ends_at_its_count(
     """`cookstate run --live` on a loopback MJPEG camera, with start-up timings (a function of our own)
     that make one thread look too slow, as a busy start-up does: it starts at 2 threads, its samples hold
     the pace, 1 thread is tried in idle time and kept; stderr says so and run.json records it."""
-    from cookstate.runtime.cli import main
+    from cookstate.cli import main
 
     monkeypatch.setattr(
         session, "_time_encodes", lambda sessions, batch: [Timing(1, 90.0, 90.0, 1), Timing(2, 30.0, 60.0, 1)]

@@ -1,4 +1,4 @@
-"""cookstate.runtime.tokenizer against open_clip's own tokenizer (ViT-B-32's SimpleTokenizer).
+"""cookstate.runtime.towers.tokenizer against open_clip's own tokenizer (ViT-B-32's SimpleTokenizer).
 
 The reference comparisons need open_clip, which the dev/CI environment has; the runtime module
 uses the same regex and ftfy as open_clip, and must not import torch or open_clip.
@@ -22,8 +22,8 @@ from conftest import run_torch_free
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cookstate.runtime import tokenizer as tk
-from cookstate.runtime.tokenizer import ClipTokenizer, clean_text, vocab_sha256
+from cookstate.runtime.towers import tokenizer as tk
+from cookstate.runtime.towers.tokenizer import ClipTokenizer, clean_text, vocab_sha256
 
 # sha256 of OpenAI CLIP's bpe_simple_vocab_16e6.txt.gz
 CLIP_VOCAB_SHA256 = "924691ac288e54409236115652ad4aa250f48203de50a9e4722a6ecd48d6804a"
@@ -674,7 +674,7 @@ def test_module_imports_only_stdlib_numpy_regex_and_ftfy():
 
 def test_tokenizer_works_where_torch_and_open_clip_cannot_be_imported(ours):
     code = (
-        "import sys, cookstate.runtime.tokenizer as t; print(t.ClipTokenizer()('CafÃ© Boiling water')[0, :6].tolist()); "
+        "import sys, cookstate.runtime.towers.tokenizer as t; print(t.ClipTokenizer()('CafÃ© Boiling water')[0, :6].tolist()); "
         "print(sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'open_clip'}))"
     )
     result = run_torch_free(code)

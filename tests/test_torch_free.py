@@ -15,10 +15,10 @@ def test_blocker_really_blocks_torch():
 def test_python_api_scores_without_torch(vitb32_folder, photos):
     code = f"""
 import sys, numpy as np
-from cookstate.runtime.model import Model
-from cookstate.runtime.preprocess import Region
-from cookstate.runtime.recognizer import Recognizer, Watcher
-from cookstate.runtime.sources import read_image
+from cookstate.runtime.towers.framepath import Model
+from cookstate.runtime.towers.preprocess import Region
+from cookstate.runtime.method.recognizer import Recognizer, Watcher
+from cookstate.runtime.frames.sources import read_image
 model = Model({str(vitb32_folder)!r}, precision="int8")
 frame = read_image({str(photos[0])!r})
 scores = model.score(frame, [Region("entire", 0, 0, 400, 400), Region("contents", 100, 100, 200, 200)],
@@ -71,7 +71,7 @@ def test_runtime_sources_import_only_the_allowed_libraries():
         "cookstate.export.demo",
         "cookstate.plot",
         "cookstate.lab.server",  # the `lab` extra (Starlette, uvicorn)
-        "cookstate.lab.session",
+        "cookstate.lab.labstate",
     }
     # the `ros` extra and ROS 1 itself, and the `cluster` extra (Ray), each in the one module that adapts it,
     # imported lazily
@@ -134,7 +134,7 @@ sys.meta_path.insert(0, Recorder())
 for module in {modules!r}:
     importlib.import_module('cookstate.runtime.' + module)
     assert not tried, (module, tried)
-importlib.import_module('cookstate.runtime.rosnode')  # the node's own import of rospy is lazy, in import_ros()
+importlib.import_module('cookstate.runtime.robot.ros1')  # the node's own import of rospy is lazy, in import_ros()
 assert not tried, ('rosnode', tried)
 print(len({modules!r}))
 """

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from cookstate.runtime.model import Model
-from cookstate.runtime.preprocess import Region
-from cookstate.runtime.sources import read_image
-from cookstate.runtime.text import TextEncoder
+from cookstate.runtime.frames.sources import read_image
+from cookstate.runtime.towers.framepath import Model
+from cookstate.runtime.towers.preprocess import Region
+from cookstate.runtime.towers.texttower import TextEncoder
 
 TEXT = {"context_length": 77, "vocab_size": 49408, "width": 64, "heads": 2, "layers": 2}
 MOBILECLIP_TEXT = {**TEXT, "no_causal_mask": True}  # as open_clip's MobileCLIP configs

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from conftest import cli_in_process, make_video
 
-from cookstate.runtime.seriesfile import read_series
+from cookstate.runtime.stored.seriescsv import read_series
 
 REGIONS = ["--region", "entire=20,10,280,220", "--region", "contents=100,70,120,100"]
 PROMPTS = ["--prompt", "vaporization:a", "--prompt", "vaporization:b", "--prompt", "melting:b"]
@@ -125,8 +125,8 @@ def test_unreadable_video_and_bad_region_fail_before_any_work(tiny_folder, video
 
 
 def test_a_camera_index_without_live_is_a_missing_file_not_a_type_error(tmp_path, monkeypatch):
-    from cookstate.runtime.errors import CookstateError
-    from cookstate.runtime.sources import VideoSource, open_source
+    from cookstate.runtime.base.errors import CookstateError
+    from cookstate.runtime.frames.sources import VideoSource, open_source
 
     monkeypatch.chdir(tmp_path)  # no file named "0" here
     for make in (VideoSource, open_source):
@@ -137,7 +137,7 @@ def test_a_camera_index_without_live_is_a_missing_file_not_a_type_error(tmp_path
 def test_ctrl_c_leaves_a_valid_csv(tiny_folder, videos, tmp_path):
     out = tmp_path / "interrupted"
     code = (
-        "import sys\nfrom cookstate.runtime.cli import main\n"
+        "import sys\nfrom cookstate.cli import main\n"
         f"sys.exit(main(['run', {str(tiny_folder)!r}, {str(videos['long'])!r}, '--prompt', 'melting:b', "
         f"'--prompt', 'maillard:b', '--region', 'a=0,0,100,100', '--region', 'b=50,50,200,150', '--out', {str(out)!r}]))"
     )
@@ -328,7 +328,7 @@ def test_plot_writes_the_figure_and_flags_random_weights(ref_run, tmp_path):
 @pytest.fixture
 def camera_speed(monkeypatch):
     """A video file opened with --live, delivered at 30 frames/s like a camera (timestamps are wall-clock)."""
-    from cookstate.runtime.sources import VideoSource
+    from cookstate.runtime.frames.sources import VideoSource
 
     grab = VideoSource._grab
 
@@ -340,7 +340,7 @@ def camera_speed(monkeypatch):
 
 
 def test_detect_live_prints_the_event_and_exits(ref_run, videos, tmp_path, camera_speed, capsys):
-    from cookstate.runtime.cli import main
+    from cookstate.cli import main
 
     low = tmp_path / "low.json"
     assert (
@@ -367,7 +367,7 @@ def test_detect_live_prints_the_event_and_exits(ref_run, videos, tmp_path, camer
 
 
 def test_detect_live_times_out_with_a_nonzero_exit(ref_run, videos, tmp_path, camera_speed, capsys):
-    from cookstate.runtime.cli import main
+    from cookstate.cli import main
 
     never = tmp_path / "never.json"
     assert main(["calibrate", str(ref_run), "--at", "0.0", "--region", "entire", "--out", str(never)]) == 0
@@ -382,7 +382,7 @@ def test_detect_live_times_out_with_a_nonzero_exit(ref_run, videos, tmp_path, ca
 def test_a_live_stream_that_stops_is_an_error_with_the_csv_kept(tiny_folder, videos, tmp_path, camera_speed, capsys):
     """A 4 s clip delivered at 30 frames/s like a camera, then nothing: the run scored it at 10 Hz while it
     came (a live source decodes only the frames its scorer waits for, so frames must arrive over time)."""
-    from cookstate.runtime.cli import main
+    from cookstate.cli import main
 
     code = main(
         ["run", str(tiny_folder), str(videos["ref"]), "--live", "--prompt", "melting:b", "--out", str(tmp_path / "s")]
@@ -524,8 +524,8 @@ def test_a_live_run_slower_than_its_pace_warns_and_records_it(tiny_folder, video
     """A camera at 30 frames/s sampled at 30 Hz by an encoder that takes 0.1 s (a slow robot PC): the run says,
     on stderr, that it falls behind, with the rate it scored and what its SMA window then spans, and run.json
     records it. The SMA stays 10 samples: the warning is what keeps the late event from being silent."""
-    from cookstate.runtime.cli import main
-    from cookstate.runtime.model import Model
+    from cookstate.cli import main
+    from cookstate.runtime.towers.framepath import Model
 
     encode = Model.encode
 

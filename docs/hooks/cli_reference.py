@@ -1,7 +1,7 @@
 """MkDocs hook: the command reference is cookstate's own argparse help, rendered at build time.
 
 A page holding the line `<!-- cli-reference -->` gets, in its place, one section per subcommand of
-`cookstate.runtime.cli.build_parser()` with that subcommand's `--help` text, so the reference says what the
+`cookstate.cli.build_parser()` with that subcommand's `--help` text, so the reference says what the
 installed parser accepts and cannot drift from it. The same text is what `cookstate COMMAND --help` prints
 (at a fixed width of 100 columns here, for a stable page).
 """
@@ -35,7 +35,7 @@ def help_text(parser: argparse.ArgumentParser) -> str:
 
 
 def render() -> str:
-    from cookstate.runtime.cli import build_parser
+    from cookstate.cli import build_parser
 
     parser = build_parser()
     out = []

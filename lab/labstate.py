@@ -1,0 +1,243 @@
+"""The prompt lab's state, without the web: the stored runs a page shows, the sentences added to it, and every
+number it shows computed by the functions the CLI calls (rescore.rescored_table, rescore.rank_candidates,
+experiment.calibrate_table, Recognizer.detect and save), so the page and the commands never disagree.
+
+lab = Lab(["corpus/a", "corpus/b"], out_dir="recognizers")
+label = lab.add_pair("Boiling water", "Still water")
+tables = lab.curves(label)                    # one SeriesTable per run: what `rescore` would write
+result = lab.moment(label, "contents", 41.3)  # threshold (`calibrate --at 41.3`), detections, Diffs
+lab.save(label, "contents", 41.3, "boil.json")
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+from cookstate.runtime.base.errors import CookstateError
+from cookstate.runtime.base.limits import DEFAULT_THREADS
+from cookstate.runtime.frames.identity import source_changed
+from cookstate.runtime.method.recognizer import Recognizer
+from cookstate.runtime.method.timeseries import DEFAULT_WINDOW, SeriesTable, check_window
+from cookstate.runtime.stored.embeddingfile import Embeddings
+from cookstate.runtime.stored.experiment import calibrate_table, detection_diff
+from cookstate.runtime.stored.rescore import candidates_from_files, rank_candidates, rescored_table, text_side_of
+from cookstate.runtime.stored.seriescsv import read_series
+from cookstate.runtime.towers.manifest import RANDOM_WEIGHTS_WARNING
+from cookstate.runtime.towers.prompts import PromptPair, shown_prompt
+
+MAX_SENTENCE = 1000  # characters; the text tower reads 77 tokens at most anyway
+MAX_PAIRS = 500  # sentence pairs one lab holds (each keeps its scores on every run)
+CACHED_CURVES = 64  # pairs whose rescored tables stay in memory
+
+
+@dataclass
+class Moment:
+    """A threshold read at the annotated time on the reference, and what it detects on every run."""
+
+    recognizer: Recognizer
+    warnings: list[str]
+    detections: list[dict]  # per run: run, detected (s or None), annotated (given or None), diff
+
+
+class Lab:
+    def __init__(
+        self,
+        run_dirs: Sequence[str | Path],
+        out_dir: str | Path,
+        model_dir: str | Path | None = None,
+        prompts_files: Sequence[str | Path] = (),
+        window: int | None = None,
+        threads: int | str = DEFAULT_THREADS,
+    ):
+        if not run_dirs:
+            raise CookstateError("lab needs at least one stored run (a folder from `cookstate run` or `encode`)")
+        self.runs = [Embeddings.load(folder) for folder in run_dirs]
+        names = [run.folder.absolute().name for run in self.runs]
+        for name in set(names):
+            if names.count(name) > 1:
+                same = [str(run.folder) for run, n in zip(self.runs, names) if n == name]
+                raise CookstateError(f"two runs are named {name!r} ({', '.join(same)}); give folders of distinct names")
+        self.names = names
+        self.text = text_side_of(self.runs, model_dir, threads=threads)
+        for run in self.runs:  # every run scored with this model's sentences, refused now rather than on a click
+            run.check_model(self.text.model_id, str(self.text.folder))
+        self.stored = [read_series(run.folder) for run in self.runs]  # the runs' own series: the frames' debug view
+        first = self.runs[0].meta.get("window", DEFAULT_WINDOW)
+        self.window = check_window(window if window is not None else first, "--window")
+        self.out_dir = Path(out_dir)
+        self.candidates = candidates_from_files(prompts_files)
+        self.pairs: dict[str, str | PromptPair] = {}
+        for pair in self.candidates:
+            self.pairs[pair.name] = pair
+        self._curves: OrderedDict[str, list[SeriesTable]] = OrderedDict()
+        self._lock = threading.RLock()
+        self._sources: dict[int, tuple[str | None, str | None]] = {}
+        self.last_text_tower_s = 0.0  # of the last add_pair: the page shows it
+        # ranked now: a candidates file the model refuses (a set's name with other sentences) fails before serving
+        self._ranking = rank_candidates(self.runs, self.text, self.candidates) if self.candidates else []
+
+    # -- what the page shows first -------------------------------------------------------------------
+    @property
+    def semantic(self) -> bool:
+        return self.text.semantic
+
+    @property
+    def warning(self) -> str | None:
+        return None if self.text.semantic else RANDOM_WEIGHTS_WARNING
+
+    def regions(self) -> list[str]:
+        """The regions every run has, in the first run's order (calibration needs the reference's)."""
+        return [r for r in self.runs[0].regions if all(r in run.regions for run in self.runs[1:])]
+
+    def ranking(self) -> list[dict]:
+        """`select RUNS... --prompts FILE`'s rows: LA slope across every run, worst first decides."""
+        return [dict(row) for row in self._ranking]
+
+    def shown(self, label: str) -> str:
+        pair = self.pair(label)
+        return shown_prompt(label, pair.positive if isinstance(pair, PromptPair) else None)
+
+    # -- sentences -----------------------------------------------------------------------------------
+    def add_pair(self, positive: object, negative: object) -> str:
+        """A new positive/negative pair, embedded by the text tower now; its label (adhoc:<hash>)."""
+        for role, sentence in (("positive", positive), ("negative", negative)):
+            if not isinstance(sentence, str) or not sentence.strip():
+                raise CookstateError(f"the {role} sentence is empty")
+            if len(sentence) > MAX_SENTENCE:
+                raise CookstateError(f"the {role} sentence is {len(sentence)} characters; at most {MAX_SENTENCE}")
+        assert isinstance(positive, str) and isinstance(negative, str)  # checked above; for the type checker
+        with self._lock:
+            pair = PromptPair.adhoc(positive, negative)
+            if pair.name not in self.pairs and len(self.pairs) >= MAX_PAIRS:
+                raise CookstateError(f"this lab holds {MAX_PAIRS} sentence pairs already; restart it for more")
+            before = self.text.text_tower_s
+            self.text.adhoc_pair(positive, negative)
+            self.last_text_tower_s = self.text.text_tower_s - before
+            self.pairs[pair.name] = pair
+            return pair.name
+
+    def pair(self, label: str) -> str | PromptPair:
+        try:
+            return self.pairs[label]
+        except (KeyError, TypeError):
+            raise CookstateError(f"no prompt {label!r} in this lab; add its sentences first") from None
+
+    def curves(self, label: str) -> list[SeriesTable]:
+        """Per run, the series `rescore RUN --positive ... --negative ...` writes (P(positive) and SMA)."""
+        pair = self.pair(label)
+        with self._lock:
+            tables = self._curves.get(label)
+            if tables is None:
+                tables = [rescored_table(run, self.text, [pair], self.window) for run in self.runs]
+                self._curves[label] = tables
+                while len(self._curves) > CACHED_CURVES:
+                    self._curves.popitem(last=False)
+            self._curves.move_to_end(label)
+            return tables
+
+    # -- the moment ----------------------------------------------------------------------------------
+    def run_index(self, run: object) -> int:
+        """A run by its index in the list given, never by a path."""
+        if isinstance(run, bool) or not isinstance(run, int) or not 0 <= run < len(self.runs):
+            raise CookstateError(f"no run {run!r}: give an index from 0 to {len(self.runs) - 1}")
+        return run
+
+    def moment(
+        self, label: str, region: str, at: float, reference: int = 0, annotated: dict[int, float] | None = None
+    ) -> Moment:
+        """`calibrate REFERENCE --at AT --region REGION --prompt LABEL --window W` on the rescored reference, and
+        the first crossing on every run, with the paper's Diff where that run's annotated time is given."""
+        reference = self.run_index(reference)
+        at = _finite(at, "the annotated time")
+        tables = self.curves(label)
+        recognizer, warnings = calibrate_table(tables[reference], at, region, label, self.window)
+        detections = []
+        for index, table in enumerate(tables):
+            series = table.get(region, label)
+            detected = recognizer.detect(series.t, series.p_pos)
+            given = at if index == reference else (annotated or {}).get(index)
+            if given is not None:
+                given = _finite(given, f"the annotated time of {self.names[index]}")
+            detections.append(
+                {
+                    "run": index,
+                    "name": self.names[index],
+                    "detected": detected,
+                    "annotated": given,
+                    "diff": None if given is None else detection_diff(detected, given),
+                }
+            )
+        return Moment(recognizer, warnings, detections)
+
+    def save(
+        self, label: str, region: str, at: float, name: object, reference: int = 0, overwrite: bool = False
+    ) -> Path:
+        """The recogniser `calibrate` writes for the same inputs, byte for byte, at out_dir/name."""
+        path = output_path(self.out_dir, name)
+        if path.exists() and not overwrite:
+            raise FileExistsError(f"{name} exists in {self.out_dir}; tick overwrite to replace it")
+        recognizer = self.moment(label, region, at, reference).recognizer
+        path.parent.mkdir(parents=True, exist_ok=True)
+        recognizer.save(path)
+        return path
+
+    # -- frames --------------------------------------------------------------------------------------
+    def recording(self, index: int) -> tuple[str | None, str | None]:
+        """The recording a run names and why it cannot be shown (None where it can), checked once per run."""
+        index = self.run_index(index)
+        with self._lock:
+            if index not in self._sources:
+                meta = self.runs[index].meta
+                path = (meta.get("source_file") or {}).get("path") or meta.get("video")
+                if path is None:
+                    self._sources[index] = (None, f"{self.runs[index].folder}'s run.json names no recording")
+                else:
+                    changed = source_changed(meta.get("source_file"), path)
+                    self._sources[index] = (path, None if changed is None else f"{path}: {changed}")
+            return self._sources[index]
+
+    def frame(self, index: int, t: float):
+        """The run's debug view at time t (the frame with its regions and the run's own scores drawn), as
+        `plot` and `run --overlay` draw it; CookstateError where the recording cannot be shown."""
+        from cookstate.runtime.frames.sources import frame_at
+        from cookstate.runtime.view.debugview import draw_overlay, drawing_of_series
+
+        path, why_not = self.recording(index)
+        if why_not is not None or path is None:
+            raise CookstateError(why_not or "no recording")
+        t = _finite(t, "the frame time")
+        meta = self.runs[index].meta
+        image = frame_at(path, t, topic=meta.get("topic"), rate_hz=meta.get("rate_hz") or 10.0)
+        if image is None:
+            raise CookstateError(f"{path} has no frame at t={t:g} s")
+        return draw_overlay(image, drawing_of_series(self.stored[index], max(t, float(self.runs[index].t[0]))))
+
+
+def _finite(value: object, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise CookstateError(f"{what} must be a finite number of seconds, got {value!r}")
+    return float(value)
+
+
+def output_path(out_dir: Path, name: object) -> Path:
+    """out_dir/name for a name a page sent: a relative path of plain parts ending .json, that stays under
+    out_dir once every link is followed; anything else is refused, so no request writes elsewhere."""
+    if not isinstance(name, str) or not name or len(name) > 255 or "\0" in name:
+        raise CookstateError("give the recogniser a file name (up to 255 characters) ending .json")
+    parts = Path(name).parts
+    if Path(name).is_absolute() or not parts or any(p in ("..", ".") for p in parts) or "\\" in name:
+        raise CookstateError(f"{name!r} is not a plain path inside the output folder")
+    if not name.endswith(".json"):
+        raise CookstateError(f"{name!r}: a recogniser file's name ends .json")
+    root = out_dir.resolve()
+    path = (root / name).resolve()
+    if path.parent != root and root not in path.parents:
+        raise CookstateError(f"{name!r} leads out of the output folder {out_dir}")
+    if path.is_dir():
+        raise CookstateError(f"{name!r} is a folder in {out_dir}")
+    return out_dir / name  # as given, not resolved: the file's model_dir is written relative to this folder

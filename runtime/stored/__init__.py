@@ -1,0 +1,7 @@
+"""Stored runs and corpora: recording a source into series.csv, embeddings.f32 and run.json (`recording`), those
+files' formats and their one record (`seriescsv`, `embeddingfile`, `runrecord`), rescoring new sentences on stored
+embeddings, corpora encoded by local workers or Ray (`corpus`, `encodejob`, `raycluster`), and the paper's
+experiment (`experiment`).
+
+May import: `view`, `method`, `towers`, `frames`, `base`. Ray only in `raycluster`.
+"""

@@ -1,0 +1,299 @@
+"""The record of a stored run (its run.json), and the one rule for when a stored run may stand for a new one.
+
+A stored run is what `run`, `encode`, `evaluate` and `rescore` leave in a folder: series.csv, run.json and
+embeddings.f32 (storedrun.py). Its RunRecord says, frozen:
+- what it was made from: the recording (identity from the resolved path and the content), bag topic, model
+  id, the precision asked for and the encoder that actually ran, regions, rate, window;
+- its prompts (a PromptSet: unique labels in order, each with its two sentences and, for a folder's
+  prompt sets, the hash of the text embeddings they were scored with);
+- how it ended (status, error, samples), changed only by the transitions below;
+- its embeddings (layout, and once written the file's length and sha256).
+
+    record = RunRecord.read(folder)                 # None: nothing stored there
+    verdict, why = judge(record, wanted)            # "reuse" | "rescore" | "encode", and why
+
+`encode` and `evaluate` (corpus.encode_corpus) decide with `judge` whether a stored run is reused, rescored
+or encoded again; `record_series`, `rescore`, `corpus` (mark_unfinished) and `raycluster` write run.json
+through `to_meta`, `rescore` through the `rescored` transition (which keeps the source's status).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Sequence
+
+from ..base.errors import CookstateError
+from ..frames.identity import source_changed
+from ..towers.prompts import PromptPair, unique_prompts
+from .seriescsv import SERIES, read_run_meta, write_run_meta
+
+if TYPE_CHECKING:
+    from ..towers.scoring import TextSide
+
+RUNNING, COMPLETE, INTERRUPTED, ERROR = "running", "complete", "interrupted", "error"
+# the fields RunRecord owns; every other run.json key (thread choice, timings, events, warnings) is kept as it is
+_OWNED = (
+    "source_file", "topic", "model", "precision", "encoder", "regions", "rate_hz", "window", "prompts",
+    "status", "error", "samples", "embeddings",
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Prompt:
+    """One prompt of a run: its label, its sentences and (a folder's prompt set) its text embeddings' hash."""
+
+    label: str
+    positive: str
+    negative: str
+    text_sha256: str | None = None
+
+    def differs(self, other: "Prompt") -> str | None:
+        if (self.positive, self.negative) != (other.positive, other.negative):
+            return (
+                f"prompt {self.label} is now {other.positive!r} / {other.negative!r} "
+                f"(the run scored {self.positive!r} / {self.negative!r})"
+            )
+        if self.text_sha256 and other.text_sha256 and self.text_sha256 != other.text_sha256:
+            return f"prompt {self.label}'s text embeddings changed (its set was embedded again)"
+        return None
+
+
+@dataclass(frozen=True)
+class PromptSet:
+    """A run's prompts: unique labels, in order."""
+
+    prompts: tuple[Prompt, ...] = ()
+
+    def __post_init__(self):
+        labels = [p.label for p in self.prompts]
+        if len(set(labels)) != len(labels):
+            raise CookstateError(f"a prompt set names a prompt twice: {labels}")
+
+    @property
+    def labels(self) -> list[str]:
+        return [p.label for p in self.prompts]
+
+    @classmethod
+    def resolve(cls, prompts: Sequence[str | PromptPair], text: "TextSide") -> "PromptSet":
+        """The prompts as a run scores them: repeats merged (prompts.unique_prompts), names looked up in the
+        model folder, with their text embeddings' hash (a sentence given directly is named by its hash)."""
+        resolved = []
+        for prompt in unique_prompts(prompts):
+            pair = text.pair(prompt)
+            digest = None if pair.is_adhoc else text.text_sha256(prompt)
+            resolved.append(Prompt(pair.name, pair.positive, pair.negative, digest))
+        return cls(tuple(resolved))
+
+    @classmethod
+    def from_meta(cls, prompts: dict) -> "PromptSet":
+        return cls(
+            tuple(
+                Prompt(name, entry["positive"], entry["negative"], entry.get("text_sha256"))
+                for name, entry in prompts.items()
+            )
+        )
+
+    def to_meta(self) -> dict:
+        return {
+            p.label: {
+                "positive": p.positive,
+                "negative": p.negative,
+                **({"text_sha256": p.text_sha256} if p.text_sha256 else {}),
+            }
+            for p in self.prompts
+        }
+
+    def pairs(self) -> list[PromptPair]:
+        return [PromptPair(p.label, p.positive, p.negative) for p in self.prompts]
+
+    def differs(self, other: "PromptSet") -> str | None:
+        """Why a run scored with `self` is not one scored with `other` (None: the same prompts)."""
+        if self.labels != other.labels:
+            return f"prompts {self.labels} -> {other.labels}"
+        for mine, theirs in zip(self.prompts, other.prompts):
+            why = mine.differs(theirs)
+            if why:
+                return why
+        return None
+
+
+@dataclass(frozen=True)
+class Wanted:
+    """What a caller needs a stored run to be: everything that changes an embedding, and the prompts."""
+
+    model: str
+    precision: str
+    source: Path
+    topic: str | None  # None: a bag's only image topic, which any stored run of it read
+    regions: dict[str, list[int]]
+    rate_hz: float
+    window: int
+    prompts: PromptSet
+    # the encoder that will run (Model.encoder_record), where the caller has loaded it: a stored run whose
+    # encoder ran at another precision (an int8 file refused on its CPU, say) is then encoded again
+    encoder: dict | None = None
+
+    @classmethod
+    def of(cls, text: "TextSide", precision: str, source: str | Path, topic, regions, rate_hz, prompts, window,
+           encoder: dict | None = None) -> "Wanted":  # fmt: skip
+        return cls(
+            text.model_id,
+            precision,
+            Path(source),
+            topic,
+            {r.name: list(r.box) for r in regions},
+            rate_hz,
+            window,
+            PromptSet.resolve(prompts, text),
+            encoder,
+        )
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """run.json of a stored run, checked once (seriesfile.read_run_meta) and frozen."""
+
+    status: str
+    samples: int = 0
+    error: str | None = None
+    source_file: dict | None = None  # storedrun.source_identity of the recording read
+    topic: str | None = None
+    model: str | None = None
+    precision: str | None = None  # asked for
+    encoder: dict | None = None  # the encoder that ran (Model.encoder_record), where run.json says it
+    regions: dict[str, list[int]] = field(default_factory=dict)
+    rate_hz: float | None = None
+    window: int | None = None
+    prompts: PromptSet = PromptSet()
+    embeddings: dict | None = None  # storedrun.embeddings_record, with "bytes" and "sha256" once written
+    facts: dict = field(default_factory=dict)  # every other key of run.json, kept as it is
+
+    @classmethod
+    def from_meta(cls, meta: dict) -> "RunRecord":
+        return cls(
+            status=meta.get("status") or RUNNING,
+            samples=meta.get("samples") or 0,
+            error=meta.get("error"),
+            source_file=meta.get("source_file"),
+            topic=meta.get("topic"),
+            model=meta.get("model"),
+            precision=meta.get("precision"),
+            encoder=meta.get("encoder"),
+            regions={name: list(box) for name, box in meta.get("regions", {}).items()},
+            rate_hz=meta.get("rate_hz"),
+            window=meta.get("window"),
+            prompts=PromptSet.from_meta(meta.get("prompts", {})),
+            embeddings=meta.get("embeddings"),
+            facts={k: v for k, v in meta.items() if k not in _OWNED},
+        )
+
+    def to_meta(self) -> dict:
+        owned: dict[str, Any] = {
+            "source_file": self.source_file,
+            "topic": self.topic,
+            "model": self.model,
+            "precision": self.precision,
+            "encoder": self.encoder,
+            "regions": self.regions,
+            "rate_hz": self.rate_hz,
+            "window": self.window,
+            "prompts": self.prompts.to_meta(),
+            "embeddings": self.embeddings,
+            "status": self.status,
+            "samples": self.samples,
+            "error": self.error,
+        }
+        optional = ("source_file", "topic", "encoder", "embeddings")  # absent where a run has none
+        return {**self.facts, **{k: v for k, v in owned.items() if v is not None or k not in optional}}
+
+    @classmethod
+    def read(cls, folder: str | Path) -> "RunRecord | None":
+        """The record of the run stored in `folder`; None where there is none; a damaged one raises."""
+        meta = read_run_meta(Path(folder) / SERIES)
+        return cls.from_meta(meta) if meta else None
+
+    def write(self, folder: str | Path) -> None:
+        write_run_meta(folder, self.to_meta())
+
+    # -- transitions -------------------------------------------------------------------------------
+    def with_facts(self, **facts) -> "RunRecord":
+        return dataclasses.replace(self, facts={**self.facts, **facts})
+
+    def ended(self, status: str, error: str | None, samples: int | None = None, **facts) -> "RunRecord":
+        """How a run that was running ended; a run that has ended keeps its ending (a late "error" from a
+        driver that lost its worker must not overwrite the "complete" the worker wrote)."""
+        if self.status != RUNNING:
+            return self
+        samples = self.samples if samples is None else samples
+        return dataclasses.replace(self, status=status, error=error, samples=samples).with_facts(**facts)
+
+    def rescored(self, prompts: PromptSet, window: int, samples: int, **facts) -> "RunRecord":
+        """The record of this run's embeddings scored with other prompts: it keeps the source's status (a
+        rescore of an interrupted run is as interrupted as its source). A source still "running" (being
+        written elsewhere, or its writer killed) is a part of a run: "interrupted", saying so."""
+        status, error = self.status, self.error
+        if status == RUNNING:
+            status = INTERRUPTED
+            error = f"rescored while its source run was still running (or its writer was killed): {samples} samples"
+        return dataclasses.replace(
+            self, prompts=prompts, window=window, samples=samples, status=status, error=error
+        ).with_facts(**facts, events=[])
+
+
+def judge(record: RunRecord | None, wanted: Wanted) -> tuple[str, str]:
+    """What can be taken from a stored run: ("reuse", why) its series as it is, ("rescore", why) its
+    embeddings with other prompts, or ("encode", why not). The key is everything that changes an embedding:
+    model, precision asked for (and the encoder that ran, where both say), regions, rate, topic and the
+    recording's content (storedrun.source_changed); prompts are compared by label, sentences and text
+    embeddings' hash. A run that did not end "complete" is never taken."""
+    if record is None:
+        return "encode", "nothing stored yet"
+    if record.status != COMPLETE:
+        return "encode", f"its run ended {record.status!r}, not complete"
+    pairs = {
+        "model": (record.model, wanted.model),
+        "precision": (record.precision, wanted.precision),
+        "rate": (record.rate_hz, wanted.rate_hz),
+        "regions": (record.regions, wanted.regions),
+    }
+    if wanted.topic is not None:
+        pairs["topic"] = (record.topic, wanted.topic)
+    if wanted.encoder is not None and record.encoder is not None:
+        pairs["encoder that ran"] = (record.encoder.get("precision"), wanted.encoder.get("precision"))
+    changed = [f"{what} {had!r} -> {want!r}" for what, (had, want) in pairs.items() if had != want]
+    if changed:
+        return "encode", "changed: " + "; ".join(changed)
+    moved = source_changed(record.source_file, wanted.source)
+    if moved:
+        return "encode", moved
+    why = record.prompts.differs(wanted.prompts)
+    if why is None and record.window == wanted.window:
+        return "reuse", "same recording, model, regions, rate and prompts"
+    if record.embeddings is not None:
+        why = why or f"window {record.window} -> {wanted.window}"
+        return "rescore", f"same recording, model, regions and rate; its stored embeddings scored again ({why})"
+    return "encode", f"the prompts changed ({why or 'the window'}) and the run stored no embeddings"
+
+
+def judge_folder(folder: str | Path, wanted: Wanted) -> tuple[str, str]:
+    """judge() of the run stored in `folder`; a damaged run.json is encoded again, saying why."""
+    try:
+        record = RunRecord.read(folder)
+    except CookstateError as exc:
+        return "encode", f"its run.json is damaged ({exc})"
+    return judge(record, wanted)
+
+
+def same_recording(record: RunRecord | None, source: str | Path) -> bool:
+    """Whether a stored run is of this recording: the same resolved path, or the same content (a corpus
+    moved with its recordings). Two files that share a name in two folders are two recordings."""
+    if record is None or not record.source_file:
+        return True  # nothing to tell them apart by: the folder is this recording's to use
+    if record.source_file.get("path") == str(Path(source).resolve()):
+        return True
+    return source_changed(record.source_file, source) is None
+
+
+__all__ = ["Prompt", "PromptSet", "RunRecord", "Wanted", "judge", "judge_folder", "same_recording"]
