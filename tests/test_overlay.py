@@ -1,9 +1,12 @@
 """The debug view (`run --overlay`, the ROS node's ~debug_image): the frame, and under it the numbers and the
-curves of each series, laid out for any frame size. The docs' three pictures are made here, from bags."""
+curves of each series, laid out for any frame size. The docs' three pictures are made here, from bags, and written
+into docs/debug-view/ only when asked (`COOKSTATE_DOCS_PICTURES=1 bash test.sh tests/test_overlay.py`): a test run
+leaves the checkout as it found it."""
 
 from __future__ import annotations
 
 import json
+import os
 import re
 from pathlib import Path
 
@@ -37,6 +40,7 @@ from cookstate.runtime.view.debugview import (
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS = REPO / "docs" / "debug-view"
+DOCS_AS_FOUND = {path.name: path.stat().st_mtime_ns for path in DOCS.glob("*.png")}  # before any test draws
 SIZES = ((176, 144), (640, 480), (1920, 1080))
 RATE_HZ, SECONDS = 10.0, 32.0  # longer than the strip's 30 s: the view has scrolled
 BUTTER = PromptPair.adhoc("Melted liquid butter", "Unmelted solid butter")
@@ -126,7 +130,8 @@ def _record_view(model: Model, bag: Path, out: Path, recognizers, regions) -> tu
 def views(random_folder, tmp_path_factory):
     """For each size: the debug view of a recorded bag, as `run --overlay` draws it, with two recognisers — the
     ad-hoc sentence on the pot, calibrated at 20 s (so it fires), and the full frame's vaporization:b with a
-    threshold over its highest SMA (so it does not). Writes the docs' pictures (the last frame)."""
+    threshold over its highest SMA (so it does not). The docs' pictures are the last frames: written into docs/ only
+    where COOKSTATE_DOCS_PICTURES=1, beside the run's files otherwise."""
     model = Model(random_folder)
     folder = tmp_path_factory.mktemp("views")
     made = {}
@@ -143,8 +148,9 @@ def views(random_folder, tmp_path_factory):
         never = Recognizer(threshold=highest + 0.05, region="full", prompt="vaporization:b", box=full.box)
         drawn, video, meta = _record_view(model, bag, folder / f"view-{width}", [boiling, never], [pot, full])
         frame, drawing, canvas = drawn.last
-        DOCS.mkdir(parents=True, exist_ok=True)
-        assert cv2.imwrite(str(DOCS / f"{width}x{height}.png"), canvas, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+        pictures = DOCS if os.environ.get("COOKSTATE_DOCS_PICTURES") == "1" else folder
+        pictures.mkdir(parents=True, exist_ok=True)
+        assert cv2.imwrite(str(pictures / f"{width}x{height}.png"), canvas, [cv2.IMWRITE_PNG_COMPRESSION, 9])
         made[(width, height)] = {
             "drawn": drawn, "video": video, "meta": meta, "boiling": boiling, "never": never,
             "run": folder / f"view-{width}",
@@ -440,6 +446,12 @@ def test_the_docs_show_the_views_the_suite_draws(views):
         assert f"]({path.relative_to(REPO / 'docs').as_posix()})" in page
         assert cv2.imread(str(path)).shape[1] == max(640, width)
     assert "](docs/debug-view/640x480.png)" in (REPO / "README.md").read_text()
+
+
+def test_a_test_run_leaves_the_docs_pictures_as_it_found_them(views):
+    if os.environ.get("COOKSTATE_DOCS_PICTURES") == "1":  # asked to remake them: they are new by design
+        return
+    assert {path.name: path.stat().st_mtime_ns for path in DOCS.glob("*.png")} == DOCS_AS_FOUND
 
 
 def test_an_overlay_under_a_file_is_refused_before_work(tiny_folder, tmp_path):
