@@ -216,6 +216,26 @@ def test_select_ranks_candidates_by_the_worst_reference(tiny_folder, videos, tmp
     assert twice.returncode == 2 and "given twice" in twice.stderr
 
 
+def test_a_recogniser_calibrated_on_a_rescored_candidate_detects_without_embedding_it(tiny_folder, videos, tmp_path):
+    """calibrate on a candidate from a file keeps its sentences, so detect on new recordings (and the nodes) run
+    them as given, with no `embed` into the model folder first; a folder's prompt keeps scoring the folder's rows."""
+    candidates = tmp_path / "candidates.toml"
+    candidates.write_text(CANDIDATES)
+    ref = run(tiny_folder, videos["ref"], tmp_path / "ref")
+    rescored(ref, tmp_path / "cands", "--prompts", str(candidates), "--prompt", "vaporization:b")
+    for prompt in ("boil:rolling", "vaporization:b"):
+        saved = tmp_path / f"{prompt.replace(':', '-')}.json"
+        made = cli_in_process("calibrate", tmp_path / "cands", "--at", "1.5", "--region", "entire", "--prompt", prompt,
+                              "--out", saved)  # fmt: skip
+        assert made.returncode == 0, made.stderr
+        recognizer = json.loads(saved.read_text())
+        assert recognizer["prompt"] == prompt and recognizer["positive"] and recognizer["negative"]
+        on_video = cli_in_process("detect", saved, videos["ref"], "--model", tiny_folder, "--json")
+        on_series = cli_in_process("detect", saved, tmp_path / "cands", "--json")
+        assert on_video.returncode in (0, 1) and on_series.returncode == on_video.returncode, on_video.stderr
+        assert json.loads(on_video.stdout)["detected"] == json.loads(on_series.stdout)["detected"]
+
+
 def test_a_candidate_that_reuses_a_folders_name_with_other_sentences_is_refused(tiny_folder, videos, tmp_path):
     candidates = tmp_path / "c.toml"
     candidates.write_text('[vaporization]\nb = { positive = "Hot soup", negative = "Cold soup" }\n')

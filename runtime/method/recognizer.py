@@ -21,7 +21,7 @@ from ..base.errors import CookstateError
 from ..base.files import check_bool, check_known_keys, check_number, check_str, check_text, read_json, write_json
 from ..frames.ticks import DEFAULT_RATE_HZ, check_rate
 from ..towers.preprocess import Region
-from ..towers.prompts import PromptPair, prompt_label, unique_prompts
+from ..towers.prompts import PromptPair, is_adhoc, prompt_label, unique_prompts
 from ..towers.scoring import FrameScores
 from .timeseries import (
     DEFAULT_WINDOW,
@@ -62,7 +62,7 @@ class Recognizer:
     ignore_first: float = 0.0
     full_window: bool = True  # a detection needs `window` samples (False: the mean of the first few may fire)
     box: list[int] | None = None  # x, y, w, h of the region, where known
-    positive: str | None = None  # sentences of an ad-hoc prompt
+    positive: str | None = None  # its sentences: run as given where the model folder does not hold the prompt
     negative: str | None = None
     model_dir: str | None = None
     rate_hz: float | None = None  # sampling rate of the reference: the window spans window / rate_hz seconds
@@ -75,8 +75,8 @@ class Recognizer:
         """Every field checked here, so a recognizer made in code and one loaded from a file obey one rule."""
         if (self.positive is None) != (self.negative is None):
             raise CookstateError("a recognizer with ad-hoc sentences needs both positive and negative")
-        if self.positive is not None and self.negative is not None:
-            self.prompt = PromptPair.adhoc(self.positive, self.negative).name
+        if self.positive is not None and self.negative is not None and (not self.prompt or is_adhoc(self.prompt)):
+            self.prompt = PromptPair.adhoc(self.positive, self.negative).name  # named by its text, as it was scored
         if self.prompt != "":  # "" where a recognizer is fed plain arrays in code and watches no prompt
             check_text(self.prompt, "'prompt' (CHANGE:STYLE, or positive and negative sentences)")
         check_text(self.region, "'region'")

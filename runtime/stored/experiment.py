@@ -23,7 +23,6 @@ from ..frames.ticks import check_rate
 from ..method.recognizer import Recognizer, annotated_before_full_window, calibrate
 from ..method.timeseries import DEFAULT_WINDOW, SeriesTable, check_window, la_slope
 from ..towers.preprocess import Region
-from ..towers.prompts import ADHOC
 from .corpus import CORPUS_RECORD, encode_corpus
 from .encodejob import EncodeSettings, Recording
 
@@ -60,8 +59,9 @@ def recognizer_from_table(
     prompt = prompt or best_prompt(table, region)
     series = table.get(region, prompt)
     meta = table.meta
+    # its sentences, always: a candidate rescored from a file is no prompt set of the model folder, so detect and the
+    # nodes run them as given (a prompt the folder holds with these sentences still scores the folder's rows)
     sentences = meta.get("prompts", {}).get(prompt, {})
-    adhoc = prompt.startswith(ADHOC)
     return calibrate(
         series,
         annotated,
@@ -72,8 +72,8 @@ def recognizer_from_table(
         rate_hz=meta.get("rate_hz"),
         semantic=meta.get("semantic"),
         box=meta.get("regions", {}).get(region),
-        positive=sentences.get("positive") if adhoc else None,
-        negative=sentences.get("negative") if adhoc else None,
+        positive=sentences.get("positive"),
+        negative=sentences.get("negative"),
     )
 
 

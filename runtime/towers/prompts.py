@@ -33,7 +33,12 @@ class PromptPair:
 
     @property
     def is_adhoc(self) -> bool:
-        return self.name.startswith(ADHOC)
+        return is_adhoc(self.name)
+
+
+def is_adhoc(label: str) -> bool:
+    """Whether a prompt's label names sentences given directly (by their hash), not a prompt set."""
+    return label.startswith(ADHOC)
 
 
 def prompt_label(prompt: "str | PromptPair") -> str:
