@@ -20,12 +20,14 @@ nav:
       - Files: reference/files.md
       - Python API: reference/python-api.md
       - Definitions: reference/definitions.md
+      - How the code is laid out: reference/layout.md
   - Benchmarks: benchmarks.md
   - Exactness: exactness.md
-# The command reference is rendered from cookstate's own argparse parser (cookstate.cli.build_parser),
-# so it cannot drift from the code.
+# The command reference is rendered from cookstate's own argparse parser (cookstate.cli.build_parser), and the
+# layout page from the import contracts and the packages' docstrings, so neither can drift from the code.
 hooks:
   - docs/hooks/cli_reference.py
+  - docs/hooks/layout_reference.py
 markdown_extensions:
   - tables
   - admonition

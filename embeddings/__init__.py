@@ -1,4 +1,7 @@
-"""Prompt sets shipped with cookstate (data only; the loader is cookstate.runtime.towers.prompts)."""
+"""Prompt sets shipped with cookstate (data only; the loader is cookstate.runtime.towers.prompts).
+
+May import: the standard library only.
+"""
 
 from pathlib import Path
 

@@ -1,4 +1,4 @@
-"""`cookstate lab`: the prompt lab as one local web page (Starlette on uvicorn), over a lab.session.Lab.
+"""`cookstate lab`: the prompt lab as one local web page (Starlette on uvicorn), over a labstate.Lab.
 
 The server holds no rule of its own: it turns requests into Lab calls and their results into JSON. What it
 does guard, in one middleware (Guard): who may ask (loopback only, or a random token in the URL when bound

@@ -1,4 +1,7 @@
-"""cookstate's figures (pip install 'cookstate[plot]'): kept out of the runtime so it never needs matplotlib."""
+"""cookstate's figures (pip install 'cookstate[plot]'): kept out of the runtime so it never needs matplotlib.
+
+May import: matplotlib, and `cookstate.runtime`'s stored runs and every layer below them.
+"""
 
 from .figure import plot_series
 

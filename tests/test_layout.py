@@ -51,7 +51,8 @@ def test_no_two_module_names_differ_only_by_a_suffix():
 
 
 def test_every_sub_package_says_what_it_holds_and_may_import():
-    for init in sorted((REPO / "runtime").glob("*/__init__.py")):
+    inits = [*(REPO / "runtime").glob("*/__init__.py"), *(REPO / f / "__init__.py" for f in PACKAGES if f != "runtime")]
+    for init in sorted(inits):
         doc = ast.get_docstring(ast.parse(init.read_text(encoding="utf-8"))) or ""
         if init.parent.name == "data":
             continue
