@@ -8,8 +8,9 @@ its modules with the first line of each one's docstring. So the page says what t
 from __future__ import annotations
 
 import ast
-import tomllib
 from pathlib import Path
+
+import tomllib
 
 MARKER = "<!-- layout-reference -->"
 REPO = Path(__file__).resolve().parents[2]
