@@ -247,6 +247,18 @@ def test_a_signal_during_start_up_exits_quietly(tiny_folder, videos, tmp_path, s
     assert not out.exists()  # it was still starting: nothing written
 
 
+def test_the_command_line_imports_only_light_modules_before_its_handlers():
+    """What `import cookstate.cli` loads runs before main() installs the SIGTERM/SIGHUP handlers, so every command
+    module's top imports only light modules; numpy, OpenCV, onnxruntime and Pillow (~0.2 s) come inside a command."""
+    code = (
+        "import sys\nimport cookstate.cli\n"
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'numpy', 'cv2', 'onnxruntime', 'PIL', 'tqdm'}))"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]", f"importing cookstate.cli loaded {result.stdout.strip()}"
+
+
 # -- output paths ------------------------------------------------------------------------------------
 @pytest.fixture
 def bad_outs(tmp_path):
