@@ -46,11 +46,11 @@ def model_folder_problem(folder: Path) -> str | None:
         missing = [p for p in ("fp32", "int8") if p not in manifest.get("image_encoder", {})]
         if missing:
             return f"no {'/'.join(missing)} image encoder"
-        from cookstate.export.exporter import INT8_RECIPE
+        from cookstate.export.quantize import INT8_RECIPE
 
         if manifest["image_encoder"]["int8"].get("recipe") != INT8_RECIPE:
             return "its int8 encoder was made by an older recipe"
-        from cookstate.export.exporter import TEXT_INT8_RECIPE
+        from cookstate.export.quantize import TEXT_INT8_RECIPE
 
         if (manifest.get("text_encoder") or {}).get("int8", {}).get("recipe", TEXT_INT8_RECIPE) != TEXT_INT8_RECIPE:
             return "its int8 text encoder was made by an older recipe"

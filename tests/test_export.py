@@ -115,7 +115,7 @@ def _run(model, array):
 def test_the_patch_embedding_written_as_matmul_computes_the_same(channels, size, patch, bias, shared):
     import numpy as np
 
-    from cookstate.export.exporter import patch_embedding_as_matmul
+    from cookstate.export.quantize import patch_embedding_as_matmul
 
     model = _conv_graph(channels, size, patch, patch, bias, shared=shared)
     rewritten = _conv_graph(channels, size, patch, patch, bias, shared=shared)
@@ -130,7 +130,7 @@ def test_the_patch_embedding_written_as_matmul_computes_the_same(channels, size,
 
 
 def test_a_convolution_that_is_not_a_patch_embedding_is_left_alone():
-    from cookstate.export.exporter import patch_embedding_as_matmul
+    from cookstate.export.quantize import patch_embedding_as_matmul
 
     for model in (_conv_graph(3, 32, 3, 1, False), _conv_graph(3, 30, 8, 8, False)):  # overlapping; 30 % 8
         before = model.SerializeToString()
@@ -141,7 +141,7 @@ def test_a_convolution_that_is_not_a_patch_embedding_is_left_alone():
 def test_the_int8_encoder_quantises_the_patch_embedding_and_records_its_recipe(tiny_folder):
     import onnx
 
-    from cookstate.export.exporter import INT8_RECIPE
+    from cookstate.export.quantize import INT8_RECIPE
 
     entry = json.loads((tiny_folder / "manifest.json").read_text())["image_encoder"]["int8"]
     assert entry["recipe"] == INT8_RECIPE and entry["patch_embedding_int8"] is True

@@ -233,7 +233,7 @@ def test_on_a_cpu_without_vnni_the_recipe_holds_and_an_8_bit_one_is_caught(tiny_
     import onnx
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
-    from cookstate.export.exporter import patch_embedding_as_matmul
+    from cookstate.export.quantize import patch_embedding_as_matmul
 
     eight_bit = copy_folder(tiny_folder)
     graph = onnx.load(str(eight_bit / "image_encoder.onnx"))

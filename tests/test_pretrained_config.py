@@ -155,7 +155,7 @@ def test_what_export_cannot_use_is_one_clear_error(tmp_path, args, expected):
     ],
 )
 def test_a_bad_pretrained_config_file_is_refused_naming_it(tmp_path, content, expected):
-    from cookstate.export.exporter import read_pretrained_config
+    from cookstate.export.openclipmodel import read_pretrained_config
     from cookstate.runtime.base.errors import CookstateError
 
     config = tmp_path / "mine.json"
@@ -196,7 +196,7 @@ def test_a_checkpoint_of_another_architecture_names_what_to_pass(tiny_checkpoint
 
 
 def test_the_checkpoint_warning_names_the_tags_that_preprocess_differently():
-    from cookstate.export.exporter import checkpoint_preprocessing_warning
+    from cookstate.export.openclipmodel import checkpoint_preprocessing_warning
 
     openai = {"mean": OPENAI_MEAN, "std": [0.26862954, 0.26130258, 0.27577711], "interpolation": "bicubic",
               "resize_mode": "shortest", "fill_color": 0}  # fmt: skip

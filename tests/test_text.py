@@ -95,14 +95,14 @@ def test_the_mask_guard_catches_an_export_without_the_mask(tiny_config, tiny_che
     import open_clip
     import torch
 
-    from cookstate.export.exporter import _export_onnx, _towers
+    from cookstate.export.onnxexport import export_onnx, normalized_towers
     from cookstate.runtime.towers.tokenizer import ClipTokenizer
 
     model = open_clip.create_model("cookstate-tiny", pretrained=str(tiny_checkpoint)).eval()
     model.attn_mask = None
-    _, text_tower = _towers(model)
+    _, text_tower = normalized_towers(model)
     tokens = torch.from_numpy(ClipTokenizer()(["a", "b"]))
-    _export_onnx(text_tower, tokens, tmp_path / "unmasked.onnx", "tokens")
+    export_onnx(text_tower, tokens, tmp_path / "unmasked.onnx", "tokens")
     assert padding_sensitivity(tmp_path / "unmasked.onnx", ClipTokenizer()) > 1e-3
 
 

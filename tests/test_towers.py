@@ -157,7 +157,7 @@ def test_every_family_matches_open_clip_in_fp32_and_int8(exported, photos):
 def test_the_int8_recipe_is_the_familys_and_says_what_it_left_in_fp32(exported):
     import onnx
 
-    from cookstate.export.exporter import INT8_BY_FAMILY, INT8_RECIPE
+    from cookstate.export.quantize import INT8_BY_FAMILY, INT8_RECIPE
 
     name, family, _, folder, log = exported
     entry = json.loads((folder / "manifest.json").read_text())["image_encoder"]["int8"]
@@ -182,7 +182,7 @@ def test_fastvit_towers_are_exported_re_parameterised(exported, tmp_path):
     import open_clip
     import torch
 
-    from cookstate.export.exporter import _export_onnx, _towers
+    from cookstate.export.onnxexport import export_onnx, normalized_towers
 
     def count(path):
         nodes = onnx.load(str(path)).graph.node
@@ -195,6 +195,6 @@ def test_fastvit_towers_are_exported_re_parameterised(exported, tmp_path):
         return
     assert entry["reparameterized_blocks"] > 0 and "re-parameterised" in log
     trained = open_clip.create_model(name, pretrained=str(checkpoint)).eval()
-    _export_onnx(_towers(trained)[0], torch.zeros(2, 3, 64, 64), tmp_path / "trained.onnx", "image")
+    export_onnx(normalized_towers(trained)[0], torch.zeros(2, 3, 64, 64), tmp_path / "trained.onnx", "image")
     (fused, fused_nodes), (unfused, unfused_nodes) = count(folder / entry["file"]), count(tmp_path / "trained.onnx")
     assert fused < unfused and fused_nodes < unfused_nodes, (fused, unfused, fused_nodes, unfused_nodes)
