@@ -20,4 +20,7 @@ fi
 . .venv/bin/activate
 python -m pip install --quiet --upgrade pip
 python -m pip install --quiet "torch==${TORCH_VERSION:-2.14.1}" "torchvision==${TORCHVISION_VERSION:-0.29.1}"
+# setuptools builds in build/ and keeps what an earlier build put there: a module moved or deleted since would be
+# installed again beside its new place, so each install starts from an empty build/
+rm -rf build
 python -m pip install --quiet ".[export,plot,dev,ros,cluster,lab,docs]"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 from conftest import cli, run_torch_free
 
@@ -54,30 +55,32 @@ def test_export_without_torch_says_how_to_install(tmp_path):
     assert "pip install" in result.stderr and "export" in result.stderr
 
 
+def _modules_of(package) -> dict[str, Path]:
+    """Every module of an installed package, by its path relative to the package ('frames/bags.py')."""
+
+    folder = Path(package.__file__).parent
+    return {str(path.relative_to(folder)): path for path in sorted(folder.rglob("*.py"))}
+
+
 def test_runtime_sources_import_only_the_allowed_libraries():
-    """Every import statement in runtime/, also those inside functions: numpy, onnxruntime, cv2, PIL,
-    regex and ftfy (the tokenizer), tqdm (progress bars), the standard library, the runtime itself and its prompt data. The CLI
-    alone may reach the exporter, the plots and the lab's page, lazily, for the commands that need those extras."""
+    """Every import statement in the runtime's packages and the command line, also those inside functions:
+    numpy, onnxruntime, cv2, PIL, regex and ftfy (the tokenizer), tqdm (progress bars), the standard library, the
+    runtime itself and its prompt data. The CLI alone may reach the exporter, the plots and the lab's page, lazily,
+    for the commands that need those extras."""
     import ast
     import sys
-    from pathlib import Path
 
+    import cookstate.cli
     import cookstate.runtime
 
     # tqdm: the progress bars of text encoding and `encode` (a small dependency of the runtime)
     allowed = {"numpy", "onnxruntime", "cv2", "PIL", "tomli", "regex", "ftfy", "tqdm"} | set(sys.stdlib_module_names)
-    cli_extras = {
-        "cookstate.export.exporter",
-        "cookstate.export.demo",
-        "cookstate.plot",
-        "cookstate.lab.server",  # the `lab` extra (Starlette, uvicorn)
-        "cookstate.lab.labstate",
-    }
+    cli_extras = ("cookstate.export.", "cookstate.plot", "cookstate.lab.", "cookstate.cli")
     # the `ros` extra and ROS 1 itself, and the `cluster` extra (Ray), each in the one module that adapts it,
     # imported lazily
     ros_extras = {
-        "bags.py": {"rosbags"},
-        "rosnode.py": {
+        "frames/bags.py": {"rosbags"},
+        "robot/ros1.py": {
             "rospy",
             "rosgraph",
             "sensor_msgs",
@@ -86,11 +89,12 @@ def test_runtime_sources_import_only_the_allowed_libraries():
             "diagnostic_updater",
             "diagnostic_msgs",
         },
-        "raycluster.py": {"ray"},
+        "stored/raycluster.py": {"ray"},
     }
-    folder = Path(cookstate.runtime.__file__).parent
+    runtime, cli = _modules_of(cookstate.runtime), _modules_of(cookstate.cli)
     offending = []
-    for path in sorted(folder.glob("*.py")):
+    for where, path in [*(("runtime", item) for item in runtime.items()), *(("cli", item) for item in cli.items())]:
+        name_in_package, path = path
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             if isinstance(node, ast.Import):
                 names = [alias.name for alias in node.names]
@@ -101,27 +105,30 @@ def test_runtime_sources_import_only_the_allowed_libraries():
             for name in names:
                 if name.split(".")[0] in allowed or name.startswith(("cookstate.runtime", "cookstate.embeddings")):
                     continue
-                if path.name == "cli.py" and name in cli_extras:
+                if where == "cli" and name.startswith(cli_extras):
                     continue
-                if name.split(".")[0] in ros_extras.get(path.name, ()):
+                if where == "runtime" and name.split(".")[0] in ros_extras.get(name_in_package, ()):
                     continue
-                offending.append(f"{path.name}:{node.lineno} imports {name}")
+                offending.append(f"{where}/{name_in_package}:{node.lineno} imports {name}")
     assert not offending, offending
-    assert len(list(folder.glob("*.py"))) >= 15  # the walk really saw the runtime
+    assert len(runtime) >= 40 and len(cli) >= 5  # the walk really saw the runtime and the command line
 
 
 def test_importing_any_runtime_module_but_the_node_never_reaches_rospy():
-    """The import graph, as Python walks it: every runtime module except rosnode is imported in a fresh
+    """The import graph, as Python walks it: every runtime module except the ROS 1 node is imported in a fresh
     process whose finder records any attempt to import ROS 1 (even where ROS is not installed, as on most
     machines this runs on), directly or through another module."""
     import subprocess
     import sys
-    from pathlib import Path
 
     import cookstate.runtime
 
-    folder = Path(cookstate.runtime.__file__).parent
-    modules = sorted(p.stem for p in folder.glob("*.py") if p.stem not in ("rosnode", "__init__"))
+    paths = _modules_of(cookstate.runtime)
+    modules = sorted(
+        "cookstate.runtime." + name.removesuffix(".py").removesuffix("/__init__").replace("/", ".")
+        for name in paths
+        if name not in ("robot/ros1.py", "__init__.py")
+    )
     code = f"""
 import importlib, sys
 tried = []
@@ -132,12 +139,12 @@ class Recorder:
         return None
 sys.meta_path.insert(0, Recorder())
 for module in {modules!r}:
-    importlib.import_module('cookstate.runtime.' + module)
+    importlib.import_module(module)
     assert not tried, (module, tried)
 importlib.import_module('cookstate.runtime.robot.ros1')  # the node's own import of rospy is lazy, in import_ros()
-assert not tried, ('rosnode', tried)
+assert not tried, ('ros1', tried)
 print(len({modules!r}))
 """
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
-    assert int(result.stdout) >= 20  # the walk really imported the runtime
+    assert int(result.stdout) >= 40  # the walk really imported the runtime
