@@ -1,4 +1,10 @@
-"""`cookstate` command line: each command is a few lines over a function a robot program can call."""
+"""`cookstate` command line: each command is a few lines over a function a robot program can call. Each command's
+options sit beside it (`add_<command>` and `cmd_<command>`), in modules by what the commands do; common.py holds
+what several share.
+
+May import: every layer of `cookstate.runtime`, and, lazily inside the commands that need their extras,
+`cookstate.export`, `cookstate.plot` and `cookstate.lab`.
+"""
 
 from __future__ import annotations
 
