@@ -11,7 +11,6 @@ lab.save(label, "contents", 41.3, "boil.json")
 
 from __future__ import annotations
 
-import math
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -19,6 +18,7 @@ from pathlib import Path
 from typing import Sequence
 
 from cookstate.runtime.base.errors import CookstateError
+from cookstate.runtime.base.files import check_number
 from cookstate.runtime.base.limits import DEFAULT_THREADS
 from cookstate.runtime.frames.identity import source_changed
 from cookstate.runtime.method.recognizer import Recognizer
@@ -153,7 +153,7 @@ class Lab:
         """`calibrate REFERENCE --at AT --region REGION --prompt LABEL --window W` on the rescored reference, and
         the first crossing on every run, with the paper's Diff where that run's annotated time is given."""
         reference = self.run_index(reference)
-        at = _finite(at, "the annotated time")
+        at = check_number(at, "the annotated time")
         tables = self.curves(label)
         recognizer, warnings = calibrate_table(tables[reference], at, region, label, self.window)
         detections = []
@@ -162,7 +162,7 @@ class Lab:
             detected = recognizer.detect(series.t, series.p_pos)
             given = at if index == reference else (annotated or {}).get(index)
             if given is not None:
-                given = _finite(given, f"the annotated time of {self.names[index]}")
+                given = check_number(given, f"the annotated time of {self.names[index]}")
             detections.append(
                 {
                     "run": index,
@@ -210,18 +210,12 @@ class Lab:
         path, why_not = self.recording(index)
         if why_not is not None or path is None:
             raise CookstateError(why_not or "no recording")
-        t = _finite(t, "the frame time")
+        t = check_number(t, "the frame time")
         meta = self.runs[index].meta
         image = frame_at(path, t, topic=meta.get("topic"), rate_hz=meta.get("rate_hz") or 10.0)
         if image is None:
             raise CookstateError(f"{path} has no frame at t={t:g} s")
         return draw_overlay(image, drawing_of_series(self.stored[index], max(t, float(self.runs[index].t[0]))))
-
-
-def _finite(value: object, what: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise CookstateError(f"{what} must be a finite number of seconds, got {value!r}")
-    return float(value)
 
 
 def output_path(out_dir: Path, name: object) -> Path:

@@ -1,4 +1,4 @@
-"""`cookstate lab`: the prompt lab as one local web page (Starlette on uvicorn), over a lab.session.Lab.
+"""`cookstate lab`: the prompt lab as one local web page (Starlette on uvicorn), over a lab.labstate.Lab.
 
 The server holds no rule of its own: it turns requests into Lab calls and their results into JSON. What it
 does guard, in one middleware (Guard): who may ask (loopback only, or a random token in the URL when bound
@@ -36,6 +36,7 @@ from starlette.routing import Route
 
 from cookstate.runtime.base.errors import CookstateError
 
+from .bodies import KnownPrompt, MomentBody, NewPair, SaveBody, curves_body, moment_body, save_body
 from .labstate import Lab
 
 MAX_BODY = 64 * 1024  # bytes: the largest request is two sentences and a few numbers
@@ -60,7 +61,8 @@ def _assets() -> dict[str, tuple[bytes, str]]:
 
 
 class Guard:
-    """ASGI middleware: token, Host, body size and content type, checked before any route runs."""
+    """ASGI middleware: token, Host, body size and content type, checked before any route runs;
+    what a body holds is lab.bodies' to check."""
 
     def __init__(self, app, token: str | None, hosts: set[str], max_body: int = MAX_BODY):
         self.app, self.token, self.hosts, self.max_body = app, token, hosts, max_body
@@ -182,14 +184,11 @@ class LabApp:
         except FileExistsError as exc:
             return JSONResponse({"error": str(exc)}, status_code=409)
 
-    async def _body(self, request: Request) -> dict:
-        try:
-            body = json.loads(await request.body())
-        except (ValueError, UnicodeDecodeError):
-            raise CookstateError("the request body is not JSON") from None
-        if not isinstance(body, dict):
-            raise CookstateError("the request body must be a JSON object")
-        return body
+    async def _posted(self, request: Request, parse: Callable, answer: Callable) -> Response:
+        """`answer(parse(body))` in a worker thread: the body parsed there too, by lab.bodies, so a body that
+        takes the parser long (60000 brackets) never holds the event loop."""
+        raw = await request.body()
+        return await self._call(lambda: answer(parse(raw)))
 
     async def state(self, request: Request) -> Response:
         lab = self.lab
@@ -229,20 +228,16 @@ class LabApp:
         return await self._call(state)
 
     async def curves(self, request: Request) -> Response:
-        try:
-            body = await self._body(request)
-        except CookstateError as exc:
-            return JSONResponse({"error": str(exc)}, status_code=400)
         lab = self.lab
 
-        def curves() -> dict:
+        def curves(body: NewPair | KnownPrompt) -> dict:
             started = time.perf_counter()
             text_tower_s = 0.0
-            if "prompt" in body:
-                label = body["prompt"]
+            if isinstance(body, KnownPrompt):
+                label = body.prompt
                 lab.pair(label)
             else:
-                label = lab.add_pair(body.get("positive"), body.get("negative"))
+                label = lab.add_pair(body.positive, body.negative)
                 text_tower_s = lab.last_text_tower_s
             scoring = time.perf_counter()
             tables = lab.curves(label)
@@ -266,27 +261,11 @@ class LabApp:
                 "seconds": time.perf_counter() - started,
             }
 
-        return await self._call(curves)
-
-    def _moment_args(self, body: dict) -> tuple:
-        annotated = body.get("annotated") or {}
-        if not isinstance(annotated, dict):
-            raise CookstateError("'annotated' maps run indices to seconds")
-        try:
-            given = {int(k): v for k, v in annotated.items() if v is not None}
-        except ValueError:
-            raise CookstateError("'annotated' maps run indices to seconds") from None
-        return body.get("prompt"), body.get("region"), body.get("at"), body.get("reference", 0), given
+        return await self._posted(request, curves_body, curves)
 
     async def moment(self, request: Request) -> Response:
-        try:
-            body = await self._body(request)
-        except CookstateError as exc:
-            return JSONResponse({"error": str(exc)}, status_code=400)
-
-        def moment() -> dict:
-            label, region, at, reference, annotated = self._moment_args(body)
-            result = self.lab.moment(label, region, at, reference, annotated)
+        def moment(body: MomentBody) -> dict:
+            result = self.lab.moment(body.prompt, body.region, body.at, body.reference, body.annotated)
             return {
                 "threshold": result.recognizer.threshold,
                 "warnings": result.warnings,
@@ -295,21 +274,14 @@ class LabApp:
                 ],
             }
 
-        return await self._call(moment)
+        return await self._posted(request, moment_body, moment)
 
     async def save(self, request: Request) -> Response:
-        try:
-            body = await self._body(request)
-        except CookstateError as exc:
-            return JSONResponse({"error": str(exc)}, status_code=400)
-
-        def save() -> dict:
-            label, region, at, reference, _ = self._moment_args(body)
-            overwrite = body.get("overwrite", False) is True
-            path = self.lab.save(label, region, at, body.get("name"), reference, overwrite)
+        def save(body: SaveBody) -> dict:
+            path = self.lab.save(body.prompt, body.region, body.at, body.name, body.reference, body.overwrite)
             return {"path": str(path)}
 
-        return await self._call(save)
+        return await self._posted(request, save_body, save)
 
     async def frame(self, request: Request) -> Response:
         def frame() -> bytes:

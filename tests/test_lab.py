@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 from conftest import _write_checkpoint, cli, cli_in_process, make_video
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from cookstate.runtime.stored.seriescsv import read_series
@@ -509,3 +509,39 @@ def test_frames_come_from_the_recording_a_run_names_bags_included(lab_runs, tiny
         source.write_bytes(saved)
     with pytest.raises(CookstateError, match="no run"):
         lab.frame(5, 0.0)
+
+
+# -- request bodies: one parser, 400 for whatever is malformed ------------------------------------------
+JSON_VALUES = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+    max_leaves=8,
+)
+BODY_KEYS = ("prompt", "positive", "negative", "region", "at", "reference", "annotated", "name", "overwrite")
+KNOWN_LABEL = PromptPair.adhoc("Boiling water", "Still water").name
+
+
+def _bodies():
+    fields = st.fixed_dictionaries(
+        {},
+        optional={key: JSON_VALUES for key in BODY_KEYS}
+        | {"prompt": st.sampled_from([KNOWN_LABEL, "boil:plain"]) | JSON_VALUES}
+        | {"region": st.sampled_from(["entire", "contents"]) | JSON_VALUES}
+        | {"at": st.sampled_from([1.0, -1, 10**400]) | JSON_VALUES},
+    )
+    deep = st.tuples(st.sampled_from([b"[", b'{"a":', b'{"at":[']), st.integers(1, 12_000)).map(lambda p: p[0] * p[1])
+    return st.one_of(fields.map(lambda d: json.dumps(d).encode()), JSON_VALUES.map(lambda v: json.dumps(v).encode()),
+                     st.binary(max_size=64), deep)  # fmt: skip
+
+
+@settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(path=st.sampled_from(["/api/curves", "/api/moment", "/api/save"]), body=_bodies())
+@example(path="/api/curves", body=b"[" * 60_000)
+@example(path="/api/moment", body=json.dumps({"prompt": KNOWN_LABEL, "region": [], "at": 1.0}).encode())
+@example(path="/api/moment", body=json.dumps({"prompt": KNOWN_LABEL, "region": "entire", "at": 10**400}).encode())
+def test_every_malformed_body_is_a_400_never_a_500(server, path, body):
+    assert server.post("/api/curves", {"positive": "Boiling water", "negative": "Still water"})[0] == 200
+    status, answer, _ = server.request("POST", path, body, {"content-type": "application/json"})
+    assert status in (200, 400, 404, 409), (path, body[:200], status, answer[:300])
+    if status != 200:
+        assert json.loads(answer)["error"]  # a message for the page's error banner

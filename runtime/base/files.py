@@ -108,15 +108,17 @@ def _finite_float(text: str) -> float | _NonFinite:
     return value if math.isfinite(value) else _NonFinite(text)
 
 
-def _non_finite_key(data: Any, key: str = "") -> tuple[str, str] | None:
-    """(key path, literal) of the first NaN or infinity in parsed data, e.g. ('preprocess.std[1]', 'NaN')."""
-    if isinstance(data, _NonFinite):
-        return key, data.text
-    items = data.items() if isinstance(data, dict) else enumerate(data) if isinstance(data, list) else ()
-    for name, value in items:
-        found = _non_finite_key(value, f"{key}[{name}]" if isinstance(name, int) else f"{key}.{name}" if key else name)
-        if found:
-            return found
+def _non_finite_key(data: Any) -> tuple[str, str] | None:
+    """(key path, literal) of the first NaN or infinity in parsed data, e.g. ('preprocess.std[1]', 'NaN').
+    A loop, not a recursion: data nested as deep as the parser allows is walked without a RecursionError."""
+    pending: list[tuple[Any, str]] = [(data, "")]
+    while pending:
+        value, key = pending.pop()
+        if isinstance(value, _NonFinite):
+            return key, value.text
+        items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+        children = [(v, f"{key}[{n}]" if isinstance(n, int) else f"{key}.{n}" if key else n) for n, v in items]
+        pending.extend(reversed(children))  # the first child on top: the first bad value in file order is named
     return None
 
 
@@ -129,24 +131,41 @@ def _parse_toml(text: str) -> dict:
     return tomllib.loads(text, parse_float=_finite_float)  # TOML has nan and inf literals
 
 
-def _read(path: Path, what: str, missing: str, parse) -> Any:
+def _checked(text: str | bytes, what: str, parse) -> Any:
+    """Parsed text, or a CookstateError naming `what`: malformed, nested too deep, or holding a NaN or infinity."""
     kind = "JSON" if parse is _parse_json else "TOML"
     try:
-        data = parse(path.read_text(encoding="utf-8"))
+        data = parse(text)
+    except (ValueError, RecursionError) as exc:  # the decoders' errors are ValueErrors; so is a 5000-digit number
+        raise CookstateError(f"{what} is not valid {kind}: {exc}") from None
+    found = _non_finite_key(data)
+    if found:
+        raise CookstateError(f"{what}: {found[0]!r} is {found[1]}; numbers must be finite")
+    return data
+
+
+def _read(path: Path, what: str, missing: str, parse) -> Any:
+    try:
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise CookstateError(f"{what} {path} {missing}") from None
     except IsADirectoryError:
         raise CookstateError(f"{what} {path} is a folder, not a file") from None
     except UnicodeDecodeError as exc:
         raise CookstateError(f"{what} {path} is not UTF-8 text: {exc}") from None
-    except (ValueError, RecursionError) as exc:  # the decoders' errors are ValueErrors; so is a 5000-digit number
-        raise CookstateError(f"{what} {path} is not valid {kind}: {exc}") from None
     except OSError as exc:  # a parent that is a file, no permission, an I/O error
         raise CookstateError(f"{what} {path} cannot be read: {exc.strerror or exc}") from None
-    found = _non_finite_key(data)
-    if found:
-        raise CookstateError(f"{what} {path}: {found[0]!r} is {found[1]}; numbers must be finite")
-    return data
+    return _checked(text, f"{what} {path}", parse)
+
+
+def parse_json(text: str | bytes, what: str) -> Any:
+    """JSON that is not a file (a request body), by read_json's rules; `what` names it in the error."""
+    if isinstance(text, bytes):
+        try:
+            text = text.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise CookstateError(f"{what} is not UTF-8 text: {exc}") from None
+    return _checked(text, what, _parse_json)
 
 
 def read_json(path: str | Path, what: str, missing: str = "does not exist") -> Any:
@@ -173,7 +192,10 @@ def check_int(value: Any, what: str, minimum: int | None = None) -> int:
 
 def check_number(value: Any, what: str, minimum: float | None = None, positive: bool = False) -> float:
     """A finite int or float (never a bool or a string), ≥ minimum, and > 0 where `positive`."""
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    try:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    except OverflowError:  # an int of 400 digits (JSON and TOML read any length) is no float at all
+        ok = False
     if not ok or (minimum is not None and value < minimum) or (positive and value <= 0):
         bound = " > 0" if positive else "" if minimum is None else f" ≥ {minimum:g}"
         raise CookstateError(f"{what} must be a finite number{bound}, got {value!r}")
