@@ -179,11 +179,13 @@ class Lab:
     ) -> Path:
         """The recogniser `calibrate` writes for the same inputs, byte for byte, at out_dir/name."""
         path = output_path(self.out_dir, name)
-        if path.exists() and not overwrite:
-            raise FileExistsError(f"{name} exists in {self.out_dir}; tick overwrite to replace it")
         recognizer = self.moment(label, region, at, reference).recognizer
-        path.parent.mkdir(parents=True, exist_ok=True)
-        recognizer.save(path)
+        try:
+            recognizer.save(path, overwrite=overwrite)  # exists-or-not decided by the write itself, atomically
+        except FileExistsError:
+            raise FileExistsError(f"{name} exists in {self.out_dir}; tick overwrite to replace it") from None
+        except OSError as exc:
+            raise CookstateError(f"cannot write {path}: {exc.strerror or exc}") from None
         return path
 
     # -- frames --------------------------------------------------------------------------------------

@@ -545,3 +545,18 @@ def test_every_malformed_body_is_a_400_never_a_500(server, path, body):
     assert status in (200, 400, 404, 409), (path, body[:200], status, answer[:300])
     if status != 200:
         assert json.loads(answer)["error"]  # a message for the page's error banner
+
+
+def test_concurrent_saves_of_one_name_give_one_file_and_409s(server, lab_out):
+    from concurrent.futures import ThreadPoolExecutor
+
+    assert server.post("/api/curves", {"positive": "Boiling water", "negative": "Still water"})[0] == 200
+    for attempt in range(5):
+        name = f"race/{attempt}.json"
+        body = {"prompt": KNOWN_LABEL, "region": "entire", "at": 1.0 + attempt / 10, "name": name}
+        with ThreadPoolExecutor(8) as pool:
+            statuses = sorted(status for status, _, _ in pool.map(lambda _: server.post("/api/save", body), range(8)))
+        assert statuses == [200] + [409] * 7, (name, statuses)  # one save per name; the others told it exists
+        assert json.loads((lab_out / name).read_text())["annotated"] == body["at"]
+    statuses = [server.post("/api/save", {**body, "overwrite": True, "at": 2.0})[0] for _ in range(2)]
+    assert statuses == [200, 200] and json.loads((lab_out / name).read_text())["annotated"] == 2.0

@@ -29,8 +29,10 @@ def sha256_file(path: str | Path) -> str:
     return digest.hexdigest()
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write via a temporary file in the same folder and rename, so a crash never leaves half a file."""
+def atomic_write_bytes(path: str | Path, data: bytes, overwrite: bool = True) -> None:
+    """Write via a temporary file in the same folder and rename, so a crash never leaves half a file.
+    Without `overwrite` the whole file appears only where none is: a hard link, which fails where the name
+    exists however many writers race for it (FileExistsError), then the temporary name is dropped."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)  # every writer creates its parents, as --out folders do
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -40,11 +42,24 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
             handle.flush()
             os.fsync(handle.fileno())
         os.chmod(tmp, 0o644)  # mkstemp makes files private; model folders are shared with other users
-        os.replace(tmp, path)
-    except BaseException:
+        if overwrite:
+            os.replace(tmp, path)
+        else:
+            _create_only(tmp, path)
+    finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _create_only(tmp: str, path: Path) -> None:
+    """`tmp` at `path` where no file is there, else FileExistsError, atomically against other writers."""
+    try:
+        os.link(tmp, path)
+    except FileExistsError:
         raise
+    except OSError:  # a filesystem without hard links (FAT, some network shares): claim the name, then fill it
+        os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644))
+        os.replace(tmp, path)
 
 
 class AppendOnly:
@@ -92,8 +107,9 @@ def json_text(data: Any, what: str, indent: int | None = None) -> str:
         raise CookstateError(f"cannot write {what} as JSON: {exc} (a value is NaN or infinite)") from None
 
 
-def write_json(path: str | Path, data: Any) -> None:
-    atomic_write_bytes(path, (json_text(data, str(path), indent=2) + "\n").encode("utf-8"))
+def write_json(path: str | Path, data: Any, overwrite: bool = True) -> None:
+    """`path` written atomically; without `overwrite`, FileExistsError where it exists (atomic_write_bytes)."""
+    atomic_write_bytes(path, (json_text(data, str(path), indent=2) + "\n").encode("utf-8"), overwrite)
 
 
 class _NonFinite:

@@ -152,15 +152,16 @@ class Recognizer:
             k: v for k, v in data.items() if k not in RECOGNIZER_KEYS and v is not None
         }
 
-    def save(self, path: str | Path) -> None:
+    def save(self, path: str | Path, overwrite: bool = True) -> None:
         """model_dir is written relative to the file's folder (load resolves it there), so a folder holding
-        the model and its recognizers can be moved or copied to the robot as a whole."""
+        the model and its recognizers can be moved or copied to the robot as a whole. Without `overwrite`,
+        FileExistsError where the file exists, decided atomically (two savers of one name: one wins)."""
         data = self.to_json()
         if self.model_dir is not None:
             data["model_dir"] = Path(
                 os.path.relpath(os.path.abspath(self.model_dir), os.path.abspath(Path(path).parent))
             ).as_posix()
-        write_json(path, data)
+        write_json(path, data, overwrite)
 
     @classmethod
     def load(cls, path: str | Path) -> "Recognizer":
