@@ -305,12 +305,6 @@ def _slope(value: float) -> str:
     return f"{value:+.3e}"
 
 
-def _reference_labels(references: list[str]) -> dict[str, str]:
-    """Each reference as the table shows it: its folder's name, or the whole path where names repeat."""
-    names = [Path(r).name or r for r in references]
-    return {r: (n if names.count(n) == 1 else r) for r, n in zip(references, names)}
-
-
 def _print_ranking(rows: list[dict], semantic, references: list[str], sentences: dict[str, str], hidden: int) -> None:
     """`sentences`: each prompt's positive sentence, shown for sentences given directly (not adhoc:<hash>)."""
     from cookstate.runtime.towers.prompts import shown_prompt
@@ -323,7 +317,9 @@ def _print_ranking(rows: list[dict], semantic, references: list[str], sentences:
     mark = {id(r): "  [int8 screen]" if r.get("text") == "int8 screen" else "" for r in rows}
     width = max([22, *(len(s) for s in shown.values())])
     if len(references) > 1:
-        labels = _reference_labels(references)
+        from cookstate.runtime.stored.rescore import run_labels
+
+        labels = run_labels(references)
         print(f"# {len(references)} references: ranked by the worst slope across them (per second); the mean beside it")
         print(f"{'region':<12} {'prompt':<{width}} {'worst slope':>11} {'mean slope':>11}  worst on")
         for r in rows:
@@ -493,7 +489,7 @@ def cmd_calibrate(args) -> int:
 
 def cmd_detect(args) -> int:
     from cookstate.runtime.frames.bags import is_bag
-    from cookstate.runtime.method.recognizer import Recognizer, rate_warning
+    from cookstate.runtime.method.recognizer import Recognizer, series_rate_warning
     from cookstate.runtime.stored.recording import detect_in_video
 
     recognizer = Recognizer.load(args.recognizer)
@@ -531,10 +527,9 @@ def cmd_detect(args) -> int:
         )
         table = _table(source_path)
         recognizer.check_model(table.meta.get("model"), f"the model that scored {table.path}")
-        if table.meta.get("rate_hz") is not None:  # a series made by hand says no rate
-            warning = rate_warning(recognizer, float(table.meta["rate_hz"]), f"the series {table.path}")
-            if warning is not None:
-                print(f"cookstate: WARNING: {warning}", file=sys.stderr)
+        warning = series_rate_warning(recognizer, table)
+        if warning is not None:
+            print(f"cookstate: WARNING: {warning}", file=sys.stderr)
         series = table.get(recognizer.region, recognizer.prompt)
         detected, status, semantic = recognizer.detect(series.t, series.p_pos), "complete", table.meta.get("semantic")
     else:
@@ -1033,7 +1028,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", metavar="MODEL_DIR", help="default: the folder the first run was encoded with")
     p.add_argument("--prompts", action="append", metavar="FILE.toml", help="candidates to rank (paper.toml's shape)")
     p.add_argument("--out", default="recognizers", metavar="DIR", help="where Save writes (default ./recognizers)")
-    p.add_argument("--window", type=WINDOW, help="SMA window (default: the first run's)")
+    window_arg(p)  # calibrate's: the page's threshold is `calibrate --at`'s
     p.add_argument(
         "--host",
         default="127.0.0.1",

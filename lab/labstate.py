@@ -21,11 +21,19 @@ from cookstate.runtime.base.errors import CookstateError
 from cookstate.runtime.base.files import check_number
 from cookstate.runtime.base.limits import DEFAULT_THREADS
 from cookstate.runtime.frames.identity import source_changed
-from cookstate.runtime.method.recognizer import Recognizer
+from cookstate.runtime.method.recognizer import Recognizer, series_rate_warning
 from cookstate.runtime.method.timeseries import DEFAULT_WINDOW, SeriesTable, check_window
 from cookstate.runtime.stored.embeddingfile import Embeddings
 from cookstate.runtime.stored.experiment import calibrate_table, detection_diff
-from cookstate.runtime.stored.rescore import candidates_from_files, rank_candidates, rescored_table, text_side_of
+from cookstate.runtime.stored.rescore import (
+    candidates_from_files,
+    check_distinct_runs,
+    common_regions,
+    rank_candidates,
+    rescored_table,
+    run_labels,
+    text_side_of,
+)
 from cookstate.runtime.stored.seriescsv import read_series
 from cookstate.runtime.towers.manifest import RANDOM_WEIGHTS_WARNING
 from cookstate.runtime.towers.prompts import PromptPair, shown_prompt
@@ -51,24 +59,22 @@ class Lab:
         out_dir: str | Path,
         model_dir: str | Path | None = None,
         prompts_files: Sequence[str | Path] = (),
-        window: int | None = None,
+        window: int = DEFAULT_WINDOW,
         threads: int | str = DEFAULT_THREADS,
     ):
         if not run_dirs:
             raise CookstateError("lab needs at least one stored run (a folder from `cookstate run` or `encode`)")
         self.runs = [Embeddings.load(folder) for folder in run_dirs]
-        names = [run.folder.absolute().name for run in self.runs]
-        for name in set(names):
-            if names.count(name) > 1:
-                same = [str(run.folder) for run, n in zip(self.runs, names) if n == name]
-                raise CookstateError(f"two runs are named {name!r} ({', '.join(same)}); give folders of distinct names")
-        self.names = names
+        check_distinct_runs(self.runs)  # select's rules: one run given twice, no region in common, are refused
+        self.common_regions = common_regions(self.runs)
+        folders = [str(run.folder.absolute()) for run in self.runs]
+        labels = run_labels(folders)
+        self.names = [labels[folder] for folder in folders]
         self.text = text_side_of(self.runs, model_dir, threads=threads)
         for run in self.runs:  # every run scored with this model's sentences, refused now rather than on a click
             run.check_model(self.text.model_id, str(self.text.folder))
         self.stored = [read_series(run.folder) for run in self.runs]  # the runs' own series: the frames' debug view
-        first = self.runs[0].meta.get("window", DEFAULT_WINDOW)
-        self.window = check_window(window if window is not None else first, "--window")
+        self.window = check_window(window, "--window")  # calibrate's default, not a run's: the same threshold
         self.out_dir = Path(out_dir)
         self.candidates = candidates_from_files(prompts_files)
         self.pairs: dict[str, str | PromptPair] = {}
@@ -91,8 +97,8 @@ class Lab:
         return None if self.text.semantic else RANDOM_WEIGHTS_WARNING
 
     def regions(self) -> list[str]:
-        """The regions every run has, in the first run's order (calibration needs the reference's)."""
-        return [r for r in self.runs[0].regions if all(r in run.regions for run in self.runs[1:])]
+        """The regions every run has, in the first run's order (rescore.common_regions, as `select`)."""
+        return list(self.common_regions)
 
     def ranking(self) -> list[dict]:
         """`select RUNS... --prompts FILE`'s rows: LA slope across every run, worst first decides."""
@@ -154,10 +160,15 @@ class Lab:
         the first crossing on every run, with the paper's Diff where that run's annotated time is given."""
         reference = self.run_index(reference)
         at = check_number(at, "the annotated time")
+        if region not in self.common_regions:
+            raise CookstateError(f"no region {region!r} in every run; they have {', '.join(self.common_regions)}")
         tables = self.curves(label)
         recognizer, warnings = calibrate_table(tables[reference], at, region, label, self.window)
         detections = []
         for index, table in enumerate(tables):
+            rate = series_rate_warning(recognizer, table)  # as `detect RECOGNIZER RUN` warns of that run
+            if rate is not None and index != reference:
+                warnings.append(rate)
             series = table.get(region, label)
             detected = recognizer.detect(series.t, series.p_pos)
             given = at if index == reference else (annotated or {}).get(index)
@@ -214,7 +225,7 @@ class Lab:
             raise CookstateError(why_not or "no recording")
         t = check_number(t, "the frame time")
         meta = self.runs[index].meta
-        image = frame_at(path, t, topic=meta.get("topic"), rate_hz=meta.get("rate_hz") or 10.0)
+        image = frame_at(path, t, topic=meta.get("topic"), rate_hz=self.runs[index].rate_hz)
         if image is None:
             raise CookstateError(f"{path} has no frame at t={t:g} s")
         return draw_overlay(image, drawing_of_series(self.stored[index], max(t, float(self.runs[index].t[0]))))

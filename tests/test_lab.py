@@ -435,10 +435,10 @@ sys.meta_path.insert(0, _Missing())
 
 def test_bad_runs_are_refused_before_serving(lab_runs, tiny_folder, tmp_path):
     runs, _ = lab_runs
-    twin = tmp_path / "elsewhere" / runs[0].name
-    shutil.copytree(runs[0], twin)
-    result = cli("lab", runs[0], twin, "--model", tiny_folder, "--out", tmp_path / "o", "--port", "0")
-    assert result.returncode == 2 and "two runs are named" in result.stderr
+    link = tmp_path / "link"
+    link.symlink_to(runs[0])  # the same run by another path: `select`'s rule, by real path, refuses it
+    result = cli("lab", runs[0], link, "--model", tiny_folder, "--out", tmp_path / "o", "--port", "0", timeout=120)
+    assert result.returncode == 2 and "is given twice" in result.stderr
     result = cli("lab", tmp_path, "--model", tiny_folder, "--out", tmp_path / "o", "--port", "0")
     assert result.returncode == 2 and "not a stored run" in result.stderr
 
@@ -560,3 +560,41 @@ def test_concurrent_saves_of_one_name_give_one_file_and_409s(server, lab_out):
         assert json.loads((lab_out / name).read_text())["annotated"] == body["at"]
     statuses = [server.post("/api/save", {**body, "overwrite": True, "at": 2.0})[0] for _ in range(2)]
     assert statuses == [200, 200] and json.loads((lab_out / name).read_text())["annotated"] == 2.0
+
+
+def test_the_page_calibrates_as_calibrate_does_whatever_window_the_run_was_recorded_with(
+    lab_runs, tiny_folder, tmp_path
+):
+    """A run recorded with --window 5: the page's threshold is `calibrate RUN --at T`'s (its default window,
+    the paper's 10), byte for byte; and the page's warnings are the commands' (a run at another rate)."""
+    from cookstate.lab.labstate import Lab
+
+    runs, _ = lab_runs
+    video = make_video(tmp_path / "w5.avi", seconds=3.0, fps=30, seed=3)
+    five = tmp_path / "five"
+    result = cli_in_process("run", tiny_folder, video, *REGIONS, "--prompt", "vaporization:b", "--window", "5",
+                            "--out", five)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    slow = tmp_path / "slow"  # the same recording sampled at 5 Hz
+    result = cli_in_process("run", tiny_folder, video, *REGIONS, "--prompt", "vaporization:b", "--rate", "5",
+                            "--out", slow)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    sentences = json.loads((five / "run.json").read_text())["prompts"]["vaporization:b"]
+    own = tmp_path / "own.toml"  # the run's own prompt, as a candidate the page can pick
+    own.write_text(f"[vaporization]\nb = {{ positive = {json.dumps(sentences['positive'])}, "
+                   f"negative = {json.dumps(sentences['negative'])} }}\n")  # fmt: skip
+    out = tmp_path / "out"
+    lab = Lab([five, slow], out, tiny_folder, [own])
+    at = float(lab.runs[0].t[20])
+    saved = lab.save("vaporization:b", "entire", at, "page.json")
+    by_calibrate = out / "calibrate.json"
+    result = cli("calibrate", five, "--at", repr(at), "--region", "entire", "--out", by_calibrate)
+    assert result.returncode == 0, result.stderr
+    assert saved.read_bytes() == by_calibrate.read_bytes()  # the threshold to the bit, and every other field
+    moment = lab.moment("vaporization:b", "entire", at)
+    detect = cli("detect", by_calibrate, slow)
+    rate_warnings = [w for w in moment.warnings if "Hz" in w]
+    assert len(rate_warnings) == 1 and rate_warnings[0] in detect.stderr  # `detect`'s warning, word for word
+    twin = tmp_path / "elsewhere" / "five"  # another run of the same folder name: two runs, shown by path
+    shutil.copytree(five, twin)
+    assert Lab([five, twin], out, tiny_folder).names == [str(five), str(twin)]

@@ -28,6 +28,7 @@ from .timeseries import (
     FloatSeries,
     RollingMean,
     Series,
+    SeriesTable,
     check_window,
     first_crossing,
     first_full_sample,
@@ -232,6 +233,13 @@ def rate_warning(recognizer: Recognizer, rate_hz: float, what: str) -> str | Non
         f"where it spans {samples / rate_hz:.3g} s: its threshold does not hold there and events move; sample at "
         f"{calibrated:g} Hz, or calibrate again at {rate_hz:g} Hz"
     )
+
+
+def series_rate_warning(recognizer: Recognizer, table: SeriesTable) -> str | None:
+    """rate_warning for a scored series (a file's, or rescore's in memory); none where it says no rate (one
+    made by hand)."""
+    rate = table.meta.get("rate_hz")
+    return None if rate is None else rate_warning(recognizer, float(rate), f"the series {table.path}")
 
 
 def recognizers_rate(

@@ -29,6 +29,7 @@ import numpy as np
 
 from ..base.errors import CookstateError
 from ..base.files import AppendOnly, check_dict, check_int, check_list, check_str, check_text
+from ..frames.ticks import DEFAULT_RATE_HZ
 from .seriescsv import RUN_META, SERIES, read_run_meta, read_series
 
 EMBEDDINGS = "embeddings.f32"
@@ -144,6 +145,13 @@ class Embeddings:
     @property
     def model_id(self) -> str:
         return self.meta["model"]
+
+    @property
+    def rate_hz(self) -> float:
+        """The rate the run sampled its recording at (the tick rule's default where run.json names none, as
+        `run` then sampled), which a bag's frames are sampled at again to show the run's own."""
+        rate = self.meta.get("rate_hz")
+        return DEFAULT_RATE_HZ if rate is None else float(rate)
 
     @property
     def precision(self) -> str:

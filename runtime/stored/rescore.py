@@ -142,6 +142,33 @@ def _keep_embeddings(source: Path, target: Path) -> None:
         shutil.copyfile(source, target)
 
 
+def check_distinct_runs(runs: Sequence[Embeddings]) -> None:
+    """Refuses a stored run given twice (by its real path: a link or `a/../a` is the same run); it would count
+    as two references that agree. Two runs of one folder name in different places are two runs."""
+    names = [str(run.folder) for run in runs]
+    real = [os.path.realpath(name) for name in names]
+    twice = [name for name, path in zip(names, real) if real.count(path) > 1]
+    if twice:
+        raise CookstateError(f"the stored run {twice[0]} is given twice (as {' and '.join(twice)})")
+
+
+def common_regions(runs: Sequence[Embeddings]) -> list[str]:
+    """The regions every run has, in the first run's order (calibration reads the reference's); refused where
+    there is none, since nothing could be compared across the runs."""
+    regions = [r for r in runs[0].regions if all(r in run.regions for run in runs[1:])]
+    if not regions:
+        raise CookstateError(
+            "the runs have no region in common: " + "; ".join(f"{run.folder}: {list(run.regions)}" for run in runs)
+        )
+    return regions
+
+
+def run_labels(folders: Sequence[str]) -> dict[str, str]:
+    """Each run as a table or a page shows it: its folder's name, or the whole path where names repeat."""
+    names = [Path(f).name or f for f in folders]
+    return {f: (n if names.count(n) == 1 else f) for f, n in zip(folders, names)}
+
+
 def rank_candidates(runs: Sequence[Embeddings], text: TextSide, prompts: Sequence[str | PromptPair]) -> list[dict]:
     """LA slope of every (region, prompt) on every run, ranked by the worst run (a prompt must rise on
     every reference, not on one), best first; `mean_slope` beside it, `slopes` by reference (its folder as
@@ -149,16 +176,9 @@ def rank_candidates(runs: Sequence[Embeddings], text: TextSide, prompts: Sequenc
     With one run, `slope` is that run's slope, as rank_prompts gives it on the series."""
     if not runs:
         raise CookstateError("rank needs at least one stored run")
+    check_distinct_runs(runs)
     names = [str(run.folder) for run in runs]
-    real = [os.path.realpath(name) for name in names]
-    twice = [name for name, path in zip(names, real) if real.count(path) > 1]
-    if twice:  # it would count as two references that agree
-        raise CookstateError(f"the stored run {twice[0]} is given twice (as {' and '.join(twice)})")
-    regions = [r for r in runs[0].regions if all(r in run.regions for run in runs[1:])]
-    if not regions:
-        raise CookstateError(
-            "the runs have no region in common: " + "; ".join(f"{run.folder}: {list(run.regions)}" for run in runs)
-        )
+    regions = common_regions(runs)
     slopes: dict[tuple[str, str], dict[str, float]] = {}
     for run, name in zip(runs, names):
         scores = run_scores(run, text, prompts)
