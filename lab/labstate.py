@@ -201,18 +201,23 @@ class Lab:
 
     # -- frames --------------------------------------------------------------------------------------
     def recording(self, index: int) -> tuple[str | None, str | None]:
-        """The recording a run names and why it cannot be shown (None where it can), checked once per run."""
+        """The recording a run names and why it cannot be shown (None where it can), checked once per run. The
+        check may hash the whole video (where only its mtime moved): that runs outside the page's lock, so the
+        page's other requests are answered meanwhile; two first asks may both check, and agree."""
         index = self.run_index(index)
         with self._lock:
-            if index not in self._sources:
-                meta = self.runs[index].meta
-                path = (meta.get("source_file") or {}).get("path") or meta.get("video")
-                if path is None:
-                    self._sources[index] = (None, f"{self.runs[index].folder}'s run.json names no recording")
-                else:
-                    changed = source_changed(meta.get("source_file"), path)
-                    self._sources[index] = (path, None if changed is None else f"{path}: {changed}")
-            return self._sources[index]
+            known = self._sources.get(index)
+        if known is None:
+            meta = self.runs[index].meta
+            path = (meta.get("source_file") or {}).get("path") or meta.get("video")
+            if path is None:
+                known = (None, f"{self.runs[index].folder}'s run.json names no recording")
+            else:
+                changed = source_changed(meta.get("source_file"), path)
+                known = (path, None if changed is None else f"{path}: {changed}")
+            with self._lock:
+                known = self._sources.setdefault(index, known)
+        return known
 
     def frame(self, index: int, t: float):
         """The run's debug view at time t (the frame with its regions and the run's own scores drawn), as

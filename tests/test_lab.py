@@ -598,3 +598,32 @@ def test_the_page_calibrates_as_calibrate_does_whatever_window_the_run_was_recor
     twin = tmp_path / "elsewhere" / "five"  # another run of the same folder name: two runs, shown by path
     shutil.copytree(five, twin)
     assert Lab([five, twin], out, tiny_folder).names == [str(five), str(twin)]
+
+
+def test_a_slow_recording_check_does_not_hold_the_page(lab_runs, tiny_folder, tmp_path):
+    """Lab.recording hashes a video whose mtime moved; meanwhile the page's other calls are answered."""
+    import threading
+    import time
+
+    from cookstate.lab.labstate import Lab
+
+    runs, _ = lab_runs
+    run = tmp_path / "run"
+    shutil.copytree(runs[0], run)
+    video = tmp_path / "big.avi"
+    with open(video, "wb") as handle:
+        handle.truncate(3 << 30)  # 3 GiB, sparse: seconds of sha256, no disk
+    meta = json.loads((run / "run.json").read_text())
+    meta["source_file"] = {**meta["source_file"], "path": str(video), "size": 3 << 30, "mtime_ns": 1}
+    (run / "run.json").write_text(json.dumps(meta))
+    lab = Lab([run], tmp_path / "out", tiny_folder)
+    label = lab.add_pair("Boiling water", "Still water")
+    checking = threading.Thread(target=lab.recording, args=(0,))
+    checking.start()
+    time.sleep(0.3)
+    started = time.perf_counter()
+    lab.curves(label)
+    answered = time.perf_counter() - started
+    assert checking.is_alive(), "the second call waited for the hash (or the hash took under 0.3 s)"
+    checking.join()
+    assert answered < 1.0 and "changed content" in lab.recording(0)[1]
