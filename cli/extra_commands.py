@@ -15,7 +15,6 @@ from .common import (
     RATE,
     RATE_OF_RECOGNIZERS,
     THREADS,
-    WINDOW,
     add_model_args,
     given_prompts,
     load_model,
@@ -139,7 +138,7 @@ def add_lab(sub) -> None:
     p.add_argument("--model", metavar="MODEL_DIR", help="default: the folder the first run was encoded with")
     p.add_argument("--prompts", action="append", metavar="FILE.toml", help="candidates to rank (paper.toml's shape)")
     p.add_argument("--out", default="recognizers", metavar="DIR", help="where Save writes (default ./recognizers)")
-    p.add_argument("--window", type=WINDOW, help="SMA window (default: the first run's)")
+    window_arg(p)  # calibrate's: the page's threshold is `calibrate --at`'s
     p.add_argument(
         "--host",
         default="127.0.0.1",

@@ -66,12 +66,6 @@ def _slope(value: float) -> str:
     return f"{value:+.3e}"
 
 
-def _reference_labels(references: list[str]) -> dict[str, str]:
-    """Each reference as the table shows it: its folder's name, or the whole path where names repeat."""
-    names = [Path(r).name or r for r in references]
-    return {r: (n if names.count(n) == 1 else r) for r, n in zip(references, names)}
-
-
 def _print_ranking(rows: list[dict], semantic, references: list[str], sentences: dict[str, str], hidden: int) -> None:
     """`sentences`: each prompt's positive sentence, shown for sentences given directly (not adhoc:<hash>)."""
     from cookstate.runtime.towers.prompts import shown_prompt
@@ -84,7 +78,9 @@ def _print_ranking(rows: list[dict], semantic, references: list[str], sentences:
     mark = {id(r): "  [int8 screen]" if r.get("text") == "int8 screen" else "" for r in rows}
     width = max([22, *(len(s) for s in shown.values())])
     if len(references) > 1:
-        labels = _reference_labels(references)
+        from cookstate.runtime.stored.rescore import run_labels
+
+        labels = run_labels(references)
         print(f"# {len(references)} references: ranked by the worst slope across them (per second); the mean beside it")
         print(f"{'region':<12} {'prompt':<{width}} {'worst slope':>11} {'mean slope':>11}  worst on")
         for r in rows:

@@ -155,7 +155,7 @@ def add_calibrate(sub) -> None:
 
 def cmd_detect(args) -> int:
     from cookstate.runtime.frames.bags import is_bag
-    from cookstate.runtime.method.recognizer import Recognizer, rate_warning
+    from cookstate.runtime.method.recognizer import Recognizer, series_rate_warning
     from cookstate.runtime.stored.recording import detect_in_video
 
     recognizer = Recognizer.load(args.recognizer)
@@ -193,10 +193,9 @@ def cmd_detect(args) -> int:
         )
         table = read_table(source_path)
         recognizer.check_model(table.meta.get("model"), f"the model that scored {table.path}")
-        if table.meta.get("rate_hz") is not None:  # a series made by hand says no rate
-            warning = rate_warning(recognizer, float(table.meta["rate_hz"]), f"the series {table.path}")
-            if warning is not None:
-                print(f"cookstate: WARNING: {warning}", file=sys.stderr)
+        warning = series_rate_warning(recognizer, table)
+        if warning is not None:
+            print(f"cookstate: WARNING: {warning}", file=sys.stderr)
         series = table.get(recognizer.region, recognizer.prompt)
         detected, status, semantic = recognizer.detect(series.t, series.p_pos), "complete", table.meta.get("semantic")
     else:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 from conftest import _write_checkpoint, cli, cli_in_process, make_video
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from cookstate.runtime.stored.seriescsv import read_series
@@ -435,10 +435,10 @@ sys.meta_path.insert(0, _Missing())
 
 def test_bad_runs_are_refused_before_serving(lab_runs, tiny_folder, tmp_path):
     runs, _ = lab_runs
-    twin = tmp_path / "elsewhere" / runs[0].name
-    shutil.copytree(runs[0], twin)
-    result = cli("lab", runs[0], twin, "--model", tiny_folder, "--out", tmp_path / "o", "--port", "0")
-    assert result.returncode == 2 and "two runs are named" in result.stderr
+    link = tmp_path / "link"
+    link.symlink_to(runs[0])  # the same run by another path: `select`'s rule, by real path, refuses it
+    result = cli("lab", runs[0], link, "--model", tiny_folder, "--out", tmp_path / "o", "--port", "0", timeout=120)
+    assert result.returncode == 2 and "is given twice" in result.stderr
     result = cli("lab", tmp_path, "--model", tiny_folder, "--out", tmp_path / "o", "--port", "0")
     assert result.returncode == 2 and "not a stored run" in result.stderr
 
@@ -509,3 +509,121 @@ def test_frames_come_from_the_recording_a_run_names_bags_included(lab_runs, tiny
         source.write_bytes(saved)
     with pytest.raises(CookstateError, match="no run"):
         lab.frame(5, 0.0)
+
+
+# -- request bodies: one parser, 400 for whatever is malformed ------------------------------------------
+JSON_VALUES = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+    max_leaves=8,
+)
+BODY_KEYS = ("prompt", "positive", "negative", "region", "at", "reference", "annotated", "name", "overwrite")
+KNOWN_LABEL = PromptPair.adhoc("Boiling water", "Still water").name
+
+
+def _bodies():
+    fields = st.fixed_dictionaries(
+        {},
+        optional={key: JSON_VALUES for key in BODY_KEYS}
+        | {"prompt": st.sampled_from([KNOWN_LABEL, "boil:plain"]) | JSON_VALUES}
+        | {"region": st.sampled_from(["entire", "contents"]) | JSON_VALUES}
+        | {"at": st.sampled_from([1.0, -1, 10**400]) | JSON_VALUES},
+    )
+    deep = st.tuples(st.sampled_from([b"[", b'{"a":', b'{"at":[']), st.integers(1, 12_000)).map(lambda p: p[0] * p[1])
+    return st.one_of(fields.map(lambda d: json.dumps(d).encode()), JSON_VALUES.map(lambda v: json.dumps(v).encode()),
+                     st.binary(max_size=64), deep)  # fmt: skip
+
+
+@settings(max_examples=250, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(path=st.sampled_from(["/api/curves", "/api/moment", "/api/save"]), body=_bodies())
+@example(path="/api/curves", body=b"[" * 60_000)
+@example(path="/api/moment", body=json.dumps({"prompt": KNOWN_LABEL, "region": [], "at": 1.0}).encode())
+@example(path="/api/moment", body=json.dumps({"prompt": KNOWN_LABEL, "region": "entire", "at": 10**400}).encode())
+def test_every_malformed_body_is_a_400_never_a_500(server, path, body):
+    assert server.post("/api/curves", {"positive": "Boiling water", "negative": "Still water"})[0] == 200
+    status, answer, _ = server.request("POST", path, body, {"content-type": "application/json"})
+    assert status in (200, 400, 404, 409), (path, body[:200], status, answer[:300])
+    if status != 200:
+        assert json.loads(answer)["error"]  # a message for the page's error banner
+
+
+def test_concurrent_saves_of_one_name_give_one_file_and_409s(server, lab_out):
+    from concurrent.futures import ThreadPoolExecutor
+
+    assert server.post("/api/curves", {"positive": "Boiling water", "negative": "Still water"})[0] == 200
+    for attempt in range(5):
+        name = f"race/{attempt}.json"
+        body = {"prompt": KNOWN_LABEL, "region": "entire", "at": 1.0 + attempt / 10, "name": name}
+        with ThreadPoolExecutor(8) as pool:
+            statuses = sorted(status for status, _, _ in pool.map(lambda _: server.post("/api/save", body), range(8)))
+        assert statuses == [200] + [409] * 7, (name, statuses)  # one save per name; the others told it exists
+        assert json.loads((lab_out / name).read_text())["annotated"] == body["at"]
+    statuses = [server.post("/api/save", {**body, "overwrite": True, "at": 2.0})[0] for _ in range(2)]
+    assert statuses == [200, 200] and json.loads((lab_out / name).read_text())["annotated"] == 2.0
+
+
+def test_the_page_calibrates_as_calibrate_does_whatever_window_the_run_was_recorded_with(
+    lab_runs, tiny_folder, tmp_path
+):
+    """A run recorded with --window 5: the page's threshold is `calibrate RUN --at T`'s (its default window,
+    the paper's 10), byte for byte; and the page's warnings are the commands' (a run at another rate)."""
+    from cookstate.lab.labstate import Lab
+
+    runs, _ = lab_runs
+    video = make_video(tmp_path / "w5.avi", seconds=3.0, fps=30, seed=3)
+    five = tmp_path / "five"
+    result = cli_in_process("run", tiny_folder, video, *REGIONS, "--prompt", "vaporization:b", "--window", "5",
+                            "--out", five)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    slow = tmp_path / "slow"  # the same recording sampled at 5 Hz
+    result = cli_in_process("run", tiny_folder, video, *REGIONS, "--prompt", "vaporization:b", "--rate", "5",
+                            "--out", slow)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    sentences = json.loads((five / "run.json").read_text())["prompts"]["vaporization:b"]
+    own = tmp_path / "own.toml"  # the run's own prompt, as a candidate the page can pick
+    own.write_text(f"[vaporization]\nb = {{ positive = {json.dumps(sentences['positive'])}, "
+                   f"negative = {json.dumps(sentences['negative'])} }}\n")  # fmt: skip
+    out = tmp_path / "out"
+    lab = Lab([five, slow], out, tiny_folder, [own])
+    at = float(lab.runs[0].t[20])
+    saved = lab.save("vaporization:b", "entire", at, "page.json")
+    by_calibrate = out / "calibrate.json"
+    result = cli("calibrate", five, "--at", repr(at), "--region", "entire", "--out", by_calibrate)
+    assert result.returncode == 0, result.stderr
+    assert saved.read_bytes() == by_calibrate.read_bytes()  # the threshold to the bit, and every other field
+    moment = lab.moment("vaporization:b", "entire", at)
+    detect = cli("detect", by_calibrate, slow)
+    rate_warnings = [w for w in moment.warnings if "Hz" in w]
+    assert len(rate_warnings) == 1 and rate_warnings[0] in detect.stderr  # `detect`'s warning, word for word
+    twin = tmp_path / "elsewhere" / "five"  # another run of the same folder name: two runs, shown by path
+    shutil.copytree(five, twin)
+    assert Lab([five, twin], out, tiny_folder).names == [str(five), str(twin)]
+
+
+def test_a_slow_recording_check_does_not_hold_the_page(lab_runs, tiny_folder, tmp_path):
+    """Lab.recording hashes a video whose mtime moved; meanwhile the page's other calls are answered."""
+    import threading
+    import time
+
+    from cookstate.lab.labstate import Lab
+
+    runs, _ = lab_runs
+    run = tmp_path / "run"
+    shutil.copytree(runs[0], run)
+    video = tmp_path / "big.avi"
+    with open(video, "wb") as handle:
+        handle.truncate(3 << 30)  # 3 GiB, sparse: seconds of sha256, no disk
+    meta = json.loads((run / "run.json").read_text())
+    meta["source_file"] = {**meta["source_file"], "path": str(video), "size": 3 << 30, "mtime_ns": 1}
+    (run / "run.json").write_text(json.dumps(meta))
+    lab = Lab([run], tmp_path / "out", tiny_folder)
+    label = lab.add_pair("Boiling water", "Still water")
+    checking = threading.Thread(target=lab.recording, args=(0,))
+    checking.start()
+    time.sleep(0.3)
+    started = time.perf_counter()
+    lab.curves(label)
+    answered = time.perf_counter() - started
+    assert checking.is_alive(), "the second call waited for the hash (or the hash took under 0.3 s)"
+    checking.join()
+    assert answered < 1.0 and "changed content" in lab.recording(0)[1]

@@ -28,6 +28,7 @@ from .timeseries import (
     FloatSeries,
     RollingMean,
     Series,
+    SeriesTable,
     check_window,
     first_crossing,
     first_full_sample,
@@ -152,15 +153,16 @@ class Recognizer:
             k: v for k, v in data.items() if k not in RECOGNIZER_KEYS and v is not None
         }
 
-    def save(self, path: str | Path) -> None:
+    def save(self, path: str | Path, overwrite: bool = True) -> None:
         """model_dir is written relative to the file's folder (load resolves it there), so a folder holding
-        the model and its recognizers can be moved or copied to the robot as a whole."""
+        the model and its recognizers can be moved or copied to the robot as a whole. Without `overwrite`,
+        FileExistsError where the file exists, decided atomically (two savers of one name: one wins)."""
         data = self.to_json()
         if self.model_dir is not None:
             data["model_dir"] = Path(
                 os.path.relpath(os.path.abspath(self.model_dir), os.path.abspath(Path(path).parent))
             ).as_posix()
-        write_json(path, data)
+        write_json(path, data, overwrite)
 
     @classmethod
     def load(cls, path: str | Path) -> "Recognizer":
@@ -231,6 +233,13 @@ def rate_warning(recognizer: Recognizer, rate_hz: float, what: str) -> str | Non
         f"where it spans {samples / rate_hz:.3g} s: its threshold does not hold there and events move; sample at "
         f"{calibrated:g} Hz, or calibrate again at {rate_hz:g} Hz"
     )
+
+
+def series_rate_warning(recognizer: Recognizer, table: SeriesTable) -> str | None:
+    """rate_warning for a scored series (a file's, or rescore's in memory); none where it says no rate (one
+    made by hand)."""
+    rate = table.meta.get("rate_hz")
+    return None if rate is None else rate_warning(recognizer, float(rate), f"the series {table.path}")
 
 
 def recognizers_rate(
