@@ -25,6 +25,7 @@ from .prompt_commands import add_rescore, add_select
 from .record_commands import add_calibrate, add_detect, add_run
 
 # each command's options are beside its cmd_<command>; this is the order `cookstate --help` lists them in
+DESCRIPTION = "`cookstate` command line: each command is a few lines over a function a robot program can call."
 COMMANDS = (
     add_export,
     add_score,
@@ -44,7 +45,7 @@ COMMANDS = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="cookstate", description=__doc__)
+    parser = argparse.ArgumentParser(prog="cookstate", description=DESCRIPTION)
     sub = parser.add_subparsers(dest="command", required=True)
     for add_command in COMMANDS:
         add_command(sub)
