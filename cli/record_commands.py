@@ -166,7 +166,8 @@ def cmd_detect(args) -> int:
             f"cookstate: note: scoring your sentences with the threshold calibrated for {recognizer.prompt}",
             file=sys.stderr,
         )
-        recognizer = Recognizer(**{**recognizer.to_json(), "positive": args.positive, "negative": args.negative})
+        given = {"prompt": "", "positive": args.positive, "negative": args.negative}  # named by their text, ad hoc
+        recognizer = Recognizer(**{**recognizer.to_json(), **given})
     if args.ignore_first is not None:
         recognizer.ignore_first = args.ignore_first
     if args.full_window is not None:
