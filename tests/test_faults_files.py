@@ -23,7 +23,8 @@ from cookstate.runtime.base.errors import CookstateError
 from cookstate.runtime.base.files import json_text, read_json, write_json
 from cookstate.runtime.method.recognizer import Recognizer
 from cookstate.runtime.stored.experiment import EvaluationPlan
-from cookstate.runtime.stored.seriescsv import SeriesWriter, read_run_meta, read_series, write_run_meta
+from cookstate.runtime.stored.runrecord import Prompt, RunRecord
+from cookstate.runtime.stored.seriescsv import SeriesWriter, read_series
 from cookstate.runtime.towers.framepath import Model
 from cookstate.runtime.towers.manifest import read_manifest
 from cookstate.runtime.towers.preprocess import Region
@@ -289,7 +290,7 @@ def write_hand_made_series(folder, model: str | None, region="entire", prompt="m
     with SeriesWriter(folder / "series.csv") as writer:
         for i, value in enumerate(values):
             writer.write_frame([(i / 10, region, prompt, value, value)])
-    write_run_meta(folder, {"model": model, "semantic": True, "status": "complete"})
+    write_json(folder / "run.json", {"model": model, "semantic": True, "status": "complete"})
     return folder / "series.csv"
 
 
@@ -423,8 +424,8 @@ def test_sentences_are_refused_or_read_back_identically(tmp_path, positive, nega
     folder = tmp_path / "sentences"
     folder.mkdir(exist_ok=True)
     (folder / "series.csv").write_text("t,region,prompt,p_pos,sma\n")
-    write_run_meta(folder, {"prompts": {pair.name: {"positive": positive, "negative": negative}}})
-    assert read_run_meta(folder / "series.csv")["prompts"] == {pair.name: {"positive": positive, "negative": negative}}
+    write_json(folder / "run.json", {"prompts": {pair.name: {"positive": positive, "negative": negative}}})
+    assert RunRecord.read(folder).prompts.prompts == (Prompt(pair.name, positive, negative),)
     recognizer = Recognizer(threshold=0.5, region="pot", positive=positive, negative=negative)
     recognizer.save(folder / "r.json")
     loaded = Recognizer.load(folder / "r.json")

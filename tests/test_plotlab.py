@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from conftest import make_video
 
-from cookstate.runtime.stored.seriescsv import SeriesWriter, write_run_meta
+from cookstate.runtime.base.files import write_json
+from cookstate.runtime.stored.seriescsv import SeriesWriter
 from cookstate.runtime.view.debugview import layout
 
 CANDIDATES = 44
@@ -25,7 +26,9 @@ def many_candidates(tmp_path):
     folder = tmp_path / "run"
     with SeriesWriter(folder / "series.csv") as writer:
         writer.write_series(t, ["pot"], prompts, p_pos, p_pos)
-    write_run_meta(folder, {"video": str(video), "regions": {"pot": list(POT)}, "window": 10, "semantic": False})
+    write_json(
+        folder / "run.json", {"video": str(video), "regions": {"pot": list(POT)}, "window": 10, "semantic": False}
+    )
     return folder / "series.csv", video, prompts
 
 

@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 
 from cookstate.runtime.base.errors import CookstateError
 from cookstate.runtime.stored.embeddingfile import EMBEDDINGS, Embeddings
-from cookstate.runtime.stored.runrecord import Prompt, PromptSet, RunRecord, Wanted, judge
+from cookstate.runtime.stored.runrecord import Prompt, PromptSet, RunRecord, Wanted, embeddings_record, judge
 from cookstate.runtime.stored.seriescsv import read_series
 from cookstate.runtime.towers.prompts import PromptPair, unique_prompts
 from cookstate.runtime.towers.scoring import TextSide
@@ -104,7 +104,7 @@ def test_judge_keys_on_sentences_embeddings_and_the_encoder_that_ran(tmp_path):
     prompts = PromptSet((Prompt("boil:a", "Boiling water", "Still water", "h1"),))
     stored = RunRecord(status="complete", samples=5, source_file=source_identity(video), model="m",
                        precision="int8", encoder={"precision": "int8"}, regions={"entire": [0, 0, 4, 4]},
-                       rate_hz=10.0, window=10, prompts=prompts, embeddings={"file": EMBEDDINGS})  # fmt: skip
+                       rate_hz=10.0, window=10, prompts=prompts, embeddings=embeddings_record(["entire"], 4))  # fmt: skip
     wanted = Wanted("m", "int8", video, None, {"entire": [0, 0, 4, 4]}, 10.0, 10, prompts)
     assert judge(stored, wanted)[0] == "reuse"
     assert judge(RunRecord.from_meta(stored.to_meta()), wanted)[0] == "reuse"  # to_meta/from_meta round trip

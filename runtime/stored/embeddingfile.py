@@ -28,16 +28,9 @@ from pathlib import Path
 import numpy as np
 
 from ..base.errors import CookstateError
-from ..base.files import AppendOnly, check_dict, check_int, check_list, check_str, check_text
-from .seriescsv import RUN_META, SERIES, read_run_meta, read_series
-
-EMBEDDINGS = "embeddings.f32"
-LAYOUT = "float32 little-endian, [samples, regions, dim], sample-major"
-
-
-def embeddings_record(region_names: list[str], dim: int) -> dict:
-    """What run.json says about the embeddings file."""
-    return {"file": EMBEDDINGS, "layout": LAYOUT, "regions": list(region_names), "dim": int(dim)}
+from ..base.files import AppendOnly
+from .runrecord import EMBEDDINGS, RUN_META, RunRecord
+from .seriescsv import SERIES, read_series
 
 
 class EmbeddingsWriter:
@@ -64,33 +57,6 @@ class EmbeddingsWriter:
 
     def close(self) -> None:
         self._file.close()
-
-
-def check_stored_meta(path: Path, meta: dict) -> dict:
-    """run.json's "embeddings" and "source_file", checked where readers look (read_run_meta checks the rest)."""
-    where = lambda key: f"{path}: {key!r}"  # noqa: E731
-    record = check_dict(meta.get("embeddings"), where("embeddings"))
-    if check_str(record.get("file"), where("embeddings.file")) != EMBEDDINGS:
-        raise CookstateError(f"{path}: 'embeddings.file' must be {EMBEDDINGS!r}")
-    if record.get("layout") != LAYOUT:
-        raise CookstateError(
-            f"{path}: 'embeddings.layout' is {record.get('layout')!r}; this cookstate reads {LAYOUT!r}"
-        )
-    check_int(record.get("dim"), where("embeddings.dim"), minimum=1)
-    if "sha256" in record or "bytes" in record:  # absent: a run still running, killed, or by an older cookstate
-        check_int(record.get("bytes"), where("embeddings.bytes"), minimum=0)
-        check_str(record.get("sha256"), where("embeddings.sha256"))
-    names = [
-        check_text(n, f"{path}: embeddings region name")
-        for n in check_list(record.get("regions"), where("embeddings.regions"))
-    ]
-    if not names or list(meta.get("regions", {})) != names:
-        raise CookstateError(
-            f"{path}: 'embeddings.regions' {names} are not the run's regions {list(meta.get('regions', {}))}"
-        )
-    for key in ("model", "precision"):
-        check_str(meta.get(key), where(key))
-    return record
 
 
 UNIT_NORM_TOLERANCE = 1e-3  # float32 L2-normalised rows are within ~1e-6 of 1; an edited value is far off
@@ -154,16 +120,18 @@ class Embeddings:
         folder = Path(run_dir)
         if folder.name == SERIES:
             folder = folder.parent
-        meta_path = folder / RUN_META
-        if not meta_path.is_file():
+        stored = RunRecord.read(folder)
+        if stored is None:
             raise CookstateError(f"{folder} is not a stored run: it has no {RUN_META} (make one with `cookstate run`)")
-        meta = read_run_meta(folder / SERIES)
-        if "embeddings" not in meta:
+        if stored.embeddings is None:
             raise CookstateError(
                 f"{folder} holds no image embeddings (it was run with --no-embeddings, rescored from another "
                 "run, or by an older cookstate); run it again to store them"
             )
-        record = check_stored_meta(meta_path, meta)
+        for key in ("model", "precision"):  # what its embeddings are scored by, and keyed by
+            if getattr(stored, key) is None:
+                raise CookstateError(f"{folder / RUN_META}: {key!r} is missing: it cannot say what encoded the run")
+        record, meta = stored.embeddings, stored.to_meta()
         table = read_series(folder / SERIES)
         t = next(iter(table.series.values())).t  # read_series checked that every series has these times
         regions, dim = len(record["regions"]), record["dim"]

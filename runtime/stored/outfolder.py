@@ -13,7 +13,8 @@ from typing import Iterator
 
 from ..base.errors import CookstateError
 from ..base.folderlock import hold_folder
-from .seriescsv import RUN_META, SERIES, read_run_meta
+from .runrecord import RUN_META, RunRecord
+from .seriescsv import SERIES
 
 
 @contextmanager
@@ -23,8 +24,12 @@ def claim_output(folder: str | Path, overwrite: bool = False) -> Iterator[Path]:
     with hold_folder(folder, "the output folder"):
         folder = Path(folder)
         if not overwrite and any((folder / name).exists() for name in (SERIES, RUN_META)):
-            status = read_run_meta(folder / SERIES).get("status")
-            held = "a run killed before it finished" if status == "running" else f"a run ({status or 'no run.json'})"
+            try:
+                stored = RunRecord.read(folder)
+                status = "no run.json" if stored is None else stored.status
+            except CookstateError:
+                status = "its run.json damaged"
+            held = "a run killed before it finished" if status == "running" else f"a run ({status})"
             raise CookstateError(
                 f"{folder} already holds {held}; pass --overwrite to replace it, or give another --out"
             )

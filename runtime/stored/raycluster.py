@@ -39,7 +39,8 @@ from ..towers.imageencoder import check_files
 from ..towers.prompts import PromptPair
 from .embeddingfile import EMBEDDINGS
 from .encodejob import EncodeSettings, Recording, encode_recording, load_model, lost_result, share_cores
-from .seriescsv import RUN_META, SERIES
+from .runrecord import RUN_META
+from .seriescsv import SERIES
 
 INSTALL = 'pip install "cookstate[cluster]"'
 RUN_FILES = (SERIES, RUN_META, EMBEDDINGS)
@@ -198,7 +199,6 @@ class _ProgressBoard:
 
 def write_stored_run(folder: Path, files: dict[str, bytes], model_dir: str) -> None:
     """A stored run returned by an actor, in place of what `folder` held, whole or not at all."""
-    from ..base.files import json_text, read_json
     from .runrecord import RunRecord
 
     folder = Path(folder)
@@ -208,9 +208,10 @@ def write_stored_run(folder: Path, files: dict[str, bytes], model_dir: str) -> N
         for name, data in files.items():
             if name == RUN_META:  # the model folder the driver knows, not the actor's copy of it
                 (scratch / name).write_bytes(data)
-                record = RunRecord.from_meta(read_json(scratch / name, "run record"))
-                meta = record.with_facts(model_dir=str(Path(model_dir).absolute())).to_meta()
-                data = (json_text(meta, str(folder / name), indent=2) + "\n").encode("utf-8")
+                record = RunRecord.read(scratch)
+                if record is not None:
+                    record.with_facts(model_dir=str(Path(model_dir).absolute())).write(scratch)
+                continue
             atomic_write_bytes(scratch / name, data)
         old = folder.with_name(f".{folder.name}.old-{os.getpid()}")
         if folder.exists():

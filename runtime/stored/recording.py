@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 from ..base.errors import CookstateError
+from ..base.files import write_json
 from ..base.signals import hold_signals, run_to_end, uninterrupted
 from ..frames.framesource import FrameSource, SampledFrame
 from ..frames.ticks import PaceMeter, UndecodableFrames, falling_behind
@@ -22,10 +23,10 @@ from ..towers.manifest import RANDOM_WEIGHTS_WARNING
 from ..towers.preprocess import Region, RegionOutsideFrame, full_region
 from ..towers.prompts import PromptPair
 from ..view.debugview import DrawingHistory, OverlayVideo, check_overlay_path, draw_overlay
-from .embeddingfile import EMBEDDINGS, EmbeddingsWriter, embeddings_record
+from .embeddingfile import EMBEDDINGS, EmbeddingsWriter
 from .outfolder import claim_output
-from .runrecord import PromptSet, RunRecord
-from .seriescsv import SERIES, SeriesWriter, write_run_meta
+from .runrecord import RUN_META, PromptSet, RunRecord, embeddings_record
+from .seriescsv import SERIES, SeriesWriter
 
 RUN_META_RESERVE = 64 * 1024  # bytes held for the final run.json (a run.json is a few KB)
 
@@ -273,7 +274,7 @@ class _RunFolder:
         self.history: DrawingHistory | None = None  # the overlay's curves: the last seconds of every series
 
     def open(self, meta: dict, source: FrameSource, watch: Watcher, store_embeddings: bool, overlay) -> None:
-        write_run_meta(self.out_dir, meta)
+        write_json(self.out_dir / RUN_META, meta)
         # room for the final run.json kept aside: on a disk the run fills, freeing it lets run.json say so
         self.reserve.write_bytes(bytes(RUN_META_RESERVE))
         if store_embeddings:
@@ -304,7 +305,7 @@ class _RunFolder:
 
     def write_run_json(self, meta: dict) -> None:
         self.reserve.unlink(missing_ok=True)
-        write_run_meta(self.out_dir, meta)
+        write_json(self.out_dir / RUN_META, meta)
 
 
 def detect_in_video(

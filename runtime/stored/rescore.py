@@ -27,7 +27,7 @@ from ..towers.scoring import TextSide
 from .embeddingfile import EMBEDDINGS, Embeddings
 from .outfolder import claim_output
 from .runrecord import PromptSet, RunRecord
-from .seriescsv import SERIES, SeriesWriter, write_run_meta
+from .seriescsv import SERIES, SeriesWriter
 
 
 def candidates_from_files(paths: Sequence[str | Path]) -> list[PromptPair]:
@@ -68,20 +68,16 @@ def _rescored(embeddings: Embeddings, text: TextSide, prompts: Sequence[str | Pr
         for k in range(len(scores.prompts)):
             smas[:, r, k] = sma(p_pos[:, r, k].astype(np.float64).tolist(), window)
     # the source's status and error kept: a rescore of an interrupted run is no complete one
-    meta = (
-        RunRecord.from_meta(embeddings.meta)
-        .rescored(
-            PromptSet.resolve(prompts, text),
-            window,
-            len(embeddings.t),
-            rescored_from=str(embeddings.folder.absolute()),
-            rescored=datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            # the text graph that embedded sentences given directly (int8 only where it held on this CPU)
-            **({"text_encoder": text.text_encoder.record()} if text.text_encoder is not None else {}),
-        )
-        .to_meta()
+    record = RunRecord.from_meta(embeddings.meta).rescored(
+        PromptSet.resolve(prompts, text),
+        window,
+        len(embeddings.t),
+        rescored_from=str(embeddings.folder.absolute()),
+        rescored=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        # the text graph that embedded sentences given directly (int8 only where it held on this CPU)
+        **({"text_encoder": text.text_encoder.record()} if text.text_encoder is not None else {}),
     )
-    return meta, scores, smas
+    return record, scores, smas
 
 
 def rescored_table(
@@ -89,8 +85,8 @@ def rescored_table(
 ) -> SeriesTable:
     """The series and run.json `rescore` writes, in memory: equal to read_series of its output (series.csv
     holds each number's repr, which reads back exactly), so `calibrate` on either gives the same recogniser."""
-    meta, scores, smas = _rescored(embeddings, text, prompts, window)
-    table = SeriesTable(path=embeddings.folder / SERIES, meta=meta)
+    record, scores, smas = _rescored(embeddings, text, prompts, window)
+    table = SeriesTable(path=embeddings.folder / SERIES, meta=record.to_meta())
     t = np.asarray(embeddings.t, dtype=np.float64)
     for r, region in enumerate(scores.regions):
         for k, prompt in enumerate(scores.prompts):
@@ -112,7 +108,7 @@ def rescore(
     filesystem allows), so the result is a stored run itself. out_dir may be the stored run's own folder.
     The series is written to a temporary file and renamed, so an interrupted rescore leaves the old one."""
     out_dir = Path(out_dir)
-    meta, scores, smas = _rescored(embeddings, text, prompts, window)
+    record, scores, smas = _rescored(embeddings, text, prompts, window)
     same_folder = out_dir.absolute() == embeddings.folder.absolute()
     with claim_output(out_dir, overwrite or same_folder):
         if not same_folder:
@@ -125,7 +121,7 @@ def rescore(
             os.chmod(scratch, 0o644)
             with uninterrupted():  # the series and the run.json that describes it, or neither
                 os.replace(scratch, out_dir / SERIES)
-                write_run_meta(out_dir, meta)
+                record.write(out_dir)
         finally:
             if os.path.exists(scratch):
                 os.unlink(scratch)

@@ -25,13 +25,26 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
 from ..base.errors import CookstateError
+from ..base.files import (
+    check_bool,
+    check_dict,
+    check_int,
+    check_list,
+    check_number,
+    check_str,
+    check_text,
+    read_json,
+    write_json,
+)
 from ..frames.identity import source_changed
 from ..towers.prompts import PromptPair, unique_prompts
-from .seriescsv import SERIES, read_run_meta, write_run_meta
 
 if TYPE_CHECKING:
     from ..towers.scoring import TextSide
 
+RUN_META = "run.json"
+EMBEDDINGS = "embeddings.f32"
+LAYOUT = "float32 little-endian, [samples, regions, dim], sample-major"
 RUNNING, COMPLETE, INTERRUPTED, ERROR = "running", "complete", "interrupted", "error"
 # the fields RunRecord owns; every other run.json key (thread choice, timings, events, warnings) is kept as it is
 _OWNED = (
@@ -85,15 +98,6 @@ class PromptSet:
             digest = None if pair.is_adhoc else text.text_sha256(prompt)
             resolved.append(Prompt(pair.name, pair.positive, pair.negative, digest))
         return cls(tuple(resolved))
-
-    @classmethod
-    def from_meta(cls, prompts: dict) -> "PromptSet":
-        return cls(
-            tuple(
-                Prompt(name, entry["positive"], entry["negative"], entry.get("text_sha256"))
-                for name, entry in prompts.items()
-            )
-        )
 
     def to_meta(self) -> dict:
         return {
@@ -153,7 +157,7 @@ class Wanted:
 
 @dataclass(frozen=True)
 class RunRecord:
-    """run.json of a stored run, checked once (seriesfile.read_run_meta) and frozen."""
+    """run.json of a stored run, checked once (parse_run_json) and frozen."""
 
     status: str
     samples: int = 0
@@ -171,23 +175,9 @@ class RunRecord:
     facts: dict = field(default_factory=dict)  # every other key of run.json, kept as it is
 
     @classmethod
-    def from_meta(cls, meta: dict) -> "RunRecord":
-        return cls(
-            status=meta.get("status") or RUNNING,
-            samples=meta.get("samples") or 0,
-            error=meta.get("error"),
-            source_file=meta.get("source_file"),
-            topic=meta.get("topic"),
-            model=meta.get("model"),
-            precision=meta.get("precision"),
-            encoder=meta.get("encoder"),
-            regions={name: list(box) for name, box in meta.get("regions", {}).items()},
-            rate_hz=meta.get("rate_hz"),
-            window=meta.get("window"),
-            prompts=PromptSet.from_meta(meta.get("prompts", {})),
-            embeddings=meta.get("embeddings"),
-            facts={k: v for k, v in meta.items() if k not in _OWNED},
-        )
+    def from_meta(cls, meta: dict, path: str | Path = RUN_META) -> "RunRecord":
+        """The record of run.json's content, every key a reader looks at checked (parse_run_json)."""
+        return parse_run_json(meta, path)
 
     def to_meta(self) -> dict:
         owned: dict[str, Any] = {
@@ -210,12 +200,18 @@ class RunRecord:
 
     @classmethod
     def read(cls, folder: str | Path) -> "RunRecord | None":
-        """The record of the run stored in `folder`; None where there is none; a damaged one raises."""
-        meta = read_run_meta(Path(folder) / SERIES)
-        return cls.from_meta(meta) if meta else None
+        """The record of the run stored in `folder`; None where there is none (a series may be made by hand);
+        a damaged one raises a CookstateError naming the file and the key."""
+        path = Path(folder) / RUN_META
+        if not path.exists():
+            return None
+        meta = read_json(path, "run record")
+        if not isinstance(meta, dict):
+            raise CookstateError(f"run record {path} is not a JSON object")
+        return parse_run_json(meta, path)
 
     def write(self, folder: str | Path) -> None:
-        write_run_meta(folder, self.to_meta())
+        write_json(Path(folder) / RUN_META, self.to_meta())
 
     # -- transitions -------------------------------------------------------------------------------
     def with_facts(self, **facts) -> "RunRecord":
@@ -240,6 +236,110 @@ class RunRecord:
         return dataclasses.replace(
             self, prompts=prompts, window=window, samples=samples, status=status, error=error
         ).with_facts(**facts, events=[])
+
+
+# -- run.json, parsed: the one place its keys are checked -------------------------------------------------
+_FACT_CHECKS = {  # the keys besides RunRecord's own that readers look at (the lab, experiment, corpus, plot)
+    "video": check_str,
+    "model_dir": check_str,
+    "model_name": check_str,
+    "started": check_str,
+    "finished": check_str,
+    "rescored": check_str,
+    "rescored_from": check_str,
+    "live": check_bool,
+    "semantic": check_bool,
+}
+
+
+def embeddings_record(region_names: list[str], dim: int) -> dict:
+    """What run.json says about the embeddings file (embeddingfile.py)."""
+    return {"file": EMBEDDINGS, "layout": LAYOUT, "regions": list(region_names), "dim": int(dim)}
+
+
+def parse_run_json(meta: dict, path: str | Path) -> RunRecord:
+    """run.json's content as a RunRecord: every key RunRecord owns and every fact a reader uses checked for its
+    type, so that a damaged key is a CookstateError naming `path` and the key (which the cache answers with
+    "encode again"), never a traceback further on. Keys nobody reads are kept as they are."""
+    where = lambda key: f"{path}: {key!r}"  # noqa: E731
+
+    def optional(key: str, check):
+        return None if meta.get(key) is None else check(meta[key], where(key))
+
+    for key, check in _FACT_CHECKS.items():
+        optional(key, check)
+    regions = {}
+    for name, box in check_dict(meta.get("regions", {}), where("regions")).items():
+        check_text(name, f"{where('regions')}: a region name")
+        regions[name] = [check_int(v, where(f"regions.{name}")) for v in check_list(box, where(f"regions.{name}"), 4)]
+    prompts = []
+    for name, pair in check_dict(meta.get("prompts", {}), where("prompts")).items():
+        check_text(name, f"{where('prompts')}: a prompt name")
+        check_dict(pair, where(f"prompts.{name}"))
+        positive, negative = (check_text(pair.get(r), where(f"prompts.{name}.{r}")) for r in ("positive", "negative"))
+        digest = (
+            None
+            if pair.get("text_sha256") is None
+            else check_str(pair["text_sha256"], where(f"prompts.{name}.text_sha256"))
+        )
+        prompts.append(Prompt(name, positive, negative, digest))
+    return RunRecord(
+        status=optional("status", check_str) or RUNNING,
+        samples=optional("samples", lambda v, what: check_int(v, what, minimum=0)) or 0,
+        error=optional("error", check_str),
+        source_file=optional("source_file", _check_source_file),
+        topic=optional("topic", check_str),
+        model=optional("model", check_str),
+        precision=optional("precision", check_str),
+        encoder=optional("encoder", _check_encoder),
+        regions=regions,
+        rate_hz=optional("rate_hz", lambda v, what: check_number(v, what, positive=True)),
+        window=optional("window", lambda v, what: check_int(v, what, minimum=1)),
+        prompts=PromptSet(tuple(prompts)),
+        embeddings=optional("embeddings", lambda v, what: _check_embeddings(v, what, list(regions))),
+        facts={k: v for k, v in meta.items() if k not in _OWNED},
+    )
+
+
+def _check_source_file(value, what: str) -> dict:
+    """frames.identity.source_identity as a run recorded it."""
+    check_dict(value, what)
+    check_str(value.get("path"), f"{what}.path")
+    check_str(value.get("sha256"), f"{what}.sha256")
+    for key in ("size", "mtime_ns"):
+        check_int(value.get(key), f"{what}.{key}", minimum=0)
+    return value
+
+
+def _check_encoder(value, what: str) -> dict:
+    """The encoder that ran (int8check.EncoderChoice.record): its precision decides, the rest is said."""
+    check_dict(value, what)
+    if value.get("precision") not in ("fp32", "int8"):
+        raise CookstateError(f"{what}.precision must be 'fp32' or 'int8', got {value.get('precision')!r}")
+    for key in ("reason", "cpu"):
+        if value.get(key) is not None:
+            check_str(value[key], f"{what}.{key}")
+    return value
+
+
+def _check_embeddings(value, what: str, region_names: list[str]) -> dict:
+    """embeddings_record, with "bytes" and "sha256" once the file is written (absent: a run still running,
+    killed outright, or by an older cookstate)."""
+    check_dict(value, what)
+    if check_str(value.get("file"), f"{what}.file") != EMBEDDINGS:
+        raise CookstateError(f"{what}.file must be {EMBEDDINGS!r}, got {value.get('file')!r}")
+    if value.get("layout") != LAYOUT:
+        raise CookstateError(f"{what}.layout is {value.get('layout')!r}; this cookstate reads {LAYOUT!r}")
+    check_int(value.get("dim"), f"{what}.dim", minimum=1)
+    if "sha256" in value or "bytes" in value:
+        check_int(value.get("bytes"), f"{what}.bytes", minimum=0)
+        check_str(value.get("sha256"), f"{what}.sha256")
+    names = [
+        check_text(n, f"{what}.regions: a region name") for n in check_list(value.get("regions"), f"{what}.regions")
+    ]
+    if not names or names != region_names:
+        raise CookstateError(f"{what}.regions {names} are not the run's regions {region_names}")
+    return value
 
 
 def judge(record: RunRecord | None, wanted: Wanted) -> tuple[str, str]:
@@ -296,4 +396,7 @@ def same_recording(record: RunRecord | None, source: str | Path) -> bool:
     return source_changed(record.source_file, source) is None
 
 
-__all__ = ["Prompt", "PromptSet", "RunRecord", "Wanted", "judge", "judge_folder", "same_recording"]
+__all__ = [
+    "EMBEDDINGS", "LAYOUT", "RUN_META", "Prompt", "PromptSet", "RunRecord", "Wanted", "embeddings_record", "judge",
+    "judge_folder", "parse_run_json", "same_recording",
+]  # fmt: skip

@@ -15,23 +15,12 @@ from pathlib import Path
 import numpy as np
 
 from ..base.errors import CookstateError
-from ..base.files import (
-    AppendOnly,
-    check_bool,
-    check_dict,
-    check_int,
-    check_list,
-    check_number,
-    check_str,
-    check_text,
-    read_json,
-    write_json,
-)
+from ..base.files import AppendOnly, check_text
 from ..method.timeseries import Series, SeriesTable
+from .runrecord import RunRecord
 
 COLUMNS = ("t", "region", "prompt", "p_pos", "sma")
 SERIES = "series.csv"
-RUN_META = "run.json"
 
 
 class SeriesWriter:
@@ -101,50 +90,6 @@ class SeriesWriter:
         self.close()
 
 
-def write_run_meta(folder: str | Path, meta: dict) -> None:
-    write_json(Path(folder) / RUN_META, meta)
-
-
-def read_run_meta(series_path: str | Path) -> dict:
-    """run.json beside a series, checked where its readers look ({} where there is none: a series may be
-    made by hand); a run.json that is there but damaged is an error naming it and the key."""
-    path = Path(series_path).with_name(RUN_META)
-    if not path.exists():
-        return {}
-    meta = read_json(path, "run record")
-    if not isinstance(meta, dict):
-        raise CookstateError(f"run record {path} is not a JSON object")
-    where = lambda key: f"{path}: {key!r}"  # noqa: E731
-    optional = {
-        "video": check_str,
-        "model": check_str,
-        "model_dir": check_str,
-        "model_name": check_str,
-        "precision": check_str,
-        "status": check_str,
-        "topic": check_str,
-        "live": check_bool,
-        "semantic": check_bool,
-        "window": lambda v, what: check_int(v, what, minimum=1),
-        "rate_hz": lambda v, what: check_number(v, what, positive=True),
-        "samples": lambda v, what: check_int(v, what, minimum=0),
-    }
-    for key, check in optional.items():
-        if meta.get(key) is not None:
-            check(meta[key], where(key))
-    for name, box in check_dict(meta.get("regions", {}), where("regions")).items():
-        check_text(name, f"{path}: region name")
-        for value in check_list(box, where(f"regions.{name}"), length=4):
-            check_int(value, where(f"regions.{name}"))
-    for name, pair in check_dict(meta.get("prompts", {}), where("prompts")).items():
-        check_text(name, f"{path}: prompt name")
-        for role in ("positive", "negative"):
-            check_text(check_dict(pair, where(f"prompts.{name}")).get(role), where(f"prompts.{name}.{role}"))
-        if pair.get("text_sha256") is not None:  # runrecord.Prompt: the text embeddings it was scored with
-            check_str(pair["text_sha256"], where(f"prompts.{name}.text_sha256"))
-    return meta
-
-
 def read_series(path: str | Path) -> SeriesTable:
     path = Path(path)
     if path.is_dir():
@@ -196,7 +141,8 @@ def read_series(path: str | Path) -> SeriesTable:
         mine = of_key == index
         arrays[key], lines[key] = table_rows[mine], at_line[mine].tolist()
     _check_finite(path, arrays, lines)
-    table = SeriesTable(path=path, meta=read_run_meta(path))
+    record = RunRecord.read(path.parent)  # a series made by hand may have none
+    table = SeriesTable(path=path, meta=record.to_meta() if record is not None else {})
     for (region, prompt), array in arrays.items():
         table.series[(region, prompt)] = Series(region, prompt, array[:, 0], array[:, 1], array[:, 2])
     if not table.series:
