@@ -12,20 +12,18 @@ from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
 from ..base.errors import CookstateError
-from ..base.files import write_json
 from ..base.signals import hold_signals, run_to_end, uninterrupted
 from ..frames.framesource import FrameSource, SampledFrame
 from ..frames.ticks import PaceMeter, UndecodableFrames, falling_behind
 from ..method.recognizer import Event, Recognizer, Watcher
 from ..method.timeseries import DEFAULT_WINDOW
 from ..towers.framepath import Model
-from ..towers.manifest import RANDOM_WEIGHTS_WARNING
 from ..towers.preprocess import Region, RegionOutsideFrame, full_region
 from ..towers.prompts import PromptPair
 from ..view.debugview import DrawingHistory, OverlayVideo, check_overlay_path, draw_overlay
 from .embeddingfile import EMBEDDINGS, EmbeddingsWriter
 from .outfolder import claim_output
-from .runrecord import RUN_META, PromptSet, RunRecord, embeddings_record
+from .runrecord import RunRecord
 from .seriescsv import SERIES, SeriesWriter
 
 RUN_META_RESERVE = 64 * 1024  # bytes held for the final run.json (a run.json is a few KB)
@@ -76,7 +74,7 @@ def record_series(
     # a camera comes only as fast as its ticks; a file or bag goes as fast as it can (a pace left by an
     # earlier live run on this model is cleared)
     model.pace(source.rate_hz if source.paced else None, len(watch.regions))
-    meta = _run_meta(model, source, watch, window, store_embeddings)
+    begun = RunRecord.begin(model, source, watch.regions, watch.prompts, window, store_embeddings)
     result = RunResult(series_path=out_dir / SERIES, samples=0, status="running")
     unscorable = UndecodableFrames(source.name, problem="be scored")  # a box that does not fit a frame
     pace = _LivePace(source.rate_hz, window) if source.paced else None  # a camera: can this PC keep its pace?
@@ -90,7 +88,7 @@ def record_series(
     with claim_output(out_dir, overwrite), SeriesWriter(out_dir / SERIES) as writer:
         folder = _RunFolder(out_dir, writer)
         try:
-            folder.open(meta, source, watch, store_embeddings, overlay)
+            folder.open(begun, source, watch, store_embeddings, overlay)
             for sample in source.frames(until=deadline):
                 taken = time.monotonic()
                 try:  # the regions' crops, encoded and scored against every prompt; SMAs; recognisers
@@ -145,10 +143,8 @@ def record_series(
                 if result.status == "running":  # a signal cut the except clause short
                     result.status = "interrupted"
                 folder.close(result)
-                folder.write_run_json(
-                    _final_meta(meta, result, source, unscorable, model, folder)
-                    | ({"pace": pace.record()} if pace else {})
-                )
+                ended = _final_record(begun, result, source, unscorable, model, folder)
+                folder.write_run_json(ended.with_facts(pace=pace.record()) if pace else ended)
                 if progress:
                     sys.stderr.write("\n")
 
@@ -166,36 +162,6 @@ def _watcher(model, source: FrameSource, regions, prompts, window: int, recogniz
     for region in watch.regions:
         region.check_inside(source.width, source.height, where=f"the video {source.name}")
     return watch
-
-
-def _run_meta(model: Model, source: FrameSource, watch: Watcher, window: int, store_embeddings: bool) -> dict:
-    """run.json as it is while the run goes on (status "running")."""
-    meta = {
-        **source.describe(),  # video, live; a file's identity; a bag adds its topic and first stamp (robot time)
-        "rate_hz": source.rate_hz,
-        "window": window,
-        "model_dir": str(model.folder.absolute()),  # calibrate may run from another directory
-        "model": model.model_id,
-        "model_name": model.manifest["model"],
-        "precision": model.precision,  # what was asked for: the key a stored run is reused by
-        "encoder": model.encoder_record(),  # what ran: int8 only where it was accurate on this CPU
-        **model.thread_record(),  # what --threads auto chose and why (updated at the end: it may switch)
-        "thread_setting": model.thread_setting,
-        "semantic": model.semantic,
-        "regions": {r.name: r.box for r in watch.regions},
-        "prompts": PromptSet.resolve(watch.prompts, model.text).to_meta(),  # sentences and text embeddings' hash
-        **(
-            {"embeddings": embeddings_record([r.name for r in watch.regions], model.manifest["embed_dim"])}
-            if store_embeddings
-            else {}
-        ),
-        "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "status": "running",
-        "samples": 0,
-    }
-    if not model.semantic:
-        meta["warning"] = RANDOM_WEIGHTS_WARNING
-    return meta
 
 
 def _rows(t: float, watch: Watcher) -> list[tuple[float, str, str, float, float]]:
@@ -242,12 +208,16 @@ class _LivePace:
         }
 
 
-def _final_meta(
-    meta: dict, result: RunResult, source: FrameSource, unscorable: UndecodableFrames, model, folder: "_RunFolder"
-) -> dict:
+def _final_record(
+    record: RunRecord,
+    result: RunResult,
+    source: FrameSource,
+    unscorable: UndecodableFrames,
+    model,
+    folder: "_RunFolder",
+) -> RunRecord:
     """run.json once the run has ended: how, with how many samples, what the source skipped, and the
     embeddings file as written (its length and sha256, which its readers check)."""
-    record = RunRecord.from_meta(meta)
     if folder.stored is not None and record.embeddings is not None:
         record = dataclasses.replace(record, embeddings={**record.embeddings, **folder.stored.written()})
     return record.ended(
@@ -259,7 +229,7 @@ def _final_meta(
         **model.thread_record(),
         finished=datetime.now(timezone.utc).isoformat(timespec="seconds"),
         events=[e.__dict__ for e in result.events],
-    ).to_meta()
+    )
 
 
 class _RunFolder:
@@ -273,8 +243,8 @@ class _RunFolder:
         self.drawn: OverlayVideo | None = None
         self.history: DrawingHistory | None = None  # the overlay's curves: the last seconds of every series
 
-    def open(self, meta: dict, source: FrameSource, watch: Watcher, store_embeddings: bool, overlay) -> None:
-        write_json(self.out_dir / RUN_META, meta)
+    def open(self, begun: RunRecord, source: FrameSource, watch: Watcher, store_embeddings: bool, overlay) -> None:
+        begun.write(self.out_dir)
         # room for the final run.json kept aside: on a disk the run fills, freeing it lets run.json say so
         self.reserve.write_bytes(bytes(RUN_META_RESERVE))
         if store_embeddings:
@@ -303,9 +273,9 @@ class _RunFolder:
         if self.stored is not None:
             self.stored.close()
 
-    def write_run_json(self, meta: dict) -> None:
+    def write_run_json(self, record: RunRecord) -> None:
         self.reserve.unlink(missing_ok=True)
-        write_json(self.out_dir / RUN_META, meta)
+        record.write(self.out_dir)
 
 
 def detect_in_video(

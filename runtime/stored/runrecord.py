@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
@@ -37,9 +38,13 @@ from ..base.files import (
     write_json,
 )
 from ..frames.identity import source_changed
+from ..towers.manifest import RANDOM_WEIGHTS_WARNING
 from ..towers.prompts import PromptPair, unique_prompts
 
 if TYPE_CHECKING:
+    from ..frames.framesource import FrameSource
+    from ..towers.framepath import Model
+    from ..towers.preprocess import Region
     from ..towers.scoring import TextSide
 
 RUN_META = "run.json"
@@ -214,6 +219,39 @@ class RunRecord:
         write_json(Path(folder) / RUN_META, self.to_meta())
 
     # -- transitions -------------------------------------------------------------------------------
+    @classmethod
+    def begin(cls, model: "Model", source: "FrameSource", regions: Sequence["Region"],
+              prompts: Sequence[str | PromptPair], window: int, store_embeddings: bool) -> "RunRecord":  # fmt: skip
+        """The record of a run that starts (status "running"): what it is made from, as record_series writes it
+        before the first frame. The source says what it is (a file's identity; a bag its topic and first stamp,
+        the robot's time); the model which encoder runs and why, and the threads "auto" chose (updated at the
+        end, where it switched)."""
+        described = dict(source.describe())
+        names = [r.name for r in regions]
+        return cls(
+            status=RUNNING,
+            source_file=described.pop("source_file", None),
+            topic=described.pop("topic", None),
+            model=model.model_id,
+            precision=model.precision,  # what was asked for: the key a stored run is reused by
+            encoder=model.encoder_record(),  # what ran: int8 only where it was accurate on this CPU
+            regions={r.name: list(r.box) for r in regions},
+            rate_hz=source.rate_hz,
+            window=window,
+            prompts=PromptSet.resolve(prompts, model.text),  # sentences and text embeddings' hash
+            embeddings=embeddings_record(names, model.manifest["embed_dim"]) if store_embeddings else None,
+            facts={
+                **described,
+                "model_dir": str(model.folder.absolute()),  # calibrate may run from another directory
+                "model_name": model.manifest["model"],
+                **model.thread_record(),
+                "thread_setting": model.thread_setting,
+                "semantic": model.semantic,
+                "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                **({} if model.semantic else {"warning": RANDOM_WEIGHTS_WARNING}),
+            },
+        )
+
     def with_facts(self, **facts) -> "RunRecord":
         return dataclasses.replace(self, facts={**self.facts, **facts})
 
