@@ -18,6 +18,7 @@ from cookstate.runtime.base.errors import CookstateError
 from cookstate.runtime.base.files import write_json
 from cookstate.runtime.frames.identity import source_identity
 from cookstate.runtime.stored.corpus import same_recording
+from cookstate.runtime.stored.embeddingfile import EMBEDDINGS
 from cookstate.runtime.stored.runrecord import (
     Prompt,
     PromptSet,
@@ -120,3 +121,31 @@ def test_a_damaged_run_json_is_encoded_again_and_the_corpus_completes(tiny_folde
     listed = json.loads((corpus / "corpus.json").read_text())["recordings"]
     assert [(r["name"], r["status"], r["verdict"]) for r in listed] == [("a", "complete", "encoded"),
                                                                         ("b", "complete", "encoded")]  # fmt: skip
+
+
+# -- a "rescore" rests on embeddings that were checked -----------------------------------------------------
+def test_embeddings_removed_cut_or_changed_are_encoded_again_and_the_corpus_completes(tiny_folder, videos, tmp_path):
+    corpus = tmp_path / "c"
+    recordings = [videos[name] for name in ("a", "b", "c")]
+    ok(cli_in_process("encode", *recordings, "--model", tiny_folder, *FLAGS, "--out", corpus))
+    (corpus / "a" / EMBEDDINGS).unlink()
+    data = (corpus / "b" / EMBEDDINGS).read_bytes()
+    (corpus / "b" / EMBEDDINGS).write_bytes(data[: len(data) - 4])  # cut inside its last sample
+    changed = bytearray((corpus / "c" / EMBEDDINGS).read_bytes())
+    changed[100] ^= 0x01  # one bit of one value: its norm stays ~1, only the sha256 tells
+    (corpus / "c" / EMBEDDINGS).write_bytes(bytes(changed))
+    (corpus / "corpus.json").unlink()
+    again = cli_in_process("encode", *recordings, "--model", tiny_folder, *FLAGS, "--prompt", "melting:b",
+                           "--out", corpus)  # fmt: skip
+    assert again.returncode == 0 and "Traceback" not in again.stderr, again.stderr
+    for name, why in (("a", "cannot be read"), ("b", "holds 19 whole samples"), ("c", "sha256")):
+        said = next(line for line in again.stderr.splitlines() if line.startswith(f"{name} ("))
+        assert "encoding: its stored files cannot be used" in said and str(corpus / name / EMBEDDINGS) in said, said
+        assert why in said, said
+        assert meta_of(corpus / name)["status"] == "complete" and "melting:b" in meta_of(corpus / name)["prompts"]
+    listed = json.loads((corpus / "corpus.json").read_text())["recordings"]
+    assert [(r["status"], r["verdict"]) for r in listed] == [("complete", "encoded")] * 3
+    # the embeddings encoded again are whole: a further prompt is a rescore of each
+    rescored = ok(cli_in_process("encode", *recordings, "--model", tiny_folder, *FLAGS, "--prompt", "melting:c",
+                                 "--out", corpus))  # fmt: skip
+    assert rescored.stderr.count("rescored: same recording") == 3, rescored.stderr

@@ -40,6 +40,7 @@ from typing import Any, Callable, Sequence
 from ..base.errors import CookstateError
 from ..frames.sources import BAG_SUFFIXES, VIDEO_SUFFIXES, is_recording
 from ..towers.ortsession import AUTO, usable_cores
+from .embeddingfile import judge_folder
 from .encodejob import (
     EncodeSettings,
     Pool,
@@ -51,7 +52,7 @@ from .encodejob import (
     mark_unfinished,
     share_cores,
 )
-from .runrecord import COMPLETE, ERROR, INTERRUPTED, RunRecord, Wanted, judge_folder, same_recording
+from .runrecord import COMPLETE, ERROR, INTERRUPTED, RunRecord, Wanted, same_recording
 
 CORPUS_RECORD = "corpus.json"  # CORPUS/corpus.json: every recording of the last encode, how it ended
 DEFAULT_RETRIES = 2  # a recording whose worker dies is encoded at most 1 + DEFAULT_RETRIES times
@@ -431,7 +432,6 @@ def encode_corpus(
     what the progress line hears: started (expected samples, the worker's pid), samples, retry, finished.
     A KeyboardInterrupt stops every worker first, and is raised as CorpusInterrupted with the summary."""
     from ..towers.scoring import TextSide
-    from .embeddingfile import Embeddings
     from .rescore import rescore
 
     started = time.perf_counter()
@@ -452,7 +452,7 @@ def encode_corpus(
                          settings.rate_hz, settings.prompts, settings.window, encoder)  # fmt: skip
 
     for recording, folder in pairs:
-        verdict, why = judge_folder(folder, wanted(recording))
+        verdict, why, embeddings = judge_folder(folder, wanted(recording))
         said = {"reuse": "reused", "rescore": "rescored", "encode": "encoding"}[verdict]
         log(f"{folder.name} ({recording.path}): {said}: {why}")
         entry: dict[str, Any] = {"name": recording.name, "path": str(recording.path), "folder": str(folder)}
@@ -461,8 +461,8 @@ def encode_corpus(
         if verdict == "encode":
             to_encode.append((recording, folder))
             continue
-        if verdict == "rescore":
-            rescore(Embeddings.load(folder), text, list(settings.prompts), folder, window=settings.window)
+        if embeddings is not None:  # "rescore": checked and loaded by judge_folder
+            rescore(embeddings, text, list(settings.prompts), folder, window=settings.window)
         stored = RunRecord.read(folder)
         entry.update(status=COMPLETE, samples=stored.samples if stored else 0, seconds=0.0, attempts=0, error=None)
         if stored is not None and stored.encoder is not None:  # what encoded it when it was stored

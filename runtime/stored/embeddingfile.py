@@ -29,7 +29,7 @@ import numpy as np
 
 from ..base.errors import CookstateError
 from ..base.files import AppendOnly
-from .runrecord import EMBEDDINGS, RUN_META, RunRecord
+from .runrecord import EMBEDDINGS, RUN_META, RunRecord, Wanted, judge
 from .seriescsv import SERIES, read_series
 
 
@@ -171,3 +171,23 @@ class Embeddings:
                 f"{self.meta.get('model_dir', '?')}), but {where} is model {model_id[:12]}…; its embeddings "
                 "cannot be scored with that model's sentences: give the model that encoded it (--model)"
             )
+
+
+def judge_folder(folder: str | Path, wanted: Wanted) -> tuple[str, str, Embeddings | None]:
+    """runrecord.judge of the run stored in `folder`, with what its verdict rests on checked first: a "rescore"
+    its embeddings (the length and sha256 run.json recorded, every row a unit vector, the series beside them
+    readable: they are returned, loaded), a "reuse" its series. A damaged run.json, or a file that fails its
+    check (removed, cut, edited), is "encode", saying why."""
+    try:
+        record = RunRecord.read(folder)
+    except CookstateError as exc:
+        return "encode", f"its run.json is damaged ({exc})", None
+    verdict, why = judge(record, wanted)
+    try:
+        if verdict == "rescore":
+            return verdict, why, Embeddings.load(folder)
+        if verdict == "reuse":
+            read_series(Path(folder) / SERIES)
+    except CookstateError as exc:
+        return "encode", f"its stored files cannot be used ({exc})", None
+    return verdict, why, None

@@ -12,7 +12,8 @@ embeddings.f32 (storedrun.py). Its RunRecord says, frozen:
     record = RunRecord.read(folder)                 # None: nothing stored there
     verdict, why = judge(record, wanted)            # "reuse" | "rescore" | "encode", and why
 
-`encode` and `evaluate` (corpus.encode_corpus) decide with `judge` whether a stored run is reused, rescored
+`encode` and `evaluate` (corpus.encode_corpus) decide with `judge` (through embeddingfile.judge_folder, which
+checks the files a verdict rests on) whether a stored run is reused, rescored
 or encoded again; `record_series`, `rescore`, `corpus` (mark_unfinished) and `raycluster` write run.json
 through `to_meta`, `rescore` through the `rescored` transition (which keeps the source's status).
 """
@@ -415,15 +416,6 @@ def judge(record: RunRecord | None, wanted: Wanted) -> tuple[str, str]:
     return "encode", f"the prompts changed ({why or 'the window'}) and the run stored no embeddings"
 
 
-def judge_folder(folder: str | Path, wanted: Wanted) -> tuple[str, str]:
-    """judge() of the run stored in `folder`; a damaged run.json is encoded again, saying why."""
-    try:
-        record = RunRecord.read(folder)
-    except CookstateError as exc:
-        return "encode", f"its run.json is damaged ({exc})"
-    return judge(record, wanted)
-
-
 def same_recording(record: RunRecord | None, source: str | Path) -> bool:
     """Whether a stored run is of this recording: the same resolved path, or the same content (a corpus
     moved with its recordings). Two files that share a name in two folders are two recordings."""
@@ -436,5 +428,5 @@ def same_recording(record: RunRecord | None, source: str | Path) -> bool:
 
 __all__ = [
     "EMBEDDINGS", "LAYOUT", "RUN_META", "Prompt", "PromptSet", "RunRecord", "Wanted", "embeddings_record", "judge",
-    "judge_folder", "parse_run_json", "same_recording",
+    "parse_run_json", "same_recording",
 ]  # fmt: skip
