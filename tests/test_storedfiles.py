@@ -149,3 +149,44 @@ def test_embeddings_removed_cut_or_changed_are_encoded_again_and_the_corpus_comp
     rescored = ok(cli_in_process("encode", *recordings, "--model", tiny_folder, *FLAGS, "--prompt", "melting:c",
                                  "--out", corpus))  # fmt: skip
     assert rescored.stderr.count("rescored: same recording") == 3, rescored.stderr
+
+
+# -- every writer of a stored run holds its lock -----------------------------------------------------------
+HOLDER = """
+import sys
+from cookstate.runtime.base.folderlock import hold_folder
+with hold_folder(sys.argv[1]):
+    print("held", flush=True)
+    sys.stdin.read()  # until the test closes it
+"""
+
+
+def test_ray_copy_and_unfinished_mark_are_refused_while_another_process_writes_the_folder(tiny_folder, videos,
+                                                                                           tmp_path):  # fmt: skip
+    import sys
+
+    from cookstate.runtime.stored.encodejob import mark_unfinished
+    from cookstate.runtime.stored.raycluster import write_stored_run
+
+    folder = tmp_path / "c" / "a"
+    ok(cli_in_process("run", tiny_folder, videos["a"], *FLAGS, "--out", folder))
+    write_json(folder / "run.json", {**meta_of(folder), "status": "running"})  # as a writer leaves it mid-run
+    files = lambda: {p.name: p.read_bytes() for p in folder.iterdir() if p.name != ".cookstate.lock"}  # noqa: E731
+    before = files()
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(folder)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert holder.stdout.readline() == "held\n"
+        shipped = {name: before[name] for name in ("series.csv", "run.json", EMBEDDINGS)}
+        with pytest.raises(CookstateError, match=rf"{folder} is being written by another cookstate process \(pid"):
+            write_stored_run(folder, shipped, str(tiny_folder))
+        assert mark_unfinished(folder, "error", "its worker was lost") is None
+        assert files() == before  # nothing deleted, nothing rewritten
+        assert not [p for p in folder.parent.iterdir() if p.name != "a"]  # no scratch or old folder left
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=30)
+    # the writer gone, both write
+    assert mark_unfinished(folder, "error", "its worker was lost").status == "error"
+    write_stored_run(folder, shipped, str(tiny_folder))
+    assert meta_of(folder)["status"] == "running" and meta_of(folder)["model_dir"] == str(tiny_folder.absolute())

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Callable, Protocol, Sequence
 
 from ..base.errors import CookstateError
+from ..base.folderlock import hold_folder
 from ..frames.framesource import FrameSource
 from ..frames.ticks import DEFAULT_RATE_HZ
 from ..method.timeseries import DEFAULT_WINDOW
@@ -171,15 +172,17 @@ def lost_result(recording: Recording, folder: Path, why: str, attempts: int) -> 
 def mark_unfinished(folder: Path, status: str, error: str | None = None) -> RunRecord | None:
     """A run.json a lost worker left at "running" says how the run ended instead (the cache never reuses
     anything but "complete"; this says why to a reader); a run that ended keeps its ending. The record as
-    it now is (None: no readable run there)."""
+    it now is (None: no readable run there, or another process writes the folder now: its run.json is that
+    writer's to end). Read and written under the folder's lock, as every writer of a stored run."""
     try:
-        record = RunRecord.read(folder)
+        with hold_folder(folder, "the stored run", mkdir=False):
+            record = RunRecord.read(folder)
+            if record is not None and record.status == RUNNING:
+                record = record.ended(status, error)
+                record.write(folder)
+            return record
     except CookstateError:
         return None
-    if record is not None and record.status == RUNNING:
-        record = record.ended(status, error)
-        record.write(folder)
-    return record
 
 
 def expected_samples(to_encode: Sequence[tuple[Recording, Path]], settings: EncodeSettings) -> dict[str, int]:

@@ -35,6 +35,7 @@ from typing import Callable
 
 from ..base.errors import CookstateError
 from ..base.files import atomic_write_bytes, sha256_file
+from ..base.folderlock import hold_folder
 from ..towers.imageencoder import check_files
 from ..towers.prompts import PromptPair
 from .embeddingfile import EMBEDDINGS
@@ -198,7 +199,9 @@ class _ProgressBoard:
 
 
 def write_stored_run(folder: Path, files: dict[str, bytes], model_dir: str) -> None:
-    """A stored run returned by an actor, in place of what `folder` held, whole or not at all."""
+    """A stored run returned by an actor, in place of what `folder` held, whole or not at all; under the
+    folder's lock (folderlock.hold_folder), so that a folder another process writes (a local encode of the same
+    corpus) is refused, naming it, never renamed aside and deleted under that writer."""
     from .runrecord import RunRecord
 
     folder = Path(folder)
@@ -213,11 +216,11 @@ def write_stored_run(folder: Path, files: dict[str, bytes], model_dir: str) -> N
                     record.with_facts(model_dir=str(Path(model_dir).absolute())).write(scratch)
                 continue
             atomic_write_bytes(scratch / name, data)
-        old = folder.with_name(f".{folder.name}.old-{os.getpid()}")
-        if folder.exists():
+        with hold_folder(folder, "the stored run"):  # the lock file moves aside with the old folder
+            old = folder.with_name(f".{folder.name}.old-{os.getpid()}")
             os.rename(folder, old)
-        os.rename(scratch, folder)
-        shutil.rmtree(old, ignore_errors=True)
+            os.rename(scratch, folder)
+            shutil.rmtree(old, ignore_errors=True)
     except BaseException:
         shutil.rmtree(scratch, ignore_errors=True)
         raise
@@ -336,7 +339,10 @@ class RayPool:
                             idle.append(self._start())
                         continue
                     if files:
-                        write_stored_run(folder, files, self.settings.model_dir)
+                        try:
+                            write_stored_run(folder, files, self.settings.model_dir)
+                        except CookstateError as exc:  # another process writes the folder: this result is not stored
+                            result.update(status="error", error=f"{recording.path}: not stored: {exc}")
                     # what Ray adds to the encode: the call, the files' way back, writing them here
                     result["overhead_s"] = round(time.monotonic() - submitted - result["seconds"], 3)
                     result["attempts"] = attempts[recording.name]
