@@ -460,3 +460,21 @@ def test_a_bag_whose_frame_size_changes_is_scored_on_each_whole_frame(tiny_folde
     meta = json.loads((tmp_path / "box" / "run.json").read_text())
     assert meta["status"] == "complete" and meta["samples"] == 3 and meta["outside_regions"] == 1
     assert boxed.stderr.count("cannot be scored; skipped") == 1 and "32x24" in boxed.stderr
+
+
+def test_a_ros2_bag_folder_without_metadata_yaml_is_named_as_such(tiny_folder, frames, tmp_path):
+    bag = write_bag(tmp_path / "lost_db3", frames, "db3")
+    (bag / "metadata.yaml").unlink()
+    recognizer = tmp_path / "r.json"
+    recognizer.write_text(json.dumps({"model": "m", "region": "pot", "prompt": "vaporization:b", "window": 10,
+                                      "threshold": 0.5, "discrete": False, "ignore_first": 0.0,
+                                      "box": [0, 0, 100, 80], "rate_hz": 10.0, "semantic": False}))  # fmt: skip
+    said = []
+    for command in (["detect", recognizer, bag], ["encode", bag, "--model", tiny_folder, *REGIONS, *PROMPTS,
+                                                 "--out", tmp_path / "c"]):  # fmt: skip
+        result = cli_in_process(*command)
+        assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+        said.append(result.stderr)
+    for stderr in said:
+        assert f"{bag} holds ROS 2 bag files" in stderr and "no metadata.yaml" in stderr, stderr
+        assert "series.csv does not exist" not in stderr and "holds no recordings" not in stderr

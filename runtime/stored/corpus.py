@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from ..base.errors import CookstateError
+from ..frames.bags import bag_folder_problem
 from ..frames.sources import BAG_SUFFIXES, VIDEO_SUFFIXES, is_recording
 from ..towers.ortsession import AUTO, usable_cores
 from .embeddingfile import judge_folder
@@ -74,6 +75,9 @@ def recordings_in(arguments: Sequence[str | Path], topic: str | None = None) -> 
             if not path.exists():
                 raise CookstateError(f"{path} does not exist")
             if path.is_dir() and not is_recording(path):
+                problem = bag_folder_problem(path)
+                if problem is not None:
+                    raise CookstateError(problem)
                 inside = sorted(p for p in path.iterdir() if is_recording(p))
                 if not inside:
                     raise CookstateError(

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..base.errors import CookstateError
 from ..base.files import AppendOnly, check_text
+from ..frames.bags import bag_folder_problem
 from ..method.timeseries import Series, SeriesTable
 from .runrecord import RunRecord
 
@@ -93,6 +94,9 @@ class SeriesWriter:
 def read_series(path: str | Path) -> SeriesTable:
     path = Path(path)
     if path.is_dir():
+        problem = bag_folder_problem(path)  # a bag folder that lost its metadata.yaml is no stored run either
+        if problem is not None:
+            raise CookstateError(problem)
         path = path / SERIES
     try:
         with open(path, encoding="utf-8", newline="") as handle:  # as written: no \r turned into \n
