@@ -103,7 +103,8 @@ def test_judge_keys_on_sentences_embeddings_and_the_encoder_that_ran(tmp_path):
     video.write_bytes(b"not really a video, but content all the same")
     prompts = PromptSet((Prompt("boil:a", "Boiling water", "Still water", "h1"),))
     stored = RunRecord(status="complete", samples=5, source_file=source_identity(video), model="m",
-                       precision="int8", encoder={"precision": "int8"}, regions={"entire": [0, 0, 4, 4]},
+                       precision="int8", encoder={"precision": "int8", "reason": "int8 held", "cpu": "x86_64"},
+                       regions={"entire": [0, 0, 4, 4]},
                        rate_hz=10.0, window=10, prompts=prompts, embeddings=embeddings_record(["entire"], 4))  # fmt: skip
     wanted = Wanted("m", "int8", video, None, {"entire": [0, 0, 4, 4]}, 10.0, 10, prompts)
     assert judge(stored, wanted)[0] == "reuse"

@@ -355,9 +355,8 @@ def _check_encoder(value, what: str) -> dict:
     check_dict(value, what)
     if value.get("precision") not in ("fp32", "int8"):
         raise CookstateError(f"{what}.precision must be 'fp32' or 'int8', got {value.get('precision')!r}")
-    for key in ("reason", "cpu"):
-        if value.get(key) is not None:
-            check_str(value[key], f"{what}.{key}")
+    for key in ("reason", "cpu"):  # said by encode's summary table
+        check_str(value.get(key), f"{what}.{key}")
     return value
 
 
