@@ -28,17 +28,10 @@ from pathlib import Path
 import numpy as np
 
 from ..base.errors import CookstateError
-from ..base.files import AppendOnly, check_dict, check_int, check_list, check_str, check_text
+from ..base.files import AppendOnly
 from ..frames.ticks import DEFAULT_RATE_HZ
-from .seriescsv import RUN_META, SERIES, read_run_meta, read_series
-
-EMBEDDINGS = "embeddings.f32"
-LAYOUT = "float32 little-endian, [samples, regions, dim], sample-major"
-
-
-def embeddings_record(region_names: list[str], dim: int) -> dict:
-    """What run.json says about the embeddings file."""
-    return {"file": EMBEDDINGS, "layout": LAYOUT, "regions": list(region_names), "dim": int(dim)}
+from .runrecord import EMBEDDINGS, RUN_META, RunRecord, Wanted, judge
+from .seriescsv import SERIES, read_series
 
 
 class EmbeddingsWriter:
@@ -65,33 +58,6 @@ class EmbeddingsWriter:
 
     def close(self) -> None:
         self._file.close()
-
-
-def check_stored_meta(path: Path, meta: dict) -> dict:
-    """run.json's "embeddings" and "source_file", checked where readers look (read_run_meta checks the rest)."""
-    where = lambda key: f"{path}: {key!r}"  # noqa: E731
-    record = check_dict(meta.get("embeddings"), where("embeddings"))
-    if check_str(record.get("file"), where("embeddings.file")) != EMBEDDINGS:
-        raise CookstateError(f"{path}: 'embeddings.file' must be {EMBEDDINGS!r}")
-    if record.get("layout") != LAYOUT:
-        raise CookstateError(
-            f"{path}: 'embeddings.layout' is {record.get('layout')!r}; this cookstate reads {LAYOUT!r}"
-        )
-    check_int(record.get("dim"), where("embeddings.dim"), minimum=1)
-    if "sha256" in record or "bytes" in record:  # absent: a run still running, killed, or by an older cookstate
-        check_int(record.get("bytes"), where("embeddings.bytes"), minimum=0)
-        check_str(record.get("sha256"), where("embeddings.sha256"))
-    names = [
-        check_text(n, f"{path}: embeddings region name")
-        for n in check_list(record.get("regions"), where("embeddings.regions"))
-    ]
-    if not names or list(meta.get("regions", {})) != names:
-        raise CookstateError(
-            f"{path}: 'embeddings.regions' {names} are not the run's regions {list(meta.get('regions', {}))}"
-        )
-    for key in ("model", "precision"):
-        check_str(meta.get(key), where(key))
-    return record
 
 
 UNIT_NORM_TOLERANCE = 1e-3  # float32 L2-normalised rows are within ~1e-6 of 1; an edited value is far off
@@ -162,16 +128,18 @@ class Embeddings:
         folder = Path(run_dir)
         if folder.name == SERIES:
             folder = folder.parent
-        meta_path = folder / RUN_META
-        if not meta_path.is_file():
+        stored = RunRecord.read(folder)
+        if stored is None:
             raise CookstateError(f"{folder} is not a stored run: it has no {RUN_META} (make one with `cookstate run`)")
-        meta = read_run_meta(folder / SERIES)
-        if "embeddings" not in meta:
+        if stored.embeddings is None:
             raise CookstateError(
                 f"{folder} holds no image embeddings (it was run with --no-embeddings, rescored from another "
                 "run, or by an older cookstate); run it again to store them"
             )
-        record = check_stored_meta(meta_path, meta)
+        for key in ("model", "precision"):  # what its embeddings are scored by, and keyed by
+            if getattr(stored, key) is None:
+                raise CookstateError(f"{folder / RUN_META}: {key!r} is missing: it cannot say what encoded the run")
+        record, meta = stored.embeddings, stored.to_meta()
         table = read_series(folder / SERIES)
         t = next(iter(table.series.values())).t  # read_series checked that every series has these times
         regions, dim = len(record["regions"]), record["dim"]
@@ -211,3 +179,23 @@ class Embeddings:
                 f"{self.meta.get('model_dir', '?')}), but {where} is model {model_id[:12]}…; its embeddings "
                 "cannot be scored with that model's sentences: give the model that encoded it (--model)"
             )
+
+
+def judge_folder(folder: str | Path, wanted: Wanted) -> tuple[str, str, Embeddings | None]:
+    """runrecord.judge of the run stored in `folder`, with what its verdict rests on checked first: a "rescore"
+    its embeddings (the length and sha256 run.json recorded, every row a unit vector, the series beside them
+    readable: they are returned, loaded), a "reuse" its series. A damaged run.json, or a file that fails its
+    check (removed, cut, edited), is "encode", saying why."""
+    try:
+        record = RunRecord.read(folder)
+    except CookstateError as exc:
+        return "encode", f"its run.json is damaged ({exc})", None
+    verdict, why = judge(record, wanted)
+    try:
+        if verdict == "rescore":
+            return verdict, why, Embeddings.load(folder)
+        if verdict == "reuse":
+            read_series(Path(folder) / SERIES)
+    except CookstateError as exc:
+        return "encode", f"its stored files cannot be used ({exc})", None
+    return verdict, why, None

@@ -12,7 +12,8 @@ embeddings.f32 (storedrun.py). Its RunRecord says, frozen:
     record = RunRecord.read(folder)                 # None: nothing stored there
     verdict, why = judge(record, wanted)            # "reuse" | "rescore" | "encode", and why
 
-`encode` and `evaluate` (corpus.encode_corpus) decide with `judge` whether a stored run is reused, rescored
+`encode` and `evaluate` (corpus.encode_corpus) decide with `judge` (through embeddingfile.judge_folder, which
+checks the files a verdict rests on) whether a stored run is reused, rescored
 or encoded again; `record_series`, `rescore`, `corpus` (mark_unfinished) and `raycluster` write run.json
 through `to_meta`, `rescore` through the `rescored` transition (which keeps the source's status).
 """
@@ -21,17 +22,35 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
 from ..base.errors import CookstateError
+from ..base.files import (
+    check_bool,
+    check_dict,
+    check_int,
+    check_list,
+    check_number,
+    check_str,
+    check_text,
+    read_json,
+    write_json,
+)
 from ..frames.identity import source_changed
+from ..towers.manifest import RANDOM_WEIGHTS_WARNING
 from ..towers.prompts import PromptPair, unique_prompts
-from .seriescsv import SERIES, read_run_meta, write_run_meta
 
 if TYPE_CHECKING:
+    from ..frames.framesource import FrameSource
+    from ..towers.framepath import Model
+    from ..towers.preprocess import Region
     from ..towers.scoring import TextSide
 
+RUN_META = "run.json"
+EMBEDDINGS = "embeddings.f32"
+LAYOUT = "float32 little-endian, [samples, regions, dim], sample-major"
 RUNNING, COMPLETE, INTERRUPTED, ERROR = "running", "complete", "interrupted", "error"
 # the fields RunRecord owns; every other run.json key (thread choice, timings, events, warnings) is kept as it is
 _OWNED = (
@@ -85,15 +104,6 @@ class PromptSet:
             digest = None if pair.is_adhoc else text.text_sha256(prompt)
             resolved.append(Prompt(pair.name, pair.positive, pair.negative, digest))
         return cls(tuple(resolved))
-
-    @classmethod
-    def from_meta(cls, prompts: dict) -> "PromptSet":
-        return cls(
-            tuple(
-                Prompt(name, entry["positive"], entry["negative"], entry.get("text_sha256"))
-                for name, entry in prompts.items()
-            )
-        )
 
     def to_meta(self) -> dict:
         return {
@@ -153,7 +163,7 @@ class Wanted:
 
 @dataclass(frozen=True)
 class RunRecord:
-    """run.json of a stored run, checked once (seriesfile.read_run_meta) and frozen."""
+    """run.json of a stored run, checked once (parse_run_json) and frozen."""
 
     status: str
     samples: int = 0
@@ -171,23 +181,9 @@ class RunRecord:
     facts: dict = field(default_factory=dict)  # every other key of run.json, kept as it is
 
     @classmethod
-    def from_meta(cls, meta: dict) -> "RunRecord":
-        return cls(
-            status=meta.get("status") or RUNNING,
-            samples=meta.get("samples") or 0,
-            error=meta.get("error"),
-            source_file=meta.get("source_file"),
-            topic=meta.get("topic"),
-            model=meta.get("model"),
-            precision=meta.get("precision"),
-            encoder=meta.get("encoder"),
-            regions={name: list(box) for name, box in meta.get("regions", {}).items()},
-            rate_hz=meta.get("rate_hz"),
-            window=meta.get("window"),
-            prompts=PromptSet.from_meta(meta.get("prompts", {})),
-            embeddings=meta.get("embeddings"),
-            facts={k: v for k, v in meta.items() if k not in _OWNED},
-        )
+    def from_meta(cls, meta: dict, path: str | Path = RUN_META) -> "RunRecord":
+        """The record of run.json's content, every key a reader looks at checked (parse_run_json)."""
+        return parse_run_json(meta, path)
 
     def to_meta(self) -> dict:
         owned: dict[str, Any] = {
@@ -210,14 +206,53 @@ class RunRecord:
 
     @classmethod
     def read(cls, folder: str | Path) -> "RunRecord | None":
-        """The record of the run stored in `folder`; None where there is none; a damaged one raises."""
-        meta = read_run_meta(Path(folder) / SERIES)
-        return cls.from_meta(meta) if meta else None
+        """The record of the run stored in `folder`; None where there is none (a series may be made by hand);
+        a damaged one raises a CookstateError naming the file and the key."""
+        path = Path(folder) / RUN_META
+        if not path.exists():
+            return None
+        meta = read_json(path, "run record")
+        if not isinstance(meta, dict):
+            raise CookstateError(f"run record {path} is not a JSON object")
+        return parse_run_json(meta, path)
 
     def write(self, folder: str | Path) -> None:
-        write_run_meta(folder, self.to_meta())
+        write_json(Path(folder) / RUN_META, self.to_meta())
 
     # -- transitions -------------------------------------------------------------------------------
+    @classmethod
+    def begin(cls, model: "Model", source: "FrameSource", regions: Sequence["Region"],
+              prompts: Sequence[str | PromptPair], window: int, store_embeddings: bool) -> "RunRecord":  # fmt: skip
+        """The record of a run that starts (status "running"): what it is made from, as record_series writes it
+        before the first frame. The source says what it is (a file's identity; a bag its topic and first stamp,
+        the robot's time); the model which encoder runs and why, and the threads "auto" chose (updated at the
+        end, where it switched)."""
+        described = dict(source.describe())
+        names = [r.name for r in regions]
+        return cls(
+            status=RUNNING,
+            source_file=described.pop("source_file", None),
+            topic=described.pop("topic", None),
+            model=model.model_id,
+            precision=model.precision,  # what was asked for: the key a stored run is reused by
+            encoder=model.encoder_record(),  # what ran: int8 only where it was accurate on this CPU
+            regions={r.name: list(r.box) for r in regions},
+            rate_hz=source.rate_hz,
+            window=window,
+            prompts=PromptSet.resolve(prompts, model.text),  # sentences and text embeddings' hash
+            embeddings=embeddings_record(names, model.manifest["embed_dim"]) if store_embeddings else None,
+            facts={
+                **described,
+                "model_dir": str(model.folder.absolute()),  # calibrate may run from another directory
+                "model_name": model.manifest["model"],
+                **model.thread_record(),
+                "thread_setting": model.thread_setting,
+                "semantic": model.semantic,
+                "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                **({} if model.semantic else {"warning": RANDOM_WEIGHTS_WARNING}),
+            },
+        )
+
     def with_facts(self, **facts) -> "RunRecord":
         return dataclasses.replace(self, facts={**self.facts, **facts})
 
@@ -240,6 +275,109 @@ class RunRecord:
         return dataclasses.replace(
             self, prompts=prompts, window=window, samples=samples, status=status, error=error
         ).with_facts(**facts, events=[])
+
+
+# -- run.json, parsed: the one place its keys are checked -------------------------------------------------
+_FACT_CHECKS = {  # the keys besides RunRecord's own that readers look at (the lab, experiment, corpus, plot)
+    "video": check_str,
+    "model_dir": check_str,
+    "model_name": check_str,
+    "started": check_str,
+    "finished": check_str,
+    "rescored": check_str,
+    "rescored_from": check_str,
+    "live": check_bool,
+    "semantic": check_bool,
+}
+
+
+def embeddings_record(region_names: list[str], dim: int) -> dict:
+    """What run.json says about the embeddings file (embeddingfile.py)."""
+    return {"file": EMBEDDINGS, "layout": LAYOUT, "regions": list(region_names), "dim": int(dim)}
+
+
+def parse_run_json(meta: dict, path: str | Path) -> RunRecord:
+    """run.json's content as a RunRecord: every key RunRecord owns and every fact a reader uses checked for its
+    type, so that a damaged key is a CookstateError naming `path` and the key (which the cache answers with
+    "encode again"), never a traceback further on. Keys nobody reads are kept as they are."""
+    where = lambda key: f"{path}: {key!r}"  # noqa: E731
+
+    def optional(key: str, check):
+        return None if meta.get(key) is None else check(meta[key], where(key))
+
+    for key, check in _FACT_CHECKS.items():
+        optional(key, check)
+    regions = {}
+    for name, box in check_dict(meta.get("regions", {}), where("regions")).items():
+        check_text(name, f"{where('regions')}: a region name")
+        regions[name] = [check_int(v, where(f"regions.{name}")) for v in check_list(box, where(f"regions.{name}"), 4)]
+    prompts = []
+    for name, pair in check_dict(meta.get("prompts", {}), where("prompts")).items():
+        check_text(name, f"{where('prompts')}: a prompt name")
+        check_dict(pair, where(f"prompts.{name}"))
+        positive, negative = (check_text(pair.get(r), where(f"prompts.{name}.{r}")) for r in ("positive", "negative"))
+        digest = (
+            None
+            if pair.get("text_sha256") is None
+            else check_str(pair["text_sha256"], where(f"prompts.{name}.text_sha256"))
+        )
+        prompts.append(Prompt(name, positive, negative, digest))
+    return RunRecord(
+        status=optional("status", check_str) or RUNNING,
+        samples=optional("samples", lambda v, what: check_int(v, what, minimum=0)) or 0,
+        error=optional("error", check_str),
+        source_file=optional("source_file", _check_source_file),
+        topic=optional("topic", check_str),
+        model=optional("model", check_str),
+        precision=optional("precision", check_str),
+        encoder=optional("encoder", _check_encoder),
+        regions=regions,
+        rate_hz=optional("rate_hz", lambda v, what: check_number(v, what, positive=True)),
+        window=optional("window", lambda v, what: check_int(v, what, minimum=1)),
+        prompts=PromptSet(tuple(prompts)),
+        embeddings=optional("embeddings", lambda v, what: _check_embeddings(v, what, list(regions))),
+        facts={k: v for k, v in meta.items() if k not in _OWNED},
+    )
+
+
+def _check_source_file(value, what: str) -> dict:
+    """frames.identity.source_identity as a run recorded it."""
+    check_dict(value, what)
+    check_str(value.get("path"), f"{what}.path")
+    check_str(value.get("sha256"), f"{what}.sha256")
+    for key in ("size", "mtime_ns"):
+        check_int(value.get(key), f"{what}.{key}", minimum=0)
+    return value
+
+
+def _check_encoder(value, what: str) -> dict:
+    """The encoder that ran (int8check.EncoderChoice.record): its precision decides, the rest is said."""
+    check_dict(value, what)
+    if value.get("precision") not in ("fp32", "int8"):
+        raise CookstateError(f"{what}.precision must be 'fp32' or 'int8', got {value.get('precision')!r}")
+    for key in ("reason", "cpu"):  # said by encode's summary table
+        check_str(value.get(key), f"{what}.{key}")
+    return value
+
+
+def _check_embeddings(value, what: str, region_names: list[str]) -> dict:
+    """embeddings_record, with "bytes" and "sha256" once the file is written (absent: a run still running,
+    killed outright, or by an older cookstate)."""
+    check_dict(value, what)
+    if check_str(value.get("file"), f"{what}.file") != EMBEDDINGS:
+        raise CookstateError(f"{what}.file must be {EMBEDDINGS!r}, got {value.get('file')!r}")
+    if value.get("layout") != LAYOUT:
+        raise CookstateError(f"{what}.layout is {value.get('layout')!r}; this cookstate reads {LAYOUT!r}")
+    check_int(value.get("dim"), f"{what}.dim", minimum=1)
+    if "sha256" in value or "bytes" in value:
+        check_int(value.get("bytes"), f"{what}.bytes", minimum=0)
+        check_str(value.get("sha256"), f"{what}.sha256")
+    names = [
+        check_text(n, f"{what}.regions: a region name") for n in check_list(value.get("regions"), f"{what}.regions")
+    ]
+    if not names or names != region_names:
+        raise CookstateError(f"{what}.regions {names} are not the run's regions {region_names}")
+    return value
 
 
 def judge(record: RunRecord | None, wanted: Wanted) -> tuple[str, str]:
@@ -277,15 +415,6 @@ def judge(record: RunRecord | None, wanted: Wanted) -> tuple[str, str]:
     return "encode", f"the prompts changed ({why or 'the window'}) and the run stored no embeddings"
 
 
-def judge_folder(folder: str | Path, wanted: Wanted) -> tuple[str, str]:
-    """judge() of the run stored in `folder`; a damaged run.json is encoded again, saying why."""
-    try:
-        record = RunRecord.read(folder)
-    except CookstateError as exc:
-        return "encode", f"its run.json is damaged ({exc})"
-    return judge(record, wanted)
-
-
 def same_recording(record: RunRecord | None, source: str | Path) -> bool:
     """Whether a stored run is of this recording: the same resolved path, or the same content (a corpus
     moved with its recordings). Two files that share a name in two folders are two recordings."""
@@ -296,4 +425,7 @@ def same_recording(record: RunRecord | None, source: str | Path) -> bool:
     return source_changed(record.source_file, source) is None
 
 
-__all__ = ["Prompt", "PromptSet", "RunRecord", "Wanted", "judge", "judge_folder", "same_recording"]
+__all__ = [
+    "EMBEDDINGS", "LAYOUT", "RUN_META", "Prompt", "PromptSet", "RunRecord", "Wanted", "embeddings_record", "judge",
+    "parse_run_json", "same_recording",
+]  # fmt: skip
