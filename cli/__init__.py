@@ -535,7 +535,12 @@ def cmd_detect(args) -> int:
             warning = rate_warning(recognizer, float(table.meta["rate_hz"]), f"the series {table.path}")
             if warning is not None:
                 print(f"cookstate: WARNING: {warning}", file=sys.stderr)
-        series = table.get(recognizer.region, recognizer.prompt)
+        if recognizer.ensemble is not None:  # its weighted cosines are scored from the stored embeddings
+            from cookstate.runtime.stored.weightedruns import stored_series
+
+            series = stored_series(source_path, recognizer)
+        else:
+            series = table.get(recognizer.region, recognizer.prompt)
         detected, status, semantic = recognizer.detect(series.t, series.p_pos), "complete", table.meta.get("semantic")
     else:
         args.model_dir = args.model or recognizer.model_dir

@@ -967,3 +967,44 @@ def test_the_node_takes_its_recognizers_rate_and_warns_at_another(ros, tiny_fold
     assert code == 0, output
     warned = [line for line in output.splitlines() if "[WARN]" in line and "calibrated at 0.5 Hz" in line]
     assert len(warned) == 1 and "--rate 1 samples at 1 Hz, where it spans 10 s" in warned[0], output
+
+
+def test_an_ensemble_recogniser_fires_in_the_node_at_the_sample_detect_finds(ros, untrained_tiny_folder, pot_video,
+                                                                            images, tmp_path):  # fmt: skip
+    """A weighted ensemble (the tuner's file format) in `--recognizer` and in `~recognizers`: the node's event
+    time equals `detect` on the same video (random weights: machinery, not recognition)."""
+    from test_ensemble import _ensemble
+
+    from cookstate.runtime.stored.embeddingfile import Embeddings
+    from cookstate.runtime.stored.weightedruns import calibrate_recognizer
+    from cookstate.runtime.towers.scoring import TextSide
+
+    ran = cli(
+        "run", untrained_tiny_folder, pot_video, "--region", ENTIRE, "--prompt", "maillard:a", "--out", tmp_path / "s"
+    )
+    assert ran.returncode == 0, ran.stderr
+    probe = Recognizer(
+        threshold=0.0, region="entire", ensemble=_ensemble(untrained_tiny_folder), box=[20, 10, 280, 220]
+    )
+    recognizer, _ = calibrate_recognizer(
+        Embeddings.load(tmp_path / "s"), TextSide.open(untrained_tiny_folder), probe, 1.5
+    )
+    path = tmp_path / "ensemble.json"
+    recognizer.save(path)
+    offline = cli("detect", path, pot_video, "--json")
+    expected = json.loads(offline.stdout)
+    assert expected["detected"], offline.stderr
+
+    node = Node(ros, untrained_tiny_folder, "--recognizer", path, "image:=/pot/image")
+    event, scores = Inbox("/cookstate/event", String), Inbox("/cookstate/scores", Float32MultiArray)
+    publisher = rospy.Publisher("/pot/image", Image, queue_size=100)
+    _connected(publisher, event, scores)
+    _publish(publisher, images, answered=scores)
+    params = rospy.get_param("/cookstate/recognizers")
+    code, output = node.stop()
+    assert code == 0 and "Traceback" not in output, output
+    assert [json.loads(m.data)["t"] for m in event.messages] == [expected["t"]], output
+    assert json.loads(event.messages[0].data)["prompt"] == recognizer.prompt
+    assert params[0]["ensemble"] == recognizer.ensemble.to_json()  # ~recognizers carries the weights
+    event.close()
+    scores.close()

@@ -23,6 +23,7 @@ from ..frames.ticks import DEFAULT_RATE_HZ, check_rate
 from ..towers.preprocess import Region
 from ..towers.prompts import PromptPair, is_adhoc, prompt_label, unique_prompts
 from ..towers.scoring import FrameScores
+from .ensemble import Ensemble
 from .timeseries import (
     DEFAULT_WINDOW,
     FloatSeries,
@@ -68,6 +69,7 @@ class Recognizer:
     rate_hz: float | None = None  # sampling rate of the reference: the window spans window / rate_hz seconds
     semantic: bool | None = None
     annotated: float | None = None
+    ensemble: Ensemble | None = None  # weighted sentence pairs (ensemble.py) in place of one pair
     _mean: RollingMean = field(init=False, repr=False)
     detected_at: float | None = field(default=None, init=False)
 
@@ -75,6 +77,13 @@ class Recognizer:
         """Every field checked here, so a recognizer made in code and one loaded from a file obey one rule."""
         if (self.positive is None) != (self.negative is None):
             raise CookstateError("a recognizer with ad-hoc sentences needs both positive and negative")
+        if self.ensemble is not None:
+            self.ensemble = Ensemble.from_json(self.ensemble)
+            if self.positive is not None:
+                raise CookstateError("a recognizer runs an ensemble or positive/negative sentences, not both")
+            self.prompt = self.prompt or self.ensemble.label
+            if self.prompt in {m.prompt for m in self.ensemble.members}:  # its series would be read as the member's
+                raise CookstateError(f"an ensemble cannot be named like its member {self.prompt!r}")
         if self.positive is not None and self.negative is not None and (not self.prompt or is_adhoc(self.prompt)):
             self.prompt = PromptPair.adhoc(self.positive, self.negative).name  # named by its text, as it was scored
         if self.prompt != "":  # "" where a recognizer is fed plain arrays in code and watches no prompt
@@ -132,6 +141,11 @@ class Recognizer:
         )
 
     @property
+    def scored_prompts(self) -> list[str | PromptPair]:
+        """What a Watcher or a stored run must score for it: its pair, or its ensemble's member pairs."""
+        return list(self.ensemble.pairs) if self.ensemble is not None else [self.prompt_pair]
+
+    @property
     def prompt_pair(self) -> str | PromptPair:
         if self.positive is not None and self.negative is not None:
             return PromptPair(self.prompt, self.positive, self.negative)
@@ -148,6 +162,8 @@ class Recognizer:
 
     def to_json(self) -> dict:
         data = {f.name: getattr(self, f.name) for f in fields(self) if f.init}
+        if self.ensemble is not None:
+            data["ensemble"] = self.ensemble.to_json()
         return {k: data[k] for k in RECOGNIZER_KEYS} | {
             k: v for k, v in data.items() if k not in RECOGNIZER_KEYS and v is not None
         }
@@ -278,18 +294,27 @@ class Watcher:
             if recognizer.region not in boxes:
                 boxes[recognizer.region] = recognizer.region_box
         self.regions = list(boxes.values())
-        self.prompts = unique_prompts([*prompts, *(r.prompt_pair for r in self.recognizers)])
+        self.prompts = unique_prompts([*prompts, *(p for r in self.recognizers for p in r.scored_prompts)])
         if not self.regions or not self.prompts:
             raise CookstateError("nothing to watch: give at least one region and one prompt or recognizer")
         model.prompt_matrix(self.prompts)  # unknown prompts fail now, not on the first frame
         labels = [prompt_label(p) for p in self.prompts]
         region_names = [b.name for b in self.regions]
         self._region_names = region_names
-        self._index = [(region_names.index(r.region), labels.index(r.prompt)) for r in self.recognizers]
-        self._positives = [
-            r.positive if r.positive is not None else model.prompt_sentences(r.prompt).positive
+        # each recogniser's region and the columns of the scores it reads: its prompt's, or its members'
+        self._index = [
+            (region_names.index(r.region), [labels.index(prompt_label(p)) for p in r.scored_prompts])
             for r in self.recognizers
         ]
+        self._positives = [
+            r.ensemble.leading_positive
+            if r.ensemble is not None
+            else r.positive
+            if r.positive is not None
+            else model.prompt_sentences(r.prompt).positive
+            for r in self.recognizers
+        ]
+        self.last_inputs: list[float] = []  # what each recogniser was fed at the last frame (its P(positive))
         self.last_scores: FrameScores | None = None
         self.last_embeddings: np.ndarray | None = None  # [region, dim] of the last frame
         self.last_values: list[float] = []  # each recogniser's own SMA (raw value if discrete) at the last frame
@@ -355,9 +380,16 @@ class Watcher:
                 for r, (row, values) in enumerate(zip(self._means, scores.p_pos))
             ]
         )
-        events, self.last_values = [], []
-        for recognizer, (r, p), positive in zip(self.recognizers, self._index, self._positives):
-            value, event = recognizer.update(t, float(scores.p_pos[r, p]))
+        events, self.last_values, self.last_inputs = [], [], []
+        for recognizer, (r, columns), positive in zip(self.recognizers, self._index, self._positives):
+            if recognizer.ensemble is None:
+                p_pos = float(scores.p_pos[r, columns[0]])
+            else:  # one weighted sum over the cosines scored above
+                (p_pos,) = recognizer.ensemble.degrees(
+                    scores.cos_pos[r, columns], scores.cos_neg[r, columns], self.model.logit_scale
+                )
+            value, event = recognizer.update(t, p_pos)
+            self.last_inputs.append(p_pos)
             self.last_values.append(value)
             if event is not None:
                 event.positive = positive

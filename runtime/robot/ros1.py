@@ -59,6 +59,7 @@ PARAM_KEYS = (
     "full_window",
     "model",
     "rate_hz",
+    "ensemble",
 )
 
 

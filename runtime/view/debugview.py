@@ -123,12 +123,13 @@ def _series_of(watcher: Watcher, scores: FrameScores, sma: np.ndarray) -> list[t
     every region x prompt with the watcher's SMA. Equal keys from sample to sample: the same curve goes on."""
     found: list[tuple[tuple, SeriesView]] = []
     if watcher.recognizers:
-        for number, (recognizer, value) in enumerate(zip(watcher.recognizers, watcher.last_values)):
-            r, p = scores.regions.index(recognizer.region), scores.prompts.index(recognizer.prompt)
+        for number, (recognizer, value, p_pos) in enumerate(
+            zip(watcher.recognizers, watcher.last_values, watcher.last_inputs)
+        ):
             view = SeriesView(
                 region=recognizer.region,
                 shown=shown_prompt(recognizer.prompt, recognizer.positive),
-                p_pos=float(scores.p_pos[r, p]),
+                p_pos=float(p_pos),
                 value=float(value),
                 window=1 if recognizer.discrete else recognizer.window,
                 discrete=recognizer.discrete,
