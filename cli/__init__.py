@@ -1050,6 +1050,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=THREADS, default=DEFAULT_THREADS, help="text tower threads (default auto)")
     p.set_defaults(func=cmd_lab, writes=("out", "folder"))
 
+    from cookstate.cli.tune import add_tune_parser
+
+    add_tune_parser(sub, _number_type, WINDOW, THREADS, DEFAULT_THREADS)
+
     p = sub.add_parser("demo", help="export (random weights if none can be had), make a sample, score it")
     p.add_argument("--out", default="cookstate-demo", metavar="DIR", help="where it writes (default cookstate-demo)")
     p.add_argument("--threads", type=THREADS, default=DEFAULT_THREADS, help="onnxruntime threads (default auto)")
