@@ -23,6 +23,7 @@ from .extra_commands import _split_ros_arguments, add_demo, add_lab, add_plot, a
 from .model_commands import add_embed, add_export, add_score
 from .prompt_commands import add_rescore, add_select
 from .record_commands import add_calibrate, add_detect, add_run
+from .tune import add_tune
 
 # each command's options are beside its cmd_<command>; this is the order `cookstate --help` lists them in
 DESCRIPTION = "`cookstate` command line: each command is a few lines over a function a robot program can call."
@@ -40,6 +41,7 @@ COMMANDS = (
     add_plot,
     add_ros,
     add_lab,
+    add_tune,
     add_demo,
 )
 
