@@ -190,3 +190,36 @@ def test_ray_copy_and_unfinished_mark_are_refused_while_another_process_writes_t
     assert mark_unfinished(folder, "error", "its worker was lost").status == "error"
     write_stored_run(folder, shipped, str(tiny_folder))
     assert meta_of(folder)["status"] == "running" and meta_of(folder)["model_dir"] == str(tiny_folder.absolute())
+
+
+def test_the_encoder_that_ran_is_compared_from_the_command_line(tiny_folder, tmp_path, fresh_cache):
+    """Issue 35, defect 3: encode (and evaluate) load no Model in the driver, and judge compared the encoder only
+    where one was given, so a run asked as int8 that ran fp32 (int8 refused on this CPU) was reused as int8 once the
+    int8 graph held here. The driver now learns which encoder its workers will run, as a Model says it."""
+    import shutil
+
+    from conftest import record_file
+    from test_int8check import _wrong_scales
+
+    model = tmp_path / "model"
+    shutil.copytree(tiny_folder, model)
+    good = (model / "image_encoder.int8.onnx").read_bytes()
+    video = make_video(tmp_path / "v.avi", seconds=1.0)
+    corpus = tmp_path / "corpus"
+    encode = ("encode", video, "--model", model, *FLAGS, "--int8", "--out", corpus)
+
+    def encoder_that_ran() -> str:
+        return json.loads((corpus / "v" / "run.json").read_text())["encoder"]["precision"]
+
+    _wrong_scales(model)  # int8 below the gate here: the fp32 graph runs instead
+    record_file(model, "image_encoder.int8.onnx")
+    first = cli_in_process(*encode)
+    assert first.returncode == 0, first.stderr
+    assert encoder_that_ran() == "fp32"
+    record_file(model, "image_encoder.int8.onnx", good)  # int8 holds here now
+    again = cli_in_process(*encode)
+    assert again.returncode == 0, again.stderr
+    assert "encoder that ran" in again.stderr and "encoding" in again.stderr, again.stderr
+    assert encoder_that_ran() == "int8"
+    same = cli_in_process(*encode)  # and a run whose encoder is the one that runs is reused
+    assert same.returncode == 0 and "reused" in same.stderr, same.stderr

@@ -449,9 +449,9 @@ def encode_corpus(
     entries: dict[str, dict[str, Any]] = {}
     to_encode: list[tuple[Recording, Path]] = []
 
+    encoder = _encoder_that_will_run(model, settings, ray)
+
     def wanted(recording: Recording) -> Wanted:
-        # a Model loaded here says which encoder will run (int8 only where it is accurate on this CPU)
-        encoder = model.encoder_record() if model is not None else None
         return Wanted.of(text, settings.precision, recording.path, recording.topic, settings.regions,
                          settings.rate_hz, settings.prompts, settings.window, encoder)  # fmt: skip
 
@@ -511,30 +511,7 @@ def encode_corpus(
     finally:
         board.close()
         for recording, folder in to_encode:
-            entry = entries[recording.name]
-            ended: dict | None = results.get(recording.name)
-            if ended is None and judge_folder(folder, wanted(recording))[0] == "reuse":
-                # stored whole before the stop, though the stop came before we heard (a worker's message on
-                # its way, a Ray result written but not yet counted): it was to be encoded, so it is this run's
-                stored = RunRecord.read(folder)
-                ended = {"status": COMPLETE, "samples": stored.samples if stored else 0, "seconds": None,
-                         "attempts": None}  # fmt: skip
-            if ended is None:  # never finished: stopped by Ctrl-C, or lost with its workers
-                status = INTERRUPTED if lost is None else ERROR
-                tried = attempts.get(recording.name, 0)
-                left = mark_unfinished(folder, status, lost) if tried else None
-                # what its run.json says it holds, where that run is this encode's (Ray writes nothing partial)
-                began = str(left.facts.get("started", "")) if left is not None else ""
-                ours = left is not None and left.status != COMPLETE and began >= summary.began
-                ended = {"status": status, "seconds": None, "attempts": tried, "error": lost,
-                         "samples": left.samples if left is not None and ours else 0}  # fmt: skip
-                if not tried:
-                    entry["verdict"] = NOT_STARTED
-            entry.update({k: ended.get(k) for k in ("status", "samples", "seconds", "attempts", "error")})
-            if ended.get("encoder") is not None:
-                entry["encoder"] = ended["encoder"]
-            if "overhead_s" in ended:
-                entry["overhead_s"] = ended["overhead_s"]
+            _record_ending(entries[recording.name], recording, folder, results, attempts, lost, wanted, summary)
         summary.recordings = [entries[n] for n in names]
         summary.seconds = time.perf_counter() - started
         if record is not None:
@@ -542,6 +519,55 @@ def encode_corpus(
     if interrupted:
         raise CorpusInterrupted(summary)
     return summary
+
+
+def _encoder_that_will_run(model, settings: EncodeSettings, ray: str | None) -> dict | None:
+    """What a stored run's encoder is compared with: the loaded Model's, or, where the driver loads none (encode,
+    evaluate), the one its local workers will run on this CPU (int8 only where it holds here). None on Ray, whose
+    actors may run on other CPUs: each says what it ran."""
+    if model is not None:
+        return model.encoder_record()
+    if ray:
+        return None
+    from ..towers.framepath import encoder_that_runs
+
+    return encoder_that_runs(settings.model_dir, settings.precision, settings.require_int8)
+
+
+def _record_ending(
+    entry: dict,
+    recording: Recording,
+    folder: Path,
+    results: dict,
+    attempts: dict,
+    lost: str | None,
+    wanted: Callable[[Recording], Wanted],
+    summary: CorpusSummary,
+) -> None:
+    """A recording this encode was to encode, in corpus.json: as its worker said it ended, or as its folder says."""
+    ended: dict | None = results.get(recording.name)
+    if ended is None and judge_folder(folder, wanted(recording))[0] == "reuse":
+        # stored whole before the stop, though the stop came before we heard (a worker's message on
+        # its way, a Ray result written but not yet counted): it was to be encoded, so it is this run's
+        stored = RunRecord.read(folder)
+        ended = {"status": COMPLETE, "samples": stored.samples if stored else 0, "seconds": None,
+                 "attempts": None}  # fmt: skip
+    if ended is None:  # never finished: stopped by Ctrl-C, or lost with its workers
+        status = INTERRUPTED if lost is None else ERROR
+        tried = attempts.get(recording.name, 0)
+        left = mark_unfinished(folder, status, lost) if tried else None
+        # what its run.json says it holds, where that run is this encode's (Ray writes nothing partial)
+        began = str(left.facts.get("started", "")) if left is not None else ""
+        ours = left is not None and left.status != COMPLETE and began >= summary.began
+        ended = {"status": status, "seconds": None, "attempts": tried, "error": lost,
+                 "samples": left.samples if left is not None and ours else 0}  # fmt: skip
+        if not tried:
+            entry["verdict"] = NOT_STARTED
+    entry.update({k: ended.get(k) for k in ("status", "samples", "seconds", "attempts", "error")})
+    if ended.get("encoder") is not None:
+        entry["encoder"] = ended["encoder"]
+    if "overhead_s" in ended:
+        entry["overhead_s"] = ended["overhead_s"]
 
 
 def write_corpus_record(path: str | Path, summary: CorpusSummary) -> None:

@@ -37,6 +37,14 @@ class RunResult:
     events: list[Event] = field(default_factory=list)
     error: str | None = None
 
+    def add(self, events: list[Event], on_event: Callable[[Event], None] | None) -> None:
+        """One sample written: counted, and its recognisers' crossings kept and told."""
+        self.samples += 1
+        for event in events:
+            self.events.append(event)
+            if on_event is not None:
+                on_event(event)
+
 
 def _progress(done: int, total: int | None) -> None:
     if total:
@@ -77,7 +85,7 @@ def record_series(
     begun = RunRecord.begin(model, source, watch.regions, watch.prompts, window, store_embeddings)
     result = RunResult(series_path=out_dir / SERIES, samples=0, status="running")
     unscorable = UndecodableFrames(source.name, problem="be scored")  # a box that does not fit a frame
-    pace = _LivePace(source.rate_hz, window) if source.paced else None  # a camera: can this PC keep its pace?
+    pace = _LivePace(model, source.rate_hz, window) if source.paced else None  # a camera: can this PC keep up?
     total = source.expected_samples()
     started = time.monotonic() if source.timeout_counts_from is None else source.timeout_counts_from
     # A source that waits for frames (a camera) watches the deadline itself while it waits.
@@ -89,34 +97,23 @@ def record_series(
         folder = _RunFolder(out_dir, writer)
         try:
             folder.open(begun, source, watch, store_embeddings, overlay)
-            for sample in source.frames(until=deadline):
+            for sample in source.frames(until=deadline):  # frames
                 taken = time.monotonic()
-                try:  # the regions' crops, encoded and scored against every prompt; SMAs; recognisers
-                    events = watch.feed(sample.t, sample.image)
-                except RegionOutsideFrame as exc:  # a recording whose frame size changed: that frame's fault
-                    unscorable.skip(f"at t={sample.t:.3f} s", str(exc))
+                events = _score(watch, sample, unscorable)  # scores: None where the frame could not be scored
+                if events is None:
                     continue
-                unscorable.decoded()
-                rows = _rows(sample.t, watch)
-                # run.json's samples and events are the frames and crossings in series.csv, whenever a signal comes
+                # series: run.json's samples and events are the frames and crossings in series.csv, whenever a
+                # signal comes
                 with uninterrupted():
-                    folder.write(sample, rows, watch)
-                    result.samples += 1
-                    for event in events:
-                        result.events.append(event)
-                        if on_event is not None:
-                            on_event(event)
-                if source.paced:  # "auto" judges its thread count on the samples, trying another in idle time
-                    model.sample_took(time.monotonic() - taken)
-                if pace is not None:
-                    pace.sample(sample.t)
+                    folder.write(sample, watch)
+                    result.add(events, on_event)
+                if pace is not None:  # pace: a camera's samples judge the thread count and the scored rate
+                    pace.sample(sample.t, time.monotonic() - taken)
                 if progress:
                     _progress(result.samples, total)
-                if stop_when_detected and watch.done:
-                    result.status = "stopped"
-                    break
-                if deadline is not None and time.monotonic() > deadline:
-                    result.status = "timeout"
+                ended = _ended(watch, stop_when_detected, deadline)
+                if ended is not None:
+                    result.status = ended
                     break
             else:  # the frames ran out: the source says how
                 result.status = source.ending.status
@@ -164,6 +161,28 @@ def _watcher(model, source: FrameSource, regions, prompts, window: int, recogniz
     return watch
 
 
+def _score(watch: Watcher, sample: SampledFrame, unscorable: UndecodableFrames) -> list[Event] | None:
+    """The regions' crops encoded and scored against every prompt, the SMAs and recognisers updated: the
+    crossings. None where a box does not fit the frame (a recording whose frame size changed: that frame's
+    fault, counted; too many in a row end the run)."""
+    try:
+        events = watch.feed(sample.t, sample.image)
+    except RegionOutsideFrame as exc:
+        unscorable.skip(f"at t={sample.t:.3f} s", str(exc))
+        return None
+    unscorable.decoded()
+    return events
+
+
+def _ended(watch: Watcher, stop_when_detected: bool, deadline: float | None) -> str | None:
+    """How the run ends after this sample ("stopped": every recogniser fired; "timeout"), or None: it goes on."""
+    if stop_when_detected and watch.done:
+        return "stopped"
+    if deadline is not None and time.monotonic() > deadline:
+        return "timeout"
+    return None
+
+
 def _rows(t: float, watch: Watcher) -> list[tuple[float, str, str, float, float]]:
     """series.csv's rows of the sample just fed: one per region and prompt, its P(positive) and SMA."""
     scores, sma = watch.last_frame()
@@ -175,20 +194,24 @@ def _rows(t: float, watch: Watcher) -> list[tuple[float, str, str, float, float]
 
 
 class _LivePace:
-    """A live run's scored rate (sampling.PaceMeter), as the ROS node measures its own: while it is behind the
-    rate, a warning on stderr at most every WARN_EVERY_S; run.json's "pace" records the last measure, the
-    warnings given, the slowest rate and the last warning. The SMA stays "the last `window` samples"."""
+    """A live run's pace: each sample's seconds go to the model, whose "auto" judges its thread count on them
+    (trying another in the ticks' idle time), and its time to the scored rate (ticks.PaceMeter), measured as the
+    ROS node measures its own: while it is behind the rate, a warning on stderr at most every WARN_EVERY_S;
+    run.json's "pace" records the last measure, the warnings given, the slowest rate and the last warning. The SMA
+    stays "the last `window` samples"."""
 
     WARN_EVERY_S = 10.0
 
-    def __init__(self, rate_hz: float, window: int):
+    def __init__(self, model: Model, rate_hz: float, window: int):
+        self.model = model
         self.meter = PaceMeter(rate_hz, window)
         self.warnings = 0
         self.slowest_hz: float | None = None
         self.warning: str | None = None
         self._said_at = -float("inf")
 
-    def sample(self, t: float) -> None:
+    def sample(self, t: float, seconds: float) -> None:
+        self.model.sample_took(seconds)
         self.meter.ticked(t)  # a live source's missed ticks are not seen: the scored rate says it all
         self.meter.scored(t)
         pace = self.meter.record()
@@ -254,11 +277,11 @@ class _RunFolder:
         if overlay is not None:
             self.drawn, self.history = OverlayVideo(overlay, source.rate_hz), DrawingHistory(source.rate_hz)
 
-    def write(self, sample: SampledFrame, rows: list, watch: Watcher) -> None:
+    def write(self, sample: SampledFrame, watch: Watcher) -> None:
         """One sample, in every file (called uninterrupted)."""
         if self.stored is not None:  # first: the embeddings never hold fewer samples than series.csv
             self.stored.write(watch.last_frame_embeddings())
-        self.series.write_frame(rows)
+        self.series.write_frame(_rows(sample.t, watch))
         if self.drawn is not None and self.history is not None:
             self.drawn.write(draw_overlay(sample.image, self.history.add(sample.t, watch)))
 

@@ -16,7 +16,7 @@ import numpy as np
 from ..base.errors import CookstateError
 from ..base.files import check_int
 from ..frames.ticks import check_rate
-from .imageencoder import open_image_encoder
+from .imageencoder import choose_image_encoder, open_image_encoder
 from .manifest import read_manifest, verify_files
 from .ortsession import DEFAULT_THREADS, Pace, ThreadSwitch, check_threads
 from .preprocess import Preprocessor, Region, full_region
@@ -24,6 +24,24 @@ from .prompts import PromptPair
 from .scoring import FrameScores, TextSide, degree_of_change  # noqa: F401 (degree_of_change: public here too)
 
 PRECISIONS = ("fp32", "int8")
+
+
+def _check_precision(folder: Path, manifest: dict, precision: str) -> None:
+    if precision not in PRECISIONS:
+        raise CookstateError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if precision not in manifest["image_encoder"]:
+        raise CookstateError(f"{folder} has no {precision} image encoder; export with --quantize int8 to add one")
+
+
+def encoder_that_runs(folder: str | Path, precision: str = "fp32", require_int8: bool = False) -> dict:
+    """The image encoder a Model of `folder` at `precision` runs on this CPU (its encoder_record()), known without
+    loading one: the int8 verdict is this CPU kind's cached one, or measured once. A driver that encodes nothing
+    itself (encode, evaluate) compares it with a stored run's, as a Model's caller does."""
+    folder = Path(folder)
+    manifest = read_manifest(folder)
+    _check_precision(folder, manifest, precision)
+    preprocess = Preprocessor(manifest["preprocess"])
+    return choose_image_encoder(folder, manifest, precision, preprocess, require_int8).record()
 
 
 class Model:
@@ -42,12 +60,7 @@ class Model:
         check_threads(threads)  # before the files are hashed, so a bad value costs nothing
         self.folder = Path(folder)
         self.manifest = read_manifest(self.folder)
-        if precision not in PRECISIONS:
-            raise CookstateError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-        if precision not in self.manifest["image_encoder"]:
-            raise CookstateError(
-                f"{self.folder} has no {precision} image encoder; export with --quantize int8 to add one"
-            )
+        _check_precision(self.folder, self.manifest, precision)
         self.precision = precision
         verify_files(self.folder, self.manifest, [entry["file"] for entry in self.manifest["prompt_sets"].values()])
         self.text = TextSide(self.folder, self.manifest, lambda: self.threads)

@@ -9,6 +9,7 @@ to; the verdict is cached per CPU kind (int8check.py), so a later start costs no
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 
@@ -27,7 +28,7 @@ from .int8check import (
 )
 from .int8check import check_files as _check_files
 from .manifest import verify_files
-from .ortsession import EncoderSession
+from .ortsession import EncoderSession, make_session
 from .preprocess import Preprocessor, full_region
 
 CHECK_IMAGES = f"{CHECK_FOLDER}/images.npy"  # uint8 (N, size, size, 3) BGR: small, and preprocessed exactly here
@@ -70,18 +71,41 @@ def open_image_encoder(
     preprocess: Preprocessor,
     require_int8: bool = False,
 ) -> tuple[EncoderSession, EncoderChoice]:
-    """The encoder session `precision` asks for, and what it is: an int8 graph is checked on this CPU first
-    (or its cached verdict read) and replaced by the fp32 graph, with one warning, where it is not accurate
-    here; `require_int8` makes that, and an int8 entry that is the fp32 graph by design, a refusal."""
+    """The encoder session `precision` asks for, and what it is (choose_image_encoder): the session that
+    checked an int8 graph on this CPU is the one kept, so a first start builds it once."""
+    measured: dict[str, EncoderSession] = {}
+
+    def open_for_check(file: str):
+        measured[file] = EncoderSession(folder / file, threads, probe)
+        return measured[file].session
+
+    choice = choose_image_encoder(folder, manifest, precision, preprocess, require_int8, open_for_check)
+    session = measured.pop(choice.file, None)
+    measured.clear()  # an int8 graph refused here: its session goes before the fp32 one is built
+    return session or EncoderSession(folder / choice.file, threads, probe), choice
+
+
+def choose_image_encoder(
+    folder: Path,
+    manifest: dict,
+    precision: str,
+    preprocess: Preprocessor,
+    require_int8: bool = False,
+    open_for_check: Callable[[str], Any] | None = None,
+) -> EncoderChoice:
+    """Which image encoder runs for `precision` on this CPU, and why: an int8 graph is checked here first (or its
+    cached verdict read, at no cost) and replaced by the fp32 graph, with one warning, where it is not accurate
+    here; `require_int8` makes that, and an int8 entry that is the fp32 graph by design, a refusal. A check
+    runs its graph in a session from `open_for_check(file)` (default: a one-off session), so a driver that
+    encodes nothing itself (encode, evaluate) knows what its workers will run, as a Model does."""
     encoders = manifest["image_encoder"]
     fp32_file = encoders["fp32"]["file"] if "fp32" in encoders else None
 
-    def fp32(reason: str, cosine: float | None = None, checked: str | None = None):
+    def fp32(reason: str, cosine: float | None = None, checked: str | None = None) -> EncoderChoice:
         if fp32_file is None:
             raise CookstateError(f"{folder} has no fp32 image encoder to run instead: {reason}")
         verify_files(folder, manifest, [fp32_file])
-        choice = EncoderChoice("fp32", precision, fp32_file, reason, cosine, checked)
-        return EncoderSession(folder / fp32_file, threads, probe), choice
+        return EncoderChoice("fp32", precision, fp32_file, reason, cosine, checked)
 
     if precision == "fp32":
         return fp32("fp32 asked for")
@@ -99,25 +123,18 @@ def open_image_encoder(
             f"cookstate: note: the int8 encoder of {folder} cannot be checked on this CPU ({this_cpu().describe()}): "
             "it was exported before cookstate kept check images; export it again to have it checked",
         )
-        unchecked = EncoderChoice("int8", precision, entry["file"], "int8, not checked on this CPU (old export)")
-        return EncoderSession(folder / entry["file"], threads, probe), unchecked
-
-    session: EncoderSession | None = None
+        return EncoderChoice("int8", precision, entry["file"], "int8, not checked on this CPU (old export)")
+    opened = open_for_check or (lambda file: make_session(folder / file))
 
     def measure() -> np.ndarray:
-        nonlocal session
         inputs, expected = load_check(folder, entry, preprocess, int(manifest["embed_dim"]))
-        session = EncoderSession(folder / entry["file"], threads, probe)
-        return cosines_to(session.session, inputs, expected)
+        return cosines_to(opened(entry["file"]), inputs, expected)
 
     verdict = int8_verdict(manifest, entry["file"], checks, measure)
     if verdict.holds:
-        if session is None:
-            session = EncoderSession(folder / entry["file"], threads, probe)
         on_what = f"{verdict.inputs} check images on this CPU ({this_cpu().describe()})"
         reason = f"int8: cosine {verdict.min_cosine:.5f} to fp32 on {on_what}"
-        return session, EncoderChoice("int8", precision, entry["file"], reason, verdict.min_cosine, verdict.checked)
-    del session
+        return EncoderChoice("int8", precision, entry["file"], reason, verdict.min_cosine, verdict.checked)
     problem = below_gate("image encoder", folder, verdict, "images")
     if require_int8:
         raise CookstateError(f"{problem}. --require-int8 refuses to run it; without it the fp32 graph runs")
