@@ -15,8 +15,9 @@ import pytest
 from conftest import cli_in_process, make_video
 
 from cookstate.runtime.method.recognizer import Recognizer
-from cookstate.runtime.stored.embeddingfile import EMBEDDINGS, EmbeddingsWriter, embeddings_record
-from cookstate.runtime.stored.seriescsv import RUN_META, SERIES, SeriesWriter, write_run_meta
+from cookstate.runtime.stored.embeddingfile import EMBEDDINGS, EmbeddingsWriter
+from cookstate.runtime.stored.runrecord import RUN_META, RunRecord, embeddings_record
+from cookstate.runtime.stored.seriescsv import SERIES, SeriesWriter
 from cookstate.runtime.towers.scoring import TextSide
 
 CANDIDATES = """
@@ -75,7 +76,7 @@ def _planted_run(template: dict, text: TextSide, pairs: dict, folder, annotated:
     meta |= {"samples": len(t), "rate_hz": RATE, "regions": {"entire": [20, 10, 280, 220]}, "prompts": {}}
     meta |= {"embeddings": embeddings_record(["entire"], dim) | writer.written(), "status": "complete"}
     meta.pop("events", None)
-    write_run_meta(folder, meta)
+    RunRecord.from_meta(meta, folder / RUN_META).write(folder)  # through the one run.json parser
     return folder
 
 
