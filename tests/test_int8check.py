@@ -48,6 +48,38 @@ def _wrong_scales(folder: Path, seed: int = 0) -> None:
     record_file(folder, path.name)
 
 
+# /proc/cpuinfo of two ARM boards: a Neoverse N1 (Graviton 2, dot product) and a Cortex-A72 (Raspberry Pi 4, none)
+NEOVERSE_N1 = """processor\t: 0
+BogoMIPS\t: 243.75
+Features\t: fp asimd evtstrm aes pmull sha1 sha2 crc32 atomics fphp asimdhp cpuid asimdrdm lrcpc dcpop asimddp ssbs
+CPU implementer\t: 0x41
+CPU architecture: 8
+CPU variant\t: 0x3
+CPU part\t: 0xd0c
+CPU revision\t: 1
+
+processor\t: 1
+Features\t: fp asimd
+CPU part\t: 0xd03
+"""
+CORTEX_A72 = NEOVERSE_N1.replace(" asimddp", "").replace("0xd0c", "0xd08").replace("0x3", "0x0")
+
+
+def test_arm_boards_are_told_apart_by_their_features_and_core_and_share_no_verdict():
+    """Issue 36, item 5: read_cpuinfo read only `flags` and `model name`, which an ARM cpuinfo does not have, so two
+    ARM boards, one with the int8 dot product (asimddp) and one without, got one fingerprint and one cached verdict."""
+    n1, a72 = read_cpuinfo(NEOVERSE_N1, 2), read_cpuinfo(CORTEX_A72, 4)
+    assert "asimddp" in n1.flags and "asimddp" not in a72.flags and "asimd" in a72.flags
+    assert n1.model == "ARM CPU implementer 0x41, part 0xd0c" and a72.model.endswith("part 0xd08")
+    assert n1.fingerprint() != a72.fingerprint()
+    assert n1.has_int8_dot_product and not a72.has_int8_dot_product
+    assert n1.describe() == "ARM CPU implementer 0x41, part 0xd0c, 2 cores: NEON, NEON dot product"
+    assert a72.describe() == "ARM CPU implementer 0x41, part 0xd08, 4 cores: NEON; no NEON dot product"
+    assert "VNNI" not in a72.int8_note() and "asimddp" in a72.int8_note()
+    named = read_cpuinfo("model name\t: Neoverse-N1\n" + NEOVERSE_N1, 2)  # a kernel that names the model
+    assert named.model == "Neoverse-N1 (CPU implementer 0x41, part 0xd0c)" and named.fingerprint() != n1.fingerprint()
+
+
 def test_the_cpu_is_described_by_its_vector_features():
     avx2_only = read_cpuinfo("model name\t: AMD EPYC 7B12\nflags\t\t: fpu sse4_2 avx avx2 fma f16c\n", 2)
     assert avx2_only.describe() == "AMD EPYC 7B12, 2 cores: AVX2, FMA; no AVX-512, no VNNI, no AMX"
