@@ -220,8 +220,9 @@ def test_paced_the_rule_starts_with_the_fewest_threads_that_fit_the_budget(one, 
     fitting = [n for n in (1, 2) if sample_ms[n] <= budget]
     if fitting:
         assert chosen == min(fitting)  # fewer threads whenever they look able to keep up: a light guest
-    else:
-        assert chosen == pick_threads(timings)  # none looks able: as fast as it goes
+    else:  # none looks able: the count that scores the most samples, however little faster (issue 36)
+        assert sample_ms[chosen] == min(sample_ms.values())
+        assert chosen == 1 or sample_ms[2] < sample_ms[1]
 
 
 def test_a_paced_start_takes_one_thread_where_start_up_made_it_look_slower_than_half_a_tick():
@@ -365,8 +366,10 @@ def test_one_model_scores_from_two_threads_without_mixing_their_frames(tiny_fold
 class Stream:
     """A paced source driven by hand on a clock of our own: each tick the count in use (or the trial's, where
     the judge hands it the sample's own encode) encodes a sample in `speeds[threads]` seconds per crop, the
-    sample takes `seconds`, and the judge's steps are done as EncoderSession does them (a trial's session is
-    ready at once unless `builds` is False)."""
+    sample takes `seconds` (a number: at the count in use; a sample another count encodes takes as much longer
+    or shorter as its encode; a dict: each count's own samples, for a machine where the two disagree), and the
+    judge's steps are done as EncoderSession does them (a trial's session is ready at once unless `builds` is
+    False)."""
 
     def __init__(self, threads: int, speeds: dict[int, float], rate_hz: float = 10, crops: int = 2):
         self.now = 1000.0
@@ -377,16 +380,20 @@ class Stream:
         self.trial_encodes: list[int] = []  # per tick: encodes of the trial's count beside the sample's own
         self.steps: list = []
 
-    def tick(self, seconds: float, count: int = 1) -> None:
+    def tick(self, seconds: float | dict[int, float], count: int = 1) -> None:
         judge = self.judge
         for _ in range(count):
             self.now += 1.0 / judge.pace.rate_hz
-            threads = judge.threads
+            threads = in_use = judge.threads
             if judge.own_encode_next and judge.trial is not None and self.built == judge.trial.threads:
                 threads, judge.own_encode_next = judge.trial.threads, False
             judge.encoded(threads, self.speeds[threads])
             ready = judge.trial is not None and self.built == judge.trial.threads
-            step = judge.sampled(seconds, self.now, ready)
+            crops = judge.pace.crops
+            took = seconds[threads] if isinstance(seconds, dict) else (
+                seconds + crops * (self.speeds[threads] - self.speeds[in_use])
+            )  # fmt: skip
+            step = judge.sampled(took, self.now, ready)
             extra = 0
             if step.build is not None and self.builds:
                 self.built = step.build
@@ -502,6 +509,43 @@ def test_late_samples_at_the_most_threads_try_fewer_which_a_busy_machine_can_mak
     (switch,) = stream.judge.switches
     assert str(switch) == "threads 2 -> 1: 41 vs 28 ms per sample (3 samples late within 10 s; 1 thread faster)"
     assert sum(stream.trial_encodes) == 0 and stream.judge.threads == 1
+
+
+def test_behind_the_pace_auto_keeps_the_count_whose_samples_score_the_most_though_the_other_encodes_faster():
+    """Issue 36, item 1, with the AVX2-only EPYC's figures: a live 640x480 camera, int8, 2 regions at 10 Hz scored 7.5
+    samples/s at 2 threads (133 ms a sample) and 5.9 at 1 (170 ms); 'auto' went 2 -> 1 at 2.7 s and scored 5.2. There
+    an encode timed alone looked faster at 1 thread (the grabber slows the 2 threads' samples). Neither count keeps
+    the pace, so the count that scores the most samples stays, and threads_reason says why."""
+    stream = Stream(2, {1: 0.060, 2: 0.062})
+    stream.tick({2: 0.133, 1: 0.170}, count=3 + 2 * session.TRIAL_ENCODES + 2)
+    assert stream.judge.threads == 2 and stream.judge.switches == []
+    assert any(step.build == 1 for step in stream.steps)  # it did try 1 thread, on the samples' own encodes
+    assert stream.judge.reason == (
+        "paced at 10 Hz, 2 crops: kept 2 threads: 3 samples late within 10 s; 1 thread encoded faster (120 vs 124 ms "
+        "per sample), but 2 threads score the most samples: no count keeps the pace (170 vs 133 ms a sample)"
+    )
+
+
+def test_behind_the_pace_with_a_core_kept_busy_auto_moves_to_the_count_that_scores_more():
+    """Issue 36's other figure: with one core kept busy, 1 thread scored the most samples (211 against 146 in the
+    same time); 'auto' must end there, whatever the encodes alone said."""
+    stream = Stream(2, {1: 0.060, 2: 0.058})  # encodes alone: 2 threads no slower
+    stream.tick({2: 0.205, 1: 0.142}, count=3 + 2 * session.TRIAL_ENCODES + 2)
+    (switch,) = stream.judge.switches
+    assert (switch.before, switch.after) == (2, 1)
+    assert switch.reason == (
+        "3 samples late within 10 s; 1 thread scores the most samples: no count keeps the pace (142 vs 205 ms a sample)"
+    )
+
+
+def test_behind_the_pace_fewer_threads_that_keep_it_are_taken():
+    stream = Stream(2, {1: 0.040, 2: 0.035})
+    stream.tick({2: 0.110, 1: 0.075}, count=3 + 2 * session.TRIAL_ENCODES + 2)  # 1 thread keeps the 80 ms budget
+    (switch,) = stream.judge.switches
+    assert (switch.before, switch.after) == (
+        2,
+        1,
+    ) and "1 thread keeps the pace (75 vs 110 ms a sample)" in switch.reason
 
 
 def test_fewer_threads_are_tried_once_the_pace_is_held_and_kept_when_they_hold_it():

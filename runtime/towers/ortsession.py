@@ -157,12 +157,14 @@ class Pace:
 
 def pick_threads(timings: Sequence[Timing], pace: Pace | None = None) -> int:
     """Paced: the fewest threads whose encodes of one sample fit the pace's budget (a crop's time in the
-    timed batch, times the sample's crops), where a paced source starts. Unpaced, or where none fits: the
-    fewest threads whose encode is within WITHIN_FASTEST of the fastest measured."""
+    timed batch, times the sample's crops), where a paced source starts; where none fits, the fastest: behind
+    the pace, the count that scores the most samples (issue 36). Unpaced: the fewest threads whose encode is
+    within WITHIN_FASTEST of the fastest measured."""
     if pace is not None:
         fitting = [t.threads for t in timings if t.wall_ms / t.crops * pace.crops <= pace.budget_ms()]
         if fitting:
             return min(fitting)
+        return min(timings, key=lambda t: (t.wall_ms / t.crops, t.threads)).threads
     fastest = min(t.wall_ms for t in timings)
     return min(t.threads for t in timings if t.wall_ms <= fastest * WITHIN_FASTEST)
 
@@ -221,6 +223,7 @@ class Trial:
     timed: list[float] = field(default_factory=list)
     in_use: list[float] = field(default_factory=list)
     samples: list[float] = field(default_factory=list)
+    samples_at: dict[int, list[float]] = field(default_factory=dict)  # in turns: each sample's seconds by its count
 
 
 @dataclass(frozen=True)
@@ -250,8 +253,12 @@ class PacedJudge:
       most every FEWER_RETRY_S while no sample is late: fewer threads.
     A trial times TRIAL_ENCODES encodes of the other count, one a tick at most, and never stalls a sample:
     - tried because samples run late (so ticks have little idle time, and the other count is hoped faster),
-      it takes the samples' own encodes, in turns with the count in use: the same results, no extra work;
-      it switches when more threads are more than WITHIN_FASTEST faster, or fewer are no slower;
+      it takes the samples' own encodes, in turns with the count in use: the same results, no extra work; it
+      decides on the samples themselves (their whole work, which the grabber and the other threads of the
+      process slow down too: an encode timed alone can look faster at a count whose samples are slower, issue 36):
+      more threads where their samples are more than WITHIN_FASTEST shorter, or keep the pace where the count in
+      use does not; fewer threads only where their samples keep the pace, or are shorter (no count keeps it:
+      the count that scores the most samples);
     - tried because the pace is held (fewer threads: slower, cheaper), it gets an encode of its own in a
       tick's idle time, only where TRIAL_ROOM times its expected length is left of the tick; it switches when
       the sample would still fit the pace's budget, or fewer threads are no slower.
@@ -274,6 +281,7 @@ class PacedJudge:
         self._more_cooldown = RETUNE_COOLDOWN_S  # the least time before a trial of more threads
         self._went_up = False  # the last switch was to more threads, and its first samples are being judged
         self._outcome = ""  # how the last trial at this count ended, kept in `reason` by later judgements
+        self._sample_encoder = threads  # the count whose session encoded the sample being reported
         self._restart()
 
     def _restart(self) -> None:
@@ -296,6 +304,7 @@ class PacedJudge:
     def encoded(self, threads: int, seconds_per_crop: float) -> None:
         """An encode the encoder ran (a sample's own, or a trial's), by the session at `threads`."""
         trial = self.trial
+        self._sample_encoder = threads  # a sample's own encode comes before its report (a trial's idle one after)
         if trial is not None and threads == trial.threads:
             trial.timed.append(seconds_per_crop)
         elif threads == self.threads:
@@ -352,6 +361,8 @@ class PacedJudge:
         trial = self.trial
         assert trial is not None
         trial.samples.append(seconds)
+        if trial.in_turns:
+            trial.samples_at.setdefault(self._sample_encoder, []).append(seconds)
         if len(trial.timed) >= TRIAL_ENCODES:
             return self._decide(now)
         if now - trial.began > TRIAL_PATIENCE_S:
@@ -397,6 +408,12 @@ class PacedJudge:
                     f"{n} {_threads(n)} would not hold the pace: ~{predicted:.0f} ms of a "
                     f"{self.pace.tick_ms:.0f} ms tick ({tried_ms:.0f} vs {in_use_ms:.0f} ms per sample)",
                 )
+        elif len(trial.samples_at.get(n, ())) and len(trial.samples_at.get(old, ())):
+            outcome = self._decide_on_samples(trial, n, old, tried_ms, in_use_ms)
+            if isinstance(outcome, str):
+                verdict = outcome
+            else:
+                return self._end(now, outcome[0])
         elif tried_ms * (1.0 if trial.fewer else WITHIN_FASTEST) < in_use_ms:
             verdict = f"{trial.why}; {n} {_threads(n)} faster"
         else:
@@ -416,6 +433,29 @@ class PacedJudge:
         self._outcome = f"switched {old} -> {n} at t={switch.t:.1f} s: {verdict}"
         self.reason = f"{self._paced()}: {self._outcome}"
         return Step(switch=switch)
+
+    def _decide_on_samples(self, trial: Trial, n: int, old: int, tried_ms: float, in_use_ms: float) -> str | tuple[str]:
+        """An in-turns trial's verdict from the samples each count scored: the switch's reason (a str), or why
+        the count stays (a 1-tuple). Behind the pace, more samples scored is what counts (issue 36, item 1)."""
+        budget = self.pace.budget_ms() / 1e3
+        mine, theirs = statistics.median(trial.samples_at[n]), statistics.median(trial.samples_at[old])
+        keeps, kept = mine <= budget, theirs <= budget
+        switch = (keeps or mine < theirs) if trial.fewer else (mine * WITHIN_FASTEST < theirs or (keeps and not kept))
+        if switch == (tried_ms * (1.0 if trial.fewer else WITHIN_FASTEST) < in_use_ms):  # the encodes say the same
+            if switch:
+                return f"{trial.why}; {n} {_threads(n)} faster"
+            return (
+                f"{trial.why}, but {n} {_threads(n)} were no faster ({tried_ms:.0f} vs {in_use_ms:.0f} ms per sample)",
+            )
+        samples = f"{mine * 1e3:.0f} vs {theirs * 1e3:.0f} ms a sample"
+        winner, holds = (n, keeps) if switch else (old, kept)
+        verb = ("keeps" if winner == 1 else "keep") if holds else ("scores" if winner == 1 else "score")
+        what = "the pace" if holds else "the most samples: no count keeps the pace"
+        said = f"{winner} {_threads(winner)} {verb} {what} ({samples})"
+        if switch:
+            return f"{trial.why}; {said}"
+        encoded = f"{n} {_threads(n)} encoded faster ({tried_ms:.0f} vs {in_use_ms:.0f} ms per sample)"
+        return (f"{trial.why}; {encoded}, but {said}",)
 
     def _end(self, now: float, why: str) -> Step:
         """A trial that ends without a switch."""
