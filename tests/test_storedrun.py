@@ -344,12 +344,15 @@ def test_signals_at_random_moments_never_leave_embeddings_that_disagree_with_the
     for attempt, kind in enumerate(kinds):
         out = tmp_path / f"cut-{attempt}"
         process = _start_run(tiny_folder, videos["long"], out)
+        # a random moment of the run, counted in rows written (a pause in seconds let a quiet machine finish all
+        # 600 samples of the tiny model before the signal came)
+        rows_before_the_signal = rng.randint(10, 800)
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and process.poll() is None:  # scoring: some rows written
-            if (out / "series.csv").exists() and (out / "series.csv").read_text().count("\n") > 10:
+        while time.monotonic() < deadline and process.poll() is None:
+            if (out / "series.csv").exists() and (out / "series.csv").read_text().count("\n") > rows_before_the_signal:
                 break
-            time.sleep(0.01)
-        time.sleep(rng.uniform(0.0, 0.6))
+            time.sleep(0.002)
+        assert process.poll() is None, "the run ended before the signal: its video is too short for this machine"
         process.send_signal(kind)
         process.communicate(timeout=60)
         series = read_series(out)
