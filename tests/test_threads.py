@@ -1,7 +1,7 @@
 """--threads auto (the default): a measured thread count, recorded, and for a paced source judged on its samples.
 
 No timings of this machine are asserted: what "auto" picks depends on the machine at that moment. The paced
-judge (session.PacedJudge) is driven with timings the tests choose, on a clock of their own. What is asserted:
+judge (threadjudge.PacedJudge) is driven with timings the tests choose, on a clock of their own. What is asserted:
 it picks a count it may pick, records it and why, gives the scores a fixed count gives, switches sessions
 without changing them, starts a paced source with the fewest threads that look able to hold the pace, keeps
 them while samples are on time, tries another count one encode at a time in a tick's idle time with a session
@@ -21,19 +21,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import cookstate.runtime.towers.ortsession as session
+import cookstate.runtime.towers.threadjudge as threadjudge
 from benchmarks.mjpeg import MjpegServer, pot_frames
 from cookstate.runtime.base.errors import CookstateError
 from cookstate.runtime.towers.framepath import Model
-from cookstate.runtime.towers.ortsession import (
-    RETUNE_COOLDOWN_S,
-    SLOWDOWN_TO_RETUNE,
-    WITHIN_FASTEST,
-    EncoderSession,
-    Pace,
-    Timing,
-    pick_threads,
-)
+from cookstate.runtime.towers.ortsession import SLOWDOWN_TO_RETUNE, EncoderSession
 from cookstate.runtime.towers.preprocess import Region
+from cookstate.runtime.towers.threadjudge import RETUNE_COOLDOWN_S, WITHIN_FASTEST, Pace, Timing, pick_threads
 
 REGIONS = [Region("entire", 10, 10, 200, 180), Region("contents", 60, 50, 120, 100)]
 
@@ -216,7 +210,7 @@ def test_paced_the_rule_starts_with_the_fewest_threads_that_fit_the_budget(one, 
     pace = Pace(rate_hz, crops)
     chosen = pick_threads(timings, pace)
     sample_ms = {1: one / timed_crops * crops, 2: two / timed_crops * crops}
-    budget = session.HOLD_SHARE * 1000 / rate_hz
+    budget = threadjudge.HOLD_SHARE * 1000 / rate_hz
     fitting = [n for n in (1, 2) if sample_ms[n] <= budget]
     if fitting:
         assert chosen == min(fitting)  # fewer threads whenever they look able to keep up: a light guest
@@ -374,7 +368,7 @@ class Stream:
     def __init__(self, threads: int, speeds: dict[int, float], rate_hz: float = 10, crops: int = 2):
         self.now = 1000.0
         self.speeds = speeds
-        self.judge = session.PacedJudge(Pace(rate_hz, crops), threads, (1, 2), self.now, "started")
+        self.judge = threadjudge.PacedJudge(Pace(rate_hz, crops), threads, (1, 2), self.now, "started")
         self.built: int | None = None
         self.builds = True
         self.trial_encodes: list[int] = []  # per tick: encodes of the trial's count beside the sample's own
@@ -412,7 +406,7 @@ def test_a_count_that_holds_the_pace_is_kept_and_costs_no_trials():
     stream = Stream(1, {1: 0.030, 2: 0.018})
     stream.tick(0.065, count=600)  # a minute
     assert stream.judge.threads == 1 and stream.judge.switches == []
-    assert all(step == session.Step() for step in stream.steps)  # no build, no trial encode
+    assert all(step == threadjudge.Step() for step in stream.steps)  # no build, no trial encode
     assert stream.judge.reason == (
         "paced at 10 Hz, 2 crops: 1 thread held the pace over 30 samples (0 late; median 65 ms of a 100 ms tick)"
     )
@@ -427,8 +421,8 @@ def test_late_samples_try_more_threads_and_switch_only_when_they_are_faster():
     stream.tick(0.120, count=2)  # late, but not yet piled up
     assert stream.judge.trial is None and stream.built is None
     stream.tick(0.120)  # the third within LATE_WINDOW_S
-    assert stream.steps[-1] == session.Step(build=2)
-    stream.tick(0.060, count=2 * session.TRIAL_ENCODES)  # 2 threads encode every other sample
+    assert stream.steps[-1] == threadjudge.Step(build=2)
+    stream.tick(0.060, count=2 * threadjudge.TRIAL_ENCODES)  # 2 threads encode every other sample
     assert stream.judge.threads == 2 and sum(stream.trial_encodes) == 0  # the samples' own: no extra encode
     (switch,) = stream.judge.switches
     assert str(switch).startswith("threads 1 -> 2: 90 vs 50 ms per sample (3 samples late within 10 s;")
@@ -467,11 +461,11 @@ def test_a_switch_up_that_a_busy_core_misjudged_is_undone_in_seconds_and_more_th
     stream = Stream(1, {1: 0.045, 2: 0.025})
     stream.tick(0.060, count=20)
     stream.tick(0.120, count=3)
-    stream.tick(0.060, count=2 * session.TRIAL_ENCODES)
+    stream.tick(0.060, count=2 * threadjudge.TRIAL_ENCODES)
     (up,) = stream.judge.switches
     assert (up.before, up.after) == (1, 2)
     stream.speeds = {1: 0.035, 2: 0.070}  # the busy core: 2 threads are now the slower
-    stream.tick(0.150, count=3 + 2 * session.TRIAL_ENCODES + 2)
+    stream.tick(0.150, count=3 + 2 * threadjudge.TRIAL_ENCODES + 2)
     assert [(s.before, s.after) for s in stream.judge.switches] == [(1, 2), (2, 1)]
     back = stream.judge.switches[1]
     assert back.t - up.t < 3.0, back  # seconds, not RETUNE_COOLDOWN_S
@@ -485,8 +479,8 @@ def test_a_switch_up_that_a_busy_core_misjudged_is_undone_in_seconds_and_more_th
 
 def test_more_threads_that_are_no_faster_are_not_kept_and_not_tried_again_before_the_cooldown():
     stream = Stream(1, {1: 0.030, 2: 0.029})  # late for another reason (a busy machine): 2 threads do not help
-    stream.tick(0.130, count=3 + 2 * session.TRIAL_ENCODES + 2)
-    assert stream.judge.threads == 1 and stream.judge.switches == [] and stream.steps[-1] == session.Step()
+    stream.tick(0.130, count=3 + 2 * threadjudge.TRIAL_ENCODES + 2)
+    assert stream.judge.threads == 1 and stream.judge.switches == [] and stream.steps[-1] == threadjudge.Step()
     assert stream.judge.reason == (
         "paced at 10 Hz, 2 crops: kept 1 thread: 3 samples late within 10 s, but 2 threads were no faster "
         "(58 vs 60 ms per sample)"
@@ -505,7 +499,7 @@ def test_late_samples_at_the_most_threads_try_fewer_which_a_busy_machine_can_mak
     """Issue 22, item 5's line: on a busy machine a spinning second thread waits for the core another process
     holds, so 1 thread encodes faster; late samples at 2 threads try 1 on the samples' own encodes."""
     stream = Stream(2, {1: 0.014, 2: 0.0205})
-    stream.tick(0.110, count=3 + 2 * session.TRIAL_ENCODES)
+    stream.tick(0.110, count=3 + 2 * threadjudge.TRIAL_ENCODES)
     (switch,) = stream.judge.switches
     assert str(switch) == "threads 2 -> 1: 41 vs 28 ms per sample (3 samples late within 10 s; 1 thread faster)"
     assert sum(stream.trial_encodes) == 0 and stream.judge.threads == 1
@@ -517,7 +511,7 @@ def test_behind_the_pace_auto_keeps_the_count_whose_samples_score_the_most_thoug
     an encode timed alone looked faster at 1 thread (the grabber slows the 2 threads' samples). Neither count keeps
     the pace, so the count that scores the most samples stays, and threads_reason says why."""
     stream = Stream(2, {1: 0.060, 2: 0.062})
-    stream.tick({2: 0.133, 1: 0.170}, count=3 + 2 * session.TRIAL_ENCODES + 2)
+    stream.tick({2: 0.133, 1: 0.170}, count=3 + 2 * threadjudge.TRIAL_ENCODES + 2)
     assert stream.judge.threads == 2 and stream.judge.switches == []
     assert any(step.build == 1 for step in stream.steps)  # it did try 1 thread, on the samples' own encodes
     assert stream.judge.reason == (
@@ -530,7 +524,7 @@ def test_behind_the_pace_with_a_core_kept_busy_auto_moves_to_the_count_that_scor
     """Issue 36's other figure: with one core kept busy, 1 thread scored the most samples (211 against 146 in the
     same time); 'auto' must end there, whatever the encodes alone said."""
     stream = Stream(2, {1: 0.060, 2: 0.058})  # encodes alone: 2 threads no slower
-    stream.tick({2: 0.205, 1: 0.142}, count=3 + 2 * session.TRIAL_ENCODES + 2)
+    stream.tick({2: 0.205, 1: 0.142}, count=3 + 2 * threadjudge.TRIAL_ENCODES + 2)
     (switch,) = stream.judge.switches
     assert (switch.before, switch.after) == (2, 1)
     assert switch.reason == (
@@ -540,7 +534,7 @@ def test_behind_the_pace_with_a_core_kept_busy_auto_moves_to_the_count_that_scor
 
 def test_behind_the_pace_fewer_threads_that_keep_it_are_taken():
     stream = Stream(2, {1: 0.040, 2: 0.035})
-    stream.tick({2: 0.110, 1: 0.075}, count=3 + 2 * session.TRIAL_ENCODES + 2)  # 1 thread keeps the 80 ms budget
+    stream.tick({2: 0.110, 1: 0.075}, count=3 + 2 * threadjudge.TRIAL_ENCODES + 2)  # 1 thread keeps the 80 ms budget
     (switch,) = stream.judge.switches
     assert (switch.before, switch.after) == (
         2,
@@ -552,11 +546,11 @@ def test_fewer_threads_are_tried_once_the_pace_is_held_and_kept_when_they_hold_i
     """Started at 2 threads (start-up made 1 look too slow), the first JUDGE_SAMPLES show the pace held, so
     1 thread is tried in the idle time; it holds the pace: `threads 2 -> 1: 20 vs 36 ms per sample`."""
     stream = Stream(2, {1: 0.018, 2: 0.010})
-    stream.tick(0.030, count=session.JUDGE_SAMPLES - 1)
+    stream.tick(0.030, count=threadjudge.JUDGE_SAMPLES - 1)
     assert stream.built is None
     stream.tick(0.030)
-    assert stream.steps[-1] == session.Step(build=1)
-    stream.tick(0.030, count=session.TRIAL_ENCODES + 1)
+    assert stream.steps[-1] == threadjudge.Step(build=1)
+    stream.tick(0.030, count=threadjudge.TRIAL_ENCODES + 1)
     (switch,) = stream.judge.switches
     assert str(switch) == "threads 2 -> 1: 20 vs 36 ms per sample (1 thread holds the pace: ~46 ms of a 100 ms tick)"
     assert stream.judge.threads == 1 and max(stream.trial_encodes) == 1 and sum(stream.trial_encodes) == 5
@@ -572,16 +566,16 @@ def test_fewer_threads_that_would_not_hold_the_pace_are_not_kept_and_tried_again
     """Samples of 44 ms, of which 2 threads' encodes take 5: 1 thread's 44 ms of encodes fit the idle time
     to be timed, but would make a sample ~83 ms of the 100 ms tick, past HOLD_SHARE."""
     stream = Stream(2, {1: 0.022, 2: 0.0025})
-    stream.tick(0.044, count=session.JUDGE_SAMPLES)
-    assert stream.steps[-1] == session.Step(build=1)
-    stream.tick(0.044, count=session.TRIAL_ENCODES + 1)
+    stream.tick(0.044, count=threadjudge.JUDGE_SAMPLES)
+    assert stream.steps[-1] == threadjudge.Step(build=1)
+    stream.tick(0.044, count=threadjudge.TRIAL_ENCODES + 1)
     assert stream.judge.threads == 2 and stream.judge.switches == [] and stream.steps[-1].drop
-    assert sum(stream.trial_encodes) == session.TRIAL_ENCODES and max(stream.trial_encodes) == 1
+    assert sum(stream.trial_encodes) == threadjudge.TRIAL_ENCODES and max(stream.trial_encodes) == 1
     assert stream.judge.reason == (
         "paced at 10 Hz, 2 crops: kept 2 threads: 1 thread would not hold the pace: ~83 ms of a 100 ms tick "
         "(44 vs 5 ms per sample)"
     )
-    stream.tick(0.044, count=int(session.FEWER_RETRY_S * 10) - 10)
+    stream.tick(0.044, count=int(threadjudge.FEWER_RETRY_S * 10) - 10)
     assert sum(step.build is not None for step in stream.steps) == 1
     stream.tick(0.044, count=20)
     assert sum(step.build is not None for step in stream.steps) == 2
@@ -593,11 +587,11 @@ def test_a_trial_encode_runs_only_in_a_tick_with_room_for_it_and_waits_for_its_s
     20), so the trial of fewer threads gives up after TRIAL_PATIENCE_S without a switch."""
     stream = Stream(2, {1: 0.020, 2: 0.010})
     stream.builds = False  # its session is still being built: nothing to time yet
-    stream.tick(0.050, count=session.JUDGE_SAMPLES + 10)
+    stream.tick(0.050, count=threadjudge.JUDGE_SAMPLES + 10)
     assert stream.judge.trial is not None and sum(stream.trial_encodes) == 0
     stream.builds = True
     stream.built = 1
-    stream.tick(0.085, count=int(session.TRIAL_PATIENCE_S * 10) - 15)
+    stream.tick(0.085, count=int(threadjudge.TRIAL_PATIENCE_S * 10) - 15)
     assert sum(stream.trial_encodes) == 0 and stream.judge.threads == 2
     stream.tick(0.085, count=10)
     assert stream.judge.trial is None and stream.judge.switches == []
@@ -624,7 +618,7 @@ def test_whatever_the_timings_a_trial_encode_only_runs_where_the_tick_has_room(s
             )
         stream.tick(sample)
         if stream.trial_encodes[-1]:
-            assert sample + session.TRIAL_ROOM * expected * 2 <= 0.1 + 1e-12
+            assert sample + threadjudge.TRIAL_ROOM * expected * 2 <= 0.1 + 1e-12
     assert set(stream.trial_encodes) <= {0, 1}
     assert all(s.before != s.after and {s.before, s.after} == {1, 2} for s in stream.judge.switches)
 
@@ -654,7 +648,7 @@ def test_a_trial_never_stalls_the_frame_path_its_session_is_built_beside_it(tiny
     paced.set()
     assert encoder.threads == 2
     said: list[str] = []
-    for _ in range(session.JUDGE_SAMPLES):  # the pace is held: fewer threads are tried
+    for _ in range(threadjudge.JUDGE_SAMPLES):  # the pace is held: fewer threads are tried
         clock.now += 0.1
         encoder.run(batch)
         assert encoder.sample_took(0.005, said.append) is None
@@ -669,13 +663,13 @@ def test_a_trial_never_stalls_the_frame_path_its_session_is_built_beside_it(tiny
     while encoder._trial_session is None and time.monotonic() < deadline:
         time.sleep(0.01)
     per_tick = []
-    for _ in range(session.TRIAL_ENCODES + 1):
+    for _ in range(threadjudge.TRIAL_ENCODES + 1):
         clock.now += 0.1
         encoder.run(batch)
         before = encoder.trial_encodes
         encoder.sample_took(0.005, said.append)
         per_tick.append(encoder.trial_encodes - before)
-    assert per_tick == [1] * session.TRIAL_ENCODES + [0]  # one trial encode a tick, then the decision
+    assert per_tick == [1] * threadjudge.TRIAL_ENCODES + [0]  # one trial encode a tick, then the decision
     assert encoder.threads == 1 and len(said) == 1 and said[0].startswith("threads 2 -> 1: ")
     assert " ms per sample (1 thread holds the pace: ~" in said[0]
     assert [s.record()["to"] for s in encoder.switches] == [1] and encoder._trial_session is None
@@ -732,7 +726,7 @@ def test_a_live_run_logs_and_records_each_switch_and_why_it_ends_at_its_count(
         assert main([*args, "--timeout", "8", "--out", str(out)]) == 0
     said = [line for line in capsys.readouterr().err.splitlines() if "threads 2 -> 1" in line]
     meta = json.loads((out / "run.json").read_text())
-    assert meta["status"] == "timeout" and meta["samples"] > session.JUDGE_SAMPLES + session.TRIAL_ENCODES
+    assert meta["status"] == "timeout" and meta["samples"] > threadjudge.JUDGE_SAMPLES + threadjudge.TRIAL_ENCODES
     (switch,) = meta["thread_switches"]
     assert switch["from"] == 2 and switch["to"] == 1 and set(switch["ms_per_sample"]) == {"1", "2"}
     # held (the judge's tests pin the wording); on a machine busy enough to make 3 samples late, 1 thread

@@ -64,7 +64,7 @@ def _modules_of(package) -> dict[str, Path]:
 
 def test_runtime_sources_import_only_the_allowed_libraries():
     """Every import statement in the runtime's packages and the command line, also those inside functions:
-    numpy, onnxruntime, cv2, PIL, regex and ftfy (the tokenizer), tqdm (progress bars), the standard library, the
+    numpy, onnxruntime, cv2, PIL, regex and ftfy (the tokenizer), tqdm (progress bars), cmaes (tune), the standard library, the
     runtime itself and its prompt data. The CLI alone may reach the exporter, the plots and the lab's page, lazily,
     for the commands that need those extras."""
     import ast
@@ -73,8 +73,9 @@ def test_runtime_sources_import_only_the_allowed_libraries():
     import cookstate.cli
     import cookstate.runtime
 
-    # tqdm: the progress bars of text encoding and `encode` (a small dependency of the runtime)
-    allowed = {"numpy", "onnxruntime", "cv2", "PIL", "tomli", "regex", "ftfy", "tqdm"} | set(sys.stdlib_module_names)
+    # tqdm: the progress bars of text encoding and `encode`; cmaes: tune's optimiser (small, numpy only)
+    allowed = {"numpy", "onnxruntime", "cv2", "PIL", "tomli", "regex", "ftfy", "tqdm", "cmaes"}
+    allowed |= set(sys.stdlib_module_names)
     cli_extras = ("cookstate.export.", "cookstate.plot", "cookstate.lab.", "cookstate.cli")
     # the `ros` extra and ROS 1 itself, and the `cluster` extra (Ray), each in the one module that adapts it,
     # imported lazily

@@ -18,10 +18,11 @@ from ..base.files import check_int
 from ..frames.ticks import check_rate
 from .imageencoder import choose_image_encoder, open_image_encoder
 from .manifest import read_manifest, verify_files
-from .ortsession import DEFAULT_THREADS, Pace, ThreadSwitch, check_threads
+from .ortsession import DEFAULT_THREADS, check_threads
 from .preprocess import Preprocessor, Region, full_region
 from .prompts import PromptPair
 from .scoring import FrameScores, TextSide, degree_of_change  # noqa: F401 (degree_of_change: public here too)
+from .threadjudge import Pace, ThreadSwitch
 
 PRECISIONS = ("fp32", "int8")
 
