@@ -9,6 +9,7 @@ from cookstate.runtime.base.errors import CookstateError
 from cookstate.runtime.base.limits import DEFAULT_THREADS
 
 from .common import THREADS, number_type, window_arg
+from .prompt_commands import _say_text_tower
 
 
 def _annotated(values: list[str]) -> dict[str, float]:
@@ -35,6 +36,7 @@ def cmd_tune(args) -> int:
     text = text_side_of(runs, args.model, threads=args.threads)
     pairs = candidates_from_files(args.prompts)
     text.prompt_matrix(pairs)  # every sentence embedded now, through the sentence cache, once
+    _say_text_tower(text)  # as select says it: how many sentences the text tower embedded, how many were cached
     references, region = load_references(args.runs, at, text, pairs, args.region)
     log = lambda line: print(line, file=sys.stderr)  # noqa: E731
     with interrupt_on_termination():

@@ -120,3 +120,25 @@ def test_calibrate_on_an_ensemble_series_is_calibrate_on_a_pair(stored, untraine
     assert recognizer.ensemble == Recognizer.load(stored["recognizer"]).ensemble
     assert recognizer.detect(series.t, series.p_pos) <= 1.5  # the reference's own SMA reaches it by then
     assert any("random weights" in w for w in warnings)
+
+
+def test_a_frames_weighting_and_a_runs_are_equal_to_the_bit():
+    """A frame weighs one region's row, a stored run every sample's at once: the same degrees, bit for bit
+    (fsum of correctly rounded products does not depend on the array's shape, as a dot product may)."""
+    rng = np.random.default_rng(5)
+    members = 20
+    weights = rng.random((2, members))
+    weights /= weights.sum(axis=1, keepdims=True)
+    ensemble = Ensemble.from_json(
+        [
+            {"prompt": f"c:{k}", "positive": f"p {k}", "negative": f"n {k}"}
+            | {"w_positive": float(weights[0, k]), "w_negative": float(weights[1, k])}
+            for k in range(members)
+        ]
+    )
+    cos_pos = rng.uniform(-0.3, 0.3, (500, 2, members)).astype(np.float32)
+    cos_neg = rng.uniform(-0.3, 0.3, (500, 2, members)).astype(np.float32)
+    whole = ensemble.degrees(cos_pos[:, 1, :], cos_neg[:, 1, :], 100.0)
+    rows = [ensemble.degrees(cos_pos[s, 1], cos_neg[s, 1], 100.0)[0] for s in range(500)]
+    assert whole == rows
+    assert len(set(whole)) == 500  # the degrees differ: equality is not of a constant

@@ -11,13 +11,17 @@ with weight 1 on each of its sentences is its own P(positive). So its SMA, thres
 are a pair's, unchanged.
 
 The cosines are the ones a Watcher (or `rescore`) scores already, one matrix product for every member pair; the
-weighting then adds P products per region. It adds them in one fixed order, element-wise in float64, so a frame
-(one region's row) and a stored run (every sample's row at once) give the same value to the last bit: a BLAS
-dot product may sum in another order for another shape of array.
+weighting then multiplies each cosine by its signed weight (element-wise in float64: each product correctly
+rounded, whatever the shape of the array) and adds a sample's 2 x members products with math.fsum, whose sum
+is correctly rounded too, so it does not depend on the order of the terms. A frame (one region's row) and a
+stored run (every sample's row at once) therefore give the same value to the last bit, which a BLAS dot product
+would not promise (it may sum in another order for another shape of array). One frame's weighting costs one
+multiply and one fsum (a few microseconds), not a numpy operation per member.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -113,18 +117,21 @@ class Ensemble:
         """The positive sentence with the largest weight: what an event says the state now is."""
         return max(self.members, key=lambda m: m.w_positive).positive
 
-    def margins(self, cos_pos: np.ndarray, cos_neg: np.ndarray) -> np.ndarray:
-        """sum_k wpos_k cos_pos[..., k] - sum_k wneg_k cos_neg[..., k], in float64, in member order (see the
-        module's docstring for why not a dot product). The last axis is the members, in `members` order."""
-        positive = np.zeros(cos_pos.shape[:-1], dtype=np.float64)
-        negative = np.zeros(cos_neg.shape[:-1], dtype=np.float64)
-        for k, member in enumerate(self.members):
-            positive += member.w_positive * cos_pos[..., k].astype(np.float64)
-            negative += member.w_negative * cos_neg[..., k].astype(np.float64)
-        return positive - negative
+    @functools.cached_property
+    def _signed_weights(self) -> np.ndarray:
+        """[2 x members] float64: +w_positive of each member, then -w_negative of each (the paper's signed w_i)."""
+        return np.array([m.w_positive for m in self.members] + [-m.w_negative for m in self.members], np.float64)
+
+    def margins(self, cos_pos: np.ndarray, cos_neg: np.ndarray) -> list[float]:
+        """sum_k wpos_k cos_pos[..., k] - sum_k wneg_k cos_neg[..., k] of each sample, flattened over the leading
+        axes: float64 products, summed by math.fsum (see the module's docstring for why not a dot product). The
+        last axis is the members, in `members` order."""
+        both = np.concatenate([np.asarray(cos_pos, np.float64), np.asarray(cos_neg, np.float64)], axis=-1)
+        products = both.reshape(-1, both.shape[-1]) * self._signed_weights
+        return [math.fsum(row) for row in products.tolist()]
 
     def degrees(self, cos_pos: np.ndarray, cos_neg: np.ndarray, logit_scale: float) -> list[float]:
         """Each sample's degree of change (the sigmoid by math.exp, sample by sample: libm's, one rule for a frame
         and a run alike), for cosines [..., members] flattened over the leading axes."""
         scale = float(logit_scale)
-        return [1.0 / (1.0 + math.exp(-scale * m)) for m in self.margins(cos_pos, cos_neg).reshape(-1).tolist()]
+        return [1.0 / (1.0 + math.exp(-scale * m)) for m in self.margins(cos_pos, cos_neg)]

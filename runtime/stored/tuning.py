@@ -53,10 +53,13 @@ class Reference:
     annotated: float
     cos_pos: np.ndarray  # [sample, member] float64
     cos_neg: np.ndarray
-    basis: np.ndarray = field(repr=False)  # [grid, bin] centred sigmoids
+    # the fit's linear algebra, done once here since binning, centring and projecting are linear in the weights:
+    # z = [w_pos, w_neg] and the centred binned cosines Z = [bins(cos_pos), -bins(cos_neg)] [bin, 2 x member]
+    projected: np.ndarray = field(repr=False)  # [grid, 2 x member] basis @ Z: z @ projected.T is each covariance
+    gram: np.ndarray = field(repr=False)  # [2 x member, 2 x member] Z.T @ Z: z @ gram @ z is the sum of squares
     basis_norm: np.ndarray = field(repr=False)  # [grid] sum of squares of each centred sigmoid
     grid: np.ndarray = field(repr=False)  # [grid, 2] midpoint (s), width (s)
-    bins: np.ndarray = field(repr=False)  # [sample] the bin of each sample
+    bin_count: int = field(repr=False)
     logit_scale: float = 100.0
 
     @property
@@ -73,7 +76,6 @@ class Reference:
         if not t[0] <= annotated <= t[-1]:
             raise CookstateError(f"--at {run.folder}={annotated:g}: the run spans {t[0]:g} to {t[-1]:g} s")
         scores = run_scores(run, text, pairs)
-        r = run.regions.index(region)
         bins = np.minimum((np.arange(len(t)) * min(FIT_POINTS, len(t))) // len(t), FIT_POINTS - 1)
         counts = np.bincount(bins)
         centres = np.bincount(bins, weights=t) / counts
@@ -82,15 +84,22 @@ class Reference:
         grid = np.array([(m, f * duration) for m in midpoints for f in FIT_WIDTHS])
         sig = 1.0 / (1.0 + np.exp(-(centres[None, :] - grid[:, :1]) / grid[:, 1:]))
         sig -= sig.mean(axis=1, keepdims=True)
+        r = run.regions.index(region)
+        cos_pos = scores.cos_pos[:, r, :].astype(np.float64)
+        cos_neg = scores.cos_neg[:, r, :].astype(np.float64)
+        columns = np.concatenate([cos_pos, -cos_neg], axis=1)
+        binned = np.stack([np.bincount(bins, weights=c) / counts for c in columns.T], axis=1)  # [bin, 2 x member]
+        binned -= binned.mean(axis=0, keepdims=True)
         return cls(
             run,
             float(annotated),
-            scores.cos_pos[:, r, :].astype(np.float64),
-            scores.cos_neg[:, r, :].astype(np.float64),
-            sig,
+            cos_pos,
+            cos_neg,
+            sig @ binned,
+            binned.T @ binned,
             (sig**2).sum(axis=1),
             grid,
-            bins,
+            len(counts),
             text.logit_scale,
         )
 
@@ -100,19 +109,17 @@ class Reference:
 
     def losses(self, w_pos: np.ndarray, w_neg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """J and the fitted midpoint of each weight vector [population, member]."""
-        x = w_pos @ self.cos_pos.T - w_neg @ self.cos_neg.T  # [population, sample]
-        counts = np.bincount(self.bins)
-        binned = np.stack([np.bincount(self.bins, weights=row) / counts for row in x])
-        binned -= binned.mean(axis=1, keepdims=True)
-        cov = binned @ self.basis.T  # [population, grid]
+        z = np.concatenate([w_pos, w_neg], axis=1)  # [population, 2 x member]
+        cov = z @ self.projected.T  # [population, grid]: each binned, centred series against each sigmoid
         height = cov / self.basis_norm
-        rss = np.maximum((binned**2).sum(axis=1, keepdims=True) - cov * height, 0.0)
+        squares = ((z @ self.gram) * z).sum(axis=1, keepdims=True)  # each binned, centred series' sum of squares
+        rss = np.maximum(squares - cov * height, 0.0)
         rss = np.where(height > 0, rss, np.inf)
         best = np.argmin(rss, axis=1)
-        rows = np.arange(len(x))
+        rows = np.arange(len(z))
         h, residual = height[rows, best], rss[rows, best]
         midpoint, width = self.grid[best, 0], self.grid[best, 1]
-        rmse = np.sqrt(residual / binned.shape[1])
+        rmse = np.sqrt(residual / self.bin_count)
         loss = np.abs(midpoint - self.annotated) / self.duration + rmse / np.where(h > 0, h, 1) + width / self.duration
         return np.where(np.isfinite(residual), loss, NO_RISE), midpoint
 
