@@ -134,6 +134,7 @@ def cmd_evaluate(args) -> int:
     args.model_dir = args.model or plan.model_dir
     if args.model_dir is None:
         raise CookstateError(f"{args.plan} names no model; pass --model MODEL_DIR")
+    recognizers = _plan_recognizers(args.recognizer or [], plan)
     with claim_output(args.out, overwrite=True):  # one evaluate per --out; it reuses its own valid series
         rows = evaluate(
             plan,
@@ -147,6 +148,11 @@ def cmd_evaluate(args) -> int:
             workers=args.workers,
             ray=args.ray,
         )
+        if recognizers:
+            from cookstate.runtime.stored.weightedruns import evaluate_recognizers
+            from cookstate.runtime.towers.scoring import TextSide
+
+            rows += evaluate_recognizers(plan, args.out, recognizers, TextSide.open(args.model_dir, args.threads))
         csv_path = write_results_csv(rows, Path(args.out) / "results.csv")
     if args.json:
         print_json(rows)
@@ -160,12 +166,30 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def _plan_recognizers(paths: list[str], plan) -> list:
+    """evaluate --recognizer's files, each on a region the plan encodes (checked before any recording is)."""
+    from cookstate.runtime.method.recognizer import Recognizer
+
+    recognizers = [Recognizer.load(path) for path in paths]
+    regions = [region.name for region in plan.regions]
+    for path, recognizer in zip(paths, recognizers):
+        if recognizer.region not in regions:
+            raise CookstateError(
+                f"--recognizer {path} watches region {recognizer.region!r}, which {plan.path} does not encode "
+                f"(its regions: {', '.join(regions)})"
+            )
+    return recognizers
+
+
 def add_evaluate(sub) -> None:
     p = sub.add_parser("evaluate", help="the paper's result table from an evaluation file")
     p.add_argument("plan", metavar="PLAN_TOML")
     p.add_argument("--model", metavar="MODEL_DIR")
     p.add_argument("--out", required=True, metavar="DIR", help="series of every video go here (reused when valid)")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--recognizer", action="append", metavar="FILE",
+                   help="one more condition: this recognizer's pair or ensemble (weights kept), calibrated on the "
+                   "plan's reference like the others; repeatable")  # fmt: skip
     _parallel_args(p)
     add_model_args(p, prompts=False)
     p.set_defaults(func=cmd_evaluate, writes=("out", "folder"))

@@ -120,9 +120,14 @@ def cmd_calibrate(args) -> int:
     from cookstate.runtime.stored.experiment import calibrate_table
 
     table = read_table(args.series)
-    recognizer, warnings = calibrate_table(
-        table, args.at, args.region, args.prompt, args.window, args.discrete, args.ignore_first, args.full_window
-    )
+    if args.recognizer is not None:
+        recognizer, warnings = _calibrate_given(args, table)
+    elif args.region is None:
+        raise CookstateError("calibrate needs --region NAME (or --recognizer FILE, whose region it calibrates)")
+    else:
+        recognizer, warnings = calibrate_table(
+            table, args.at, args.region, args.prompt, args.window, args.discrete, args.ignore_first, args.full_window
+        )
     for warning in warnings:
         print(f"cookstate: WARNING: {warning}", file=sys.stderr)
     recognizer.save(args.out)
@@ -133,12 +138,28 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
+def _calibrate_given(args, table):
+    """calibrate --recognizer: that recogniser's pair or ensemble (its weights kept) calibrated on the run as a
+    pair is, with this command's window and flags, on its region or --region (the box is the run's)."""
+    from cookstate.runtime.method.recognizer import Recognizer
+    from cookstate.runtime.stored.weightedruns import calibrate_in_table, to_calibrate, with_recognizer_series
+
+    if args.prompt is not None:
+        raise CookstateError("give --prompt or --recognizer, not both: the recognizer names its pair or ensemble")
+    given = Recognizer.load(args.recognizer)
+    flags = {"region": args.region or given.region, "window": args.window, "discrete": args.discrete}
+    recognizer = to_calibrate(given, **flags, ignore_first=args.ignore_first, full_window=args.full_window)
+    return calibrate_in_table(with_recognizer_series(table, recognizer), recognizer, args.at)
+
+
 def add_calibrate(sub) -> None:
     p = sub.add_parser("calibrate", help="threshold = SMA at the annotated time -> recognizer.json")
     p.add_argument("series", metavar="RUN_DIR|SERIES_CSV", help="a stored run's folder, or its series.csv")
     p.add_argument("--at", type=FINITE, required=True, metavar="SECONDS", help="annotated change time")
-    p.add_argument("--region", required=True)
+    p.add_argument("--region", help="the region to calibrate (needed without --recognizer)")
     p.add_argument("--prompt", help="default: the best by LA slope for that region")
+    p.add_argument("--recognizer", metavar="FILE", help="calibrate this recognizer's pair or ensemble (its weights "
+                   "kept) on the run, on its region unless --region, with this command's window and flags")  # fmt: skip
     window_arg(p)
     p.add_argument("--discrete", action="store_true", help="snapshot data: no SMA")
     p.add_argument(
@@ -197,12 +218,9 @@ def cmd_detect(args) -> int:
         warning = series_rate_warning(recognizer, table)
         if warning is not None:
             print(f"cookstate: WARNING: {warning}", file=sys.stderr)
-        if recognizer.ensemble is not None:  # its weighted cosines are scored from the stored embeddings
-            from cookstate.runtime.stored.weightedruns import stored_series
+        from cookstate.runtime.stored.weightedruns import with_recognizer_series
 
-            series = stored_series(source_path, recognizer)
-        else:
-            series = table.get(recognizer.region, recognizer.prompt)
+        series = with_recognizer_series(table, recognizer).get(recognizer.region, recognizer.prompt)
         detected, status, semantic = recognizer.detect(series.t, series.p_pos), "complete", table.meta.get("semantic")
     else:
         args.model_dir = args.model or recognizer.model_dir

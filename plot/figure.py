@@ -13,6 +13,7 @@ from cookstate.runtime.frames.sources import frame_at
 from cookstate.runtime.method.recognizer import Recognizer
 from cookstate.runtime.method.timeseries import smoothed
 from cookstate.runtime.stored.seriescsv import read_series
+from cookstate.runtime.stored.weightedruns import with_recognizer_series
 from cookstate.runtime.towers.manifest import RANDOM_WEIGHTS_WARNING
 from cookstate.runtime.towers.prompts import shown_prompt
 from cookstate.runtime.view.debugview import UNIT_RANGE, draw_overlay, drawing_of_series, series_colours
@@ -56,6 +57,8 @@ def plot_series(
     table = read_series(series_path)
     meta = table.meta
     rec = Recognizer.load(recognizer) if recognizer else None
+    if rec is not None:  # an ensemble's series, scored from the stored embeddings, beside the pairs' in the table
+        table = with_recognizer_series(table, rec)
     if annotated is None and rec is not None:
         annotated = rec.annotated
     detected = None

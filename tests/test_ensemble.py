@@ -142,3 +142,64 @@ def test_a_frames_weighting_and_a_runs_are_equal_to_the_bit():
     rows = [ensemble.degrees(cos_pos[s, 1], cos_neg[s, 1], 100.0)[0] for s in range(500)]
     assert whole == rows
     assert len(set(whole)) == 500  # the degrees differ: equality is not of a constant
+
+
+def test_calibrate_recognizer_from_the_command_line_keeps_the_weights_and_detect_runs_it(stored, tmp_path):
+    """`calibrate RUN --recognizer ENSEMBLE.json --at T`: the threshold is the ensemble's SMA at T (as on a pair),
+    its weights as they were, and detect on the run fires by T with it."""
+    out = tmp_path / "again.json"
+    result = cli_in_process("calibrate", stored["run"], "--recognizer", stored["recognizer"], "--at", "1.5",
+                            "--out", out)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    calibrated, given = Recognizer.load(out), Recognizer.load(stored["recognizer"])
+    series = stored["series"]
+    at = int(np.searchsorted(series.t, 1.5, side="right")) - 1
+    assert calibrated.threshold == series.sma[at] != given.threshold
+    assert calibrated.ensemble == given.ensemble and calibrated.annotated == 1.5
+    detected = cli_in_process("detect", out, stored["run"], "--json")
+    assert detected.returncode == 0 and json.loads(detected.stdout)["t"] <= 1.5, detected.stderr
+    both = cli_in_process("calibrate", stored["run"], "--recognizer", stored["recognizer"], "--prompt", "melting:b",
+                          "--at", "1.5", "--out", out)  # fmt: skip
+    assert both.returncode == 2 and "not both" in both.stderr and "Traceback" not in both.stderr
+    neither = cli_in_process("calibrate", stored["run"], "--at", "1.5", "--out", out)
+    assert neither.returncode == 2 and "--region" in neither.stderr and "Traceback" not in neither.stderr
+
+
+def test_plot_draws_an_ensembles_own_series(stored, tmp_path):
+    """plot --recognizer with an ensemble: its series is scored from the stored embeddings (series.csv holds only
+    the pair it recorded), with the frames at the annotated and detected times beside it."""
+    out = tmp_path / "figure.png"
+    result = cli_in_process("plot", stored["run"], "--recognizer", stored["recognizer"], "--annotated", "1.5",
+                            "--video", stored["video"], "--out", out)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert out.stat().st_size > 0 and (tmp_path / "figure-detected.png").stat().st_size > 0
+
+
+def test_evaluate_runs_an_ensemble_as_one_more_condition(stored, untrained_tiny_folder, tmp_path):
+    """evaluate --recognizer: the ensemble is calibrated on the plan's reference and detected on each unknown
+    recording; its row equals what calibrate --recognizer and detect give on the same stored runs."""
+    unknown = make_video(tmp_path / "unknown.avi", seconds=3.0, fps=30, seed=12)
+    plan = tmp_path / "plan.toml"
+    plan.write_text(
+        f'model = "{untrained_tiny_folder}"\nprompts = ["maillard:a"]\n[regions]\nentire = [20, 10, 280, 220]\n'
+        f'[reference]\nvideo = "{stored["video"]}"\nannotated = 1.5\n[[unknown]]\nvideo = "{unknown}"\n'
+        "annotated = 2.0\n"
+    )
+    out = tmp_path / "eval"
+    result = cli_in_process("evaluate", plan, "--out", out, "--recognizer", stored["recognizer"], "--json")
+    assert result.returncode == 0, result.stderr
+    rows = json.loads(result.stdout)
+    label = Recognizer.load(stored["recognizer"]).prompt
+    (mine,) = [row for row in rows if row["prompt"] == label]
+    assert mine["condition"] == f"{label}@entire" and len(rows) == 2  # beside the plan's own pair
+    calibrated = tmp_path / "calibrated.json"
+    done = cli_in_process("calibrate", out / "reference", "--recognizer", stored["recognizer"], "--at", "1.5",
+                          "--out", calibrated)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert mine["threshold"] == Recognizer.load(calibrated).threshold
+    detected = cli_in_process("detect", calibrated, out / "unknown-1", "--json")
+    assert mine["detected"] == json.loads(detected.stdout)["t"] is not None  # a detection, not two misses
+    other = tmp_path / "elsewhere.json"
+    other.write_text(stored["recognizer"].read_text().replace('"region": "entire"', '"region": "lid"'))
+    refused = cli_in_process("evaluate", plan, "--out", out, "--recognizer", other)
+    assert refused.returncode == 2 and "'lid'" in refused.stderr and "Traceback" not in refused.stderr
