@@ -1,6 +1,6 @@
 """What a weighted prompt ensemble costs (issue 38): `cookstate tune`, and an ensemble's per-sample cost on the robot.
 
-    python -m benchmarks.ensemble [--pairs 20] [--references 4] [--frames 40] [--rounds 3]
+    python -m benchmarks.ensemble [--pairs 20] [--references 4] [--frames 40] [--rounds 3] [--passes 5]
 
 1. `cookstate tune` over `--pairs` candidate pairs (2 x pairs sentences) on `--references` stored 5-minute runs
    (3000 samples at 10 Hz, 2 regions, the random-weight ViT-B-32's 512-d embeddings), each a fresh process:
@@ -11,7 +11,8 @@
    to find, and stops when it would on a real one. Goals: <= 60 s cold, <= 10 s cached.
 2. Per sample on the robot: `Watcher.feed` of the benchmark video's frames (decode excluded) with one pair's
    recogniser against one `--pairs`-pair ensemble's, on the same 2 regions, the two watchers fed each frame in
-   turns (which goes first alternates), `--rounds` passes; medians and their ratio (goal: within 5 %). Beside
+   turns (which goes first alternates), `--passes` passes; medians and their ratio (goal: within 5 %), and the
+   median of each frame's two feeds' difference (robust to the load drifting between frames). Beside
    it the parts that differ: scoring 1 pair against `--pairs` pairs on a frame's 2 regions, and the ensemble's
    weighting of one frame (Ensemble.degrees).
 Random weights: speed only. The machine may be shared: the load average is printed beside every figure, and
@@ -175,7 +176,7 @@ def tune_costs(model_folder: Path, template: dict, folder: Path, pairs: int, ref
     }
 
 
-def per_sample_costs(model_folder: Path, video: Path, pairs: int, frames: int, rounds: int) -> dict:
+def per_sample_costs(model_folder: Path, video: Path, pairs: int, frames: int, passes: int) -> dict:
     """Part 2 (see the module's docstring)."""
     from cookstate.runtime.frames.sources import open_source
     from cookstate.runtime.method.ensemble import Ensemble
@@ -201,7 +202,7 @@ def per_sample_costs(model_folder: Path, video: Path, pairs: int, frames: int, r
         watcher.feed(0.0, decoded[0])
     times: dict[str, list[float]] = {name: [] for name in watchers}
     load_before = _load()
-    for number in range(rounds * len(decoded)):
+    for number in range(passes * len(decoded)):
         frame = decoded[number % len(decoded)]
         order = list(watchers) if number % 2 == 0 else list(watchers)[::-1]
         for name in order:
@@ -210,6 +211,8 @@ def per_sample_costs(model_folder: Path, video: Path, pairs: int, frames: int, r
             times[name].append(time.perf_counter() - started)
     load_after = _load()
     pair_ms, ensemble_ms = (1000 * statistics.median(times[n]) for n in ("pair", "ensemble"))
+    # each frame's two feeds back to back: their difference is robust to the load drifting between frames
+    paired_ms = 1000 * statistics.median(e - p for e, p in zip(times["ensemble"], times["pair"]))
     embeddings = model.encode(decoded[0], regions)
     names = [r.name for r in regions]
     scoring = {}
@@ -233,10 +236,12 @@ def per_sample_costs(model_folder: Path, video: Path, pairs: int, frames: int, r
         "precision": model.precision,
         "threads": 2,
         "frames": len(decoded),
-        "rounds": rounds,
+        "passes": passes,
         "pair_ms": round(pair_ms, 2),
         "ensemble_ms": round(ensemble_ms, 2),
         "ensemble_over_pair_percent": round(100 * (ensemble_ms - pair_ms) / pair_ms, 2),
+        "paired_difference_ms": round(paired_ms, 3),
+        "paired_difference_percent": round(100 * paired_ms / pair_ms, 2),
         "load": [load_before, load_after],
         "scoring_us": scoring,
         "weighting_us": round(1e6 * statistics.median(laps), 1),
@@ -276,9 +281,11 @@ def markdown(result: dict) -> str:
             f"{' → '.join(map(str, tune['load_cached']))} | ≤ 10 s |",
             f"| Python's own start-up, in each wall time above | {tune['python_startup_s']} s | | |",
             f"| `Watcher.feed` per sample, {sample['precision']} {sample['threads']} threads, {sample['regions']} "
-            f"regions: 1 pair / {sample['pairs']}-pair ensemble (in turns, medians of {sample['rounds']} x "
+            f"regions: 1 pair / {sample['pairs']}-pair ensemble (in turns, medians of {sample['passes']} x "
             f"{sample['frames']} frames) | {sample['pair_ms']} / {sample['ensemble_ms']} ms "
             f"({sample['ensemble_over_pair_percent']:+.2f} %) | {' → '.join(map(str, sample['load']))} | ≤ 5 % |",
+            f"| the same, median of each frame's difference (ensemble − pair, fed back to back) | "
+            f"{sample['paired_difference_ms']} ms ({sample['paired_difference_percent']:+.2f} %) | | ≤ 5 % |",
             f"| scoring a frame's {sample['regions']} regions: 1 pair / {sample['pairs']} pairs | "
             f"{sample['scoring_us']['pair']} / {sample['scoring_us']['ensemble']} µs | | |",
             f"| the ensemble's weighting of one frame (`Ensemble.degrees`) | {sample['weighting_us']} µs | | |",
@@ -298,7 +305,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pairs", type=int, default=20, help="candidate pairs / ensemble members (default 20)")
     parser.add_argument("--references", type=int, default=4, help="stored 5-minute runs to tune on (default 4)")
     parser.add_argument("--frames", type=int, default=40, help="video frames fed per round (default 40)")
-    parser.add_argument("--rounds", type=int, default=3, help="cached tunes, and passes over the frames (default 3)")
+    parser.add_argument("--rounds", type=int, default=3, help="cached tunes (default 3)")
+    parser.add_argument("--passes", type=int, default=5, help="passes over the frames (default 5)")
     args = parser.parse_args(argv)
     model_folder, _ = ensure_model(cache_dir())
     video = ensure_video(args.frames, cache_dir())
@@ -307,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="cookstate-ensemble-") as tmp, _private_cache(Path(tmp) / "cache"):
         folder = Path(tmp)
         template = _template(model_folder, video, folder / "template")
-        result["per_sample"] = per_sample_costs(model_folder, video, args.pairs, args.frames, args.rounds)
+        result["per_sample"] = per_sample_costs(model_folder, video, args.pairs, args.frames, args.passes)
         result["tune"] = tune_costs(model_folder, template, folder, args.pairs, args.references, args.rounds)
     print(json.dumps(result, indent=2))
     print(markdown(result))
