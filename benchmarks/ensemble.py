@@ -297,9 +297,26 @@ def markdown(result: dict) -> str:
     )
 
 
+def ensemble_costs(
+    model_folder: Path, video: Path, pairs: int = 20, references: int = 4, frames: int = 40, rounds: int = 3,
+    passes: int = 5,
+) -> dict:  # fmt: skip
+    """Both parts (see the module's docstring), with the machine and the date: what main prints, and what the
+    suite's summary carries (benchmarks/test_ensemble.py)."""
+    from .environment import machine_info
+
+    result: dict = {"model": str(model_folder), "machine": machine_info()}
+    result["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    with tempfile.TemporaryDirectory(prefix="cookstate-ensemble-") as tmp, _private_cache(Path(tmp) / "cache"):
+        folder = Path(tmp)
+        template = _template(model_folder, video, folder / "template")
+        result["per_sample"] = per_sample_costs(model_folder, video, pairs, frames, passes)
+        result["tune"] = tune_costs(model_folder, template, folder, pairs, references, rounds)
+    return result
+
+
 def main(argv: list[str] | None = None) -> int:
     from .assets import cache_dir, ensure_model, ensure_video
-    from .environment import machine_info
 
     parser = argparse.ArgumentParser(prog="python -m benchmarks.ensemble", description=__doc__)
     parser.add_argument("--pairs", type=int, default=20, help="candidate pairs / ensemble members (default 20)")
@@ -310,13 +327,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     model_folder, _ = ensure_model(cache_dir())
     video = ensure_video(args.frames, cache_dir())
-    result: dict = {"model": str(model_folder), "machine": machine_info()}
-    result["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-    with tempfile.TemporaryDirectory(prefix="cookstate-ensemble-") as tmp, _private_cache(Path(tmp) / "cache"):
-        folder = Path(tmp)
-        template = _template(model_folder, video, folder / "template")
-        result["per_sample"] = per_sample_costs(model_folder, video, args.pairs, args.frames, args.passes)
-        result["tune"] = tune_costs(model_folder, template, folder, args.pairs, args.references, args.rounds)
+    result = ensemble_costs(model_folder, video, args.pairs, args.references, args.frames, args.rounds, args.passes)
     print(json.dumps(result, indent=2))
     print(markdown(result))
     return 0

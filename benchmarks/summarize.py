@@ -130,6 +130,7 @@ def summarize(raw: dict) -> dict:
         "guest": results.get("guest"),  # benchmarks/guest.py: CPU per sample and loaded throughput at 10 Hz
         "lab": results.get("lab"),  # benchmarks/lab.py: stored embeddings, rescoring and new sentences
         "scaleout": results.get("scaleout"),  # benchmarks/scaleout.py: workers and Ray over 8 recordings
+        "ensemble": results.get("ensemble"),  # benchmarks/ensemble.py: cookstate tune, an ensemble per sample
     }
     summary["targets"] = targets(summary)
     gate_row = ordered.get(GATE["config"], {})
@@ -355,6 +356,10 @@ def markdown(summary: dict) -> str:
         from .lab import markdown as lab_markdown
 
         lines += ["", *lab_markdown(summary["lab"]).rstrip("\n").replace("## ", "### ", 1).split("\n")]
+    if summary.get("ensemble"):
+        from .ensemble import markdown as ensemble_markdown
+
+        lines += ["", *ensemble_markdown(summary["ensemble"]).rstrip("\n").replace("## ", "### ", 1).split("\n")]
     if summary.get("scaleout"):
         from .scaleout import markdown as scaleout_markdown
 
