@@ -179,24 +179,18 @@ def cmd_detect(args) -> int:
         not args.live and not is_bag(source_path) and (source_path.suffix.lower() == ".csv" or source_path.is_dir())
     )
     if source_is_series:
-        from cookstate.runtime.base.limits import DEFAULT_THREADS
+        from cookstate.runtime.stored.rescore import recognizer_series
 
         refuse_unused(
-            [
-                *video_flags(args),
-                ("--model", args.model),
-                ("--rate", args.rate),
-                ("--threads", args.threads != DEFAULT_THREADS),
-            ],  # fmt: skip
+            [*video_flags(args), ("--rate", args.rate)],
             "detect on a video, a bag or a live source, which it encodes",
             f"{source_path} is a stored run or series, scored already",
         )
-        table = read_table(source_path)
+        table, series = recognizer_series(recognizer, source_path, args.model, args.threads)
         recognizer.check_model(table.meta.get("model"), f"the model that scored {table.path}")
         warning = series_rate_warning(recognizer, table)
         if warning is not None:
             print(f"cookstate: WARNING: {warning}", file=sys.stderr)
-        series = table.get(recognizer.region, recognizer.prompt)
         detected, status, semantic = recognizer.detect(series.t, series.p_pos), "complete", table.meta.get("semantic")
     else:
         args.model_dir = args.model or recognizer.model_dir

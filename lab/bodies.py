@@ -21,8 +21,9 @@ from cookstate.runtime.base.files import (
     check_text,
     parse_json,
 )
+from cookstate.runtime.method.timeseries import check_window
 
-MOMENT_KEYS = ("prompt", "region", "at", "reference", "annotated")
+MOMENT_KEYS = ("prompt", "region", "at", "reference", "annotated", "window", "full_window")
 SAVE_KEYS = (*MOMENT_KEYS, "name", "overwrite")
 MAX_RUN_INDEX_DIGITS = 6  # an 'annotated' key is a run's index: no lab holds a million runs
 
@@ -33,6 +34,7 @@ class NewPair:
 
     positive: str
     negative: str
+    window: int | None = None
 
 
 @dataclass(frozen=True)
@@ -40,6 +42,7 @@ class KnownPrompt:
     """/api/curves with a prompt the lab holds (a candidate's row, a pair added before)."""
 
     prompt: str
+    window: int | None = None
 
 
 @dataclass(frozen=True)
@@ -52,6 +55,8 @@ class MomentBody:
     at: float
     reference: int
     annotated: dict[int, float]
+    window: int | None  # the SMA's, in samples: None for the lab's (calibrate's default)
+    full_window: bool
 
 
 @dataclass(frozen=True)
@@ -71,15 +76,22 @@ def _json_object(raw: bytes, known: tuple[str, ...]) -> dict:
 
 
 def curves_body(raw: bytes) -> NewPair | KnownPrompt:
-    body = _json_object(raw, ("prompt", "positive", "negative"))
+    body = _json_object(raw, ("prompt", "positive", "negative", "window"))
+    window = _window(body)
     if "prompt" in body:
         if "positive" in body or "negative" in body:
             raise CookstateError("give either 'prompt' or 'positive' and 'negative', not both")
-        return KnownPrompt(check_text(body["prompt"], "'prompt'"))
+        return KnownPrompt(check_text(body["prompt"], "'prompt'"), window)
     if "positive" not in body or "negative" not in body:
         raise CookstateError("give 'positive' and 'negative' sentences, or the 'prompt' of a pair added before")
     return NewPair(check_str(body["positive"], "the positive sentence"),
-                   check_str(body["negative"], "the negative sentence"))  # fmt: skip
+                   check_str(body["negative"], "the negative sentence"), window)  # fmt: skip
+
+
+def _window(body: dict) -> int | None:
+    """'window': the SMA's, in samples, as calibrate's --window (the lab's where absent or null)."""
+    window = body.get("window")
+    return None if window is None else check_window(window, "'window' (the SMA window, samples)")
 
 
 def _annotated(value: object) -> dict[int, float]:
@@ -103,6 +115,8 @@ def _moment_fields(body: dict) -> dict:
         "at": check_number(body["at"], "'at' (the annotated time, seconds)"),  # as calibrate's --at
         "reference": check_int(body.get("reference", 0), "'reference' (a run's index)", minimum=0),
         "annotated": _annotated(body.get("annotated") or {}),
+        "window": _window(body),
+        "full_window": check_bool(body.get("full_window", True), "'full_window'"),
     }
 
 

@@ -24,7 +24,7 @@ from cookstate.runtime.frames.identity import source_changed
 from cookstate.runtime.method.recognizer import Recognizer, series_rate_warning
 from cookstate.runtime.method.timeseries import DEFAULT_WINDOW, SeriesTable, check_window
 from cookstate.runtime.stored.embeddingfile import Embeddings
-from cookstate.runtime.stored.experiment import calibrate_table, detection_diff
+from cookstate.runtime.stored.experiment import calibrate_table
 from cookstate.runtime.stored.rescore import (
     candidates_from_files,
     check_distinct_runs,
@@ -80,12 +80,26 @@ class Lab:
         self.pairs: dict[str, str | PromptPair] = {}
         for pair in self.candidates:
             self.pairs[pair.name] = pair
-        self._curves: OrderedDict[str, list[SeriesTable]] = OrderedDict()
+        self.stored_prompts = self._stored_prompts()
+        for label in self.stored_prompts:
+            self.pairs.setdefault(label, self._stored_pair(label))
+        self._curves: OrderedDict[tuple[str, int], list[SeriesTable]] = OrderedDict()
         self._lock = threading.RLock()
         self._sources: dict[int, tuple[str | None, str | None]] = {}
         self.last_text_tower_s = 0.0  # of the last add_pair: the page shows it
         # ranked now: a candidates file the model refuses (a set's name with other sentences) fails before serving
         self._ranking = rank_candidates(self.runs, self.text, self.candidates) if self.candidates else []
+
+    def _stored_prompts(self) -> list[str]:
+        """The prompts every run scored when it was recorded, in the first run's order: the page shows them at load."""
+        labels = [label for _, label in self.stored[0].series]
+        return [p for p in dict.fromkeys(labels) if all(p in {k for _, k in table.series} for table in self.stored)]
+
+    def _stored_pair(self, label: str) -> str | PromptPair:
+        sentences = self.runs[0].meta.get("prompts", {}).get(label) or {}
+        if sentences.get("positive") and sentences.get("negative"):
+            return PromptPair(label, sentences["positive"], sentences["negative"])
+        return label
 
     # -- what the page shows first -------------------------------------------------------------------
     @property
@@ -107,6 +121,13 @@ class Lab:
     def shown(self, label: str) -> str:
         pair = self.pair(label)
         return shown_prompt(label, pair.positive if isinstance(pair, PromptPair) else None)
+
+    def sentences(self, label: str) -> dict:
+        """Both sentences of a prompt (None where the lab knows only its name), for the page to show in full."""
+        pair = self.pair(label)
+        if isinstance(pair, PromptPair):
+            return {"positive": pair.positive, "negative": pair.negative}
+        return {"positive": None, "negative": None}
 
     # -- sentences -----------------------------------------------------------------------------------
     def add_pair(self, positive: object, negative: object) -> str:
@@ -133,17 +154,20 @@ class Lab:
         except (KeyError, TypeError):
             raise CookstateError(f"no prompt {label!r} in this lab; add its sentences first") from None
 
-    def curves(self, label: str) -> list[SeriesTable]:
-        """Per run, the series `rescore RUN --positive ... --negative ...` writes (P(positive) and SMA)."""
+    def curves(self, label: str, window: int | None = None) -> list[SeriesTable]:
+        """Per run, the series `rescore RUN --positive ... --negative ... --window W` writes (P(positive) and
+        SMA); W the lab's window where none is given."""
         pair = self.pair(label)
+        window = self.window if window is None else check_window(window, "the SMA window")
+        key = (label, window)
         with self._lock:
-            tables = self._curves.get(label)
+            tables = self._curves.get(key)
             if tables is None:
-                tables = [rescored_table(run, self.text, [pair], self.window) for run in self.runs]
-                self._curves[label] = tables
+                tables = [rescored_table(run, self.text, [pair], window) for run in self.runs]
+                self._curves[key] = tables
                 while len(self._curves) > CACHED_CURVES:
                     self._curves.popitem(last=False)
-            self._curves.move_to_end(label)
+            self._curves.move_to_end(key)
             return tables
 
     # -- the moment ----------------------------------------------------------------------------------
@@ -154,16 +178,25 @@ class Lab:
         return run
 
     def moment(
-        self, label: str, region: str, at: float, reference: int = 0, annotated: dict[int, float] | None = None
+        self,
+        label: str,
+        region: str,
+        at: float,
+        reference: int = 0,
+        annotated: dict[int, float] | None = None,
+        window: int | None = None,
+        full_window: bool = True,
     ) -> Moment:
-        """`calibrate REFERENCE --at AT --region REGION --prompt LABEL --window W` on the rescored reference, and
-        the first crossing on every run, with the paper's Diff where that run's annotated time is given."""
+        """`calibrate REFERENCE --at AT --region REGION --prompt LABEL --window W [--no-full-window]` on the
+        rescored reference, and the first crossing on every run, with the signed Diff (detected - annotated)
+        where that run's annotated time is given."""
         reference = self.run_index(reference)
         at = check_number(at, "the annotated time")
         if region not in self.common_regions:
             raise CookstateError(f"no region {region!r} in every run; they have {', '.join(self.common_regions)}")
-        tables = self.curves(label)
-        recognizer, warnings = calibrate_table(tables[reference], at, region, label, self.window)
+        window = self.window if window is None else check_window(window, "the SMA window")
+        tables = self.curves(label, window)
+        recognizer, warnings = calibrate_table(tables[reference], at, region, label, window, full_window=full_window)
         detections = []
         for index, table in enumerate(tables):
             rate = series_rate_warning(recognizer, table)  # as `detect RECOGNIZER RUN` warns of that run
@@ -180,17 +213,25 @@ class Lab:
                     "name": self.names[index],
                     "detected": detected,
                     "annotated": given,
-                    "diff": None if given is None else detection_diff(detected, given),
+                    "diff": None if given is None or detected is None else detected - given,
                 }
             )
         return Moment(recognizer, warnings, detections)
 
     def save(
-        self, label: str, region: str, at: float, name: object, reference: int = 0, overwrite: bool = False
+        self,
+        label: str,
+        region: str,
+        at: float,
+        name: object,
+        reference: int = 0,
+        overwrite: bool = False,
+        window: int | None = None,
+        full_window: bool = True,
     ) -> Path:
         """The recogniser `calibrate` writes for the same inputs, byte for byte, at out_dir/name."""
         path = output_path(self.out_dir, name)
-        recognizer = self.moment(label, region, at, reference).recognizer
+        recognizer = self.moment(label, region, at, reference, window=window, full_window=full_window).recognizer
         try:
             recognizer.save(path, overwrite=overwrite)  # exists-or-not decided by the write itself, atomically
         except FileExistsError:
@@ -219,9 +260,11 @@ class Lab:
                 known = self._sources.setdefault(index, known)
         return known
 
-    def frame(self, index: int, t: float):
-        """The run's debug view at time t (the frame with its regions and the run's own scores drawn), as
-        `plot` and `run --overlay` draw it; CookstateError where the recording cannot be shown."""
+    def frame(self, index: int, t: float, label: str | None = None, region: str | None = None, window=None):
+        """The debug view at time t of the run's frame, as `plot` and `run --overlay` draw it, with the page's
+        own series drawn: prompt `label` on `region` as the page scored it (the run's stored scores are other
+        data); the frame with its regions' boxes alone where no prompt is given. CookstateError where the
+        recording cannot be shown."""
         from cookstate.runtime.frames.sources import frame_at
         from cookstate.runtime.view.debugview import draw_overlay, drawing_of_series
 
@@ -233,7 +276,12 @@ class Lab:
         image = frame_at(path, t, topic=meta.get("topic"), rate_hz=self.runs[index].rate_hz)
         if image is None:
             raise CookstateError(f"{path} has no frame at t={t:g} s")
-        return draw_overlay(image, drawing_of_series(self.stored[index], max(t, float(self.runs[index].t[0]))))
+        at = max(t, float(self.runs[index].t[0]))
+        if label is None:
+            return draw_overlay(image, drawing_of_series(self.stored[index], at, keys=[]))
+        if region not in self.common_regions:
+            raise CookstateError(f"no region {region!r} in every run; they have {', '.join(self.common_regions)}")
+        return draw_overlay(image, drawing_of_series(self.curves(label, window)[index], at, keys=[(region, label)]))
 
 
 def output_path(out_dir: Path, name: object) -> Path:

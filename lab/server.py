@@ -202,6 +202,9 @@ class LabApp:
                 "model": str(lab.text.folder),
                 "out_dir": str(lab.out_dir),
                 "regions": lab.regions(),
+                "stored_prompts": [
+                    {"prompt": label, "shown": lab.shown(label), **lab.sentences(label)} for label in lab.stored_prompts
+                ],
                 "runs": [
                     {
                         "index": i,
@@ -240,7 +243,7 @@ class LabApp:
                 label = lab.add_pair(body.positive, body.negative)
                 text_tower_s = lab.last_text_tower_s
             scoring = time.perf_counter()
-            tables = lab.curves(label)
+            tables = lab.curves(label, body.window)
             curves = [
                 {
                     "run": index,
@@ -255,6 +258,7 @@ class LabApp:
             return {
                 "prompt": label,
                 "shown": lab.shown(label),
+                **lab.sentences(label),
                 "curves": curves,
                 "text_tower_s": text_tower_s,
                 "scoring_s": time.perf_counter() - scoring,
@@ -265,7 +269,9 @@ class LabApp:
 
     async def moment(self, request: Request) -> Response:
         def moment(body: MomentBody) -> dict:
-            result = self.lab.moment(body.prompt, body.region, body.at, body.reference, body.annotated)
+            result = self.lab.moment(
+                body.prompt, body.region, body.at, body.reference, body.annotated, body.window, body.full_window
+            )
             return {
                 "threshold": result.recognizer.threshold,
                 "warnings": result.warnings,
@@ -278,18 +284,32 @@ class LabApp:
 
     async def save(self, request: Request) -> Response:
         def save(body: SaveBody) -> dict:
-            path = self.lab.save(body.prompt, body.region, body.at, body.name, body.reference, body.overwrite)
+            path = self.lab.save(
+                body.prompt,
+                body.region,
+                body.at,
+                body.name,
+                body.reference,
+                body.overwrite,
+                body.window,
+                body.full_window,
+            )
             return {"path": str(path)}
 
         return await self._posted(request, save_body, save)
 
     async def frame(self, request: Request) -> Response:
         def frame() -> bytes:
+            query = request.query_params
             try:
-                index, t = int(request.query_params.get("run", "")), float(request.query_params.get("t", ""))
+                index, t = int(query.get("run", "")), float(query.get("t", ""))
+                window = int(query["window"]) if query.get("window") else None
             except ValueError:
-                raise CookstateError("a frame is asked for as ?run=INDEX&t=SECONDS") from None
-            ok, jpeg = cv2.imencode(".jpg", self.lab.frame(index, t), [cv2.IMWRITE_JPEG_QUALITY, 85])
+                raise CookstateError(
+                    "a frame is asked for as ?run=INDEX&t=SECONDS[&prompt=LABEL&region=NAME&window=SAMPLES]"
+                ) from None
+            image = self.lab.frame(index, t, query.get("prompt") or None, query.get("region"), window)
+            ok, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 85])
             if not ok:
                 raise CookstateError("the frame could not be encoded as JPEG")
             return jpeg.tobytes()

@@ -183,7 +183,9 @@ def test_a_new_sentence_draws_rescores_curves_on_every_recording(page, lab_runs,
     for run in runs:
         expected = read_series(rescored(run, tmp_path / run.name))
         for region in ("entire", "contents"):
-            curve = page.locator(f'[data-testid=curve][data-run="{run.name}"][data-region="{region}"]')
+            curve = page.locator(
+                f'[data-testid=curve][data-run="{run.name}"][data-region="{region}"][data-prompt="{label}"]'
+            )
             shown = curve.evaluate("element => element.values")
             series = expected.get(region, label)
             assert shown["t"] == list(series.t)  # exact: float64 through JSON, no rounding anywhere
@@ -224,9 +226,9 @@ def test_clicking_a_time_gives_calibrates_threshold_and_the_detections(page, lab
         assert shown["detected"] == detected, (run.name, detect.stdout)
     row = page.evaluate("window.cookstateLab.moment.detections[2]")
     assert row["annotated"] == 1.5
-    assert row["diff"] == (None if row["detected"] is None else abs(row["detected"] - 1.5))
+    assert row["diff"] == (None if row["detected"] is None else row["detected"] - 1.5)  # signed: detected - annotated
     cell = page.locator("[data-testid=result][data-run=third] [data-testid=diff]").inner_text()
-    assert cell == ("NA" if row["diff"] is None else f"{row['diff']:.1f}")
+    assert cell == ("NA" if row["diff"] is None else f"{row['diff']:+.2f}")  # the command line's precision
     assert "random weights" in page.get_by_test_id("warnings").inner_text()  # calibrate's warning, as it prints it
     assert "random weights" in result.stderr
     shot = Path(os.environ.get("COOKSTATE_LAB_SCREENSHOT", tmp_path / "lab.png"))
@@ -254,8 +256,8 @@ def test_save_writes_calibrates_file_byte_for_byte_under_out(page, lab_runs, lab
     # again without overwrite: refused, the file kept; with it ticked: written
     before = saved.stat().st_mtime_ns
     page.get_by_test_id("save").click()
-    page.wait_for_selector("[data-testid=error]:not([hidden])")
-    assert "exists" in page.get_by_test_id("error").inner_text() and saved.stat().st_mtime_ns == before
+    page.wait_for_selector("[data-testid=save-error]:not([hidden])")  # beside the button, not a banner far off
+    assert "exists" in page.get_by_test_id("save-error").inner_text() and saved.stat().st_mtime_ns == before
     page.get_by_test_id("overwrite").check()
     page.get_by_test_id("save").click()
     page.wait_for_function(f"document.querySelector('[data-testid=saved]').textContent === {str(saved)!r}")
@@ -542,7 +544,8 @@ def _bodies():
 def test_every_malformed_body_is_a_400_never_a_500(server, path, body):
     assert server.post("/api/curves", {"positive": "Boiling water", "negative": "Still water"})[0] == 200
     status, answer, _ = server.request("POST", path, body, {"content-type": "application/json"})
-    assert status in (200, 400, 404, 409), (path, body[:200], status, answer[:300])
+    too_big = len(body) > 64 * 1024  # the guard's 413, before any parser: 9363 x '{"at":[' is 65541 bytes
+    assert status in ((413,) if too_big else (200, 400, 404, 409)), (path, body[:200], status, answer[:300])
     if status != 200:
         assert json.loads(answer)["error"]  # a message for the page's error banner
 
@@ -627,3 +630,144 @@ def test_a_slow_recording_check_does_not_hold_the_page(lab_runs, tiny_folder, tm
     assert checking.is_alive(), "the second call waited for the hash (or the hash took under 0.3 s)"
     checking.join()
     assert answered < 1.0 and "changed content" in lab.recording(0)[1]
+
+
+# -- issue 39: saved is shown, refusals clear, times belong to their recording ------------------------------
+def _type_at(page, value: str) -> None:
+    page.get_by_test_id("at").fill(value)
+    page.get_by_test_id("at").dispatch_event("change")
+
+
+def _threshold_shown(page) -> str:
+    return page.get_by_test_id("threshold").get_attribute("data-value")
+
+
+def test_a_cleared_time_saves_nothing_and_says_so_at_the_button(page, lab_out):
+    add_pair(page)
+    click_reference_at(page, 0.7)
+    _type_at(page, "")
+    page.wait_for_function("document.getElementById('threshold').dataset.value === ''")  # no stale threshold
+    before = set(lab_out.rglob("*"))
+    page.get_by_test_id("save-name").fill("cleared.json")
+    page.get_by_test_id("save").click()
+    page.wait_for_selector("[data-testid=save-error]:not([hidden])")
+    assert "annotated time" in page.get_by_test_id("save-error").inner_text()
+    assert set(lab_out.rglob("*")) == before and not (lab_out / "cleared.json").exists()
+
+
+def test_a_time_past_the_end_is_refused_as_calibrate_refuses_it(page, lab_runs, tmp_path):
+    runs, _ = lab_runs
+    label = add_pair(page)
+    _type_at(page, "100")
+    page.wait_for_selector("[data-testid=moment-error]:not([hidden])")
+    assert "after the end of the reference" in page.get_by_test_id("moment-error").inner_text()
+    assert _threshold_shown(page) == ""
+    result = cli("calibrate", rescored(runs[0], tmp_path / "r"), "--at", "100", "--region", "entire",
+                 "--prompt", label, "--out", tmp_path / "x.json")  # fmt: skip
+    assert result.returncode == 2 and "after the end of the reference" in result.stderr
+    assert not (tmp_path / "x.json").exists()
+
+
+def test_a_refused_time_leaves_no_old_numbers(page):
+    add_pair(page)
+    click_reference_at(page, 0.7)
+    assert _threshold_shown(page) != "" and page.get_by_test_id("result").count() == 3
+    _type_at(page, "-5")
+    page.wait_for_selector("[data-testid=moment-error]:not([hidden])")
+    assert _threshold_shown(page) == "" and page.get_by_test_id("threshold").inner_text() == "–"
+    assert page.get_by_test_id("result").count() == 0
+    assert page.evaluate("window.cookstateLab.moment") is None
+
+
+def test_switching_the_reference_keeps_each_recordings_own_time(page):
+    add_pair(page)
+    _type_at(page, "1.5")
+    page.wait_for_function("document.getElementById('threshold').dataset.value !== ''")
+    page.get_by_test_id("reference").select_option("1")
+    page.wait_for_function("document.getElementById('threshold').dataset.value === ''")
+    assert page.get_by_test_id("at").input_value() == ""  # not the other recording's 1.5
+    first = page.locator('[data-testid=recording][data-index="0"]').get_by_test_id("annotated")
+    assert first.input_value() == "1.5" and first.is_enabled()  # kept as that recording's annotated time
+    page.get_by_test_id("reference").select_option("0")
+    assert page.get_by_test_id("at").input_value() == "1.5"
+
+
+def test_a_hidden_prompt_is_neither_calibrated_nor_saved(page, lab_out):
+    label = add_pair(page)
+    click_reference_at(page, 0.7)
+    page.locator(f'[data-testid=hide][data-prompt="{label}"]').click()
+    options = page.locator("#prompt option").evaluate_all("options => options.map(o => o.value)")
+    assert label not in options
+    assert page.get_by_test_id("prompt").input_value() != label
+    page.get_by_test_id("save-name").fill("hidden.json")
+    page.get_by_test_id("save").click()
+    page.wait_for_function(
+        "document.querySelector('[data-testid=saved]').textContent !== ''"
+        " || !document.querySelector('[data-testid=save-error]').hidden"
+    )
+    saved = lab_out / "hidden.json"
+    assert not saved.exists() or json.loads(saved.read_text())["prompt"] != label
+
+
+def test_the_runs_own_prompts_are_shown_at_load_and_the_frame_draws_the_pages_series(page, server, lab_runs, tmp_path):
+    options = page.locator("#prompt option").evaluate_all("options => options.map(o => o.value)")
+    assert options == ["vaporization:b"]  # what the runs were recorded with, drawn at once
+    assert page.locator('[data-testid=curve][data-prompt="vaporization:b"]').count() == 3 * 2
+    # the frame panel draws the page's series (the chosen prompt on the chosen region), or boxes alone
+    import cv2
+    import numpy as np
+
+    from cookstate.lab.labstate import Lab
+
+    runs, candidates = lab_runs
+    lab = Lab(runs, tmp_path, None, [candidates])
+    assert lab.stored_prompts == ["vaporization:b"]
+    status, bare, _ = server.request("GET", "/api/frame?run=0&t=1.0")
+    status_with, drawn, _ = server.request("GET", "/api/frame?run=0&t=1.0&prompt=vaporization:b&region=contents")
+    assert status == 200 and status_with == 200
+    bare_image = cv2.imdecode(np.frombuffer(bare, np.uint8), cv2.IMREAD_COLOR)
+    drawn_image = cv2.imdecode(np.frombuffer(drawn, np.uint8), cv2.IMREAD_COLOR)
+    assert bare_image.shape != drawn_image.shape or not np.array_equal(bare_image, drawn_image)
+    from cookstate.runtime.view.debugview import drawing_of_series
+
+    drawing = drawing_of_series(lab.curves("vaporization:b")[0], 1.0, keys=[("contents", "vaporization:b")])
+    assert [view.region for view in drawing.series] == ["contents"] and len(drawing.series) == 1
+    assert drawing_of_series(lab.stored[0], 1.0, keys=[]).series == ()
+
+
+def test_detect_runs_a_recogniser_saved_from_the_page_on_a_stored_run(page, lab_runs, lab_out, tmp_path):
+    runs, _ = lab_runs
+    label = add_pair(page)
+    page.get_by_test_id("region").select_option("entire")
+    click_reference_at(page, 0.7)
+    page.get_by_test_id("save-name").fill("for-detect.json")
+    page.get_by_test_id("save").click()
+    page.wait_for_function("document.querySelector('[data-testid=saved]').textContent !== ''")
+    saved = lab_out / "for-detect.json"
+    for index, run in enumerate(runs):
+        result = cli("detect", saved, run, "--json")  # the run's folder: its sentences scored from embeddings
+        assert result.returncode in (0, 1), result.stderr
+        by_rescore = cli("detect", saved, rescored(run, tmp_path / f"r{index}"), "--json")
+        assert by_rescore.returncode == result.returncode, by_rescore.stderr
+        detected = json.loads(result.stdout.strip().splitlines()[-1])["t"]
+        assert detected == json.loads(by_rescore.stdout.strip().splitlines()[-1])["t"]
+        assert detected == page.evaluate(f"window.cookstateLab.moment.detections[{index}].detected")
+    assert label == json.loads(saved.read_text())["prompt"]
+
+
+def test_a_reload_restores_the_pairs_times_reference_and_window(page):
+    label = add_pair(page)
+    page.get_by_test_id("window").fill("5")
+    page.get_by_test_id("window").dispatch_event("change")
+    page.get_by_test_id("full-window").uncheck()
+    _type_at(page, "1.5")
+    page.wait_for_function("document.getElementById('threshold').dataset.value !== ''")
+    threshold = _threshold_shown(page)
+    page.reload()
+    page.wait_for_selector("body[data-ready=true]")
+    page.wait_for_function("document.getElementById('threshold').dataset.value !== ''")
+    assert page.get_by_test_id("at").input_value() == "1.5" and page.get_by_test_id("window").input_value() == "5"
+    assert not page.get_by_test_id("full-window").is_checked()
+    assert page.get_by_test_id("prompt").input_value() == label and _threshold_shown(page) == threshold
+    chip = page.locator(f'[data-testid=chip][data-prompt="{label}"]')
+    assert POSITIVE in chip.inner_text() and NEGATIVE in chip.inner_text()  # both sentences, told apart

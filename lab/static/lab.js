@@ -2,12 +2,19 @@
 // draws them and sends what the designer chose. Controls carry data-testid names (the README lists them).
 "use strict";
 
-const PALETTE = ["#ffb000", "#0a84ff", "#30c030", "#e060e0", "#ff5a00", "#00b8b8", "#8080ff", "#a0a0a0"];
+// the calibrated prompt's colour is the debug view's first series colour (the frame panel draws that series);
+// the other curves take colours apart from it
+const CALIBRATED = "#ffc800";
+const PALETTE = ["#0a84ff", "#30c030", "#e060e0", "#00b8b8", "#8080ff", "#a0a0a0", "#c08040", "#ff80a0"];
+const TIME_DIGITS = 2; // the command line's: "detected at t=1.23 s"
 const token = new URLSearchParams(location.search).get("token");
 const lab = {
   state: null,
   shown: [], // labels of the prompts whose curves are drawn, in the order they were added
   names: {}, // label -> what the page shows for it (CHANGE:STYLE, or the positive sentence)
+  sentences: {}, // label -> {positive, negative} (null where only the name is known)
+  pairs: [], // the sentence pairs added on this page, [{positive, negative}]: what a reload adds again
+  annotated: {}, // run index -> the annotated time typed for it (the reference's is the "at" field)
   curves: {}, // label -> [{run, region, p_pos, sma}]
   moment: null, // the last /api/moment answer
   charts: [],
@@ -18,7 +25,13 @@ window.cookstateLab = lab; // for scripts and tests: the state the page draws
 const $ = (id) => document.getElementById(id);
 let busy = 0;
 
-async function api(path, body) {
+function showError(where, message) {
+  where.textContent = message || "";
+  where.hidden = !message;
+}
+
+// a request; a refusal is shown in `where` (an error box beside the control concerned) and thrown
+async function api(path, body, where = $("error")) {
   busy += 1;
   $("busy").hidden = false;
   try {
@@ -29,11 +42,10 @@ async function api(path, body) {
     });
     const answer = await response.json();
     if (!response.ok) throw new Error(answer.error || response.statusText);
-    $("error").hidden = true;
+    showError(where, "");
     return answer;
   } catch (error) {
-    $("error").textContent = error.message;
-    $("error").hidden = false;
+    showError(where, error.message);
     throw error;
   } finally {
     busy -= 1;
@@ -61,8 +73,73 @@ function floats(base64) {
   return Array.from(new Float64Array(bytes.buffer));
 }
 
-function fmt(value, digits = 1) {
+function fmt(value, digits = TIME_DIGITS) {
   return value === null || value === undefined ? "NA" : value.toFixed(digits);
+}
+
+function signed(value) {
+  return value === null || value === undefined ? "NA" : (value > 0 ? "+" : "") + value.toFixed(TIME_DIGITS);
+}
+
+// a pair as a person tells it from another: both sentences (the name alone for a prompt set without them)
+function pairText(label) {
+  const s = lab.sentences[label];
+  return s && s.positive ? `${s.positive} | ${s.negative}` : lab.names[label] || label;
+}
+
+function pairTitle(label) {
+  const s = lab.sentences[label];
+  return s && s.positive ? `${label}\npositive: ${s.positive}\nnegative: ${s.negative}` : label;
+}
+
+// -- the page's state, kept in local storage (per set of runs and model), restored on a reload ---------
+function storageKey() {
+  return "cookstate-lab:" + lab.state.model + ":" + lab.state.runs.map((r) => r.name).join("|");
+}
+
+function remember() {
+  if (!lab.state || lab.restoring) return;
+  const kept = {
+    pairs: lab.pairs, shown: lab.shown, at: $("at").value, reference: $("reference").value,
+    region: $("region").value, prompt: $("prompt").value, window: $("window").value,
+    fullWindow: $("full-window").checked, annotated: lab.annotated, saveName: $("save-name").value,
+  };
+  localStorage.setItem(storageKey(), JSON.stringify(kept));
+}
+
+async function restore() {
+  let kept = null;
+  try { kept = JSON.parse(localStorage.getItem(storageKey()) || "null"); } catch (error) { kept = null; }
+  if (!kept) return false;
+  lab.restoring = true;
+  try {
+    if (kept.window) $("window").value = kept.window;
+    $("full-window").checked = kept.fullWindow !== false;
+    if (kept.saveName) $("save-name").value = kept.saveName;
+    lab.annotated = kept.annotated || {};
+    if ([...$("reference").options].some((o) => o.value === kept.reference)) $("reference").value = kept.reference;
+    if ([...$("region").options].some((o) => o.value === kept.region)) $("region").value = kept.region;
+    lab.shown = [];
+    for (const pair of kept.pairs || []) {
+      try { showCurves(await api("api/curves", { ...pair, window: windowValue() }, $("add-error")), pair); }
+      catch (error) { /* shown beside Add */ }
+    }
+    for (const label of kept.shown || []) {
+      if (lab.shown.includes(label)) continue;
+      try { showCurves(await api("api/curves", { prompt: label, window: windowValue() })); } catch (error) { /* banner */ }
+    }
+    lab.shown = (kept.shown || []).filter((l) => lab.shown.includes(l)).concat(lab.shown.filter((l) => !(kept.shown || []).includes(l)));
+    fillPrompts();
+    if ([...$("prompt").options].some((o) => o.value === kept.prompt)) $("prompt").value = kept.prompt;
+    $("at").value = kept.at || "";
+    for (const entry of lab.cards) entry.annotated.value = lab.annotated[entry.run.index] ?? "";
+  } finally {
+    lab.restoring = false;
+  }
+  listShown();
+  drawCharts();
+  await updateMoment().catch(() => {});
+  return true;
 }
 
 // -- recordings ---------------------------------------------------------------------------------------
@@ -87,12 +164,19 @@ function buildRecordings() {
     const annotated = element("input", { "data-testid": "annotated", type: "number", step: "any", size: 8 });
     const annotatedLabel = element("label", {}, "annotated (s) ");
     annotatedLabel.append(annotated);
+    const reset = element("button", { "data-testid": "reset-zoom", type: "button", class: "chart-tools" },
+      "reset zoom");
     const legend = element("div", { class: "legend" });
-    card.append(title, row, scrubber, annotatedLabel, legend);
+    card.append(title, row, scrubber, annotatedLabel, reset, legend);
     main.append(card);
     const entry = { run, card, image, caption, chart, scrubber, annotated, legend, detected, plot: null, index: 0, timer: null };
     scrubber.addEventListener("input", () => showFrame(entry, Number(scrubber.value)));
-    on(annotated, "change", () => updateMoment());
+    on(annotated, "change", async () => {
+      if (annotated.value === "") delete lab.annotated[run.index];
+      else lab.annotated[run.index] = annotated.value;
+      await updateMoment();
+    });
+    reset.addEventListener("click", () => drawCharts());
     if (run.recording_problem) caption.textContent = run.recording_problem;
     else showFrame(entry, 0);
     return entry;
@@ -100,14 +184,23 @@ function buildRecordings() {
   markReference();
 }
 
+function referenceIndex() {
+  return Number($("reference").value || 0);
+}
+
 function markReference() {
-  const reference = Number($("reference").value || 0);
+  const reference = referenceIndex();
   for (const entry of lab.cards) {
     const isReference = entry.run.index === reference;
     entry.card.classList.toggle("reference", isReference);
     entry.annotated.disabled = isReference; // the reference's annotated time is the moment itself
-    if (isReference) entry.annotated.value = $("at").value;
+    entry.annotated.value = isReference ? $("at").value : lab.annotated[entry.run.index] ?? "";
   }
+}
+
+function windowValue() {
+  const value = $("window").value;
+  return value === "" ? null : Number(value);
 }
 
 function showFrame(entry, index) {
@@ -115,14 +208,22 @@ function showFrame(entry, index) {
   entry.scrubber.value = index;
   const t = entry.run.t[index];
   if (t === undefined) return;
-  entry.caption.textContent = `t = ${t.toFixed(2)} s`;
+  entry.caption.textContent = `t = ${t.toFixed(TIME_DIGITS)} s`;
   for (const plot of lab.charts) if (plot) plot.redraw(false, false);
   if (entry.run.recording_problem) return;
   clearTimeout(entry.timer); // a scrubber dragged asks for its last position only
   entry.timer = setTimeout(async () => {
-    const url = `api/frame?run=${entry.run.index}&t=${t}` + (token ? `&token=${encodeURIComponent(token)}` : "");
+    // the frame with the page's own series drawn (the calibrated prompt on the chosen region), never the run's
+    const prompt = $("prompt").value;
+    const query = new URLSearchParams({ run: entry.run.index, t });
+    if (prompt) {
+      query.set("prompt", prompt);
+      query.set("region", $("region").value);
+      if (windowValue() !== null) query.set("window", windowValue());
+    }
+    if (token) query.set("token", token);
     try {
-      const response = await fetch(url);
+      const response = await fetch(`api/frame?${query}`);
       if (!response.ok) {
         entry.caption.textContent = (await response.json()).error;
         return;
@@ -136,6 +237,14 @@ function showFrame(entry, index) {
   }, 30);
 }
 
+function showFrames() {
+  for (const entry of lab.cards) showFrame(entry, entry.index);
+}
+
+function isCalibrated(label, region) {
+  return label === $("prompt").value && region === $("region").value;
+}
+
 function seriesOf(entry) {
   // uPlot's columns: t, then per (region, prompt) shown: P(positive) and its SMA
   const columns = [entry.run.t];
@@ -145,17 +254,37 @@ function seriesOf(entry) {
   for (const label of lab.shown) {
     for (const curve of lab.curves[label] || []) {
       if (curve.run !== entry.run.index) continue;
-      const colour = PALETTE[k % PALETTE.length];
-      k += 1;
+      const calibrated = isCalibrated(label, curve.region);
+      const colour = calibrated ? CALIBRATED : PALETTE[k % PALETTE.length];
+      if (!calibrated) k += 1;
       columns.push(curve.p_pos, curve.sma);
       series.push(
-        { label: `${curve.region} ${lab.names[label]} P(pos)`, stroke: colour + "80", width: 1 },
-        { label: `${curve.region} ${lab.names[label]} SMA`, stroke: colour, width: 2 },
+        { label: `${curve.region} ${lab.names[label]} P(pos)`, stroke: colour + "80", width: calibrated ? 1.5 : 1 },
+        { label: `${curve.region} ${lab.names[label]} SMA`, stroke: colour, width: calibrated ? 4 : 1.5 },
       );
-      legend.push({ curve, colour, label });
+      legend.push({ curve, colour, label, calibrated });
     }
   }
   return { columns, series, legend };
+}
+
+// the y-axis fits the values drawn (and the threshold), as `cookstate plot` fits its axes
+function fittedRange(columns) {
+  let lo = Infinity;
+  let hi = -Infinity;
+  for (const column of columns.slice(1)) {
+    for (const v of column) {
+      if (v < lo) lo = v;
+      if (v > hi) hi = v;
+    }
+  }
+  if (lab.moment) {
+    lo = Math.min(lo, lab.moment.threshold);
+    hi = Math.max(hi, lab.moment.threshold);
+  }
+  if (!Number.isFinite(lo)) return [0, 1];
+  const pad = Math.max(0.005, 0.05 * (hi - lo));
+  return [lo - pad, hi + pad];
 }
 
 function drawMarks(entry) {
@@ -178,8 +307,8 @@ function drawMarks(entry) {
     const moment = lab.moment;
     if (moment) {
       const y = u.valToPos(moment.threshold, "y", true);
-      ctx.strokeStyle = "#ff3030";
-      ctx.setLineDash([6, 4]);
+      ctx.strokeStyle = CALIBRATED; // the calibrated prompt's own colour
+      ctx.setLineDash([8, 5]);
       ctx.lineWidth = 2;
       ctx.beginPath();
       ctx.moveTo(left, y);
@@ -187,7 +316,7 @@ function drawMarks(entry) {
       ctx.stroke();
       const mine = moment.detections.find((d) => d.run === entry.run.index);
       if (mine) {
-        vertical(mine.detected, "#ff3030", []);
+        vertical(mine.detected, CALIBRATED, []);
         vertical(mine.annotated, "#30d030", [2, 3]);
       }
     }
@@ -196,36 +325,47 @@ function drawMarks(entry) {
   };
 }
 
+// the time a click on sample `index` puts in the field: the command line's precision where that names the
+// same sample (calibrate takes the last sample at or before it), else the sample's time exactly
+function clickedTime(t, index) {
+  const rounded = Number(t[index].toFixed(TIME_DIGITS));
+  const next = t[index + 1];
+  return rounded >= t[index] && (next === undefined || rounded < next) ? rounded : t[index];
+}
+
 function drawCharts() {
   for (const plot of lab.charts) if (plot) plot.destroy();
   lab.charts = lab.cards.map((entry) => {
     const { columns, series, legend } = seriesOf(entry);
     entry.legend.textContent = "";
-    for (const { curve, colour, label } of legend) {
+    for (const { curve, colour, label, calibrated } of legend) {
       const item = element("span", {
         "data-testid": "curve", "data-run": entry.run.name, "data-region": curve.region, "data-prompt": label,
-        class: "curve",
+        class: "curve" + (calibrated ? " calibrated" : ""), title: pairTitle(label),
       });
       item.style.borderColor = colour;
-      item.textContent = `${curve.region} · ${lab.names[label]}`;
+      item.textContent = `${curve.region} · ${pairText(label)}`;
       item.values = { t: entry.run.t, p_pos: curve.p_pos, sma: curve.sma }; // exactly what is drawn
       entry.legend.append(item);
     }
     const width = Math.max(320, entry.chart.clientWidth || 640);
+    const range = fittedRange(columns);
     const plot = new uPlot({
       width, height: 220, series,
-      scales: { x: { time: false }, y: { range: [0, 1] } },
+      scales: { x: { time: false }, y: { auto: false, range } },
       axes: [{ stroke: "#ccc", grid: { stroke: "#333" } }, { stroke: "#ccc", grid: { stroke: "#333" } }],
       legend: { show: false },
-      cursor: { drag: { x: false, y: false } },
+      cursor: { drag: { x: true, y: true, uni: 20 } }, // drag to zoom; "reset zoom" fits again
       hooks: { draw: [drawMarks(entry)] },
     }, columns, entry.chart);
+    entry.chart.dataset.yMin = String(range[0]);
+    entry.chart.dataset.yMax = String(range[1]);
     plot.over.addEventListener("click", () => {
       const index = plot.cursor.idx;
       if (index === null || index === undefined) return;
       showFrame(entry, index);
-      if (entry.run.index === Number($("reference").value)) {
-        $("at").value = entry.run.t[index]; // a sample time, exactly: what `calibrate --at` is given
+      if (entry.run.index === referenceIndex()) {
+        $("at").value = clickedTime(entry.run.t, index);
         updateMoment().catch(() => {});
       }
     });
@@ -234,42 +374,61 @@ function drawCharts() {
 }
 
 // -- prompts ------------------------------------------------------------------------------------------
+function fillPrompts() {
+  // the prompt menu holds the prompts shown, and only those: a hidden one is never the one calibrated
+  const select = $("prompt");
+  const chosen = select.value;
+  select.textContent = "";
+  for (const label of lab.shown) {
+    select.append(element("option", { value: label, title: pairTitle(label) }, pairText(label)));
+  }
+  if (lab.shown.includes(chosen)) select.value = chosen;
+}
+
 function listShown() {
   const list = $("shown");
   list.textContent = "";
   for (const label of lab.shown) {
-    const chip = element("span", { class: "chip", "data-prompt": label }, lab.names[label] + " ");
+    const chip = element("span", { class: "chip", "data-testid": "chip", "data-prompt": label, title: pairTitle(label) });
+    const s = lab.sentences[label];
+    if (s && s.positive) {
+      chip.append(element("span", { class: "positive" }, s.positive), " | ",
+        element("span", { class: "negative" }, s.negative), " ");
+    } else chip.append(lab.names[label] + " ");
     const hide = element("button", { "data-testid": "hide", "data-prompt": label, type: "button", title: "hide" }, "×");
     hide.addEventListener("click", () => {
       lab.shown = lab.shown.filter((l) => l !== label);
+      fillPrompts();
       listShown();
       drawCharts();
+      updateMoment().catch(() => {});
     });
     chip.append(hide);
     list.append(chip);
   }
 }
 
-function showCurves(answer) {
+function showCurves(answer, pair = null) {
   lab.curves[answer.prompt] = answer.curves.map((c) => ({ ...c, p_pos: floats(c.p_pos), sma: floats(c.sma) }));
   lab.names[answer.prompt] = answer.shown;
+  lab.sentences[answer.prompt] = { positive: answer.positive, negative: answer.negative };
+  if (pair && !lab.pairs.some((p) => p.positive === pair.positive && p.negative === pair.negative)) lab.pairs.push(pair);
   if (!lab.shown.includes(answer.prompt)) lab.shown.push(answer.prompt);
-  const select = $("prompt");
-  if (![...select.options].some((o) => o.value === answer.prompt)) {
-    select.append(element("option", { value: answer.prompt }, answer.shown));
-  }
-  select.value = answer.prompt;
+  if (lab.restoring) return;
+  fillPrompts();
+  $("prompt").value = answer.prompt;
   listShown();
   drawCharts();
-  updateMoment();
+  updateMoment().catch(() => {});
 }
 
 on($("new-pair"), "submit", async (event) => {
   event.preventDefault();
   const started = performance.now();
-  const answer = await api("api/curves", { positive: $("positive").value, negative: $("negative").value });
+  const pair = { positive: $("positive").value, negative: $("negative").value };
+  const answer = await api("api/curves", { ...pair, window: windowValue() }, $("add-error"));
   const arrived = performance.now();
-  showCurves(answer);
+  showCurves(answer, pair);
   const drawn = performance.now();
   await new Promise((resolve) => requestAnimationFrame(() => setTimeout(resolve, 0))); // painted
   const ms = performance.now() - started;
@@ -299,7 +458,7 @@ function buildCandidates() {
     );
     on(tr, "click", async () => {
       $("region").value = row.region;
-      showCurves(await api("api/curves", { prompt: row.prompt }));
+      showCurves(await api("api/curves", { prompt: row.prompt, window: windowValue() }));
     });
     body.append(tr);
   }
@@ -319,21 +478,51 @@ for (const th of document.querySelectorAll("#candidates th")) {
 }
 
 // -- the moment ---------------------------------------------------------------------------------------
+// what calibrate would be given, or the reason there is nothing to calibrate (no prompt shown, no time typed)
 function momentRequest() {
+  if (!$("prompt").value) return { missing: "add or pick a prompt first" };
+  if ($("at").value === "") return { missing: "type the annotated time on the reference (or click its chart)" };
   const annotated = {};
   for (const entry of lab.cards) {
     if (entry.annotated.value !== "" && !entry.annotated.disabled) annotated[entry.run.index] = Number(entry.annotated.value);
   }
   return {
     prompt: $("prompt").value, region: $("region").value, at: Number($("at").value),
-    reference: Number($("reference").value), annotated,
+    reference: referenceIndex(), annotated, window: windowValue(), full_window: $("full-window").checked,
   };
+}
+
+// no numbers on screen but the ones of the inputs shown: a refused or missing time clears the last ones
+function clearMoment() {
+  lab.moment = null;
+  $("threshold").textContent = "–";
+  $("threshold").dataset.value = "";
+  $("warnings").textContent = "";
+  $("results").querySelector("tbody").textContent = "";
+  for (const entry of lab.cards) {
+    entry.detected.textContent = "";
+    entry.detected.dataset.value = "";
+  }
 }
 
 async function updateMoment() {
   markReference();
-  if (!$("prompt").value || $("at").value === "") return;
-  const answer = await api("api/moment", momentRequest());
+  remember();
+  const request = momentRequest();
+  if (request.missing) {
+    clearMoment();
+    showError($("moment-error"), "");
+    drawCharts();
+    return;
+  }
+  let answer;
+  try {
+    answer = await api("api/moment", request, $("moment-error"));
+  } catch (error) {
+    clearMoment();
+    drawCharts();
+    throw error;
+  }
   lab.moment = answer;
   $("threshold").textContent = answer.threshold.toFixed(6);
   $("threshold").dataset.value = String(answer.threshold);
@@ -344,23 +533,56 @@ async function updateMoment() {
     const tr = element("tr", { "data-testid": "result", "data-run": d.name });
     tr.append(
       element("td", {}, d.name), element("td", { "data-testid": "detected-at" }, fmt(d.detected)),
-      element("td", {}, fmt(d.annotated)), element("td", { "data-testid": "diff" }, fmt(d.diff)),
+      element("td", {}, fmt(d.annotated)), element("td", { "data-testid": "diff" }, signed(d.diff)),
     );
     body.append(tr);
     const entry = lab.cards[d.run];
-    entry.detected.textContent = d.detected === null ? "not detected" : `detected at ${d.detected.toFixed(2)} s`;
+    entry.detected.textContent = d.detected === null ? "not detected" : `detected at ${fmt(d.detected)} s`;
     entry.detected.dataset.value = d.detected === null ? "" : String(d.detected);
   }
-  for (const plot of lab.charts) if (plot) plot.redraw(false, false);
+  drawCharts();
 }
 
-for (const id of ["at", "region", "prompt", "reference"]) on($(id), "change", () => updateMoment());
+let shownReference = 0;
+on($("reference"), "change", async () => {
+  // the typed time belongs to the recording it was typed for: kept there, and the new reference's own taken
+  if ($("at").value === "") delete lab.annotated[shownReference];
+  else lab.annotated[shownReference] = $("at").value;
+  shownReference = referenceIndex();
+  $("at").value = lab.annotated[shownReference] ?? "";
+  delete lab.annotated[shownReference];
+  await updateMoment();
+});
+for (const id of ["at", "full-window"]) on($(id), "change", () => updateMoment());
+on($("region"), "change", async () => {
+  showFrames();
+  await updateMoment();
+});
+on($("prompt"), "change", async () => {
+  showFrames();
+  await updateMoment();
+});
+on($("window"), "change", async () => {
+  // the curves' SMA is the window's: scored again, then the moment
+  for (const label of [...lab.shown]) {
+    const answer = await api("api/curves", { prompt: label, window: windowValue() }, $("moment-error"));
+    lab.curves[label] = answer.curves.map((c) => ({ ...c, p_pos: floats(c.p_pos), sma: floats(c.sma) }));
+  }
+  showFrames();
+  await updateMoment();
+});
+$("save-name").addEventListener("change", () => remember());
 
 on($("save"), "click", async () => {
   $("saved").textContent = "";
+  const request = momentRequest();
+  if (request.missing) { // nothing sent: the file would not be what the page shows
+    showError($("save-error"), `nothing saved: ${request.missing}`);
+    return;
+  }
   const answer = await api("api/save", {
-    ...momentRequest(), name: $("save-name").value, overwrite: $("overwrite").checked,
-  });
+    ...request, name: $("save-name").value, overwrite: $("overwrite").checked,
+  }, $("save-error"));
   $("saved").textContent = answer.path;
 });
 
@@ -369,7 +591,8 @@ async function start() {
   const state = await api("api/state");
   for (const run of state.runs) run.t = floats(run.t);
   lab.state = state;
-  $("model").textContent = `model ${state.model} · SMA window ${state.window} · saves under ${state.out_dir}`;
+  $("model").textContent = `model ${state.model} · saves under ${state.out_dir}`;
+  $("window").value = state.window;
   if (!state.semantic) {
     $("random-weights").textContent = `RANDOM WEIGHTS: ${state.warning.replace(/^random weights: /, "")}`;
     $("random-weights").hidden = false;
@@ -378,7 +601,21 @@ async function start() {
   for (const region of state.regions) $("region").append(element("option", { value: region }, region));
   buildCandidates();
   buildRecordings();
-  drawCharts();
+  if (!(await restore())) {
+    lab.restoring = true; // the prompts the runs were recorded with, shown at load
+    try {
+      for (const stored of state.stored_prompts) {
+        showCurves(await api("api/curves", { prompt: stored.prompt, window: windowValue() }));
+      }
+    } finally {
+      lab.restoring = false;
+    }
+    fillPrompts();
+    listShown();
+    drawCharts();
+  }
+  shownReference = referenceIndex();
+  showFrames();
   document.body.dataset.ready = "true";
 }
 start().catch(() => {});

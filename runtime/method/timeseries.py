@@ -123,6 +123,13 @@ def threshold_at(t: FloatSeries, smoothed_values: FloatSeries, annotated: float)
         raise CookstateError(
             f"annotated time {annotated} s lies before the first sample of the reference ({times[0]} s)"
         )
+    # the last sample stands for one sample interval after it; a time past that is no moment of this recording
+    # (it would take the last sample's value silently)
+    interval = float(np.median(np.diff(times))) if times.size > 1 else 0.0
+    if annotated > times[-1] + interval:
+        raise CookstateError(
+            f"annotated time {annotated} s lies after the end of the reference (its last sample is at {times[-1]} s)"
+        )
     return float(smoothed_values[index])
 
 

@@ -21,13 +21,14 @@ import numpy as np
 from ..base.errors import CookstateError
 from ..base.limits import DEFAULT_THREADS
 from ..base.signals import uninterrupted
+from ..method.recognizer import Recognizer
 from ..method.timeseries import DEFAULT_WINDOW, Series, SeriesTable, check_window, la_slope, sma
 from ..towers.prompts import PromptPair, load_prompt_file, prompt_label, unique_prompts
 from ..towers.scoring import TextSide
 from .embeddingfile import EMBEDDINGS, Embeddings
 from .outfolder import claim_output
 from .runrecord import PromptSet, RunRecord
-from .seriescsv import SERIES, SeriesWriter, write_run_meta
+from .seriescsv import SERIES, SeriesWriter, read_series, write_run_meta
 
 
 def candidates_from_files(paths: Sequence[str | Path]) -> list[PromptPair]:
@@ -97,6 +98,25 @@ def rescored_table(
             p_pos = scores.p_pos[:, r, k].astype(np.float64)
             table.series[(region, prompt)] = Series(region, prompt, t, p_pos, smas[:, r, k])
     return table
+
+
+def recognizer_series(
+    recognizer: Recognizer, path: str | Path, model_dir: str | Path | None = None, threads=DEFAULT_THREADS
+) -> tuple[SeriesTable, Series]:
+    """The series a recogniser watches on a stored run (its folder or its series.csv): the one recorded where
+    the run scored the recogniser's prompt with the recogniser's sentences; else those sentences scored from the
+    run's stored embeddings, as `rescore` would write them (a recogniser saved from the page, adhoc:<hash>).
+    model_dir: the text side's folder, default the one the run names."""
+    table = read_series(path)
+    recorded = table.meta.get("prompts", {}).get(recognizer.prompt) or {}
+    same_sentences = recognizer.positive is None or (
+        recorded.get("positive") == recognizer.positive and recorded.get("negative") == recognizer.negative
+    )
+    if (recognizer.region, recognizer.prompt) in table.series and same_sentences:
+        return table, table.get(recognizer.region, recognizer.prompt)
+    embeddings = Embeddings.load(path)  # refuses, by name, a run that kept no embeddings to score from
+    scored = rescored_table(embeddings, text_side_of([embeddings], model_dir, threads), [recognizer.prompt_pair])
+    return scored, scored.get(recognizer.region, recognizer.prompt)
 
 
 def rescore(
