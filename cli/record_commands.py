@@ -181,12 +181,19 @@ def cmd_detect(args) -> int:
     if source_is_series:
         from cookstate.runtime.stored.rescore import recognizer_series
 
+        from cookstate.runtime.base.limits import DEFAULT_THREADS
+
         refuse_unused(
-            [*video_flags(args), ("--rate", args.rate)],
+            [
+                *video_flags(args),
+                ("--model", args.model),
+                ("--rate", args.rate),
+                ("--threads", args.threads != DEFAULT_THREADS),
+            ],  # fmt: skip
             "detect on a video, a bag or a live source, which it encodes",
             f"{source_path} is a stored run or series, scored already",
         )
-        table, series = recognizer_series(recognizer, source_path, args.model, args.threads)
+        table, series = recognizer_series(recognizer, source_path)  # the run's model scores what it lacks
         recognizer.check_model(table.meta.get("model"), f"the model that scored {table.path}")
         warning = series_rate_warning(recognizer, table)
         if warning is not None:

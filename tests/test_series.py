@@ -70,7 +70,9 @@ def test_threshold_is_the_sma_at_the_last_sample_not_after_the_annotation():
     smoothed_values = sma(values, 2)  # 0.1, 0.15, 0.25, 0.35, 0.45
     assert threshold_at(t, smoothed_values, 0.25) == pytest.approx(0.25)  # sample at 0.2
     assert threshold_at(t, smoothed_values, 0.3) == pytest.approx(0.35)  # exactly at a sample
-    assert threshold_at(t, smoothed_values, 9.0) == pytest.approx(0.45)
+    assert threshold_at(t, smoothed_values, 0.45) == pytest.approx(0.45)  # within the last sample's interval
+    with pytest.raises(CookstateError, match="after the end of the reference"):  # issue 39: not the last, silently
+        threshold_at(t, smoothed_values, 9.0)
     with pytest.raises(CookstateError, match="before the first sample"):
         threshold_at(t, smoothed_values, -0.1)
 
