@@ -179,9 +179,8 @@ def cmd_detect(args) -> int:
         not args.live and not is_bag(source_path) and (source_path.suffix.lower() == ".csv" or source_path.is_dir())
     )
     if source_is_series:
-        from cookstate.runtime.stored.rescore import recognizer_series
-
         from cookstate.runtime.base.limits import DEFAULT_THREADS
+        from cookstate.runtime.stored.rescore import recognizer_series
 
         refuse_unused(
             [
