@@ -41,6 +41,19 @@ from cookstate.runtime.towers.prompts import PromptPair, shown_prompt
 MAX_SENTENCE = 1000  # characters; the text tower reads 77 tokens at most anyway
 MAX_PAIRS = 500  # sentence pairs one lab holds (each keeps its scores on every run)
 CACHED_CURVES = 64  # pairs whose rescored tables stay in memory
+# the commands' flags in a warning, said as the page's controls that do the same
+PAGE_TERMS = (
+    ("shorten --window, or pass --no-full-window", "shorten the SMA window, or untick 'full window'"),
+    ("--window", "the SMA window"),
+    ("--no-full-window", "unticking 'full window'"),
+)
+
+
+def in_page_terms(warning: str) -> str:
+    """A command's warning as the page says it: its controls named for the flags that do the same."""
+    for flag, control in PAGE_TERMS:
+        warning = warning.replace(flag, control)
+    return warning
 
 
 @dataclass
@@ -216,7 +229,7 @@ class Lab:
                     "diff": None if given is None or detected is None else detected - given,
                 }
             )
-        return Moment(recognizer, warnings, detections)
+        return Moment(recognizer, [in_page_terms(w) for w in warnings], detections)
 
     def save(
         self,

@@ -771,3 +771,91 @@ def test_a_reload_restores_the_pairs_times_reference_and_window(page):
     assert page.get_by_test_id("prompt").input_value() == label and _threshold_shown(page) == threshold
     chip = page.locator(f'[data-testid=chip][data-prompt="{label}"]')
     assert POSITIVE in chip.inner_text() and NEGATIVE in chip.inner_text()  # both sentences, told apart
+
+
+@pytest.fixture(scope="module")
+def lab_and_rescored(lab_runs, tiny_folder, tmp_path_factory):
+    """The Python API under the page over the three runs, a pair added, and `rescore` of that pair on the
+    reference: what `calibrate` is given on the command line."""
+    from cookstate.lab.labstate import Lab
+
+    runs, candidates = lab_runs
+    out = tmp_path_factory.mktemp("hypothesis-out")
+    lab = Lab(runs, out, tiny_folder, [candidates])
+    label = lab.add_pair(POSITIVE, NEGATIVE)
+    rescored_series = rescored(runs[0], tmp_path_factory.mktemp("rescored") / "reference")
+    return lab, label, rescored_series, runs[0] / "series.csv"
+
+
+SAVES = iter(range(10**6))
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    at=st.floats(-0.5, 3.5, allow_nan=False) | st.sampled_from([0.0, 0.9, 2.9, 2.95, 3.0]),
+    window=st.integers(1, 40),
+    full_window=st.booleans(),
+    region=st.sampled_from(["entire", "contents"]),
+    own_prompt=st.booleans(),
+)
+@example(at=100.0, window=10, full_window=True, region="entire", own_prompt=False)  # issue 39 item 2
+def test_the_pages_file_is_calibrates_on_a_rescore_for_every_time_and_window(
+    lab_and_rescored, at, window, full_window, region, own_prompt
+):
+    """Done when of issue 39: the page's saved file equals `calibrate --at T --window W` on a rescore of the
+    same pair, byte for byte, for every time and window the page takes; a time it refuses, calibrate refuses."""
+    from cookstate.runtime.base.errors import CookstateError
+
+    lab, label, rescored_series, own_series = lab_and_rescored
+    prompt, series = ("vaporization:b", own_series) if own_prompt else (label, rescored_series)
+    number = next(SAVES)
+    by_calibrate = lab.out_dir / f"calibrate-{number}.json"
+    result = cli_in_process(
+        "calibrate", series, f"--at={at!r}", "--region", region, "--prompt", prompt, "--window", str(window),
+        *([] if full_window else ["--no-full-window"]), "--out", by_calibrate,
+    )  # fmt: skip
+    try:
+        saved = lab.save(prompt, region, at, f"page-{number}.json", window=window, full_window=full_window)
+    except CookstateError as refused:
+        assert result.returncode == 2 and str(refused) in result.stderr, (str(refused), result.stderr)
+        return
+    assert result.returncode == 0, result.stderr
+    assert saved.read_bytes() == by_calibrate.read_bytes()
+
+
+def test_the_charts_fit_their_values_and_the_calibrated_prompt_stands_out(page, lab_runs, lab_out, tmp_path):
+    runs, _ = lab_runs
+    label = add_pair(page)
+    page.get_by_test_id("region").select_option("contents")
+    page.get_by_test_id("prompt").select_option(label)
+    _type_at(page, "0.2")  # before the first full window of 10 samples: the warning, in the page's own terms
+    page.wait_for_function("document.getElementById('threshold').dataset.value !== ''")
+    warnings = page.get_by_test_id("warnings").inner_text()
+    assert "untick 'full window'" in warnings and "--" not in warnings
+    page.get_by_test_id("window").fill("3")
+    page.get_by_test_id("window").dispatch_event("change")
+    page.get_by_test_id("full-window").uncheck()
+    at = click_reference_at(page, 0.6)
+    assert page.get_by_test_id("at").input_value() == f"{at:.2f}".rstrip("0").rstrip(".")  # the CLI's precision
+    page.wait_for_function("!document.getElementById('warnings').textContent.includes('full window')")
+    chart = page.locator('[data-testid=recording][data-index="0"] [data-testid=chart]')
+    low, high = float(chart.get_attribute("data-y-min")), float(chart.get_attribute("data-y-max"))
+    drawn = page.evaluate(
+        "[...document.querySelectorAll('[data-testid=recording][data-index=\"0\"] [data-testid=curve]')]"
+        ".flatMap(c => [...c.values.p_pos, ...c.values.sma])"
+    )
+    assert low < min(drawn) and max(drawn) < high and high - low < 1.2 * (max(drawn) - min(drawn)) + 0.011
+    calibrated = page.locator("[data-testid=recording][data-index='0'] [data-testid=curve].calibrated")
+    assert calibrated.count() == 1 and calibrated.get_attribute("data-prompt") == label
+    assert calibrated.get_attribute("data-region") == "contents"
+    page.get_by_test_id("save-name").fill("window3.json")
+    page.get_by_test_id("save").click()
+    page.wait_for_function("document.querySelector('[data-testid=saved]').textContent !== ''")
+    by_calibrate = lab_out / "window3-by-calibrate.json"
+    result = cli("calibrate", rescored(runs[0], tmp_path / "r"), "--at", repr(at), "--region", "contents",
+                 "--prompt", label, "--window", "3", "--no-full-window", "--out", by_calibrate)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert (lab_out / "window3.json").read_bytes() == by_calibrate.read_bytes()
+    diff = page.locator("[data-testid=result][data-run=reference] [data-testid=diff]").inner_text()
+    row = page.evaluate("window.cookstateLab.moment.detections[0]")
+    assert diff == ("NA" if row["diff"] is None else f"{row['diff']:+.2f}")  # signed, the CLI's precision
