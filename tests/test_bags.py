@@ -460,3 +460,31 @@ def test_a_bag_whose_frame_size_changes_is_scored_on_each_whole_frame(tiny_folde
     meta = json.loads((tmp_path / "box" / "run.json").read_text())
     assert meta["status"] == "complete" and meta["samples"] == 3 and meta["outside_regions"] == 1
     assert boxed.stderr.count("cannot be scored; skipped") == 1 and "32x24" in boxed.stderr
+
+
+@pytest.mark.parametrize("kind", ["ros1", "db3-jpeg", "mcap"])
+def test_scrubbing_a_bag_gives_the_runs_sample_and_costs_one_decode_a_request(bags, kind, monkeypatch):
+    """frame_at (the page's scrubber) on a bag: the frame of the last sample at or before t, as the run
+    sampled it; the first request indexes the bag, each later one decodes one message (not every sample
+    from the start, as before issue 39)."""
+    from cookstate.runtime.frames import bags as bag_module
+    from cookstate.runtime.frames.bags import BagSource
+    from cookstate.runtime.frames.sources import frame_at
+
+    with BagSource(bags[kind], rate_hz=10.0) as source:
+        sampled = [(frame.t, frame.image) for frame in source.frames()]
+    frame_at(bags[kind], 0.0, rate_hz=10.0)  # the first request: the index
+    decodes = []
+
+    def counted(*args, **kwargs):
+        decodes.append(1)
+        return to_bgr(*args, **kwargs)
+
+    monkeypatch.setattr(bag_module, "to_bgr", counted)
+    times = [t for t, _ in sampled]
+    for t in (times[-1], times[len(times) // 2] + 0.05, 0.0, times[3], times[-1] + 5.0):
+        decodes.clear()
+        expected = next(image for sample_t, image in reversed(sampled) if sample_t <= t + 1e-9)
+        assert np.array_equal(frame_at(bags[kind], t, rate_hz=10.0), expected), t
+        assert len(decodes) == 1, (t, len(decodes))
+    assert frame_at(bags[kind], -1.0, rate_hz=10.0) is None  # before the first sample

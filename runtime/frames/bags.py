@@ -72,6 +72,7 @@ class BagSource(FrameSource):
             self.close()
             raise
         self.frames_read = 0
+        self.last_place = (0, 0)  # (receive time in ns, rank among messages of that time) of the last frame yielded
         self._sampler = self._new_sampler()
 
     # -- topics ------------------------------------------------------------------------------------
@@ -205,6 +206,7 @@ class BagSource(FrameSource):
         sampler = self._sampler = self._new_sampler()
         index = -1
         messages = self._raw_messages()
+        last_receive_ns, rank = None, 0
         try:
             while True:
                 try:
@@ -217,6 +219,8 @@ class BagSource(FrameSource):
                     ) from None
                 index += 1
                 self.frames_read = index + 1
+                rank = rank + 1 if receive_ns == last_receive_ns else 0  # messages of one receive time, in order
+                last_receive_ns = receive_ns
                 try:
                     message = self._deserialized(connection, raw)
                 except UndecodableImage as exc:  # it has no stamp to be placed by, and is a bad frame all the same
@@ -227,6 +231,7 @@ class BagSource(FrameSource):
                     continue
                 image = sampler.sample(t, str(index), partial(self._image, message, index, t))
                 if image is not None:
+                    self.last_place = (receive_ns, rank)  # where image_of finds this frame again
                     yield SampledFrame(t=round(t, 6), index=index, image=image)
         finally:
             dropped = self._dropped()
@@ -237,6 +242,16 @@ class BagSource(FrameSource):
                     + ", ".join(f"{count} {said[what]}" for what, count in dropped.items()),
                     file=sys.stderr,
                 )
+
+    def image_of(self, index: int, t: float, place: tuple[int, int]) -> np.ndarray | None:
+        """The image of the frame (message `index`, at `t`) frames() yielded at `place` (last_place then): one
+        message read, by its receive time, deserialized and decoded; None where the bag holds no such message."""
+        receive_ns, rank = place
+        messages = self._reader.messages(connections=self._connections, start=receive_ns, stop=receive_ns + 1)
+        for number, (connection, _, raw) in enumerate(messages):
+            if number == rank:
+                return self._image(self._deserialized(connection, raw), index, t)
+        return None
 
     def close(self) -> None:
         reader = getattr(self, "_reader", None)

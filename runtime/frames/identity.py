@@ -15,6 +15,11 @@ def _recording_files(path: Path) -> list[Path]:
     return sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
 
 
+def recording_stat(path: str | Path) -> tuple[tuple[str, int, int], ...]:
+    """(file, size, mtime_ns) of each of a recording's files, at no cost: what tells a kept reader of it stale."""
+    return tuple((str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in _recording_files(Path(path)))
+
+
 def source_identity(path: str | Path) -> dict:
     """Path, size, mtime and sha256 of a recording: a file, or a ROS 2 bag folder's files together."""
     path = Path(path)

@@ -17,7 +17,7 @@ from ..base.errors import CookstateError, SourceTimedOut, UndecodableImage
 from .bags import BAG_SUFFIXES, BagSource, is_bag
 from .decode import decode_frame, decode_still
 from .framesource import COMPLETE, TIMED_OUT, FrameSource, SampledFrame, failed
-from .identity import source_identity
+from .identity import recording_stat, source_identity
 from .ticks import DEFAULT_RATE_HZ, UNDECODABLE_IN_A_ROW, CameraTicks, Sampler, TickRule, UndecodableFrames
 
 
@@ -430,17 +430,60 @@ def open_source(
     return VideoSource(source, rate_hz=rate_hz, live=live, open_timeout_s=open_timeout_s)
 
 
+class BagFrames:
+    """A bag's sampled frames, for a page that scrubs it: one pass at the first request records which message
+    each sample is (the tick rule and the bad-frame policy as the run applied them); each later request
+    decodes that one message, found by its receive time, on the reader kept open. One request at a time."""
+
+    def __init__(self, path: str | Path, topic: str | None, rate_hz: float):
+        self._source = BagSource(path, topic=topic, rate_hz=rate_hz)
+        try:
+            self.samples = [(frame.index, frame.t, self._source.last_place) for frame in self._source.frames()]
+        except BaseException:
+            self._source.close()
+            raise
+        self.times = np.array([t for _, t, _ in self.samples], dtype=np.float64)
+        self._lock = threading.Lock()
+
+    def at(self, t: float) -> np.ndarray | None:
+        """The frame of the last sample at or before t (None before the first)."""
+        index = int(np.searchsorted(self.times, t + 1e-9, side="right")) - 1
+        if index < 0:
+            return None
+        with self._lock:
+            return self._source.image_of(*self.samples[index])
+
+    def close(self) -> None:
+        self._source.close()
+
+
+OPEN_BAGS = 4  # bags whose index and reader frame_at keeps (a page shows a few recordings)
+_bag_frames: dict[tuple, BagFrames] = {}
+_bag_frames_lock = threading.Lock()
+
+
+def _bag_frames_of(recording: str | Path, topic: str | None, rate_hz: float) -> BagFrames:
+    """The kept index of a bag, made again where the bag's files changed (identity: sizes and mtimes)."""
+    key = (str(Path(recording).absolute()), topic, float(rate_hz), recording_stat(recording))
+    with _bag_frames_lock:
+        found = _bag_frames.pop(key, None)
+        if found is not None:
+            _bag_frames[key] = found  # the most recent last
+            return found
+    made = BagFrames(recording, topic, rate_hz)  # outside the lock: a long first pass holds no other bag
+    with _bag_frames_lock:
+        _bag_frames[key] = made
+        while len(_bag_frames) > OPEN_BAGS:
+            _bag_frames.pop(next(iter(_bag_frames))).close()
+    return made
+
+
 def frame_at(recording: str | Path, t: float, topic: str | None = None, rate_hz: float = DEFAULT_RATE_HZ):
     """The BGR frame shown at time t (seconds) of a recording, or None where it cannot be read: a video file
-    by seeking; a bag by sampling it at `rate_hz` (as the run did) up to the last sample at or before t."""
+    by seeking; a bag by its sample at or before t, sampled at `rate_hz` as the run did (BagFrames: one pass
+    at the first request, one decode at each later one)."""
     if is_bag(recording):
-        shown = None
-        with BagSource(recording, topic=topic, rate_hz=rate_hz) as source:
-            for frame in source.frames():
-                if frame.t > t + 1e-9:
-                    break
-                shown = frame.image
-        return shown
+        return _bag_frames_of(recording, topic, rate_hz).at(t)
     capture = cv2.VideoCapture(str(recording))
     try:
         capture.set(cv2.CAP_PROP_POS_MSEC, max(0.0, t) * 1000.0)
