@@ -37,6 +37,7 @@ from cookstate.runtime.stored.rescore import (
 from cookstate.runtime.stored.seriescsv import read_series
 from cookstate.runtime.towers.manifest import RANDOM_WEIGHTS_WARNING
 from cookstate.runtime.towers.prompts import PromptPair, shown_prompt
+from cookstate.runtime.towers.texttower import sentence_cut_warnings
 
 MAX_SENTENCE = 1000  # characters; the text tower reads 77 tokens at most anyway
 MAX_PAIRS = 500  # sentence pairs one lab holds (each keeps its scores on every run)
@@ -136,11 +137,13 @@ class Lab:
         return shown_prompt(label, pair.positive if isinstance(pair, PromptPair) else None)
 
     def sentences(self, label: str) -> dict:
-        """Both sentences of a prompt (None where the lab knows only its name), for the page to show in full."""
+        """Both sentences of a prompt (None where the lab knows only its name), for the page to show in full,
+        and what the text tower cuts of them (`cut`: the warnings `rescore` prints, said on the page)."""
         pair = self.pair(label)
         if isinstance(pair, PromptPair):
-            return {"positive": pair.positive, "negative": pair.negative}
-        return {"positive": None, "negative": None}
+            cut = sentence_cut_warnings(self.text.manifest, [pair.positive, pair.negative])
+            return {"positive": pair.positive, "negative": pair.negative, "cut": cut}
+        return {"positive": None, "negative": None, "cut": []}
 
     # -- sentences -----------------------------------------------------------------------------------
     def add_pair(self, positive: object, negative: object) -> str:

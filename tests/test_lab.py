@@ -859,3 +859,14 @@ def test_the_charts_fit_their_values_and_the_calibrated_prompt_stands_out(page, 
     diff = page.locator("[data-testid=result][data-run=reference] [data-testid=diff]").inner_text()
     row = page.evaluate("window.cookstateLab.moment.detections[0]")
     assert diff == ("NA" if row["diff"] is None else f"{row['diff']:+.2f}")  # signed, the CLI's precision
+
+
+def test_a_sentence_cut_at_the_context_is_said_beside_it(page):
+    long = "a pot of water " + " ".join(f"bubble{k}" for k in range(90))  # past 77 tokens
+    label = add_pair(page, long, "Calm water in a pot")
+    said = page.get_by_test_id("cut-warnings").inner_text()
+    assert "is cut at the" in said and "-token context" in said and "Calm water" not in said
+    chip = page.locator(f'[data-testid=chip][data-prompt="{label}"]')
+    assert chip.get_by_test_id("cut").count() == 1
+    add_pair(page, "Short and plain", "Calm water in a pot")
+    assert page.get_by_test_id("cut-warnings").inner_text() == ""

@@ -395,6 +395,9 @@ function listShown() {
       chip.append(element("span", { class: "positive" }, s.positive), " | ",
         element("span", { class: "negative" }, s.negative), " ");
     } else chip.append(lab.names[label] + " ");
+    if (s && s.cut && s.cut.length) {
+      chip.append(element("span", { class: "cut", "data-testid": "cut", title: s.cut.join("\n") }, "(cut at the context) "));
+    }
     const hide = element("button", { "data-testid": "hide", "data-prompt": label, type: "button", title: "hide" }, "×");
     hide.addEventListener("click", () => {
       lab.shown = lab.shown.filter((l) => l !== label);
@@ -411,7 +414,7 @@ function listShown() {
 function showCurves(answer, pair = null) {
   lab.curves[answer.prompt] = answer.curves.map((c) => ({ ...c, p_pos: floats(c.p_pos), sma: floats(c.sma) }));
   lab.names[answer.prompt] = answer.shown;
-  lab.sentences[answer.prompt] = { positive: answer.positive, negative: answer.negative };
+  lab.sentences[answer.prompt] = { positive: answer.positive, negative: answer.negative, cut: answer.cut || [] };
   if (pair && !lab.pairs.some((p) => p.positive === pair.positive && p.negative === pair.negative)) lab.pairs.push(pair);
   if (!lab.shown.includes(answer.prompt)) lab.shown.push(answer.prompt);
   if (lab.restoring) return;
@@ -429,6 +432,7 @@ on($("new-pair"), "submit", async (event) => {
   const answer = await api("api/curves", { ...pair, window: windowValue() }, $("add-error"));
   const arrived = performance.now();
   showCurves(answer, pair);
+  $("cut-warnings").textContent = (answer.cut || []).join("\n"); // beside the sentences, not in a terminal
   const drawn = performance.now();
   await new Promise((resolve) => requestAnimationFrame(() => setTimeout(resolve, 0))); // painted
   const ms = performance.now() - started;

@@ -7,6 +7,7 @@ only where it matches fp32 on them on this CPU; elsewhere the fp32 graph runs, a
 
 from __future__ import annotations
 
+import functools
 import sys
 import time
 from pathlib import Path
@@ -30,7 +31,7 @@ from .int8check import (
 )
 from .manifest import verify_files
 from .sentencecache import SentenceCache, TowerUse
-from .tokenizer import VOCAB_SIZE, ClipTokenizer, library_versions, vocab_sha256
+from .tokenizer import DEFAULT_CONTEXT_LENGTH, VOCAB_SIZE, ClipTokenizer, library_versions, vocab_sha256
 
 TEXT_BATCH = 16  # sentences per fp32 text-tower call (see encode); int8 takes one a run
 TEXT_CHECK_TOKENS = f"{CHECK_FOLDER}/text_tokens.npy"  # int64 (N, context): the check sentences, tokenized
@@ -177,17 +178,36 @@ def tower_key(manifest: dict, file: str | None = None) -> str | None:
     return f"{sha}:ctx{int(facts['context_length'])}:regex-{library_versions()['regex']}"
 
 
+def cut_warning(sentence: str, length: int, context: int) -> str | None:
+    """What to say of a sentence `length` tokens long at a `context`-token text tower (None: it fits)."""
+    if length <= context:
+        return None
+    shown = sentence if len(sentence) <= 60 else sentence[:59] + "…"
+    return (
+        f"sentence {shown!r} is {length} tokens long and is cut at the {context}-token context; the text tower "
+        f"sees only its first {context - 2} tokens"
+    )
+
+
+@functools.lru_cache(maxsize=4)
+def _tokenizer(context: int) -> ClipTokenizer:
+    return ClipTokenizer(context_length=context)  # its vocabulary read once, not for every pair a page adds
+
+
+def sentence_cut_warnings(manifest: dict, sentences: Sequence[str]) -> list[str]:
+    """cut_warning of each sentence that a model folder's text tower (its context length) cuts."""
+    context = int((manifest.get("text_encoder") or {}).get("context_length", DEFAULT_CONTEXT_LENGTH))
+    _, lengths = _tokenizer(context).tokenize(list(sentences))
+    return [w for s, n in zip(sentences, lengths) if (w := cut_warning(s, n, context)) is not None]
+
+
 def warn_if_cut(sentence: str, length: int, context: int) -> None:
     """Says once per process and sentence that it is longer than the context, whether it was embedded now
     or found in the sentence cache."""
-    if length > context and sentence not in _warned_cut:
+    warning = cut_warning(sentence, length, context)
+    if warning is not None and sentence not in _warned_cut:
         _warned_cut.add(sentence)
-        shown = sentence if len(sentence) <= 60 else sentence[:59] + "…"
-        print(
-            f"cookstate: warning: sentence {shown!r} is {length} tokens long and is cut at the "
-            f"{context}-token context; the text tower sees only its first {context - 2} tokens",
-            file=sys.stderr,
-        )
+        print(f"cookstate: warning: {warning}", file=sys.stderr)
 
 
 def embed_through_cache(
