@@ -22,7 +22,7 @@ from cookstate.runtime.base.files import check_number
 from cookstate.runtime.base.limits import DEFAULT_THREADS
 from cookstate.runtime.frames.identity import source_changed
 from cookstate.runtime.method.recognizer import Recognizer, series_rate_warning
-from cookstate.runtime.method.timeseries import DEFAULT_WINDOW, SeriesTable, check_window
+from cookstate.runtime.method.timeseries import DEFAULT_WINDOW, SeriesTable, check_window, first_full_sample
 from cookstate.runtime.stored.embeddingfile import Embeddings
 from cookstate.runtime.stored.experiment import calibrate_table
 from cookstate.runtime.stored.rescore import (
@@ -220,6 +220,7 @@ class Lab:
                 warnings.append(rate)
             series = table.get(region, label)
             detected = recognizer.detect(series.t, series.p_pos)
+            first = first_full_sample(recognizer.window, recognizer.discrete, recognizer.full_window)
             given = at if index == reference else (annotated or {}).get(index)
             if given is not None:
                 given = check_number(given, f"the annotated time of {self.names[index]}")
@@ -230,6 +231,8 @@ class Lab:
                     "detected": detected,
                     "annotated": given,
                     "diff": None if given is None or detected is None else detected - given,
+                    # fired at the first sample that may fire: the SMA starts at or above the threshold there
+                    "at_first_sample": first < len(series.t) and detected == float(series.t[first]),
                 }
             )
         return Moment(recognizer, [in_page_terms(w) for w in warnings], detections)

@@ -163,7 +163,12 @@ class LabApp:
             Route("/api/moment", self.moment, methods=["POST"]),
             Route("/api/save", self.save, methods=["POST"]),
             Route("/api/frame", self.frame),
+            Route("/favicon.ico", self.favicon),
         ]
+
+    async def favicon(self, request: Request) -> Response:
+        """No icon: 204, where a 404 put an error in the console on every load (the page names none, too)."""
+        return Response(status_code=204)
 
     async def page(self, request: Request) -> Response:
         body, kind = self.assets["index.html"]

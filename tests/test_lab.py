@@ -409,6 +409,11 @@ def test_off_loopback_every_request_needs_the_token(lab_runs, tiny_folder, tmp_p
         again.stop()
 
 
+def test_a_browser_asking_for_a_favicon_gets_no_404(server):
+    status, body, _ = server.request("GET", "/favicon.ico")
+    assert status == 204 and body == b""  # none to show; a browser's console stays clean (issue 39)
+
+
 def test_loopback_is_the_default_and_needs_no_token(server):
     assert server.host == "127.0.0.1" and server.token is None
     status, body, _ = server.request("GET", "/")
@@ -870,3 +875,14 @@ def test_a_sentence_cut_at_the_context_is_said_beside_it(page):
     assert chip.get_by_test_id("cut").count() == 1
     add_pair(page, "Short and plain", "Calm water in a pot")
     assert page.get_by_test_id("cut-warnings").inner_text() == ""
+
+
+def test_a_detection_at_the_first_sample_that_may_fire_is_marked(lab_and_rescored):
+    """'detected at 0.92 s' on every recording, with no hint why (issue 39 item 15): a detection at the first
+    full window is one where the SMA starts at or above the threshold, and the page says so."""
+    lab, label, _, _ = lab_and_rescored
+    t = lab.runs[0].t
+    first = lab.moment(label, "entire", float(t[0]), window=1, full_window=False).detections[0]
+    assert first["detected"] == float(t[0]) and first["at_first_sample"] is True
+    for row in lab.moment(label, "entire", float(t[-1]), window=3).detections:
+        assert row["at_first_sample"] == (row["detected"] == float(lab.runs[row["run"]].t[2]))

@@ -541,7 +541,8 @@ async function updateMoment() {
     );
     body.append(tr);
     const entry = lab.cards[d.run];
-    entry.detected.textContent = d.detected === null ? "not detected" : `detected at ${fmt(d.detected)} s`;
+    entry.detected.textContent = d.detected === null ? "not detected" : `detected at ${fmt(d.detected)} s` +
+      (d.at_first_sample ? " (its first full window: the SMA starts above the threshold)" : "");
     entry.detected.dataset.value = d.detected === null ? "" : String(d.detected);
   }
   drawCharts();
