@@ -300,7 +300,8 @@ class Lab:
             return draw_overlay(image, drawing_of_series(self.stored[index], at, keys=[]))
         if region not in self.common_regions:
             raise CookstateError(f"no region {region!r} in every run; they have {', '.join(self.common_regions)}")
-        return draw_overlay(image, drawing_of_series(self.curves(label, window)[index], at, keys=[(region, label)]))
+        table = self.curves(label, window)[index]  # the strip follows its values, as the page's charts do
+        return draw_overlay(image, drawing_of_series(table, at, keys=[(region, label)], y_range=None))
 
 
 def output_path(out_dir: Path, name: object) -> Path:

@@ -64,10 +64,10 @@ def lab_runs(tmp_path_factory, tiny_folder):
 class LabServer:
     """`cookstate lab ... --port 0` in its own process; the URL is read from the line it prints."""
 
-    def __init__(self, args: list, env: dict | None = None):
+    def __init__(self, args: list, env: dict | None = None, cwd: Path | None = None):
         code = f"import sys\nfrom cookstate.cli import main\nsys.exit(main({list(map(str, args))!r}))"
         self.process = subprocess.Popen(
-            [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+            [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=cwd
         )
         for line in self.process.stdout:
             found = re.search(r"serving (http://\S+)", line)
@@ -231,9 +231,6 @@ def test_clicking_a_time_gives_calibrates_threshold_and_the_detections(page, lab
     assert cell == ("NA" if row["diff"] is None else f"{row['diff']:+.2f}")  # the command line's precision
     assert "random weights" in page.get_by_test_id("warnings").inner_text()  # calibrate's warning, as it prints it
     assert "random weights" in result.stderr
-    shot = Path(os.environ.get("COOKSTATE_LAB_SCREENSHOT", tmp_path / "lab.png"))
-    page.screenshot(path=str(shot), full_page=True)
-    assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 20_000
 
 
 def test_save_writes_calibrates_file_byte_for_byte_under_out(page, lab_runs, lab_out, tmp_path):
@@ -886,3 +883,52 @@ def test_a_detection_at_the_first_sample_that_may_fire_is_marked(lab_and_rescore
     assert first["detected"] == float(t[0]) and first["at_first_sample"] is True
     for row in lab.moment(label, "entire", float(t[-1]), window=3).detections:
         assert row["at_first_sample"] == (row["detected"] == float(lab.runs[row["run"]].t[2]))
+
+
+DOCS = Path(__file__).resolve().parent.parent / "docs"
+
+
+def test_the_docs_screenshot_shows_fitted_axes_and_both_sentences(browser, lab_runs, tiny_folder, tmp_path):
+    """docs/lab.png, at a fixed size, from folders of neutral names (models/tiny-random, runs/NAME: what the page
+    header and the panels show), written into docs/ only where COOKSTATE_DOCS_PICTURES=1 (beside the test's
+    files otherwise), as tests/test_overlay.py makes the debug view's pictures."""
+    runs, candidates = lab_runs
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "tiny-random").symlink_to(tiny_folder)
+    (tmp_path / "runs").mkdir()
+    for run in runs:
+        (tmp_path / "runs" / run.name).symlink_to(run)
+    shutil.copy(candidates, tmp_path / "candidates.toml")
+    names = [f"runs/{run.name}" for run in runs]
+    server = LabServer(["lab", *names, "--model", "models/tiny-random", "--prompts", "candidates.toml",
+                        "--out", "recognizers", "--port", "0"], cwd=tmp_path)  # fmt: skip
+    context = browser.new_context(viewport={"width": 1400, "height": 1000})
+    try:
+        page = context.new_page()
+        page.goto(server.url)
+        page.wait_for_selector("body[data-ready=true]")
+        label = add_pair(page)
+        page.get_by_test_id("region").select_option("contents")
+        page.get_by_test_id("prompt").select_option(label)
+        click_reference_at(page, 0.6)
+        third = page.locator('[data-testid=recording][data-run="third"]')
+        third.get_by_test_id("annotated").fill("2.5")
+        third.get_by_test_id("annotated").dispatch_event("change")
+        page.wait_for_function(
+            "window.cookstateLab.moment && window.cookstateLab.moment.detections[2].annotated === 2.5"
+        )
+        page.wait_for_function(
+            "[...document.querySelectorAll('[data-testid=frame]')].every(image => image.naturalWidth > 0)"
+        )
+        assert "models/tiny-random" in page.locator("#model").inner_text() and str(tmp_path) not in page.content()
+        chip = page.locator(f'[data-testid=chip][data-prompt="{label}"]').inner_text()
+        assert POSITIVE in chip and NEGATIVE in chip  # both sentences, as the picture shows them
+        chart = page.locator('[data-testid=recording][data-index="0"] [data-testid=chart]')
+        assert float(chart.get_attribute("data-y-max")) - float(chart.get_attribute("data-y-min")) < 0.9  # fitted
+        pictures = DOCS if os.environ.get("COOKSTATE_DOCS_PICTURES") == "1" else tmp_path
+        shot = pictures / "lab.png"
+        page.screenshot(path=str(shot), full_page=True)
+        assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 20_000
+    finally:
+        context.close()
+        server.stop()
