@@ -835,8 +835,9 @@ def test_the_charts_fit_their_values_and_the_calibrated_prompt_stands_out(page, 
     warnings = page.get_by_test_id("warnings").inner_text()
     assert "untick 'full window'" in warnings and "--" not in warnings
     page.get_by_test_id("window").fill("3")
-    page.get_by_test_id("window").dispatch_event("change")
+    page.get_by_test_id("window").dispatch_event("change")  # the curves scored again with it
     page.get_by_test_id("full-window").uncheck()
+    page.wait_for_function("document.getElementById('busy').hidden")
     at = click_reference_at(page, 0.6)
     assert page.get_by_test_id("at").input_value() == f"{at:.2f}".rstrip("0").rstrip(".")  # the CLI's precision
     page.wait_for_function("!document.getElementById('warnings').textContent.includes('full window')")

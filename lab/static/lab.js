@@ -268,7 +268,7 @@ function seriesOf(entry) {
   return { columns, series, legend };
 }
 
-// the y-axis fits the values drawn (and the threshold), as `cookstate plot` fits its axes
+// the y-axis fits the values drawn, as `cookstate plot` fits its axes (a threshold is one of the SMA's values)
 function fittedRange(columns) {
   let lo = Infinity;
   let hi = -Infinity;
@@ -277,10 +277,6 @@ function fittedRange(columns) {
       if (v < lo) lo = v;
       if (v > hi) hi = v;
     }
-  }
-  if (lab.moment) {
-    lo = Math.min(lo, lab.moment.threshold);
-    hi = Math.max(hi, lab.moment.threshold);
   }
   if (!Number.isFinite(lo)) return [0, 1];
   const pad = Math.max(0.005, 0.05 * (hi - lo));
@@ -333,7 +329,14 @@ function clickedTime(t, index) {
   return rounded >= t[index] && (next === undefined || rounded < next) ? rounded : t[index];
 }
 
+// the marks (threshold, detections) drawn again; the charts built again only where the calibrated curve changed
+function redrawMarks() {
+  if (lab.drawnFor !== `${$("prompt").value}|${$("region").value}`) drawCharts();
+  else for (const plot of lab.charts) if (plot) plot.redraw(false, false);
+}
+
 function drawCharts() {
+  lab.drawnFor = `${$("prompt").value}|${$("region").value}`;
   for (const plot of lab.charts) if (plot) plot.destroy();
   lab.charts = lab.cards.map((entry) => {
     const { columns, series, legend } = seriesOf(entry);
@@ -516,7 +519,7 @@ async function updateMoment() {
   if (request.missing) {
     clearMoment();
     showError($("moment-error"), "");
-    drawCharts();
+    redrawMarks();
     return;
   }
   let answer;
@@ -524,7 +527,7 @@ async function updateMoment() {
     answer = await api("api/moment", request, $("moment-error"));
   } catch (error) {
     clearMoment();
-    drawCharts();
+    redrawMarks();
     throw error;
   }
   lab.moment = answer;
@@ -545,7 +548,7 @@ async function updateMoment() {
       (d.at_first_sample ? " (its first full window: the SMA starts above the threshold)" : "");
     entry.detected.dataset.value = d.detected === null ? "" : String(d.detected);
   }
-  drawCharts();
+  redrawMarks();
 }
 
 let shownReference = 0;
@@ -573,6 +576,7 @@ on($("window"), "change", async () => {
     const answer = await api("api/curves", { prompt: label, window: windowValue() }, $("moment-error"));
     lab.curves[label] = answer.curves.map((c) => ({ ...c, p_pos: floats(c.p_pos), sma: floats(c.sma) }));
   }
+  drawCharts();
   showFrames();
   await updateMoment();
 });
