@@ -235,6 +235,9 @@ class Lab:
                     "at_first_sample": first < len(series.t) and detected == float(series.t[first]),
                 }
             )
+        for run in self.runs:  # read at start and kept: the numbers stand, but the page should not hide it
+            if not run.folder.is_dir():
+                warnings.append(f"the stored run {run.folder} no longer exists: its curves are the ones read at start")
         return Moment(recognizer, [in_page_terms(w) for w in warnings], detections)
 
     def save(

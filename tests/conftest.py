@@ -21,6 +21,8 @@ TINY_CONFIG = {
     "text_cfg": {"context_length": 77, "vocab_size": 49408, "width": 64, "heads": 2, "layers": 2},
 }
 
+pytest.register_assert_rewrite("labpage")  # the lab tests' fixtures (pytest_plugins there): asserts explained
+
 # Blocks torch and open_clip (and Ray, the cluster extra) the way a robot PC without them behaves: importing them raises.
 BLOCK_TORCH = """
 import sys

@@ -5,162 +5,19 @@ from __future__ import annotations
 
 import http.client
 import json
-import os
-import re
 import shutil
 import subprocess
 import sys
-import urllib.parse
 from pathlib import Path
 
 import pytest
-from conftest import _write_checkpoint, cli, cli_in_process, make_video
+from conftest import cli, cli_in_process, make_video
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
+from labpage import REGIONS, LabServer, add_pair, click_reference_at, rescored
 
 from cookstate.runtime.stored.seriescsv import read_series
 from cookstate.runtime.towers.prompts import PromptPair
-
-CHROMIUM = "/usr/bin/chromium"
-REGIONS = ["--region", "entire=20,10,280,220", "--region", "contents=100,70,120,100"]
-CANDIDATES = """
-[boil]
-plain = { positive = "Boiling water", negative = "Still water" }
-rolling = { positive = "Water at a rolling boil", negative = "Calm water in a pot" }
-[butter]
-b = { positive = "Melted liquid butter", negative = "Unmelted solid butter" }
-"""
-POSITIVE, NEGATIVE = "Bubbles rise through the water", "The water lies flat and still"
-
-
-@pytest.fixture(scope="module")
-def tiny_folder(tmp_path_factory, tiny_config):
-    """The tiny model with its weights left as initialised (logit scale 1/0.07): the exporter marks it random,
-    as every model here is, so the page must say so."""
-    checkpoint = _write_checkpoint("cookstate-tiny", tmp_path_factory.mktemp("ckpt") / "random.safetensors", seed=7)
-    out = tmp_path_factory.mktemp("models") / "tiny-random"
-    result = cli_in_process("export", "--model-config", tiny_config, "--checkpoint", checkpoint, "--out", out)
-    assert result.returncode == 0, result.stderr
-    assert json.loads((out / "manifest.json").read_text())["semantic"] is False
-    return out
-
-
-@pytest.fixture(scope="module")
-def lab_runs(tmp_path_factory, tiny_folder):
-    """Three stored runs of the random tiny model: the reference and two others, of different lengths."""
-    folder = tmp_path_factory.mktemp("labruns")
-    runs = []
-    for name, seconds, seed in (("reference", 3.0, 3), ("second", 2.0, 4), ("third", 4.0, 5)):
-        video = make_video(folder / f"{name}.avi", seconds=seconds, fps=30, seed=seed)
-        out = folder / name
-        result = cli_in_process("run", tiny_folder, video, *REGIONS, "--prompt", "vaporization:b", "--out", out)
-        assert result.returncode == 0, result.stderr
-        runs.append(out)
-    candidates = folder / "candidates.toml"
-    candidates.write_text(CANDIDATES)
-    return runs, candidates
-
-
-class LabServer:
-    """`cookstate lab ... --port 0` in its own process; the URL is read from the line it prints."""
-
-    def __init__(self, args: list, env: dict | None = None, cwd: Path | None = None):
-        code = f"import sys\nfrom cookstate.cli import main\nsys.exit(main({list(map(str, args))!r}))"
-        self.process = subprocess.Popen(
-            [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=cwd
-        )
-        for line in self.process.stdout:
-            found = re.search(r"serving (http://\S+)", line)
-            if found:
-                self.url = found.group(1)
-                break
-        else:
-            raise AssertionError(f"cookstate lab did not start: {self.process.stderr.read()}")
-        parsed = urllib.parse.urlsplit(self.url)
-        self.host, self.port = parsed.hostname, parsed.port
-        self.token = urllib.parse.parse_qs(parsed.query).get("token", [None])[0]
-
-    def request(self, method: str, path: str, body: bytes | None = None, headers: dict | None = None):
-        connection = http.client.HTTPConnection("127.0.0.1", self.port, timeout=30)
-        try:
-            connection.request(method, path, body=body, headers=headers or {})
-            response = connection.getresponse()
-            return response.status, response.read(), dict(response.getheaders())
-        finally:
-            connection.close()
-
-    def post(self, path: str, data: dict, headers: dict | None = None):
-        return self.request(
-            "POST", path, json.dumps(data).encode(), {"content-type": "application/json", **(headers or {})}
-        )
-
-    def stop(self) -> tuple[int, str]:
-        """SIGTERM, as systemd or a terminal's close sends it: the exit status and what it printed."""
-        self.process.terminate()
-        self.process.wait(timeout=20)
-        return self.process.returncode, self.process.stderr.read()
-
-
-@pytest.fixture(scope="module")
-def lab_out(tmp_path_factory):
-    return tmp_path_factory.mktemp("labout")
-
-
-@pytest.fixture(scope="module")
-def server(lab_runs, tiny_folder, lab_out):
-    runs, candidates = lab_runs
-    lab = LabServer(["lab", *runs, "--model", tiny_folder, "--prompts", candidates, "--out", lab_out, "--port", "0"])
-    yield lab
-    lab.stop()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    if not Path(CHROMIUM).exists():
-        pytest.fail(f"{CHROMIUM} is missing: apt-get install chromium (.ci/run installs it)")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as playwright:
-        chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
-        yield chromium
-        chromium.close()
-
-
-@pytest.fixture
-def page(browser, server):
-    context = browser.new_context(viewport={"width": 1400, "height": 1200})
-    page = context.new_page()
-    errors = []
-    page.on("pageerror", lambda error: errors.append(str(error)))
-    page.goto(server.url)
-    page.wait_for_selector("body[data-ready=true]")
-    yield page
-    context.close()
-    assert not errors, errors
-
-
-def add_pair(page, positive: str = POSITIVE, negative: str = NEGATIVE) -> str:
-    page.get_by_test_id("positive").fill(positive)
-    page.get_by_test_id("negative").fill(negative)
-    page.get_by_test_id("add").click()
-    label = PromptPair.adhoc(positive, negative).name
-    page.wait_for_selector(f'[data-testid=timing][data-prompt="{label}"]')  # drawn and painted, timed
-    return label
-
-
-def rescored(run: Path, out: Path, positive: str = POSITIVE, negative: str = NEGATIVE) -> Path:
-    result = cli("rescore", run, "--positive", positive, "--negative", negative, "--out", out)
-    assert result.returncode == 0, result.stderr
-    return out / "series.csv"
-
-
-def click_reference_at(page, fraction: float) -> float:
-    """Clicks the reference's chart at a fraction of its width; returns the time the `at` field then holds."""
-    over = page.locator('[data-testid=recording][data-index="0"] .u-over')
-    box = over.bounding_box()
-    over.click(position={"x": box["width"] * fraction, "y": box["height"] / 2})
-    page.wait_for_function("document.getElementById('threshold').dataset.value !== ''")
-    return float(page.get_by_test_id("at").input_value())
 
 
 # -- the page -------------------------------------------------------------------------------------------
@@ -260,9 +117,9 @@ def test_save_writes_calibrates_file_byte_for_byte_under_out(page, lab_runs, lab
     page.wait_for_function(f"document.querySelector('[data-testid=saved]').textContent === {str(saved)!r}")
 
 
-def test_candidates_table_holds_selects_numbers_sorts_and_shows_a_row(page, lab_runs, tiny_folder):
+def test_candidates_table_holds_selects_numbers_sorts_and_shows_a_row(page, lab_runs, lab_model):
     runs, candidates = lab_runs
-    result = cli("select", *runs, "--model", tiny_folder, "--prompts", candidates, "--json")
+    result = cli("select", *runs, "--model", lab_model, "--prompts", candidates, "--json")
     assert result.returncode == 0, result.stderr
     expected = json.loads(result.stdout)
     rows = page.get_by_test_id("candidate")
@@ -382,9 +239,9 @@ def test_oversized_and_foreign_requests_are_refused(server):
     assert status == 400 and b"no prompt" in body
 
 
-def test_off_loopback_every_request_needs_the_token(lab_runs, tiny_folder, tmp_path):
+def test_off_loopback_every_request_needs_the_token(lab_runs, lab_model, tmp_path):
     runs, _ = lab_runs
-    lab = LabServer(["lab", runs[0], "--model", tiny_folder, "--host", "0.0.0.0", "--out", tmp_path, "--port", "0"])
+    lab = LabServer(["lab", runs[0], "--model", lab_model, "--host", "0.0.0.0", "--out", tmp_path, "--port", "0"])
     try:
         assert lab.token is not None and len(lab.token) >= 40
         assert lab.request("GET", "/api/state")[0] == 403
@@ -399,7 +256,7 @@ def test_off_loopback_every_request_needs_the_token(lab_runs, tiny_folder, tmp_p
     finally:
         status, stderr = lab.stop()
     assert status == 130 and "Traceback" not in stderr, stderr  # SIGTERM ends it quietly, as every command: 130
-    again = LabServer(["lab", runs[0], "--model", tiny_folder, "--host", "0.0.0.0", "--out", tmp_path, "--port", "0"])
+    again = LabServer(["lab", runs[0], "--model", lab_model, "--host", "0.0.0.0", "--out", tmp_path, "--port", "0"])
     try:
         assert again.token != lab.token  # a fresh one each start
     finally:
@@ -419,10 +276,12 @@ def test_loopback_is_the_default_and_needs_no_token(server):
     assert status == 200 and b"uPlot" in body  # served from the package: the page works offline
 
 
-def test_lab_without_its_extra_names_the_extra(lab_runs, tiny_folder, tmp_path):
+def test_lab_without_its_extra_names_the_extra(lab_runs, lab_model, tmp_path):
     runs, _ = lab_runs
     block = """
 import sys
+
+pytest_plugins = ("labpage",)  # the page's fixtures: the model, its runs, the server, the browser
 class _Missing:  # as an environment without the extra: `import uvicorn` finds no module
     def find_spec(self, name, path=None, target=None):
         if name.split('.')[0] in ('starlette', 'uvicorn'):
@@ -437,13 +296,13 @@ sys.meta_path.insert(0, _Missing())
     assert "pip install 'cookstate[lab]'" in result.stderr and "Traceback" not in result.stderr
 
 
-def test_bad_runs_are_refused_before_serving(lab_runs, tiny_folder, tmp_path):
+def test_bad_runs_are_refused_before_serving(lab_runs, lab_model, tmp_path):
     runs, _ = lab_runs
     link = tmp_path / "link"
     link.symlink_to(runs[0])  # the same run by another path: `select`'s rule, by real path, refuses it
-    result = cli("lab", runs[0], link, "--model", tiny_folder, "--out", tmp_path / "o", "--port", "0", timeout=120)
+    result = cli("lab", runs[0], link, "--model", lab_model, "--out", tmp_path / "o", "--port", "0", timeout=120)
     assert result.returncode == 2 and "is given twice" in result.stderr
-    result = cli("lab", tmp_path, "--model", tiny_folder, "--out", tmp_path / "o", "--port", "0")
+    result = cli("lab", tmp_path, "--model", lab_model, "--out", tmp_path / "o", "--port", "0")
     assert result.returncode == 2 and "not a stored run" in result.stderr
 
 
@@ -472,16 +331,16 @@ def test_any_name_is_refused_or_lands_under_out(tmp_path, name):
     assert path.name.endswith(".json") and not path.is_dir()
 
 
-def test_a_candidates_file_the_model_refuses_fails_before_serving(lab_runs, tiny_folder, tmp_path):
+def test_a_candidates_file_the_model_refuses_fails_before_serving(lab_runs, lab_model, tmp_path):
     runs, _ = lab_runs
     clash = tmp_path / "clash.toml"
     clash.write_text('[vaporization]\nb = { positive = "Not the folder\'s sentence", negative = "Nor this" }\n')
-    result = cli("lab", *runs, "--model", tiny_folder, "--prompts", clash, "--out", tmp_path / "o", "--port", "0")
+    result = cli("lab", *runs, "--model", lab_model, "--prompts", clash, "--out", tmp_path / "o", "--port", "0")
     assert result.returncode == 2 and "vaporization:b" in result.stderr and "serving" not in result.stdout
 
 
 # -- the Python API under the page ----------------------------------------------------------------------
-def test_frames_come_from_the_recording_a_run_names_bags_included(lab_runs, tiny_folder, tmp_path):
+def test_frames_come_from_the_recording_a_run_names_bags_included(lab_runs, lab_model, tmp_path):
     from bagmaker import video_frames, write_bag
 
     from cookstate.lab.labstate import Lab
@@ -491,11 +350,11 @@ def test_frames_come_from_the_recording_a_run_names_bags_included(lab_runs, tiny
     video = tmp_path / "pot.avi"
     make_video(video, seconds=2.0, fps=30, seed=9)
     bag = write_bag(tmp_path / "pot_db3", video_frames(video), "db3")
-    result = cli("run", tiny_folder, bag, *REGIONS, "--prompt", "vaporization:b", "--out", tmp_path / "bagrun")
+    result = cli("run", lab_model, bag, *REGIONS, "--prompt", "vaporization:b", "--out", tmp_path / "bagrun")
     assert result.returncode == 0, result.stderr
     moved = tmp_path / "moved"
     shutil.copytree(runs[1], moved)
-    lab = Lab([tmp_path / "bagrun", moved], tmp_path / "out", tiny_folder)
+    lab = Lab([tmp_path / "bagrun", moved], tmp_path / "out", lab_model)
     assert lab.recording(0)[1] is None
     frame = lab.frame(0, 1.0)
     assert frame.ndim == 3 and frame.shape[1] >= 640  # the debug view of the bag's frame at 1.0 s
@@ -504,7 +363,7 @@ def test_frames_come_from_the_recording_a_run_names_bags_included(lab_runs, tiny
     saved = source.read_bytes()
     try:
         source.write_bytes(saved[: len(saved) // 2])
-        fresh = Lab([moved], tmp_path / "out", tiny_folder)
+        fresh = Lab([moved], tmp_path / "out", lab_model)
         path, why = fresh.recording(0)
         assert why is not None and str(source) in why and "changed size" in why
         with pytest.raises(CookstateError, match="changed size"):
@@ -567,9 +426,7 @@ def test_concurrent_saves_of_one_name_give_one_file_and_409s(server, lab_out):
     assert statuses == [200, 200] and json.loads((lab_out / name).read_text())["annotated"] == 2.0
 
 
-def test_the_page_calibrates_as_calibrate_does_whatever_window_the_run_was_recorded_with(
-    lab_runs, tiny_folder, tmp_path
-):
+def test_the_page_calibrates_as_calibrate_does_whatever_window_the_run_was_recorded_with(lab_runs, lab_model, tmp_path):
     """A run recorded with --window 5: the page's threshold is `calibrate RUN --at T`'s (its default window,
     the paper's 10), byte for byte; and the page's warnings are the commands' (a run at another rate)."""
     from cookstate.lab.labstate import Lab
@@ -577,11 +434,11 @@ def test_the_page_calibrates_as_calibrate_does_whatever_window_the_run_was_recor
     runs, _ = lab_runs
     video = make_video(tmp_path / "w5.avi", seconds=3.0, fps=30, seed=3)
     five = tmp_path / "five"
-    result = cli_in_process("run", tiny_folder, video, *REGIONS, "--prompt", "vaporization:b", "--window", "5",
+    result = cli_in_process("run", lab_model, video, *REGIONS, "--prompt", "vaporization:b", "--window", "5",
                             "--out", five)  # fmt: skip
     assert result.returncode == 0, result.stderr
     slow = tmp_path / "slow"  # the same recording sampled at 5 Hz
-    result = cli_in_process("run", tiny_folder, video, *REGIONS, "--prompt", "vaporization:b", "--rate", "5",
+    result = cli_in_process("run", lab_model, video, *REGIONS, "--prompt", "vaporization:b", "--rate", "5",
                             "--out", slow)  # fmt: skip
     assert result.returncode == 0, result.stderr
     sentences = json.loads((five / "run.json").read_text())["prompts"]["vaporization:b"]
@@ -589,7 +446,7 @@ def test_the_page_calibrates_as_calibrate_does_whatever_window_the_run_was_recor
     own.write_text(f"[vaporization]\nb = {{ positive = {json.dumps(sentences['positive'])}, "
                    f"negative = {json.dumps(sentences['negative'])} }}\n")  # fmt: skip
     out = tmp_path / "out"
-    lab = Lab([five, slow], out, tiny_folder, [own])
+    lab = Lab([five, slow], out, lab_model, [own])
     at = float(lab.runs[0].t[20])
     saved = lab.save("vaporization:b", "entire", at, "page.json")
     by_calibrate = out / "calibrate.json"
@@ -602,10 +459,10 @@ def test_the_page_calibrates_as_calibrate_does_whatever_window_the_run_was_recor
     assert len(rate_warnings) == 1 and rate_warnings[0] in detect.stderr  # `detect`'s warning, word for word
     twin = tmp_path / "elsewhere" / "five"  # another run of the same folder name: two runs, shown by path
     shutil.copytree(five, twin)
-    assert Lab([five, twin], out, tiny_folder).names == [str(five), str(twin)]
+    assert Lab([five, twin], out, lab_model).names == [str(five), str(twin)]
 
 
-def test_a_slow_recording_check_does_not_hold_the_page(lab_runs, tiny_folder, tmp_path):
+def test_a_slow_recording_check_does_not_hold_the_page(lab_runs, lab_model, tmp_path):
     """Lab.recording hashes a video whose mtime moved; meanwhile the page's other calls are answered."""
     import threading
     import time
@@ -621,7 +478,7 @@ def test_a_slow_recording_check_does_not_hold_the_page(lab_runs, tiny_folder, tm
     meta = json.loads((run / "run.json").read_text())
     meta["source_file"] = {**meta["source_file"], "path": str(video), "size": 3 << 30, "mtime_ns": 1}
     (run / "run.json").write_text(json.dumps(meta))
-    lab = Lab([run], tmp_path / "out", tiny_folder)
+    lab = Lab([run], tmp_path / "out", lab_model)
     label = lab.add_pair("Boiling water", "Still water")
     checking = threading.Thread(target=lab.recording, args=(0,))
     checking.start()
@@ -632,304 +489,3 @@ def test_a_slow_recording_check_does_not_hold_the_page(lab_runs, tiny_folder, tm
     assert checking.is_alive(), "the second call waited for the hash (or the hash took under 0.3 s)"
     checking.join()
     assert answered < 1.0 and "changed content" in lab.recording(0)[1]
-
-
-# -- issue 39: saved is shown, refusals clear, times belong to their recording ------------------------------
-def _type_at(page, value: str) -> None:
-    page.get_by_test_id("at").fill(value)
-    page.get_by_test_id("at").dispatch_event("change")
-
-
-def _threshold_shown(page) -> str:
-    return page.get_by_test_id("threshold").get_attribute("data-value")
-
-
-def test_a_cleared_time_saves_nothing_and_says_so_at_the_button(page, lab_out):
-    add_pair(page)
-    click_reference_at(page, 0.7)
-    _type_at(page, "")
-    page.wait_for_function("document.getElementById('threshold').dataset.value === ''")  # no stale threshold
-    before = set(lab_out.rglob("*"))
-    page.get_by_test_id("save-name").fill("cleared.json")
-    page.get_by_test_id("save").click()
-    page.wait_for_selector("[data-testid=save-error]:not([hidden])")
-    assert "annotated time" in page.get_by_test_id("save-error").inner_text()
-    assert set(lab_out.rglob("*")) == before and not (lab_out / "cleared.json").exists()
-
-
-def test_a_time_past_the_end_is_refused_as_calibrate_refuses_it(page, lab_runs, tmp_path):
-    runs, _ = lab_runs
-    label = add_pair(page)
-    _type_at(page, "100")
-    page.wait_for_selector("[data-testid=moment-error]:not([hidden])")
-    assert "after the end of the reference" in page.get_by_test_id("moment-error").inner_text()
-    assert _threshold_shown(page) == ""
-    result = cli("calibrate", rescored(runs[0], tmp_path / "r"), "--at", "100", "--region", "entire",
-                 "--prompt", label, "--out", tmp_path / "x.json")  # fmt: skip
-    assert result.returncode == 2 and "after the end of the reference" in result.stderr
-    assert not (tmp_path / "x.json").exists()
-
-
-def test_a_refused_time_leaves_no_old_numbers(page):
-    add_pair(page)
-    click_reference_at(page, 0.7)
-    assert _threshold_shown(page) != "" and page.get_by_test_id("result").count() == 3
-    _type_at(page, "-5")
-    page.wait_for_selector("[data-testid=moment-error]:not([hidden])")
-    assert _threshold_shown(page) == "" and page.get_by_test_id("threshold").inner_text() == "–"
-    assert page.get_by_test_id("result").count() == 0
-    assert page.evaluate("window.cookstateLab.moment") is None
-
-
-def test_switching_the_reference_keeps_each_recordings_own_time(page):
-    add_pair(page)
-    _type_at(page, "1.5")
-    page.wait_for_function("document.getElementById('threshold').dataset.value !== ''")
-    page.get_by_test_id("reference").select_option("1")
-    page.wait_for_function("document.getElementById('threshold').dataset.value === ''")
-    assert page.get_by_test_id("at").input_value() == ""  # not the other recording's 1.5
-    first = page.locator('[data-testid=recording][data-index="0"]').get_by_test_id("annotated")
-    assert first.input_value() == "1.5" and first.is_enabled()  # kept as that recording's annotated time
-    page.get_by_test_id("reference").select_option("0")
-    assert page.get_by_test_id("at").input_value() == "1.5"
-
-
-def test_a_hidden_prompt_is_neither_calibrated_nor_saved(page, lab_out):
-    label = add_pair(page)
-    click_reference_at(page, 0.7)
-    page.locator(f'[data-testid=hide][data-prompt="{label}"]').click()
-    options = page.locator("#prompt option").evaluate_all("options => options.map(o => o.value)")
-    assert label not in options
-    assert page.get_by_test_id("prompt").input_value() != label
-    page.get_by_test_id("save-name").fill("hidden.json")
-    page.get_by_test_id("save").click()
-    page.wait_for_function(
-        "document.querySelector('[data-testid=saved]').textContent !== ''"
-        " || !document.querySelector('[data-testid=save-error]').hidden"
-    )
-    saved = lab_out / "hidden.json"
-    assert not saved.exists() or json.loads(saved.read_text())["prompt"] != label
-
-
-def test_the_runs_own_prompts_are_shown_at_load_and_the_frame_draws_the_pages_series(page, server, lab_runs, tmp_path):
-    options = page.locator("#prompt option").evaluate_all("options => options.map(o => o.value)")
-    assert options == ["vaporization:b"]  # what the runs were recorded with, drawn at once
-    assert page.locator('[data-testid=curve][data-prompt="vaporization:b"]').count() == 3 * 2
-    # the frame panel draws the page's series (the chosen prompt on the chosen region), or boxes alone
-    import cv2
-    import numpy as np
-
-    from cookstate.lab.labstate import Lab
-
-    runs, candidates = lab_runs
-    lab = Lab(runs, tmp_path, None, [candidates])
-    assert lab.stored_prompts == ["vaporization:b"]
-    status, bare, _ = server.request("GET", "/api/frame?run=0&t=1.0")
-    status_with, drawn, _ = server.request("GET", "/api/frame?run=0&t=1.0&prompt=vaporization:b&region=contents")
-    assert status == 200 and status_with == 200
-    bare_image = cv2.imdecode(np.frombuffer(bare, np.uint8), cv2.IMREAD_COLOR)
-    drawn_image = cv2.imdecode(np.frombuffer(drawn, np.uint8), cv2.IMREAD_COLOR)
-    assert bare_image.shape != drawn_image.shape or not np.array_equal(bare_image, drawn_image)
-    from cookstate.runtime.view.debugview import drawing_of_series
-
-    drawing = drawing_of_series(lab.curves("vaporization:b")[0], 1.0, keys=[("contents", "vaporization:b")])
-    assert [view.region for view in drawing.series] == ["contents"] and len(drawing.series) == 1
-    assert drawing_of_series(lab.stored[0], 1.0, keys=[]).series == ()
-
-
-def test_detect_runs_a_recogniser_saved_from_the_page_on_a_stored_run(page, lab_runs, lab_out, tmp_path):
-    runs, _ = lab_runs
-    label = add_pair(page)
-    page.get_by_test_id("region").select_option("entire")
-    click_reference_at(page, 0.7)
-    page.get_by_test_id("save-name").fill("for-detect.json")
-    page.get_by_test_id("save").click()
-    page.wait_for_function("document.querySelector('[data-testid=saved]').textContent !== ''")
-    saved = lab_out / "for-detect.json"
-    for index, run in enumerate(runs):
-        result = cli("detect", saved, run, "--json")  # the run's folder: its sentences scored from embeddings
-        assert result.returncode in (0, 1), result.stderr
-        by_rescore = cli("detect", saved, rescored(run, tmp_path / f"r{index}"), "--json")
-        assert by_rescore.returncode == result.returncode, by_rescore.stderr
-        detected = json.loads(result.stdout.strip().splitlines()[-1])["t"]
-        assert detected == json.loads(by_rescore.stdout.strip().splitlines()[-1])["t"]
-        assert detected == page.evaluate(f"window.cookstateLab.moment.detections[{index}].detected")
-    assert label == json.loads(saved.read_text())["prompt"]
-
-
-def test_a_reload_restores_the_pairs_times_reference_and_window(page):
-    label = add_pair(page)
-    page.get_by_test_id("window").fill("5")
-    page.get_by_test_id("window").dispatch_event("change")
-    page.get_by_test_id("full-window").uncheck()
-    _type_at(page, "1.5")
-    page.wait_for_function("document.getElementById('threshold').dataset.value !== ''")
-    threshold = _threshold_shown(page)
-    page.reload()
-    page.wait_for_selector("body[data-ready=true]")
-    page.wait_for_function("document.getElementById('threshold').dataset.value !== ''")
-    assert page.get_by_test_id("at").input_value() == "1.5" and page.get_by_test_id("window").input_value() == "5"
-    assert not page.get_by_test_id("full-window").is_checked()
-    assert page.get_by_test_id("prompt").input_value() == label and _threshold_shown(page) == threshold
-    chip = page.locator(f'[data-testid=chip][data-prompt="{label}"]')
-    assert POSITIVE in chip.inner_text() and NEGATIVE in chip.inner_text()  # both sentences, told apart
-
-
-@pytest.fixture(scope="module")
-def lab_and_rescored(lab_runs, tiny_folder, tmp_path_factory):
-    """The Python API under the page over the three runs, a pair added, and `rescore` of that pair on the
-    reference: what `calibrate` is given on the command line."""
-    from cookstate.lab.labstate import Lab
-
-    runs, candidates = lab_runs
-    out = tmp_path_factory.mktemp("hypothesis-out")
-    lab = Lab(runs, out, tiny_folder, [candidates])
-    label = lab.add_pair(POSITIVE, NEGATIVE)
-    rescored_series = rescored(runs[0], tmp_path_factory.mktemp("rescored") / "reference")
-    return lab, label, rescored_series, runs[0] / "series.csv"
-
-
-SAVES = iter(range(10**6))
-
-
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(
-    at=st.floats(-0.5, 3.5, allow_nan=False) | st.sampled_from([0.0, 0.9, 2.9, 2.95, 3.0]),
-    window=st.integers(1, 40),
-    full_window=st.booleans(),
-    region=st.sampled_from(["entire", "contents"]),
-    own_prompt=st.booleans(),
-)
-@example(at=100.0, window=10, full_window=True, region="entire", own_prompt=False)  # issue 39 item 2
-def test_the_pages_file_is_calibrates_on_a_rescore_for_every_time_and_window(
-    lab_and_rescored, at, window, full_window, region, own_prompt
-):
-    """Done when of issue 39: the page's saved file equals `calibrate --at T --window W` on a rescore of the
-    same pair, byte for byte, for every time and window the page takes; a time it refuses, calibrate refuses."""
-    from cookstate.runtime.base.errors import CookstateError
-
-    lab, label, rescored_series, own_series = lab_and_rescored
-    prompt, series = ("vaporization:b", own_series) if own_prompt else (label, rescored_series)
-    number = next(SAVES)
-    by_calibrate = lab.out_dir / f"calibrate-{number}.json"
-    result = cli_in_process(
-        "calibrate", series, f"--at={at!r}", "--region", region, "--prompt", prompt, "--window", str(window),
-        *([] if full_window else ["--no-full-window"]), "--out", by_calibrate,
-    )  # fmt: skip
-    try:
-        saved = lab.save(prompt, region, at, f"page-{number}.json", window=window, full_window=full_window)
-    except CookstateError as refused:
-        assert result.returncode == 2 and str(refused) in result.stderr, (str(refused), result.stderr)
-        return
-    assert result.returncode == 0, result.stderr
-    assert saved.read_bytes() == by_calibrate.read_bytes()
-
-
-def test_the_charts_fit_their_values_and_the_calibrated_prompt_stands_out(page, lab_runs, lab_out, tmp_path):
-    runs, _ = lab_runs
-    label = add_pair(page)
-    page.get_by_test_id("region").select_option("contents")
-    page.get_by_test_id("prompt").select_option(label)
-    _type_at(page, "0.2")  # before the first full window of 10 samples: the warning, in the page's own terms
-    page.wait_for_function("document.getElementById('threshold').dataset.value !== ''")
-    warnings = page.get_by_test_id("warnings").inner_text()
-    assert "untick 'full window'" in warnings and "--" not in warnings
-    page.get_by_test_id("window").fill("3")
-    page.get_by_test_id("window").dispatch_event("change")  # the curves scored again with it
-    page.get_by_test_id("full-window").uncheck()
-    page.wait_for_function("document.getElementById('busy').hidden")
-    at = click_reference_at(page, 0.6)
-    assert page.get_by_test_id("at").input_value() == f"{at:.2f}".rstrip("0").rstrip(".")  # the CLI's precision
-    page.wait_for_function("!document.getElementById('warnings').textContent.includes('full window')")
-    chart = page.locator('[data-testid=recording][data-index="0"] [data-testid=chart]')
-    low, high = float(chart.get_attribute("data-y-min")), float(chart.get_attribute("data-y-max"))
-    drawn = page.evaluate(
-        "[...document.querySelectorAll('[data-testid=recording][data-index=\"0\"] [data-testid=curve]')]"
-        ".flatMap(c => [...c.values.p_pos, ...c.values.sma])"
-    )
-    assert low < min(drawn) and max(drawn) < high and high - low < 1.2 * (max(drawn) - min(drawn)) + 0.011
-    calibrated = page.locator("[data-testid=recording][data-index='0'] [data-testid=curve].calibrated")
-    assert calibrated.count() == 1 and calibrated.get_attribute("data-prompt") == label
-    assert calibrated.get_attribute("data-region") == "contents"
-    page.get_by_test_id("save-name").fill("window3.json")
-    page.get_by_test_id("save").click()
-    page.wait_for_function("document.querySelector('[data-testid=saved]').textContent !== ''")
-    by_calibrate = lab_out / "window3-by-calibrate.json"
-    result = cli("calibrate", rescored(runs[0], tmp_path / "r"), "--at", repr(at), "--region", "contents",
-                 "--prompt", label, "--window", "3", "--no-full-window", "--out", by_calibrate)  # fmt: skip
-    assert result.returncode == 0, result.stderr
-    assert (lab_out / "window3.json").read_bytes() == by_calibrate.read_bytes()
-    diff = page.locator("[data-testid=result][data-run=reference] [data-testid=diff]").inner_text()
-    row = page.evaluate("window.cookstateLab.moment.detections[0]")
-    assert diff == ("NA" if row["diff"] is None else f"{row['diff']:+.2f}")  # signed, the CLI's precision
-
-
-def test_a_sentence_cut_at_the_context_is_said_beside_it(page):
-    long = "a pot of water " + " ".join(f"bubble{k}" for k in range(90))  # past 77 tokens
-    label = add_pair(page, long, "Calm water in a pot")
-    said = page.get_by_test_id("cut-warnings").inner_text()
-    assert "is cut at the" in said and "-token context" in said and "Calm water" not in said
-    chip = page.locator(f'[data-testid=chip][data-prompt="{label}"]')
-    assert chip.get_by_test_id("cut").count() == 1
-    add_pair(page, "Short and plain", "Calm water in a pot")
-    assert page.get_by_test_id("cut-warnings").inner_text() == ""
-
-
-def test_a_detection_at_the_first_sample_that_may_fire_is_marked(lab_and_rescored):
-    """'detected at 0.92 s' on every recording, with no hint why (issue 39 item 15): a detection at the first
-    full window is one where the SMA starts at or above the threshold, and the page says so."""
-    lab, label, _, _ = lab_and_rescored
-    t = lab.runs[0].t
-    first = lab.moment(label, "entire", float(t[0]), window=1, full_window=False).detections[0]
-    assert first["detected"] == float(t[0]) and first["at_first_sample"] is True
-    for row in lab.moment(label, "entire", float(t[-1]), window=3).detections:
-        assert row["at_first_sample"] == (row["detected"] == float(lab.runs[row["run"]].t[2]))
-
-
-DOCS = Path(__file__).resolve().parent.parent / "docs"
-
-
-def test_the_docs_screenshot_shows_fitted_axes_and_both_sentences(browser, lab_runs, tiny_folder, tmp_path):
-    """docs/lab.png, at a fixed size, from folders of neutral names (models/tiny-random, runs/NAME: what the page
-    header and the panels show), written into docs/ only where COOKSTATE_DOCS_PICTURES=1 (beside the test's
-    files otherwise), as tests/test_overlay.py makes the debug view's pictures."""
-    runs, candidates = lab_runs
-    (tmp_path / "models").mkdir()
-    (tmp_path / "models" / "tiny-random").symlink_to(tiny_folder)
-    (tmp_path / "runs").mkdir()
-    for run in runs:
-        (tmp_path / "runs" / run.name).symlink_to(run)
-    shutil.copy(candidates, tmp_path / "candidates.toml")
-    names = [f"runs/{run.name}" for run in runs]
-    server = LabServer(["lab", *names, "--model", "models/tiny-random", "--prompts", "candidates.toml",
-                        "--out", "recognizers", "--port", "0"], cwd=tmp_path)  # fmt: skip
-    context = browser.new_context(viewport={"width": 1400, "height": 1000})
-    try:
-        page = context.new_page()
-        page.goto(server.url)
-        page.wait_for_selector("body[data-ready=true]")
-        label = add_pair(page)
-        page.get_by_test_id("region").select_option("contents")
-        page.get_by_test_id("prompt").select_option(label)
-        click_reference_at(page, 0.6)
-        third = page.locator('[data-testid=recording][data-run="third"]')
-        third.get_by_test_id("annotated").fill("2.5")
-        third.get_by_test_id("annotated").dispatch_event("change")
-        page.wait_for_function(
-            "window.cookstateLab.moment && window.cookstateLab.moment.detections[2].annotated === 2.5"
-        )
-        page.wait_for_function(
-            "[...document.querySelectorAll('[data-testid=frame]')].every(image => image.naturalWidth > 0)"
-        )
-        assert "models/tiny-random" in page.locator("#model").inner_text() and str(tmp_path) not in page.content()
-        chip = page.locator(f'[data-testid=chip][data-prompt="{label}"]').inner_text()
-        assert POSITIVE in chip and NEGATIVE in chip  # both sentences, as the picture shows them
-        chart = page.locator('[data-testid=recording][data-index="0"] [data-testid=chart]')
-        assert float(chart.get_attribute("data-y-max")) - float(chart.get_attribute("data-y-min")) < 0.9  # fitted
-        pictures = DOCS if os.environ.get("COOKSTATE_DOCS_PICTURES") == "1" else tmp_path
-        shot = pictures / "lab.png"
-        page.screenshot(path=str(shot), full_page=True)
-        assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 20_000
-    finally:
-        context.close()
-        server.stop()
