@@ -5,162 +5,19 @@ from __future__ import annotations
 
 import http.client
 import json
-import os
-import re
 import shutil
 import subprocess
 import sys
-import urllib.parse
 from pathlib import Path
 
 import pytest
-from conftest import _write_checkpoint, cli, cli_in_process, make_video
+from conftest import cli, cli_in_process, make_video
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
+from labpage import REGIONS, LabServer, add_pair, click_reference_at, rescored
 
 from cookstate.runtime.stored.seriescsv import read_series
 from cookstate.runtime.towers.prompts import PromptPair
-
-CHROMIUM = "/usr/bin/chromium"
-REGIONS = ["--region", "entire=20,10,280,220", "--region", "contents=100,70,120,100"]
-CANDIDATES = """
-[boil]
-plain = { positive = "Boiling water", negative = "Still water" }
-rolling = { positive = "Water at a rolling boil", negative = "Calm water in a pot" }
-[butter]
-b = { positive = "Melted liquid butter", negative = "Unmelted solid butter" }
-"""
-POSITIVE, NEGATIVE = "Bubbles rise through the water", "The water lies flat and still"
-
-
-@pytest.fixture(scope="module")
-def tiny_folder(tmp_path_factory, tiny_config):
-    """The tiny model with its weights left as initialised (logit scale 1/0.07): the exporter marks it random,
-    as every model here is, so the page must say so."""
-    checkpoint = _write_checkpoint("cookstate-tiny", tmp_path_factory.mktemp("ckpt") / "random.safetensors", seed=7)
-    out = tmp_path_factory.mktemp("models") / "tiny-random"
-    result = cli_in_process("export", "--model-config", tiny_config, "--checkpoint", checkpoint, "--out", out)
-    assert result.returncode == 0, result.stderr
-    assert json.loads((out / "manifest.json").read_text())["semantic"] is False
-    return out
-
-
-@pytest.fixture(scope="module")
-def lab_runs(tmp_path_factory, tiny_folder):
-    """Three stored runs of the random tiny model: the reference and two others, of different lengths."""
-    folder = tmp_path_factory.mktemp("labruns")
-    runs = []
-    for name, seconds, seed in (("reference", 3.0, 3), ("second", 2.0, 4), ("third", 4.0, 5)):
-        video = make_video(folder / f"{name}.avi", seconds=seconds, fps=30, seed=seed)
-        out = folder / name
-        result = cli_in_process("run", tiny_folder, video, *REGIONS, "--prompt", "vaporization:b", "--out", out)
-        assert result.returncode == 0, result.stderr
-        runs.append(out)
-    candidates = folder / "candidates.toml"
-    candidates.write_text(CANDIDATES)
-    return runs, candidates
-
-
-class LabServer:
-    """`cookstate lab ... --port 0` in its own process; the URL is read from the line it prints."""
-
-    def __init__(self, args: list, env: dict | None = None):
-        code = f"import sys\nfrom cookstate.cli import main\nsys.exit(main({list(map(str, args))!r}))"
-        self.process = subprocess.Popen(
-            [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
-        )
-        for line in self.process.stdout:
-            found = re.search(r"serving (http://\S+)", line)
-            if found:
-                self.url = found.group(1)
-                break
-        else:
-            raise AssertionError(f"cookstate lab did not start: {self.process.stderr.read()}")
-        parsed = urllib.parse.urlsplit(self.url)
-        self.host, self.port = parsed.hostname, parsed.port
-        self.token = urllib.parse.parse_qs(parsed.query).get("token", [None])[0]
-
-    def request(self, method: str, path: str, body: bytes | None = None, headers: dict | None = None):
-        connection = http.client.HTTPConnection("127.0.0.1", self.port, timeout=30)
-        try:
-            connection.request(method, path, body=body, headers=headers or {})
-            response = connection.getresponse()
-            return response.status, response.read(), dict(response.getheaders())
-        finally:
-            connection.close()
-
-    def post(self, path: str, data: dict, headers: dict | None = None):
-        return self.request(
-            "POST", path, json.dumps(data).encode(), {"content-type": "application/json", **(headers or {})}
-        )
-
-    def stop(self) -> tuple[int, str]:
-        """SIGTERM, as systemd or a terminal's close sends it: the exit status and what it printed."""
-        self.process.terminate()
-        self.process.wait(timeout=20)
-        return self.process.returncode, self.process.stderr.read()
-
-
-@pytest.fixture(scope="module")
-def lab_out(tmp_path_factory):
-    return tmp_path_factory.mktemp("labout")
-
-
-@pytest.fixture(scope="module")
-def server(lab_runs, tiny_folder, lab_out):
-    runs, candidates = lab_runs
-    lab = LabServer(["lab", *runs, "--model", tiny_folder, "--prompts", candidates, "--out", lab_out, "--port", "0"])
-    yield lab
-    lab.stop()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    if not Path(CHROMIUM).exists():
-        pytest.fail(f"{CHROMIUM} is missing: apt-get install chromium (.ci/run installs it)")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as playwright:
-        chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
-        yield chromium
-        chromium.close()
-
-
-@pytest.fixture
-def page(browser, server):
-    context = browser.new_context(viewport={"width": 1400, "height": 1200})
-    page = context.new_page()
-    errors = []
-    page.on("pageerror", lambda error: errors.append(str(error)))
-    page.goto(server.url)
-    page.wait_for_selector("body[data-ready=true]")
-    yield page
-    context.close()
-    assert not errors, errors
-
-
-def add_pair(page, positive: str = POSITIVE, negative: str = NEGATIVE) -> str:
-    page.get_by_test_id("positive").fill(positive)
-    page.get_by_test_id("negative").fill(negative)
-    page.get_by_test_id("add").click()
-    label = PromptPair.adhoc(positive, negative).name
-    page.wait_for_selector(f'[data-testid=timing][data-prompt="{label}"]')  # drawn and painted, timed
-    return label
-
-
-def rescored(run: Path, out: Path, positive: str = POSITIVE, negative: str = NEGATIVE) -> Path:
-    result = cli("rescore", run, "--positive", positive, "--negative", negative, "--out", out)
-    assert result.returncode == 0, result.stderr
-    return out / "series.csv"
-
-
-def click_reference_at(page, fraction: float) -> float:
-    """Clicks the reference's chart at a fraction of its width; returns the time the `at` field then holds."""
-    over = page.locator('[data-testid=recording][data-index="0"] .u-over')
-    box = over.bounding_box()
-    over.click(position={"x": box["width"] * fraction, "y": box["height"] / 2})
-    page.wait_for_function("document.getElementById('threshold').dataset.value !== ''")
-    return float(page.get_by_test_id("at").input_value())
 
 
 # -- the page -------------------------------------------------------------------------------------------
@@ -183,7 +40,9 @@ def test_a_new_sentence_draws_rescores_curves_on_every_recording(page, lab_runs,
     for run in runs:
         expected = read_series(rescored(run, tmp_path / run.name))
         for region in ("entire", "contents"):
-            curve = page.locator(f'[data-testid=curve][data-run="{run.name}"][data-region="{region}"]')
+            curve = page.locator(
+                f'[data-testid=curve][data-run="{run.name}"][data-region="{region}"][data-prompt="{label}"]'
+            )
             shown = curve.evaluate("element => element.values")
             series = expected.get(region, label)
             assert shown["t"] == list(series.t)  # exact: float64 through JSON, no rounding anywhere
@@ -224,14 +83,11 @@ def test_clicking_a_time_gives_calibrates_threshold_and_the_detections(page, lab
         assert shown["detected"] == detected, (run.name, detect.stdout)
     row = page.evaluate("window.cookstateLab.moment.detections[2]")
     assert row["annotated"] == 1.5
-    assert row["diff"] == (None if row["detected"] is None else abs(row["detected"] - 1.5))
+    assert row["diff"] == (None if row["detected"] is None else row["detected"] - 1.5)  # signed: detected - annotated
     cell = page.locator("[data-testid=result][data-run=third] [data-testid=diff]").inner_text()
-    assert cell == ("NA" if row["diff"] is None else f"{row['diff']:.1f}")
+    assert cell == ("NA" if row["diff"] is None else f"{row['diff']:+.2f}")  # the command line's precision
     assert "random weights" in page.get_by_test_id("warnings").inner_text()  # calibrate's warning, as it prints it
     assert "random weights" in result.stderr
-    shot = Path(os.environ.get("COOKSTATE_LAB_SCREENSHOT", tmp_path / "lab.png"))
-    page.screenshot(path=str(shot), full_page=True)
-    assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 20_000
 
 
 def test_save_writes_calibrates_file_byte_for_byte_under_out(page, lab_runs, lab_out, tmp_path):
@@ -254,16 +110,16 @@ def test_save_writes_calibrates_file_byte_for_byte_under_out(page, lab_runs, lab
     # again without overwrite: refused, the file kept; with it ticked: written
     before = saved.stat().st_mtime_ns
     page.get_by_test_id("save").click()
-    page.wait_for_selector("[data-testid=error]:not([hidden])")
-    assert "exists" in page.get_by_test_id("error").inner_text() and saved.stat().st_mtime_ns == before
+    page.wait_for_selector("[data-testid=save-error]:not([hidden])")  # beside the button, not a banner far off
+    assert "exists" in page.get_by_test_id("save-error").inner_text() and saved.stat().st_mtime_ns == before
     page.get_by_test_id("overwrite").check()
     page.get_by_test_id("save").click()
     page.wait_for_function(f"document.querySelector('[data-testid=saved]').textContent === {str(saved)!r}")
 
 
-def test_candidates_table_holds_selects_numbers_sorts_and_shows_a_row(page, lab_runs, tiny_folder):
+def test_candidates_table_holds_selects_numbers_sorts_and_shows_a_row(page, lab_runs, lab_model):
     runs, candidates = lab_runs
-    result = cli("select", *runs, "--model", tiny_folder, "--prompts", candidates, "--json")
+    result = cli("select", *runs, "--model", lab_model, "--prompts", candidates, "--json")
     assert result.returncode == 0, result.stderr
     expected = json.loads(result.stdout)
     rows = page.get_by_test_id("candidate")
@@ -383,9 +239,9 @@ def test_oversized_and_foreign_requests_are_refused(server):
     assert status == 400 and b"no prompt" in body
 
 
-def test_off_loopback_every_request_needs_the_token(lab_runs, tiny_folder, tmp_path):
+def test_off_loopback_every_request_needs_the_token(lab_runs, lab_model, tmp_path):
     runs, _ = lab_runs
-    lab = LabServer(["lab", runs[0], "--model", tiny_folder, "--host", "0.0.0.0", "--out", tmp_path, "--port", "0"])
+    lab = LabServer(["lab", runs[0], "--model", lab_model, "--host", "0.0.0.0", "--out", tmp_path, "--port", "0"])
     try:
         assert lab.token is not None and len(lab.token) >= 40
         assert lab.request("GET", "/api/state")[0] == 403
@@ -400,11 +256,16 @@ def test_off_loopback_every_request_needs_the_token(lab_runs, tiny_folder, tmp_p
     finally:
         status, stderr = lab.stop()
     assert status == 130 and "Traceback" not in stderr, stderr  # SIGTERM ends it quietly, as every command: 130
-    again = LabServer(["lab", runs[0], "--model", tiny_folder, "--host", "0.0.0.0", "--out", tmp_path, "--port", "0"])
+    again = LabServer(["lab", runs[0], "--model", lab_model, "--host", "0.0.0.0", "--out", tmp_path, "--port", "0"])
     try:
         assert again.token != lab.token  # a fresh one each start
     finally:
         again.stop()
+
+
+def test_a_browser_asking_for_a_favicon_gets_no_404(server):
+    status, body, _ = server.request("GET", "/favicon.ico")
+    assert status == 204 and body == b""  # none to show; a browser's console stays clean (issue 39)
 
 
 def test_loopback_is_the_default_and_needs_no_token(server):
@@ -415,10 +276,12 @@ def test_loopback_is_the_default_and_needs_no_token(server):
     assert status == 200 and b"uPlot" in body  # served from the package: the page works offline
 
 
-def test_lab_without_its_extra_names_the_extra(lab_runs, tiny_folder, tmp_path):
+def test_lab_without_its_extra_names_the_extra(lab_runs, lab_model, tmp_path):
     runs, _ = lab_runs
     block = """
 import sys
+
+pytest_plugins = ("labpage",)  # the page's fixtures: the model, its runs, the server, the browser
 class _Missing:  # as an environment without the extra: `import uvicorn` finds no module
     def find_spec(self, name, path=None, target=None):
         if name.split('.')[0] in ('starlette', 'uvicorn'):
@@ -433,13 +296,13 @@ sys.meta_path.insert(0, _Missing())
     assert "pip install 'cookstate[lab]'" in result.stderr and "Traceback" not in result.stderr
 
 
-def test_bad_runs_are_refused_before_serving(lab_runs, tiny_folder, tmp_path):
+def test_bad_runs_are_refused_before_serving(lab_runs, lab_model, tmp_path):
     runs, _ = lab_runs
     link = tmp_path / "link"
     link.symlink_to(runs[0])  # the same run by another path: `select`'s rule, by real path, refuses it
-    result = cli("lab", runs[0], link, "--model", tiny_folder, "--out", tmp_path / "o", "--port", "0", timeout=120)
+    result = cli("lab", runs[0], link, "--model", lab_model, "--out", tmp_path / "o", "--port", "0", timeout=120)
     assert result.returncode == 2 and "is given twice" in result.stderr
-    result = cli("lab", tmp_path, "--model", tiny_folder, "--out", tmp_path / "o", "--port", "0")
+    result = cli("lab", tmp_path, "--model", lab_model, "--out", tmp_path / "o", "--port", "0")
     assert result.returncode == 2 and "not a stored run" in result.stderr
 
 
@@ -468,16 +331,16 @@ def test_any_name_is_refused_or_lands_under_out(tmp_path, name):
     assert path.name.endswith(".json") and not path.is_dir()
 
 
-def test_a_candidates_file_the_model_refuses_fails_before_serving(lab_runs, tiny_folder, tmp_path):
+def test_a_candidates_file_the_model_refuses_fails_before_serving(lab_runs, lab_model, tmp_path):
     runs, _ = lab_runs
     clash = tmp_path / "clash.toml"
     clash.write_text('[vaporization]\nb = { positive = "Not the folder\'s sentence", negative = "Nor this" }\n')
-    result = cli("lab", *runs, "--model", tiny_folder, "--prompts", clash, "--out", tmp_path / "o", "--port", "0")
+    result = cli("lab", *runs, "--model", lab_model, "--prompts", clash, "--out", tmp_path / "o", "--port", "0")
     assert result.returncode == 2 and "vaporization:b" in result.stderr and "serving" not in result.stdout
 
 
 # -- the Python API under the page ----------------------------------------------------------------------
-def test_frames_come_from_the_recording_a_run_names_bags_included(lab_runs, tiny_folder, tmp_path):
+def test_frames_come_from_the_recording_a_run_names_bags_included(lab_runs, lab_model, tmp_path):
     from bagmaker import video_frames, write_bag
 
     from cookstate.lab.labstate import Lab
@@ -487,11 +350,11 @@ def test_frames_come_from_the_recording_a_run_names_bags_included(lab_runs, tiny
     video = tmp_path / "pot.avi"
     make_video(video, seconds=2.0, fps=30, seed=9)
     bag = write_bag(tmp_path / "pot_db3", video_frames(video), "db3")
-    result = cli("run", tiny_folder, bag, *REGIONS, "--prompt", "vaporization:b", "--out", tmp_path / "bagrun")
+    result = cli("run", lab_model, bag, *REGIONS, "--prompt", "vaporization:b", "--out", tmp_path / "bagrun")
     assert result.returncode == 0, result.stderr
     moved = tmp_path / "moved"
     shutil.copytree(runs[1], moved)
-    lab = Lab([tmp_path / "bagrun", moved], tmp_path / "out", tiny_folder)
+    lab = Lab([tmp_path / "bagrun", moved], tmp_path / "out", lab_model)
     assert lab.recording(0)[1] is None
     frame = lab.frame(0, 1.0)
     assert frame.ndim == 3 and frame.shape[1] >= 640  # the debug view of the bag's frame at 1.0 s
@@ -500,7 +363,7 @@ def test_frames_come_from_the_recording_a_run_names_bags_included(lab_runs, tiny
     saved = source.read_bytes()
     try:
         source.write_bytes(saved[: len(saved) // 2])
-        fresh = Lab([moved], tmp_path / "out", tiny_folder)
+        fresh = Lab([moved], tmp_path / "out", lab_model)
         path, why = fresh.recording(0)
         assert why is not None and str(source) in why and "changed size" in why
         with pytest.raises(CookstateError, match="changed size"):
@@ -542,7 +405,8 @@ def _bodies():
 def test_every_malformed_body_is_a_400_never_a_500(server, path, body):
     assert server.post("/api/curves", {"positive": "Boiling water", "negative": "Still water"})[0] == 200
     status, answer, _ = server.request("POST", path, body, {"content-type": "application/json"})
-    assert status in (200, 400, 404, 409), (path, body[:200], status, answer[:300])
+    too_big = len(body) > 64 * 1024  # the guard's 413, before any parser: 9363 x '{"at":[' is 65541 bytes
+    assert status in ((413,) if too_big else (200, 400, 404, 409)), (path, body[:200], status, answer[:300])
     if status != 200:
         assert json.loads(answer)["error"]  # a message for the page's error banner
 
@@ -562,9 +426,7 @@ def test_concurrent_saves_of_one_name_give_one_file_and_409s(server, lab_out):
     assert statuses == [200, 200] and json.loads((lab_out / name).read_text())["annotated"] == 2.0
 
 
-def test_the_page_calibrates_as_calibrate_does_whatever_window_the_run_was_recorded_with(
-    lab_runs, tiny_folder, tmp_path
-):
+def test_the_page_calibrates_as_calibrate_does_whatever_window_the_run_was_recorded_with(lab_runs, lab_model, tmp_path):
     """A run recorded with --window 5: the page's threshold is `calibrate RUN --at T`'s (its default window,
     the paper's 10), byte for byte; and the page's warnings are the commands' (a run at another rate)."""
     from cookstate.lab.labstate import Lab
@@ -572,11 +434,11 @@ def test_the_page_calibrates_as_calibrate_does_whatever_window_the_run_was_recor
     runs, _ = lab_runs
     video = make_video(tmp_path / "w5.avi", seconds=3.0, fps=30, seed=3)
     five = tmp_path / "five"
-    result = cli_in_process("run", tiny_folder, video, *REGIONS, "--prompt", "vaporization:b", "--window", "5",
+    result = cli_in_process("run", lab_model, video, *REGIONS, "--prompt", "vaporization:b", "--window", "5",
                             "--out", five)  # fmt: skip
     assert result.returncode == 0, result.stderr
     slow = tmp_path / "slow"  # the same recording sampled at 5 Hz
-    result = cli_in_process("run", tiny_folder, video, *REGIONS, "--prompt", "vaporization:b", "--rate", "5",
+    result = cli_in_process("run", lab_model, video, *REGIONS, "--prompt", "vaporization:b", "--rate", "5",
                             "--out", slow)  # fmt: skip
     assert result.returncode == 0, result.stderr
     sentences = json.loads((five / "run.json").read_text())["prompts"]["vaporization:b"]
@@ -584,7 +446,7 @@ def test_the_page_calibrates_as_calibrate_does_whatever_window_the_run_was_recor
     own.write_text(f"[vaporization]\nb = {{ positive = {json.dumps(sentences['positive'])}, "
                    f"negative = {json.dumps(sentences['negative'])} }}\n")  # fmt: skip
     out = tmp_path / "out"
-    lab = Lab([five, slow], out, tiny_folder, [own])
+    lab = Lab([five, slow], out, lab_model, [own])
     at = float(lab.runs[0].t[20])
     saved = lab.save("vaporization:b", "entire", at, "page.json")
     by_calibrate = out / "calibrate.json"
@@ -597,10 +459,10 @@ def test_the_page_calibrates_as_calibrate_does_whatever_window_the_run_was_recor
     assert len(rate_warnings) == 1 and rate_warnings[0] in detect.stderr  # `detect`'s warning, word for word
     twin = tmp_path / "elsewhere" / "five"  # another run of the same folder name: two runs, shown by path
     shutil.copytree(five, twin)
-    assert Lab([five, twin], out, tiny_folder).names == [str(five), str(twin)]
+    assert Lab([five, twin], out, lab_model).names == [str(five), str(twin)]
 
 
-def test_a_slow_recording_check_does_not_hold_the_page(lab_runs, tiny_folder, tmp_path):
+def test_a_slow_recording_check_does_not_hold_the_page(lab_runs, lab_model, tmp_path):
     """Lab.recording hashes a video whose mtime moved; meanwhile the page's other calls are answered."""
     import threading
     import time
@@ -616,7 +478,7 @@ def test_a_slow_recording_check_does_not_hold_the_page(lab_runs, tiny_folder, tm
     meta = json.loads((run / "run.json").read_text())
     meta["source_file"] = {**meta["source_file"], "path": str(video), "size": 3 << 30, "mtime_ns": 1}
     (run / "run.json").write_text(json.dumps(meta))
-    lab = Lab([run], tmp_path / "out", tiny_folder)
+    lab = Lab([run], tmp_path / "out", lab_model)
     label = lab.add_pair("Boiling water", "Still water")
     checking = threading.Thread(target=lab.recording, args=(0,))
     checking.start()

@@ -44,10 +44,15 @@ def recognizer_series(run: Embeddings, text: TextSide, recognizer: Recognizer) -
 
 def with_recognizer_series(table: SeriesTable, recognizer: Recognizer, text: TextSide | None = None) -> SeriesTable:
     """The series a recogniser reads, ready in `table` under (its region, its prompt): where series.csv holds it
-    (a pair it scored), as it is; otherwise (an ensemble's, a pair it did not score) scored from the stored
-    embeddings beside series.csv and added, so every consumer of a table (detect, plot, the drawn view, evaluate)
-    reads an ensemble's series as it reads a pair's. `text`: the model's text side, where one is open."""
-    if (recognizer.region, recognizer.prompt) in table.series:
+    (a pair it scored with the recogniser's own sentences), as it is; otherwise (an ensemble's, a pair it did not
+    score, or scored with other sentences: a page's recogniser) scored from the stored embeddings beside series.csv
+    and put in, so every consumer of a table (detect, plot, the drawn view, evaluate) reads an ensemble's series as
+    it reads a pair's. `text`: the model's text side, where one is open."""
+    recorded = table.meta.get("prompts", {}).get(recognizer.prompt) or {}
+    same_sentences = recognizer.positive is None or (  # a page's recogniser may reuse a name with its own sentences
+        recorded.get("positive") == recognizer.positive and recorded.get("negative") == recognizer.negative
+    )
+    if (recognizer.region, recognizer.prompt) in table.series and (same_sentences or recognizer.ensemble is not None):
         return table
     regions = sorted({region for region, _ in table.series})
     if recognizer.region not in regions:  # said before any embeddings are loaded
