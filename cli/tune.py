@@ -6,7 +6,7 @@ from __future__ import annotations
 import sys
 
 from cookstate.runtime.base.errors import CookstateError
-from cookstate.runtime.base.limits import DEFAULT_THREADS
+from cookstate.runtime.base.limits import DEFAULT_THREADS, DEFAULT_TUNE_GENERATIONS
 
 from .common import THREADS, number_type, window_arg
 from .prompt_commands import _say_text_tower
@@ -64,8 +64,6 @@ def cmd_tune(args) -> int:
 
 
 def add_tune(sub) -> None:
-    from cookstate.runtime.stored.tuning import DEFAULT_GENERATIONS
-
     p = sub.add_parser("tune", help="weights of a prompt ensemble tuned on stored runs (CMA-ES) -> recognizer.json")
     p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="stored runs (references), each with --at")
     p.add_argument("--prompts", action="append", required=True, metavar="FILE",
@@ -80,8 +78,8 @@ def add_tune(sub) -> None:
         help="CMA-ES seed: one seed, one file (default 0)",
     )
     generations = number_type("a whole number >= 1", integer=True, minimum=1)
-    p.add_argument("--generations", type=generations, default=DEFAULT_GENERATIONS,
-                   help=f"most CMA-ES generations (default {DEFAULT_GENERATIONS})")  # fmt: skip
+    p.add_argument("--generations", type=generations, default=DEFAULT_TUNE_GENERATIONS,
+                   help=f"most CMA-ES generations (default {DEFAULT_TUNE_GENERATIONS})")  # fmt: skip
     window_arg(p, "SMA window of the recogniser")
     p.add_argument("--model", metavar="MODEL_DIR", help="model folder (default: the first run's)")
     p.add_argument("--threads", type=THREADS, default=DEFAULT_THREADS, help="text tower threads (default auto)")

@@ -249,9 +249,11 @@ def test_a_signal_during_start_up_exits_quietly(tiny_folder, videos, tmp_path, s
 
 def test_the_command_line_imports_only_light_modules_before_its_handlers():
     """What `import cookstate.cli` loads runs before main() installs the SIGTERM/SIGHUP handlers, so every command
-    module's top imports only light modules; numpy, OpenCV, onnxruntime and Pillow (~0.2 s) come inside a command."""
+    module's top imports only light modules; numpy, OpenCV, onnxruntime and Pillow (~0.2 s) come inside a command.
+    Building the parser is light too: every command builds it, and a warm `select` needs none of them (tune's
+    parser once reached OpenCV and onnxruntime for one default)."""
     code = (
-        "import sys\nimport cookstate.cli\n"
+        "import sys\nimport cookstate.cli\ncookstate.cli.build_parser()\n"
         "print(sorted({m.split('.')[0] for m in sys.modules} & {'numpy', 'cv2', 'onnxruntime', 'PIL', 'tqdm'}))"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)

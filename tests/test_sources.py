@@ -23,28 +23,42 @@ from cookstate.runtime.frames.ticks import ON_TICK_SHARE_OF_FRAME
 
 RUNTIME = Path(cookstate.runtime.__file__).parent
 # the modules frames pass through, from a source to a row of series.csv or a ROS message
-FRAME_PATH = {"framesource", "sampling", "sources", "bags", "rosimage", "decode", "run", "monitor", "rosnode"}
+FRAME_PATH = {
+    "frames.framesource", "frames.ticks", "frames.sources", "frames.bags", "frames.rosimage", "frames.decode",
+    "stored.recording", "robot.monitor", "robot.ros1",
+}  # fmt: skip
 
 
 # -- the import graph --------------------------------------------------------------------------------------
-def _imported_modules(path: Path, modules: set[str]) -> set[str]:
-    """The runtime modules `path` imports anywhere, inside functions too (where the old cycle hid)."""
+def _runtime_modules() -> dict[str, Path]:
+    """Every runtime module by its dotted name under cookstate.runtime ('frames.bags'); packages by theirs."""
+    found = {}
+    for path in RUNTIME.rglob("*.py"):
+        parts = path.relative_to(RUNTIME).with_suffix("").parts
+        found[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return found
+
+
+def _imported_modules(name: str, path: Path, modules: set[str]) -> set[str]:
+    """The runtime modules `path` (the module `name`) imports anywhere, inside functions too (where the old cycle
+    hid), relative imports resolved against its package."""
+    package = name.split(".")[:-1] if path.name != "__init__.py" else name.split(".")
     imported = set()
     for node in ast.walk(ast.parse(path.read_text())):
+        targets = []
         if isinstance(node, ast.ImportFrom):
-            if node.level == 1:
-                module = node.module
-            elif node.level == 0 and (node.module or "").startswith("cookstate.runtime."):
-                module = (node.module or "").removeprefix("cookstate.runtime.")
+            if node.level:
+                base = package[: len(package) - (node.level - 1)]
+                stem = ".".join([*base, *(node.module.split(".") if node.module else [])])
+            elif (node.module or "").startswith("cookstate.runtime."):
+                stem = (node.module or "").removeprefix("cookstate.runtime.")
             else:
                 continue
-            if module:
-                imported.add(module.split(".")[0])
-            else:  # from . import x
-                imported.update(alias.name for alias in node.names)
+            targets = [stem, *(f"{stem}.{alias.name}" if stem else alias.name for alias in node.names)]
         elif isinstance(node, ast.Import):
-            imported.update(a.name.removeprefix("cookstate.runtime.") for a in node.names)
-    return imported & modules
+            targets = [a.name.removeprefix("cookstate.runtime.") for a in node.names]
+        imported.update(target for target in targets if target in modules and target != name)
+    return imported
 
 
 def _reachable(graph: dict[str, set[str]], start: str) -> set[str]:
@@ -58,13 +72,14 @@ def _reachable(graph: dict[str, set[str]], start: str) -> set[str]:
 
 
 def test_no_module_on_the_frame_path_lies_on_an_import_cycle():
-    modules = {path.stem for path in RUNTIME.glob("*.py")}
-    graph = {path.stem: _imported_modules(path, modules) for path in RUNTIME.glob("*.py")}
-    assert "bags" in graph["sources"] and "sources" in graph["corpus"]  # the parser sees both kinds of import
+    modules = _runtime_modules()
+    graph = {name: _imported_modules(name, path, set(modules)) for name, path in modules.items()}
+    assert "frames.bags" in graph["frames.sources"] and "frames.sources" in graph["stored.corpus"]  # both kinds seen
+    assert FRAME_PATH <= set(graph), FRAME_PATH - set(graph)
     on_a_cycle = {module for module in graph if module in _reachable(graph, module)}
     assert not on_a_cycle & FRAME_PATH, {m: sorted(graph[m]) for m in on_a_cycle}
-    assert "sources" not in _reachable(graph, "bags")
-    assert _reachable(graph, "framesource") == set()  # the interface depends on no source
+    assert "frames.sources" not in _reachable(graph, "frames.bags")
+    assert _reachable(graph, "frames.framesource") == set()  # the interface depends on no source
 
 
 # -- every kind of source, through the interface -------------------------------------------------------------

@@ -14,3 +14,4 @@ MAX_SECONDS = 31_536_000.0  # one year: timeouts, ignore_first, annotated times
 MAX_THREADS = 256  # onnxruntime threads
 AUTO = "auto"  # the thread setting that is not a number: measured at start-up (session.EncoderSession)
 DEFAULT_THREADS = AUTO
+DEFAULT_TUNE_GENERATIONS = 120  # CMA-ES generations of `cookstate tune` at most (stored/tuning.py)

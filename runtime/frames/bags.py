@@ -31,21 +31,6 @@ def is_bag(path: str | Path) -> bool:
     return path.suffix.lower() in BAG_SUFFIXES
 
 
-def bag_folder_problem(path: str | Path) -> str | None:
-    """Why a folder that holds ROS 2 bag files (.db3, .mcap) is no bag a reader opens (None: it is one, or it
-    holds none): without metadata.yaml it would be taken for something else (a stored run, a folder of videos)."""
-    path = Path(path)
-    if not path.is_dir() or (path / "metadata.yaml").is_file():
-        return None
-    parts = sorted(p.name for p in path.iterdir() if p.suffix.lower() in (".db3", ".mcap"))
-    if not parts:
-        return None
-    return (
-        f"{path} holds ROS 2 bag files ({', '.join(parts[:3])}{', ...' if len(parts) > 3 else ''}) but no "
-        f"metadata.yaml, which a ROS 2 bag folder needs: restore it, or rebuild it with `ros2 bag reindex {path}`"
-    )
-
-
 def _open_reader(path: Path):
     """An open AnyReader, and the standard types of the bag's ROS version: the only ones a ROS 2 bag from
     before Iron (metadata versions 4-7, and any .db3 or .mcap recorded without them) can be read with, as it

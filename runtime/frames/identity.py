@@ -56,3 +56,18 @@ def source_changed(recorded: dict | None, path: str | Path) -> str | None:
     if source_identity(path)["sha256"] != recorded.get("sha256"):
         return f"{path} changed content (sha256 differs)"
     return None
+
+
+def bag_folder_problem(path: str | Path) -> str | None:
+    """Why a folder that holds ROS 2 bag files (.db3, .mcap) is no bag a reader opens (None: it is one, or it
+    holds none): without metadata.yaml it would be taken for something else (a stored run, a folder of videos)."""
+    path = Path(path)
+    if not path.is_dir() or (path / "metadata.yaml").is_file():
+        return None
+    parts = sorted(p.name for p in path.iterdir() if p.suffix.lower() in (".db3", ".mcap"))
+    if not parts:
+        return None
+    return (
+        f"{path} holds ROS 2 bag files ({', '.join(parts[:3])}{', ...' if len(parts) > 3 else ''}) but no "
+        f"metadata.yaml, which a ROS 2 bag folder needs: restore it, or rebuild it with `ros2 bag reindex {path}`"
+    )

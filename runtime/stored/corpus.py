@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from ..base.errors import CookstateError
-from ..frames.bags import bag_folder_problem
+from ..frames.identity import bag_folder_problem  # light: the series' readers need no OpenCV
 from ..frames.sources import BAG_SUFFIXES, VIDEO_SUFFIXES, is_recording
 from ..towers.ortsession import AUTO, usable_cores
 from .embeddingfile import judge_folder

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..base.errors import CookstateError
 from ..base.files import AppendOnly, check_text
-from ..frames.bags import bag_folder_problem
+from ..frames.identity import bag_folder_problem  # light: the series' readers need no OpenCV
 from ..method.timeseries import Series, SeriesTable
 from .runrecord import RunRecord
 

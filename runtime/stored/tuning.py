@@ -28,6 +28,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..base.errors import CookstateError
+from ..base.limits import DEFAULT_TUNE_GENERATIONS
 from ..method.ensemble import Ensemble, WeightedPair
 from ..method.recognizer import Recognizer
 from ..method.timeseries import DEFAULT_WINDOW, la_slope
@@ -42,7 +43,7 @@ FIT_POINTS = 600  # the series is averaged into this many bins at most before th
 FIT_MIDPOINTS = 61
 FIT_WIDTHS = (0.005, 0.01, 0.02, 0.04, 0.08, 0.16)  # tau, as a fraction of the recording's duration
 NO_RISE = 10.0  # J of a reference whose best fit falls or is flat
-DEFAULT_GENERATIONS = 120
+DEFAULT_GENERATIONS = DEFAULT_TUNE_GENERATIONS  # in base.limits: the command line's help reads it, lightly
 
 
 @dataclass
