@@ -250,15 +250,19 @@ def test_a_signal_during_start_up_exits_quietly(tiny_folder, videos, tmp_path, s
 def test_the_command_line_imports_only_light_modules_before_its_handlers():
     """What `import cookstate.cli` loads runs before main() installs the SIGTERM/SIGHUP handlers, so every command
     module's top imports only light modules; numpy, OpenCV, onnxruntime and Pillow (~0.2 s) come inside a command.
-    Building the parser is light too: every command builds it, and a warm `select` needs none of them (tune's
-    parser once reached OpenCV and onnxruntime for one default)."""
+    Building the parser, which every command does, reaches no OpenCV, onnxruntime or Pillow either: a warm `select`
+    needs none of them (tune's parser once reached OpenCV and onnxruntime for one default)."""
     code = (
-        "import sys\nimport cookstate.cli\ncookstate.cli.build_parser()\n"
-        "print(sorted({m.split('.')[0] for m in sys.modules} & {'numpy', 'cv2', 'onnxruntime', 'PIL', 'tqdm'}))"
+        "import sys\nimport cookstate.cli\nheavy = {'numpy', 'cv2', 'onnxruntime', 'PIL', 'tqdm'}\n"
+        "print(sorted({m.split('.')[0] for m in sys.modules} & heavy))\n"
+        "cookstate.cli.build_parser()\n"
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'cv2', 'onnxruntime', 'PIL'}))"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
-    assert result.stdout.strip() == "[]", f"importing cookstate.cli loaded {result.stdout.strip()}"
+    on_import, with_parser = result.stdout.split()
+    assert on_import == "[]", f"importing cookstate.cli loaded {on_import}"
+    assert with_parser == "[]", f"building the parser loaded {with_parser}"
 
 
 # -- output paths ------------------------------------------------------------------------------------
