@@ -10,6 +10,7 @@ from pathlib import Path
 
 # Only light modules here: main() installs the SIGTERM/SIGHUP handlers, so the heavy ones (numpy, OpenCV,
 # onnxruntime: ~0.2 s) are imported after it, where a signal already ends the command quietly.
+from cookstate.cli.ros2 import add_ros2_parser, split_ros2_arguments
 from cookstate.runtime.base.errors import CookstateError
 from cookstate.runtime.base.files import check_writable_output
 from cookstate.runtime.base.limits import MAX_RATE_HZ, MAX_SECONDS, MAX_THREADS, MAX_WINDOW
@@ -721,12 +722,6 @@ def cmd_ros(args) -> int:
     import_ros()  # without rospy: exit 2 naming the Debian packages, before the model loads
     recognizers = [Recognizer.load(r) for r in args.recognizer or []]
     model = _model(args)
-    given = [
-        *(f"--recognizer {r}" for r in args.recognizer or []),
-        *(f"--region {r}" for r in args.region or []),
-        *(f"--prompt {p}" for p in args.prompt or []),
-        *(["--positive/--negative"] if args.positive else []),
-    ]
     node = CookstateNode(
         model,
         recognizers=recognizers,
@@ -736,14 +731,27 @@ def cmd_ros(args) -> int:
         window=args.window,
         transport=args.transport,
         ros_argv=args.ros_arguments,
-        origin="the command line (" + " ".join(given) + ")",
+        origin=_node_origin(args),
     )
     node.spin()
     return 0
 
 
+def _node_origin(args) -> str:
+    """Where a ROS node's configuration came from, as its start-up line says it: the files and flags given."""
+    given = [
+        *(f"--recognizer {r}" for r in args.recognizer or []),
+        *(f"--region {r}" for r in args.region or []),
+        *(f"--prompt {p}" for p in args.prompt or []),
+        *(["--positive/--negative"] if args.positive else []),
+    ]
+    return "the command line (" + " ".join(given) + ")"
+
+
 def _split_ros_arguments(argv: list[str]) -> tuple[list[str], list[str]]:
     """`cookstate ros ... image:=/camera/rgb state:=/lab/state __name:=pot`: ROS remappings go to rospy."""
+    if argv and argv[0] == "ros2":
+        return split_ros2_arguments(argv)
     if not argv or argv[0] != "ros":
         return argv, []
     remapping = re.compile(r"^(__[a-z]+|[~/A-Za-z_][\w/~]*):=")
@@ -1019,14 +1027,21 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="ROS remapping arguments follow the options: image:=/camera/rgb/image_rect_color "
         "state:=/inference_probability_sma/state __name:=NAME __ns:=NS",
     )
-    p.add_argument("model_dir")
-    p.add_argument("--recognizer", action="append", metavar="FILE", help="watch for this change (repeatable)")
-    p.add_argument("--region", action="append", metavar="NAME=x,y,w,h")
-    p.add_argument("--rate", type=RATE, help=f"samples per second by header stamp; {RATE_OF_RECOGNIZERS}")
-    window_arg(p, "SMA window of ~sma")
-    p.add_argument("--transport", choices=["raw", "compressed"], default="raw", help="image_transport (default raw)")
-    _add_model_args(p)
+
+    def node_args(p) -> None:  # the options of both ROS nodes
+        p.add_argument("model_dir")
+        p.add_argument("--recognizer", action="append", metavar="FILE", help="watch for this change (repeatable)")
+        p.add_argument("--region", action="append", metavar="NAME=x,y,w,h")
+        p.add_argument("--rate", type=RATE, help=f"samples per second by header stamp; {RATE_OF_RECOGNIZERS}")
+        window_arg(p, "SMA window of ~sma")
+        p.add_argument(
+            "--transport", choices=["raw", "compressed"], default="raw", help="image_transport (default raw)"
+        )
+        _add_model_args(p)
+
+    node_args(p)
     p.set_defaults(func=cmd_ros, ros_arguments=[])
+    add_ros2_parser(sub, node_args)
 
     p = sub.add_parser("lab", help="the prompt lab as a local web page over stored runs (pip install 'cookstate[lab]')")
     p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="stored runs (run, encode); the first is the reference")

@@ -15,6 +15,10 @@ import cv2
 import numpy as np
 import pytest
 
+# The ROS 2 node's tests need rclpy from the wheels, which cannot share a venv with Debian's ROS 1 (one import
+# name, two generations): test.sh runs them in .venv-ros2 (`pytest tests/ros2` there), never in this suite.
+collect_ignore = ["ros2"]
+
 TINY_CONFIG = {
     "embed_dim": 64,
     "vision_cfg": {"image_size": 64, "layers": 2, "width": 64, "head_width": 32, "patch_size": 16},
