@@ -10,7 +10,7 @@ from pathlib import Path
 
 # Only light modules here: main() installs the SIGTERM/SIGHUP handlers, so the heavy ones (numpy, OpenCV,
 # onnxruntime: ~0.2 s) are imported after it, where a signal already ends the command quietly.
-from cookstate.cli.ros2 import add_ros2_parser, split_ros2_arguments
+from cookstate.cli.ros2 import add_ros2_parser, node_origin, split_ros2_arguments
 from cookstate.runtime.base.errors import CookstateError
 from cookstate.runtime.base.files import check_writable_output
 from cookstate.runtime.base.limits import MAX_RATE_HZ, MAX_SECONDS, MAX_THREADS, MAX_WINDOW
@@ -731,21 +731,10 @@ def cmd_ros(args) -> int:
         window=args.window,
         transport=args.transport,
         ros_argv=args.ros_arguments,
-        origin=_node_origin(args),
+        origin=node_origin(args),
     )
     node.spin()
     return 0
-
-
-def _node_origin(args) -> str:
-    """Where a ROS node's configuration came from, as its start-up line says it: the files and flags given."""
-    given = [
-        *(f"--recognizer {r}" for r in args.recognizer or []),
-        *(f"--region {r}" for r in args.region or []),
-        *(f"--prompt {p}" for p in args.prompt or []),
-        *(["--positive/--negative"] if args.positive else []),
-    ]
-    return "the command line (" + " ".join(given) + ")"
 
 
 def _split_ros_arguments(argv: list[str]) -> tuple[list[str], list[str]]:

@@ -28,7 +28,7 @@ def split_ros2_arguments(argv: list[str]) -> tuple[list[str], list[str]]:
 
 
 def cmd_ros2(args) -> int:
-    from cookstate.cli import _model, _node_origin, _prompts, _regions
+    from cookstate.cli import _model, _prompts, _regions
     from cookstate.runtime.method.recognizer import Recognizer
     from cookstate.runtime.robot.ros2 import CookstateNode2, import_ros2
 
@@ -45,10 +45,21 @@ def cmd_ros2(args) -> int:
         transport=args.transport,
         ros_args=args.ros_arguments,
         recognizer_files=[Path(r).stem for r in args.recognizer or []],
-        origin=_node_origin(args),
+        origin=node_origin(args),
     )
     try:
         node.spin()  # closes the node however it ends
     except KeyboardInterrupt:  # SIGINT, and SIGTERM (interrupt_on_termination): a clean end, as rospy's is
         pass
     return 0
+
+
+def node_origin(args) -> str:
+    """Where a ROS node's configuration came from, as its start-up line says it: the files and flags given."""
+    given = [
+        *(f"--recognizer {r}" for r in args.recognizer or []),
+        *(f"--region {r}" for r in args.region or []),
+        *(f"--prompt {p}" for p in args.prompt or []),
+        *(["--positive/--negative"] if args.positive else []),
+    ]
+    return "the command line (" + " ".join(given) + ")"
