@@ -311,6 +311,24 @@ def test_the_pace_says_the_scored_rate_and_the_time_the_window_spans(model):
     assert monitor.pace()["scored_hz"] is None
 
 
+def test_the_pace_forgets_the_stamps_of_before_a_clock_restart(model):
+    """60 s at pace, then the stamps restart (a bag played again, sim time reset) and only 2 Hz come and are
+    scored: the pace reads 2 Hz and behind, not the ticks of the run before the restart (it read 22.2 Hz)."""
+    monitor = Monitor(model, [], [Region("pot", 0, 0, 64, 64)], ["melting:b"], rate_hz=10, window=10)
+    image = FRAME[:64, :64].copy()
+    for k in range(600):  # 60 s at pace
+        monitor.feed(monitor.offer(EPOCH + k * 10**8, 0), image)
+    assert monitor.pace()["scored_hz"] == 10.0
+    late = monitor.offer(EPOCH + 600 * 10**8, 0)  # taken before the restart, scored after its first tick
+    for k in range(13):  # the clock restarts: 6 s of frames at 2 Hz, each scored
+        monitor.feed(monitor.offer(EPOCH + k * 5 * 10**8, 0), image)
+        if k == 0:
+            monitor.feed(late, image)
+    assert monitor.clock.restarts == 1
+    pace = monitor.pace()
+    assert pace["ticks_hz"] == 2.0 and pace["scored_hz"] == 2.0 and pace["behind"], pace
+
+
 def test_an_unwatched_region_is_not_encoded_when_asked_and_its_sma_starts_afresh(model):
     """skip_unwatched: the region no recogniser watches is not encoded (the encoder sees one crop), its scores
     are NaN, the watched region's are what a full encode gives; encoded again, its SMA restarts from that

@@ -250,10 +250,16 @@ class PaceMeter:
         self._scored.clear()
 
     def ticked(self, t: float) -> None:
-        """A tick taken by a frame at t (scored or not)."""
+        """A tick taken by a frame at t (scored or not). Ticks come in order of t, so a t before the last
+        one is a clock that restarted (a bag played again, sim time reset): what came before is forgotten."""
+        if self._ticks and t < self._ticks[-1]:
+            self.clear()
         self._remember(self._ticks, t)
 
     def scored(self, t: float) -> None:
+        """A tick at t scored; one taken before a restart (later than the last tick) is not counted."""
+        if self._ticks and t > self._ticks[-1]:
+            return
         self._remember(self._scored, t)
 
     @staticmethod
