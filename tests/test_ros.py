@@ -728,17 +728,10 @@ def _own_roscore(port: int, home: Path) -> tuple[subprocess.Popen, dict]:
 def _kill(core: subprocess.Popen, env: dict) -> None:
     """roscore killed outright, as a crash or `kill -9` leaves it: roscore, its master and its rosout (each in a
     process group of its own, so found by asking the master and rosout for their pids)."""
-    import xmlrpc.client
-
-    import rosgraph
-
-    pids = []
     try:
-        master = rosgraph.Master("/cookstate_test_killer", master_uri=env["ROS_MASTER_URI"])
-        pids.append(master.getPid())
-        pids.append(xmlrpc.client.ServerProxy(master.lookupNode("/rosout")).getPid("/cookstate_test_killer")[2])
+        pids = _master_pids(env)
     except Exception:  # already gone: nothing more to kill
-        pass
+        pids = []
     for pid in pids:
         try:
             os.kill(pid, signal.SIGKILL)
@@ -762,32 +755,34 @@ def _stats_answer(env, service="/cookstate/stats", timeout=60.0) -> dict:
         time.sleep(0.5)
 
 
+def _master_pids(env) -> list[int]:
+    """The pids of a roscore's master and rosout (each in a process group of its own), asked of them."""
+    import xmlrpc.client
+
+    import rosgraph
+
+    master = rosgraph.Master("/cookstate_test_killer", master_uri=env["ROS_MASTER_URI"])
+    rosout = xmlrpc.client.ServerProxy(master.lookupNode("/rosout")).getPid("/cookstate_test_killer")[2]
+    return [master.getPid(), rosout]
+
+
+def _own_node(tiny_folder, env, *ros_args) -> subprocess.Popen:
+    command = [sys.executable, "-m", "cookstate.cli", "ros", str(tiny_folder), "--prompt", "melting:b"]
+    command += ["--region", ENTIRE, *ros_args]
+    return subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
 @pytest.mark.parametrize("restarted", [False, True])
 def test_a_node_whose_roscore_is_gone_ends_non_zero_within_5_s(tiny_folder, tmp_path, restarted):
     """roscore killed (and, in the second case, started again on the same port, where the node used to go on
     orphaned: no topics, no services, no parameters; the node is paused meanwhile, so that it meets a master
-    that answers but does not know it): the node logs why and exits 1 within 5 s."""
+    that answers but does not know it): the node logs why and exits 1 within 5 s; for a master that does not
+    answer, after its ~master_timeout (2 s here)."""
     from benchmarks.roscore import free_port
 
     port = free_port()
     core, env = _own_roscore(port, tmp_path)
-    node = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "cookstate.cli",
-            "ros",
-            str(tiny_folder),
-            "--prompt",
-            "melting:b",
-            "--region",
-            ENTIRE,
-        ],
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    node = _own_node(tiny_folder, env, "_master_timeout:=2")
     try:
         _stats_answer(env)
         if restarted:  # paused meanwhile, so it first sees a master that answers but no longer knows it
@@ -812,6 +807,35 @@ def test_a_node_whose_roscore_is_gone_ends_non_zero_within_5_s(tiny_folder, tmp_
     said = "no longer knows this node" if restarted else "does not answer"
     assert f"the master at http://127.0.0.1:{port}" in output and said in output, output
     assert "Traceback" not in output, output
+
+
+def test_a_master_that_does_not_answer_for_3_s_costs_the_node_nothing(tiny_folder, tmp_path):
+    """A busy or remote master (its processes stopped for 3 s, so calls to it time out): the node goes on, not
+    reloaded nor re-armed (it used to end after 1.5 s), and ~stats answers once the master is back."""
+    from benchmarks.roscore import free_port
+
+    core, env = _own_roscore(free_port(), tmp_path)
+    node = _own_node(tiny_folder, env)
+    try:
+        _stats_answer(env)
+        pids = _master_pids(env)
+        for pid in pids:
+            os.kill(pid, signal.SIGSTOP)
+        time.sleep(3.0)
+        for pid in pids:
+            os.kill(pid, signal.SIGCONT)
+        time.sleep(2.0)  # the watch's next polls find the master again
+        still_running = node.poll() is None
+        stats = _stats_answer(env, timeout=20.0) if still_running else None
+        node.send_signal(signal.SIGTERM)
+        output = node.communicate(timeout=30)[0]
+    finally:
+        if node.poll() is None:
+            node.kill()
+            node.communicate()
+        _kill(core, env)
+    assert still_running and node.returncode == 0, (node.returncode, output)
+    assert stats is not None and "the master at" not in output and output.count("configured from") == 1, output
 
 
 def test_under_the_readmes_launch_file_the_node_comes_back_after_roscore_returns(tiny_folder, tmp_path):

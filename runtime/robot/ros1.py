@@ -12,8 +12,9 @@ them once, at start-up, where it was configured by flags, and never per frame, p
 Services answer without waiting for the frame thread. Frames are sampled as every source samples them
 (sampling.Sampler, through Monitor.offer): a frame on a tick is decoded on the subscriber thread, and only one
 that decoded takes the tick. A frame that fails is skipped and logged (throttled); FAILURES_TO_END in a row end
-the node with an error (exit 1), and so does a master that is gone (roscore ended, or restarted and no longer
-knows the node), within MASTER_GONE_AFTER_S plus a poll, so roslaunch's `respawn` can act.
+the node with an error (exit 1), and so does a master that is gone, so roslaunch's `respawn` can act: one that
+answers but no longer knows the node (roscore restarted) at once (two polls), one that does not answer after
+`~master_timeout` seconds (MASTER_SILENT_S: a busy or remote master's blip costs no reload and no re-arm).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from types import SimpleNamespace
 from typing import Any, Sequence, cast
 
 from ..base.errors import CookstateError
+from ..base.files import check_number
 from ..frames.rosimage import COMPRESSED_TYPE, RAW_TYPE, stamp_ns
 from ..method.recognizer import Recognizer
 from ..towers.preprocess import Region
@@ -41,7 +43,8 @@ ROS_PACKAGES = (
 RECEIVE_BUFFER = 2 * 1920 * 1080 * 4  # two 1080p BGRA frames: rospy's default (64 KiB) makes a backlog
 MASTER_POLL_S = 0.5  # how often the node asks the master whether it still knows the node
 MASTER_TIMEOUT_S = 1.0  # a master that takes longer to answer does not answer
-MASTER_GONE_AFTER_S = 1.5  # the master unreachable or not knowing the node this long: the node ends (exit 1)
+MASTER_FORGOT_POLLS = 2  # a master that answers but no longer knows the node, this many polls in a row: it ends
+MASTER_SILENT_S = 10.0  # `~master_timeout`'s default: a master that does not answer this long ends the node
 
 
 def import_ros() -> SimpleNamespace:
@@ -152,6 +155,9 @@ class CookstateNode:
         if not from_params:  # configured by flags: `rosparam get` shows it and a robot program edits it
             self._publish_params()
         self._region_subscribers: dict[str, Any] = {}
+        self._master_timeout_s = check_number(
+            rospy.get_param("~master_timeout", MASTER_SILENT_S), rospy.resolve_name("~master_timeout"), positive=True
+        )
 
         self.state = rospy.Publisher("state", ros.String, queue_size=10)
         self.event = rospy.Publisher("~event", ros.String, queue_size=10)
@@ -248,31 +254,33 @@ class CookstateNode:
     def _watch(self) -> None:
         """Its own thread: asks the master every MASTER_POLL_S whether it knows this node (roscore gone, or
         restarted and knowing nothing of it: the node is orphaned, its topics, services and parameters gone),
-        and ends the node when not for MASTER_GONE_AFTER_S; publishes /diagnostics and says when the scored
-        rate falls behind, every DIAGNOSTIC_PERIOD_S. A frame thread stuck in an encode does not stop it."""
+        and ends the node when it does not twice in a row, or does not answer for ~master_timeout; publishes
+        /diagnostics and says when the scored rate falls behind, every DIAGNOSTIC_PERIOD_S. A frame thread
+        stuck in an encode does not stop it."""
         rospy = self.rospy
         master_uri = _master_uri()
         master = xmlrpc.client.ServerProxy(master_uri, transport=_TimeoutTransport(MASTER_TIMEOUT_S))
         name, uri = rospy.get_name(), rospy.get_node_uri()
-        failing_since: float | None = None
+        forgot, silent_since = 0, None  # polls in a row that found the node unknown; since when none answered
         next_diagnosis = time.monotonic()
         while not rospy.is_shutdown() and self.core.ending is None:
             asked = time.monotonic()
+            problem = None
             try:
                 code, _, known = cast(tuple, master.lookupNode(name, name))
-                problem = None if code == 1 and known == uri else "no longer knows this node (roscore restarted?)"
+                forgot, silent_since = (0 if code == 1 and known == uri else forgot + 1), None
+                if forgot >= MASTER_FORGOT_POLLS:
+                    problem = "no longer knows this node (roscore restarted?)"
             except (OSError, xmlrpc.client.Error) as exc:
-                problem = f"does not answer ({exc})"
-            if problem is None:
-                failing_since = None
-            else:
-                failing_since = asked if failing_since is None else failing_since
-                if time.monotonic() - failing_since >= MASTER_GONE_AFTER_S:
-                    self.core.end(
-                        f"cookstate ros: the master at {master_uri} {problem}: this node's topics, services and "
-                        "parameters are gone with it; ending (exit 1) so that roslaunch's respawn starts it afresh"
-                    )
-                    return
+                silent_since = asked if silent_since is None else silent_since
+                if asked - silent_since >= self._master_timeout_s:
+                    problem = f"does not answer ({exc}) for {self._master_timeout_s:g} s (~master_timeout)"
+            if problem is not None:
+                self.core.end(
+                    f"cookstate ros: the master at {master_uri} {problem}: this node's topics, services and "
+                    "parameters are gone with it; ending (exit 1) so that roslaunch's respawn starts it afresh"
+                )
+                return
             if time.monotonic() >= next_diagnosis:
                 next_diagnosis += DIAGNOSTIC_PERIOD_S
                 self.core.say_the_pace()
