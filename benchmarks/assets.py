@@ -65,8 +65,11 @@ def model_folder_problem(folder: Path) -> str | None:
     return None
 
 
-def ensure_model(cache: Path | None = None, log=lambda m: print(m, file=sys.stderr, flush=True)) -> tuple[Path, dict]:
-    """The cached model folder, exported (about 30 s plus hashing) when missing or broken."""
+def ensure_model(
+    cache: Path | None = None, log=lambda m: print(m, file=sys.stderr, flush=True), python: str | None = None
+) -> tuple[Path, dict]:
+    """The cached model folder, exported (about 30 s plus hashing) when missing or broken, by `python` (default
+    this interpreter; one with torch, where this one has none)."""
     cache = cache or cache_dir()
     folder = cache / MODEL_DIRNAME
     problem = model_folder_problem(folder)
@@ -82,7 +85,7 @@ def ensure_model(cache: Path | None = None, log=lambda m: print(m, file=sys.stde
         "             log=lambda m: print(m, file=sys.stderr, flush=True))\n"
     )
     start = time.perf_counter()
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900)
+    result = subprocess.run([python or sys.executable, "-c", code], capture_output=True, text=True, timeout=900)
     seconds = time.perf_counter() - start
     if result.returncode != 0:
         raise RuntimeError(f"export failed ({result.returncode}):\n{result.stderr[-4000:]}")
