@@ -144,7 +144,11 @@ def cookstate_invocations() -> list[tuple[str, list[str]]]:
         if block.lang != "bash":
             continue
         for words in shell_commands(block.source):
-            at = next((i for i, w in enumerate(words) if w == "cookstate" or w.endswith("/cookstate")), None)
+            # `/cookstate` alone is the node's ROS name (`ros2 param set /cookstate ...`), not a path to the command
+            command = (
+                i for i, w in enumerate(words) if w == "cookstate" or (w.endswith("/cookstate") and w != "/cookstate")
+            )
+            at = next(command, None)
             if at is not None and not (at > 0 and words[at - 1] in ("install", "import")):
                 found.append((block.where, words[at + 1 :]))
     return found
@@ -387,8 +391,10 @@ def test_readme_links_point_at_files_that_exist():
 
 
 def test_the_docs_development_extras_are_setup_dev_s():
-    """Where the docs name the development install (the extras with `dev`), it is the one setup-dev.sh runs."""
-    (installed,) = re.findall(r'"\.\[([\w,]+)\]"', (ROOT / "setup-dev.sh").read_text())
+    """Where the docs name the development install (the extras with `dev`), it is the one setup-dev.sh runs:
+    .venv's, or .venv-ros2's (the extras with `ros2`: ROS 2's wheels, in a venv of their own)."""
+    main, ros2 = re.findall(r'"\.\[([\w,]+)\]"', (ROOT / "setup-dev.sh").read_text())
+    assert "ros2" in ros2.split(",") and "ros2" not in main.split(",")
     named = [
         (page, extras)
         for page in PAGES
@@ -397,4 +403,5 @@ def test_the_docs_development_extras_are_setup_dev_s():
     ]
     assert named
     for page, extras in named:
+        installed = ros2 if "ros2" in extras.split(",") else main
         assert set(extras.split(",")) == set(installed.split(",")), f"{page.relative_to(ROOT)}: .[{extras}]"
