@@ -4,6 +4,7 @@ loopback): frames in, state/event/scores/diagnostics out, services, parameters, 
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -212,7 +213,13 @@ def test_the_params_file_starts_the_node_and_a_bad_parameter_is_refused_with_its
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_a_signal_ends_the_node_with_exit_0_within_3_s(ros2, tiny_folder, sig):
     node = Node2(ros2, tiny_folder, "--prompt", "melting:b", "--region", "pot=0,0,64,48", name=f"signalled{int(sig)}")
+    environment = dict(
+        v.split(b"=", 1) for v in Path(f"/proc/{node.process.pid}/environ").read_bytes().split(b"\0") if v
+    )
     code, output, took = node.stop(sig)
+    # the node runs with the tests' discovery settings (ros2world.py), which it inherits and never sets itself
+    assert environment[b"ROS_AUTOMATIC_DISCOVERY_RANGE"] == b"LOCALHOST"
+    assert environment[b"ROS_DOMAIN_ID"] == os.environ["ROS_DOMAIN_ID"].encode()
     assert code == 0 and took <= 3.0, (code, took, output)
     assert "Traceback" not in output, output
 
