@@ -10,7 +10,7 @@ from pathlib import Path
 
 # Only light modules here: main() installs the SIGTERM/SIGHUP handlers, so the heavy ones (numpy, OpenCV,
 # onnxruntime: ~0.2 s) are imported after it, where a signal already ends the command quietly.
-from cookstate.cli.ros2 import add_ros2_parser, node_origin, split_ros2_arguments
+from cookstate.cli.ros2 import add_ros2_parser, node_inputs, split_ros2_arguments
 from cookstate.runtime.base.errors import CookstateError
 from cookstate.runtime.base.files import check_writable_output
 from cookstate.runtime.base.limits import MAX_RATE_HZ, MAX_SECONDS, MAX_THREADS, MAX_WINDOW
@@ -716,23 +716,10 @@ def cmd_plot(args) -> int:
 
 
 def cmd_ros(args) -> int:
-    from cookstate.runtime.method.recognizer import Recognizer
     from cookstate.runtime.robot.ros1 import CookstateNode, import_ros
 
     import_ros()  # without rospy: exit 2 naming the Debian packages, before the model loads
-    recognizers = [Recognizer.load(r) for r in args.recognizer or []]
-    model = _model(args)
-    node = CookstateNode(
-        model,
-        recognizers=recognizers,
-        regions=_regions(args.region),
-        prompts=_prompts(args, model),
-        rate_hz=args.rate,
-        window=args.window,
-        transport=args.transport,
-        ros_argv=args.ros_arguments,
-        origin=node_origin(args),
-    )
+    node = CookstateNode(**node_inputs(args), ros_argv=args.ros_arguments)
     node.spin()
     return 0
 

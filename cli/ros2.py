@@ -28,24 +28,13 @@ def split_ros2_arguments(argv: list[str]) -> tuple[list[str], list[str]]:
 
 
 def cmd_ros2(args) -> int:
-    from cookstate.cli import _model, _prompts, _regions
-    from cookstate.runtime.method.recognizer import Recognizer
     from cookstate.runtime.robot.ros2 import CookstateNode2, import_ros2
 
     import_ros2()  # without rclpy: exit 2 saying how to install it, before the model loads
-    recognizers = [Recognizer.load(r) for r in args.recognizer or []]
-    model = _model(args)
     node = CookstateNode2(
-        model,
-        recognizers=recognizers,
-        regions=_regions(args.region),
-        prompts=_prompts(args, model),
-        rate_hz=args.rate,
-        window=args.window,
-        transport=args.transport,
+        **node_inputs(args),
         ros_args=args.ros_arguments,
         recognizer_files=[Path(r).stem for r in args.recognizer or []],
-        origin=node_origin(args),
     )
     try:
         node.spin()  # closes the node however it ends
@@ -54,12 +43,27 @@ def cmd_ros2(args) -> int:
     return 0
 
 
-def node_origin(args) -> str:
-    """Where a ROS node's configuration came from, as its start-up line says it: the files and flags given."""
+def node_inputs(args) -> dict:
+    """What both ROS nodes are made of, from `cookstate ros`'s options (node_args): the model, recognisers,
+    regions, prompts, rate, window and transport, and where they came from (the node's start-up line)."""
+    from cookstate.cli import _model, _prompts, _regions
+    from cookstate.runtime.method.recognizer import Recognizer
+
+    recognizers = [Recognizer.load(r) for r in args.recognizer or []]
+    model = _model(args)
     given = [
         *(f"--recognizer {r}" for r in args.recognizer or []),
         *(f"--region {r}" for r in args.region or []),
         *(f"--prompt {p}" for p in args.prompt or []),
         *(["--positive/--negative"] if args.positive else []),
     ]
-    return "the command line (" + " ".join(given) + ")"
+    return {
+        "model": model,
+        "recognizers": recognizers,
+        "regions": _regions(args.region),
+        "prompts": _prompts(args, model),
+        "rate_hz": args.rate,
+        "window": args.window,
+        "transport": args.transport,
+        "origin": "the command line (" + " ".join(given) + ")",
+    }

@@ -16,7 +16,7 @@ from typing import Any, Callable, Sequence
 
 from ..base.errors import CookstateError, NodeFailed, UndecodableImage
 from ..base.files import check_known_keys, json_text
-from ..frames.rosimage import to_bgr
+from ..frames.rosimage import COMPRESSED_TYPE, RAW_TYPE, to_bgr
 from ..frames.ticks import PACE_PERIOD_S, UNDECODABLE_IN_A_ROW, UndecodableFrames, falling_behind
 from ..method.recognizer import Recognizer, rate_warning, recognizers_rate
 from ..towers.preprocess import Region, RegionOutsideFrame
@@ -43,6 +43,14 @@ PARAM_KEYS = (
 )
 
 Log = Callable[[str, str], None]  # (level: "info" | "warn" | "error" | "fatal", message)
+
+
+def camera_topic(image_topic: str, transport: str) -> tuple[str, str]:
+    """(topic, message type) of the camera: `image`, or with the compressed transport `image/compressed`, as
+    image_transport names it (so a remap of `image` moves it too). `image_topic`: `image` resolved."""
+    if transport == "compressed":
+        return f"{image_topic}/compressed", COMPRESSED_TYPE
+    return image_topic, RAW_TYPE
 
 
 def recognizer_from_fields(item: Any, where: str, boxes: dict[str, list[int]]) -> Recognizer:

@@ -28,13 +28,20 @@ from typing import Any, Sequence, cast
 
 from ..base.errors import CookstateError
 from ..base.files import check_number
-from ..frames.rosimage import COMPRESSED_TYPE, RAW_TYPE, stamp_ns
+from ..frames.rosimage import COMPRESSED_TYPE, stamp_ns
 from ..method.recognizer import Recognizer
 from ..towers.preprocess import Region
 from ..towers.prompts import PromptPair
 from ..view.debugview import draw_overlay
 from .monitor import Sample
-from .nodecore import DIAGNOSTIC_NAME, DIAGNOSTIC_PERIOD_S, NodeCore, recognizer_from_fields, recognizer_param
+from .nodecore import (
+    DIAGNOSTIC_NAME,
+    DIAGNOSTIC_PERIOD_S,
+    NodeCore,
+    camera_topic,
+    recognizer_from_fields,
+    recognizer_param,
+)
 
 ROS_PACKAGES = (
     "python3-rospy python3-sensor-msgs python3-std-msgs python3-std-srvs python3-roslaunch "
@@ -142,12 +149,9 @@ class CookstateNode:
             )
             regions = regions_from_param(rospy.get_param("~regions", []))
             recognizers = recognizers_from_param(rospy.get_param("~recognizers"), regions)
-        image_topic = rospy.resolve_name("image")
-        if transport == "compressed":
-            image_topic, message_class, message_type = f"{image_topic}/compressed", ros.CompressedImage, COMPRESSED_TYPE
-        else:
-            message_class, message_type = ros.Image, RAW_TYPE
+        image_topic, message_type = camera_topic(rospy.resolve_name("image"), transport)
         self.image_topic = image_topic
+        message_class = ros.CompressedImage if message_type == COMPRESSED_TYPE else ros.Image
         self.core = core = NodeCore(
             model, recognizers, regions, prompts, rate_hz, window, image_topic, message_type, self._log
         )

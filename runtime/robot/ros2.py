@@ -27,7 +27,7 @@ from types import SimpleNamespace
 from typing import Any, Sequence
 
 from ..base.errors import CookstateError, NodeFailed
-from ..frames.rosimage import COMPRESSED_TYPE, RAW_TYPE, stamp_ns
+from ..frames.rosimage import COMPRESSED_TYPE, stamp_ns
 from ..method.recognizer import Recognizer
 from ..towers.preprocess import Region
 from ..towers.prompts import PromptPair
@@ -38,6 +38,7 @@ from .nodecore import (
     DIAGNOSTIC_PERIOD_S,
     PARAM_KEYS,
     NodeCore,
+    camera_topic,
     recognizer_from_fields,
     recognizer_param,
 )
@@ -182,15 +183,8 @@ class CookstateNode2:
             for prefix, params in given.items():  # declared again below, with descriptors
                 for key in params:
                     node.undeclare_parameter(f"{prefix}.{key}")
-            image_topic = node.resolve_topic_name("image")
-            if transport == "compressed":
-                image_topic, message_class, message_type = (
-                    f"{image_topic}/compressed",
-                    ros.CompressedImage,
-                    COMPRESSED_TYPE,
-                )
-            else:
-                message_class, message_type = ros.Image, RAW_TYPE
+            image_topic, message_type = camera_topic(node.resolve_topic_name("image"), transport)
+            message_class = ros.CompressedImage if message_type == COMPRESSED_TYPE else ros.Image
             self.image_topic = image_topic
             self.core = core = NodeCore(
                 model,
