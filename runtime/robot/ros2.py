@@ -27,6 +27,7 @@ from types import SimpleNamespace
 from typing import Any, Sequence
 
 from ..base.errors import CookstateError, NodeFailed
+from ..base.limits import MAX_WINDOW
 from ..frames.rosimage import COMPRESSED_TYPE, stamp_ns
 from ..method.recognizer import Recognizer
 from ..towers.preprocess import Region
@@ -77,6 +78,7 @@ def import_ros2() -> SimpleNamespace:
             SetParametersResult,
         )
         from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+        from rclpy.exceptions import ParameterException
         from rclpy.executors import MultiThreadedExecutor
         from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
         from rclpy.signals import SignalHandlerOptions
@@ -101,6 +103,7 @@ def import_ros2() -> SimpleNamespace:
         SetParametersResult=SetParametersResult,
         MutuallyExclusiveCallbackGroup=MutuallyExclusiveCallbackGroup,
         MultiThreadedExecutor=MultiThreadedExecutor,
+        ParameterException=ParameterException,
         HistoryPolicy=HistoryPolicy,
         QoSProfile=QoSProfile,
         ReliabilityPolicy=ReliabilityPolicy,
@@ -257,17 +260,16 @@ class CookstateNode2:
 
     # -- parameters --------------------------------------------------------------------------------
     def _declare(self, names: Sequence[str]) -> None:
-        """The running configuration as parameters with descriptors, so `ros2 param describe` says each."""
-        ros, node = self.ros, self.node
+        """The running configuration as parameters with descriptors, so `ros2 param describe` says each; a value
+        its descriptor refuses (a threshold outside [0, 1], from a file or a params file) is a CookstateError."""
+        ros = self.ros
+        declared = []
         for region in self.monitor.regions:
-            node.declare_parameter(
-                f"regions.{region.name}",
-                list(region.box),
-                ros.ParameterDescriptor(
-                    type=ros.ParameterType.PARAMETER_INTEGER_ARRAY,
-                    description=f"region {region.name}: [x, y, w, h] in pixels of the frame",
-                ),
+            description = f"region {region.name}: [x, y, w, h] in pixels of the frame"
+            descriptor = ros.ParameterDescriptor(
+                type=ros.ParameterType.PARAMETER_INTEGER_ARRAY, description=description
             )
+            declared.append((f"regions.{region.name}", list(region.box), descriptor))
         for name, recognizer in zip(names, self.monitor.recognizers):
             for field_name, value in recognizer_param(recognizer).items():
                 descriptor = ros.ParameterDescriptor(
@@ -277,10 +279,15 @@ class CookstateNode2:
                 if field_name == "threshold":  # an SMA of P(positive): a threshold beyond [0, 1] never fires
                     descriptor.floating_point_range = [ros.FloatingPointRange(from_value=0.0, to_value=1.0)]
                 elif field_name == "window":
-                    descriptor.integer_range = [ros.IntegerRange(from_value=1, to_value=10**6, step=1)]
+                    descriptor.integer_range = [ros.IntegerRange(from_value=1, to_value=MAX_WINDOW, step=1)]
                 if FIELD_TYPES[field_name] == "PARAMETER_DOUBLE":
                     value = float(value)
-                node.declare_parameter(f"recognizers.{name}.{field_name}", value, descriptor)
+                declared.append((f"recognizers.{name}.{field_name}", value, descriptor))
+        for name, value, descriptor in declared:
+            try:
+                self.node.declare_parameter(name, value, descriptor)
+            except ros.ParameterException as exc:
+                raise CookstateError(f"parameter {name}: {exc}") from None
 
     def _configuration_of(self, changed: Sequence[Any] = ()) -> tuple[list[Region], list[Recognizer]]:
         """Regions and recognisers from the declared parameters, `changed` (rclpy Parameters) over them."""

@@ -188,7 +188,8 @@ def test_the_params_file_starts_the_node_and_a_bad_parameter_is_refused_with_its
 
     refused = node.call(SetParameters, "set_parameters", SetParameters.Request(
         parameters=[Parameter(name="recognizers.boil.threshold", value=_double(1.5))])).results[0]  # fmt: skip
-    assert not refused.successful and "1.5" in refused.reason or "range" in refused.reason, refused.reason
+    assert not refused.successful, refused.reason
+    assert "recognizers.boil.threshold out of range" in refused.reason and "1.0" in refused.reason, refused.reason
     box = ParameterValue(type=ParameterType.PARAMETER_INTEGER_ARRAY, integer_array_value=[1, 2, 3])
     prompt = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value="no_such_change:b")
     together = node.call(SetParametersAtomically, "set_parameters_atomically", SetParametersAtomically.Request(
@@ -204,9 +205,11 @@ def test_the_params_file_starts_the_node_and_a_bad_parameter_is_refused_with_its
     accepted = node.call(SetParameters, "set_parameters", SetParameters.Request(
         parameters=[Parameter(name="recognizers.boil.threshold", value=_double(0.25))])).results[0]  # fmt: skip
     assert accepted.successful, accepted.reason
-    stats = node.trigger("stats")
+    reloaded, paused, stats = node.trigger("reload"), node.trigger("stop"), node.trigger("stats")
     code, output, _ = node.stop()
-    assert code == 0 and stats.success, output
+    assert code == 0 and stats.success and json.loads(stats.message)["ticks"] == 0, output
+    assert reloaded.success and reloaded.message == "reloaded 1 recognizers on 2 regions; armed", reloaded.message
+    assert paused.success and paused.message.startswith("paused"), paused.message
     assert "configured from the parameters" in output and ">= 0.25" in output, output
 
 
@@ -271,3 +274,14 @@ def test_with_sim_time_the_nodes_timers_follow_the_clock_topic(ros2, tiny_folder
     assert len(frozen) <= 1, frozen  # the timer's first round may fall at the first /clock message
     status = _diagnostic(diagnostics.messages, "simulated")
     assert status.level == b"\x02" and "no frame on /simulated/image for" in status.message, status.message
+
+
+def test_a_params_file_value_out_of_its_range_is_a_clear_error_at_start(tiny_folder):
+    """The params file with a threshold of 1.5 over it: exit 2 naming the parameter and its range, no
+    traceback (the descriptor's refusal at declaration is the same refusal as a `ros2 param set`'s)."""
+    command = [sys.executable, "-m", "cookstate.cli", "ros2", str(tiny_folder), "--ros-args", "--params-file"]
+    command += [str(PARAMS_YAML), "-p", "recognizers.boil.threshold:=1.5", "-r", "__node:=cookstate"]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2, result.stderr
+    assert "cookstate: error: parameter recognizers.boil.threshold" in result.stderr and "out of range" in result.stderr
+    assert "Traceback" not in result.stderr, result.stderr
