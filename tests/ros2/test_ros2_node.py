@@ -285,3 +285,32 @@ def test_a_params_file_value_out_of_its_range_is_a_clear_error_at_start(tiny_fol
     assert result.returncode == 2, result.stderr
     assert "cookstate: error: parameter recognizers.boil.threshold" in result.stderr and "out of range" in result.stderr
     assert "Traceback" not in result.stderr, result.stderr
+
+
+def test_the_debug_image_is_drawn_for_a_subscriber_with_the_input_frames_header(ros2, tiny_folder):
+    """~/debug_image: the frame on a canvas at least 640 px wide with the panel under it, stamped with the input
+    frame's header (stamp and frame_id), as image pipelines pair them."""
+    node = Node2(ros2, tiny_folder, "--prompt", "melting:b", "--region", "pot=0,0,64,48", name="view",
+                 ros_args=["-r", "image:=/view/image"])  # fmt: skip
+    debug, scores = Inbox(ros2, Image, "/view/debug_image"), Inbox(ros2, Float32MultiArray, "/view/scores")
+    publisher = ros2.create_publisher(Image, "/view/image", RELIABLE)
+    connected(publisher)
+    deadline = time.monotonic() + 30
+    while debug.subscription.get_publisher_count() == 0:  # matched: the node sees a subscriber, and draws
+        assert time.monotonic() < deadline, "the node's ~/debug_image was not matched"
+        time.sleep(0.05)
+    time.sleep(0.3)
+    stamps = [EPOCH_NS + k * 100_000_000 for k in range(3)]
+    for stamp in stamps:
+        message = raw(FRAME, stamp)
+        message.header.frame_id = "head_camera"
+        count = len(scores.messages)
+        publisher.publish(message)
+        scores.wait(count + 1, timeout=10.0)
+    debug.wait(len(stamps))
+    code, output, _ = node.stop()
+    assert code == 0, output
+    assert [m.header.frame_id for m in debug.messages] == ["head_camera"] * len(stamps), output
+    assert [m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in debug.messages] == stamps
+    last = debug.messages[-1]
+    assert last.encoding == "bgr8" and last.width >= 640 and last.height > last.width * FRAME.shape[0] / FRAME.shape[1]
