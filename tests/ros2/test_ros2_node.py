@@ -292,7 +292,7 @@ def test_the_debug_image_is_drawn_for_a_subscriber_with_the_input_frames_header(
     frame's header (stamp and frame_id), as image pipelines pair them."""
     node = Node2(ros2, tiny_folder, "--prompt", "melting:b", "--region", "pot=0,0,64,48", name="view",
                  ros_args=["-r", "image:=/view/image"])  # fmt: skip
-    debug, scores = Inbox(ros2, Image, "/view/debug_image"), Inbox(ros2, Float32MultiArray, "/view/scores")
+    debug = Inbox(ros2, Image, "/view/debug_image")
     publisher = ros2.create_publisher(Image, "/view/image", RELIABLE)
     connected(publisher)
     deadline = time.monotonic() + 30
@@ -304,13 +304,13 @@ def test_the_debug_image_is_drawn_for_a_subscriber_with_the_input_frames_header(
     for stamp in stamps:
         message = raw(FRAME, stamp)
         message.header.frame_id = "head_camera"
-        count = len(scores.messages)
+        count = len(debug.messages)
         publisher.publish(message)
-        scores.wait(count + 1, timeout=10.0)
-    debug.wait(len(stamps))
+        debug.wait(count + 1, timeout=10.0)  # one at a time: the debug image's depth of 1 keeps only the newest
+    stats = node.trigger("stats").message
     code, output, _ = node.stop()
     assert code == 0, output
-    assert [m.header.frame_id for m in debug.messages] == ["head_camera"] * len(stamps), output
+    assert [m.header.frame_id for m in debug.messages] == ["head_camera"] * len(stamps), (stats, output)
     assert [m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in debug.messages] == stamps
     last = debug.messages[-1]
     assert last.encoding == "bgr8" and last.width >= 640 and last.height > last.width * FRAME.shape[0] / FRAME.shape[1]
