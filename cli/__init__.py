@@ -19,8 +19,9 @@ from cookstate.runtime.base.files import check_writable_output
 from cookstate.runtime.base.signals import interrupt_on_termination
 
 from .batch_commands import add_encode, add_evaluate
-from .extra_commands import _split_ros_arguments, add_demo, add_lab, add_plot, add_ros
+from .extra_commands import add_demo, add_lab, add_plot
 from .model_commands import add_embed, add_export, add_score
+from .node_commands import add_ros, add_ros2, split_ros_arguments
 from .prompt_commands import add_rescore, add_select
 from .record_commands import add_calibrate, add_detect, add_run
 from .tune import add_tune
@@ -40,6 +41,7 @@ COMMANDS = (
     add_evaluate,
     add_plot,
     add_ros,
+    add_ros2,
     add_lab,
     add_tune,
     add_demo,
@@ -68,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         # SIGTERM (systemd, roslaunch) and SIGHUP end a command as Ctrl-C does, from argument parsing on
         with interrupt_on_termination():
-            argv, ros_arguments = _split_ros_arguments(list(sys.argv[1:] if argv is None else argv))
+            argv, ros_arguments = split_ros_arguments(list(sys.argv[1:] if argv is None else argv))
             args = build_parser().parse_args(argv)
             args.ros_arguments = ros_arguments
             _check_output(args)

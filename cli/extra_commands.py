@@ -3,7 +3,6 @@ demo (the exporter's torch). Each says which to install where it is missing."""
 
 from __future__ import annotations
 
-import re
 import sys
 
 from cookstate.runtime.base.errors import CookstateError
@@ -12,14 +11,8 @@ from cookstate.runtime.base.limits import DEFAULT_THREADS
 from .common import (
     COUNT,
     FINITE,
-    RATE,
-    RATE_OF_RECOGNIZERS,
     THREADS,
-    add_model_args,
-    given_prompts,
-    load_model,
     number_type,
-    parse_regions,
     window_arg,
 )
 
@@ -61,59 +54,6 @@ def add_plot(sub) -> None:
     )
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_plot, writes=("out", "file"))
-
-
-def cmd_ros(args) -> int:
-    from cookstate.runtime.method.recognizer import Recognizer
-    from cookstate.runtime.robot.ros1 import CookstateNode, import_ros
-
-    import_ros()  # without rospy: exit 2 naming the Debian packages, before the model loads
-    recognizers = [Recognizer.load(r) for r in args.recognizer or []]
-    model = load_model(args)
-    given = [
-        *(f"--recognizer {r}" for r in args.recognizer or []),
-        *(f"--region {r}" for r in args.region or []),
-        *(f"--prompt {p}" for p in args.prompt or []),
-        *(["--positive/--negative"] if args.positive else []),
-    ]
-    node = CookstateNode(
-        model,
-        recognizers=recognizers,
-        regions=parse_regions(args.region),
-        prompts=given_prompts(args, model),
-        rate_hz=args.rate,
-        window=args.window,
-        transport=args.transport,
-        ros_argv=args.ros_arguments,
-        origin="the command line (" + " ".join(given) + ")",
-    )
-    node.spin()
-    return 0
-
-
-def _split_ros_arguments(argv: list[str]) -> tuple[list[str], list[str]]:
-    """`cookstate ros ... image:=/camera/rgb state:=/lab/state __name:=pot`: ROS remappings go to rospy."""
-    if not argv or argv[0] != "ros":
-        return argv, []
-    remapping = re.compile(r"^(__[a-z]+|[~/A-Za-z_][\w/~]*):=")
-    return [a for a in argv if not remapping.match(a)], [a for a in argv if remapping.match(a)]
-
-
-def add_ros(sub) -> None:
-    p = sub.add_parser(
-        "ros",
-        help="the ROS 1 node: image topic in, state/event/scores out, ~start ~stop ~reload services",
-        epilog="ROS remapping arguments follow the options: image:=/camera/rgb/image_rect_color "
-        "state:=/inference_probability_sma/state __name:=NAME __ns:=NS",
-    )
-    p.add_argument("model_dir")
-    p.add_argument("--recognizer", action="append", metavar="FILE", help="watch for this change (repeatable)")
-    p.add_argument("--region", action="append", metavar="NAME=x,y,w,h")
-    p.add_argument("--rate", type=RATE, help=f"samples per second by header stamp; {RATE_OF_RECOGNIZERS}")
-    window_arg(p, "SMA window of ~sma")
-    p.add_argument("--transport", choices=["raw", "compressed"], default="raw", help="image_transport (default raw)")
-    add_model_args(p)
-    p.set_defaults(func=cmd_ros, ros_arguments=[])
 
 
 def cmd_lab(args) -> int:
