@@ -21,10 +21,15 @@ from cookstate.runtime.base.files import (
     check_text,
     parse_json,
 )
+from cookstate.runtime.base.limits import DEFAULT_TUNE_GENERATIONS
 from cookstate.runtime.method.timeseries import check_window
+
+from .labtune import TuneRequest
 
 MOMENT_KEYS = ("prompt", "region", "at", "reference", "annotated", "window", "full_window")
 SAVE_KEYS = (*MOMENT_KEYS, "name", "overwrite")
+TUNE_KEYS = ("region", "at", "reference", "annotated", "seed", "generations", "window")
+TUNE_SAVE_KEYS = ("number", "name", "overwrite")
 MAX_RUN_INDEX_DIGITS = 6  # an 'annotated' key is a run's index: no lab holds a million runs
 
 
@@ -130,6 +135,47 @@ def save_body(raw: bytes) -> SaveBody:
         raise CookstateError("the request body needs 'name', the recogniser's file name")
     return SaveBody(
         **_moment_fields(body),
+        name=check_str(body["name"], "'name' (the recogniser's file name)"),
+        overwrite=check_bool(body.get("overwrite", False), "'overwrite'"),
+    )
+
+
+def tune_body(raw: bytes) -> TuneRequest:
+    """/api/tune: `cookstate tune`'s --region, --at of each run (the reference's 'at', the others' 'annotated'),
+    --seed, --generations and --window, checked as the command line checks them."""
+    body = _json_object(raw, TUNE_KEYS)
+    for key in ("region", "at"):
+        if key not in body:
+            raise CookstateError(f"the request body needs {key!r}")
+    return TuneRequest(
+        region=check_text(body["region"], "'region'"),
+        at=check_number(body["at"], "'at' (the reference's annotated time, seconds)", minimum=0),
+        reference=check_int(body.get("reference", 0), "'reference' (a run's index)", minimum=0),
+        annotated=_annotated(body.get("annotated") or {}),
+        seed=check_int(body.get("seed", 0), "'seed' (CMA-ES's, a whole number >= 0)", minimum=0),
+        generations=check_int(
+            body.get("generations", DEFAULT_TUNE_GENERATIONS), "'generations' (CMA-ES's, at most)", minimum=1
+        ),
+        window=_window(body),
+    )
+
+
+@dataclass(frozen=True)
+class TuneSaveBody:
+    """/api/tune/save: the ensemble of tune `number` (the one the page shows), written at `name`."""
+
+    number: int
+    name: str
+    overwrite: bool
+
+
+def tune_save_body(raw: bytes) -> TuneSaveBody:
+    body = _json_object(raw, TUNE_SAVE_KEYS)
+    for key in ("number", "name"):
+        if key not in body:
+            raise CookstateError(f"the request body needs {key!r}")
+    return TuneSaveBody(
+        number=check_int(body["number"], "'number' (the tune's, as /api/tune answered)", minimum=1),
         name=check_str(body["name"], "'name' (the recogniser's file name)"),
         overwrite=check_bool(body.get("overwrite", False), "'overwrite'"),
     )

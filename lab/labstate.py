@@ -39,6 +39,8 @@ from cookstate.runtime.towers.manifest import RANDOM_WEIGHTS_WARNING
 from cookstate.runtime.towers.prompts import PromptPair, shown_prompt
 from cookstate.runtime.towers.texttower import sentence_cut_warnings
 
+from .labtune import LabTuner
+
 MAX_SENTENCE = 1000  # characters; the text tower reads 77 tokens at most anyway
 MAX_PAIRS = 500  # sentence pairs one lab holds (each keeps its scores on every run)
 CACHED_CURVES = 64  # pairs whose rescored tables stay in memory
@@ -92,6 +94,7 @@ class Lab:
         self.out_dir = Path(out_dir)
         self.candidates = candidates_from_files(prompts_files)
         self.pairs: dict[str, str | PromptPair] = {}
+        self.added: list[str] = []  # labels of the pairs added on the page, in that order (Tune weighs them)
         for pair in self.candidates:
             self.pairs[pair.name] = pair
         self.stored_prompts = self._stored_prompts()
@@ -103,6 +106,7 @@ class Lab:
         self.last_text_tower_s = 0.0  # of the last add_pair: the page shows it
         # ranked now: a candidates file the model refuses (a set's name with other sentences) fails before serving
         self._ranking = rank_candidates(self.runs, self.text, self.candidates) if self.candidates else []
+        self.tuner = LabTuner(self)
 
     def _stored_prompts(self) -> list[str]:
         """The prompts every run scored when it was recorded, in the first run's order: the page shows them at load."""
@@ -161,6 +165,8 @@ class Lab:
             before = self.text.text_tower_s
             self.text.adhoc_pair(positive, negative)
             self.last_text_tower_s = self.text.text_tower_s - before
+            if pair.name not in self.pairs:
+                self.added.append(pair.name)
             self.pairs[pair.name] = pair
             return pair.name
 
@@ -254,6 +260,14 @@ class Lab:
         """The recogniser `calibrate` writes for the same inputs, byte for byte, at out_dir/name."""
         path = output_path(self.out_dir, name)
         recognizer = self.moment(label, region, at, reference, window=window, full_window=full_window).recognizer
+        return self._write(recognizer, path, name, overwrite)
+
+    def save_tuned(self, number: int, name: object, overwrite: bool = False) -> Path:
+        """The ensemble of tune `number` (the last), as `cookstate tune --out` writes it, at out_dir/name."""
+        path = output_path(self.out_dir, name)
+        return self._write(self.tuner.recognizer(number), path, name, overwrite)
+
+    def _write(self, recognizer: Recognizer, path: Path, name: object, overwrite: bool) -> Path:
         try:
             recognizer.save(path, overwrite=overwrite)  # exists-or-not decided by the write itself, atomically
         except FileExistsError:

@@ -36,7 +36,18 @@ from starlette.routing import Route
 
 from cookstate.runtime.base.errors import CookstateError
 
-from .bodies import KnownPrompt, MomentBody, NewPair, SaveBody, curves_body, moment_body, save_body
+from .bodies import (
+    KnownPrompt,
+    MomentBody,
+    NewPair,
+    SaveBody,
+    TuneSaveBody,
+    curves_body,
+    moment_body,
+    save_body,
+    tune_body,
+    tune_save_body,
+)
 from .labstate import Lab
 
 MAX_BODY = 64 * 1024  # bytes: the largest request is two sentences and a few numbers
@@ -162,6 +173,9 @@ class LabApp:
             Route("/api/curves", self.curves, methods=["POST"]),
             Route("/api/moment", self.moment, methods=["POST"]),
             Route("/api/save", self.save, methods=["POST"]),
+            Route("/api/tune", self.tune, methods=["POST"]),
+            Route("/api/tune/stop", self.tune_stop, methods=["POST"]),
+            Route("/api/tune/save", self.tune_save, methods=["POST"]),
             Route("/api/frame", self.frame),
             Route("/favicon.ico", self.favicon),
         ]
@@ -302,6 +316,33 @@ class LabApp:
             return {"path": str(path)}
 
         return await self._posted(request, save_body, save)
+
+    async def tune(self, request: Request) -> Response:
+        """`cookstate tune` over the page's candidates, in a worker thread (the event loop answers Stop meanwhile):
+        the weights, and each run's ensemble series beside the best pair's, as float64 base64 like the curves."""
+
+        def tune(body) -> dict:
+            answer = self.lab.tuner.tune(body)
+            for run in answer["runs"]:
+                for key in ("ensemble", "pair"):
+                    run[key] = {name: _floats(values) for name, values in run[key].items()}
+                for key in ("ensemble_detected", "pair_detected"):
+                    run[key] = _number(run[key])
+            answer["loss"] = _number(answer["loss"])  # inf where Stop came before a generation ended: null
+            answer["rows"] = [{k: _number(v) if isinstance(v, float) else v for k, v in row.items()}
+                              for row in answer["rows"]]  # fmt: skip
+            return answer
+
+        return await self._posted(request, tune_body, tune)
+
+    async def tune_stop(self, request: Request) -> Response:
+        return await self._call(lambda: {"stopping": self.lab.tuner.stop()})
+
+    async def tune_save(self, request: Request) -> Response:
+        def save(body: TuneSaveBody) -> dict:
+            return {"path": str(self.lab.save_tuned(body.number, body.name, body.overwrite))}
+
+        return await self._posted(request, tune_save_body, save)
 
     async def frame(self, request: Request) -> Response:
         def frame() -> bytes:

@@ -21,6 +21,7 @@ gives the same weights to the bit.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -140,10 +141,16 @@ def mean_loss(references: Sequence[Reference], w_pos: np.ndarray, w_neg: np.ndar
 
 
 def optimise(
-    references: Sequence[Reference], members: int, seed: int, generations: int, log: Callable[[str], None] = print
+    references: Sequence[Reference],
+    members: int,
+    seed: int,
+    generations: int,
+    log: Callable[[str], None] = print,
+    stop: threading.Event | None = None,
 ) -> tuple[np.ndarray, np.ndarray, float, bool]:
     """CMA-ES (cmaes.CMA) over 2 x members softmax logits; the best weights seen, their loss, and whether a
-    Ctrl-C (or SIGTERM) stopped it early (the best so far is kept: the caller writes it)."""
+    Ctrl-C (or SIGTERM), or `stop` set from another thread (the lab page's Stop), stopped it early (the best so
+    far is kept: the caller writes it)."""
     from cmaes import CMA
 
     optimiser = CMA(mean=np.zeros(2 * members), sigma=1.0, seed=seed)
@@ -151,6 +158,8 @@ def optimise(
     best_z, best = np.zeros(2 * members), math.inf
     try:
         for generation in range(generations):
+            if stop is not None and stop.is_set():  # checked between generations: as a Ctrl-C there
+                raise KeyboardInterrupt
             population = np.array([optimiser.ask() for _ in range(optimiser.population_size)])
             losses = mean_loss(references, *_weights(population))
             optimiser.tell(list(zip(population, losses.tolist())))
@@ -187,7 +196,7 @@ class Tuned:
     warnings: list[str]
 
 
-def _best_pair(references: Sequence[Reference], pairs: Sequence[PromptPair]) -> int:
+def best_pair(references: Sequence[Reference], pairs: Sequence[PromptPair]) -> int:
     """select's rule: the pair whose worst LA slope across the references is steepest."""
     slopes = [
         min(la_slope(ref.run.t, _pair_p(ref, k)) for ref in references) for k in range(len(pairs))
@@ -216,6 +225,7 @@ def tune(
     generations: int = DEFAULT_GENERATIONS,
     window: int = DEFAULT_WINDOW,
     log: Callable[[str], None] = print,
+    stop: threading.Event | None = None,
 ) -> Tuned:
     """Weights tuned on every reference (the file), calibrated on the first; then, where there are two or more,
     each reference held apart in turn (leave-one-recording-out): tuned on the others, calibrated on the first
@@ -223,7 +233,7 @@ def tune(
     pairs = [p for p in unique_prompts(pairs) if isinstance(p, PromptPair)]  # the columns the references scored
     if len(pairs) < 2:
         raise CookstateError("tune weighs two or more candidate pairs; --prompts names fewer")
-    w_pos, w_neg, loss, interrupted = optimise(references, len(pairs), seed, generations, log)
+    w_pos, w_neg, loss, interrupted = optimise(references, len(pairs), seed, generations, log, stop)
     ensemble = ensemble_of(pairs, w_pos, w_neg)
     box = references[0].run.meta.get("regions", {}).get(region)
     probe = Recognizer(threshold=0.0, region=region, ensemble=ensemble, box=box, window=window)
@@ -236,12 +246,12 @@ def tune(
     if len(references) > 1 and not interrupted:
         for number, held in enumerate(references):
             others = [ref for ref in references if ref is not held]
-            hp, hn, _, stopped = optimise(others, len(pairs), seed, generations, log)
+            hp, hn, _, stopped = optimise(others, len(pairs), seed, generations, log, stop)
             if stopped:
                 interrupted = True
                 break
             mine = Recognizer(threshold=0.0, region=region, ensemble=ensemble_of(pairs, hp, hn), box=box)
-            k = _best_pair(others, pairs)
+            k = best_pair(others, pairs)
             single = Recognizer(threshold=0.0, region=region, box=box, positive=pairs[k].positive,
                                 negative=pairs[k].negative, prompt=pairs[k].name)  # fmt: skip
             rows[number] |= {
