@@ -40,23 +40,11 @@ from cookstate.runtime.towers.prompts import PromptPair, shown_prompt
 from cookstate.runtime.towers.texttower import sentence_cut_warnings
 
 from .labtune import LabTuner
+from .pageterms import in_page_terms
 
 MAX_SENTENCE = 1000  # characters; the text tower reads 77 tokens at most anyway
 MAX_PAIRS = 500  # sentence pairs one lab holds (each keeps its scores on every run)
 CACHED_CURVES = 64  # pairs whose rescored tables stay in memory
-# the commands' flags in a warning, said as the page's controls that do the same
-PAGE_TERMS = (
-    ("shorten --window, or pass --no-full-window", "shorten the SMA window, or untick 'full window'"),
-    ("--window", "the SMA window"),
-    ("--no-full-window", "unticking 'full window'"),
-)
-
-
-def in_page_terms(warning: str) -> str:
-    """A command's warning as the page says it: its controls named for the flags that do the same."""
-    for flag, control in PAGE_TERMS:
-        warning = warning.replace(flag, control)
-    return warning
 
 
 @dataclass

@@ -22,6 +22,8 @@ from cookstate.runtime.stored.tuning import Tuned, best_pair, load_references, t
 from cookstate.runtime.stored.weightedruns import recognizer_series
 from cookstate.runtime.towers.prompts import PromptPair
 
+from .pageterms import in_page_terms
+
 if TYPE_CHECKING:
     from .labstate import Lab
 
@@ -144,7 +146,7 @@ class LabTuner:
             "loss": tuning.tuned.loss,
             "interrupted": tuning.tuned.interrupted,
             "rows": tuning.tuned.rows,
-            "warnings": tuning.tuned.warnings + pair_moment.warnings,
+            "warnings": list(dict.fromkeys([in_page_terms(w) for w in tuning.tuned.warnings] + pair_moment.warnings)),
             "log": log,
             "runs": runs,
         }

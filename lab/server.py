@@ -35,6 +35,7 @@ from starlette.responses import JSONResponse, Response
 from starlette.routing import Route
 
 from cookstate.runtime.base.errors import CookstateError
+from cookstate.runtime.base.limits import DEFAULT_TUNE_GENERATIONS
 
 from .bodies import (
     KnownPrompt,
@@ -218,6 +219,7 @@ class LabApp:
                 "semantic": lab.semantic,
                 "warning": lab.warning,
                 "window": lab.window,
+                "tune_generations": DEFAULT_TUNE_GENERATIONS,
                 "model": str(lab.text.folder),
                 "out_dir": str(lab.out_dir),
                 "regions": lab.regions(),

@@ -13,6 +13,7 @@ from test_tune import ANNOTATED, planted  # noqa: F401  (planted: the module fix
 
 from cookstate.runtime.method.recognizer import Recognizer
 
+pytest_plugins = ("labpage",)  # the page's fixtures: the model, its runs, the server, the browser
 REFERENCE, OTHER = "b", "a"  # the page's reference is the second run given: it goes first to the tuner
 
 
@@ -87,7 +88,7 @@ def test_stop_keeps_the_best_weights_so_far(planted, tmp_path):  # noqa: F811
     assert recognizer.ensemble is not None and len(recognizer.ensemble.members) == 6
 
 
-def test_tune_clicked_draws_the_weights_and_both_curves_on_every_recording(page, lab_runs):
+def test_tune_clicked_draws_the_weights_and_both_curves_on_every_recording(page, lab_runs, tmp_path):
     runs, _ = lab_runs
     click_reference_at(page, 0.5)
     page.get_by_test_id("tune-generations").fill("15")
@@ -103,6 +104,9 @@ def test_tune_clicked_draws_the_weights_and_both_curves_on_every_recording(page,
     assert bars.nth(widest).bounding_box()["width"] > 0
     best = page.get_by_test_id("tuned").get_attribute("data-best")
     assert best in pairs
+    page.locator(f'[data-testid=candidate][data-prompt="{best}"][data-region=entire]').click()  # the pair shown
+    page.wait_for_selector(f'[data-testid=curve][data-prompt="{best}"][data-region=entire]')
+    page.screenshot(path=str(tmp_path / "tuned.png"), full_page=True)
     for index, run in enumerate(runs):
         card = page.locator(f'[data-testid=recording][data-index="{index}"]')
         drawn = {}
@@ -113,7 +117,7 @@ def test_tune_clicked_draws_the_weights_and_both_curves_on_every_recording(page,
         assert len(drawn["ensemble"]["sma"]) == len(drawn["pair"]["sma"]) == len(drawn["ensemble"]["t"]) > 0
         assert drawn["ensemble"]["sma"] != drawn["pair"]["sma"]  # two curves, not one drawn twice
         shown = card.locator(f'[data-testid=curve][data-prompt="{best}"][data-region=entire]')
-        if shown.count():  # the best pair's curve beside the ensemble is the page's own curve of that pair
-            assert shown.evaluate("node => node.values.sma") == drawn["pair"]["sma"]
+        # the best pair's curve beside the ensemble is the page's own curve of that pair
+        assert shown.evaluate("node => node.values.sma") == drawn["pair"]["sma"]
         assert card.locator("[data-testid=tune-chart] canvas").count() == 1
     assert "random weights" in page.get_by_test_id("tuned").inner_text().lower()

@@ -167,9 +167,14 @@ function buildRecordings() {
     const reset = element("button", { "data-testid": "reset-zoom", type: "button", class: "chart-tools" },
       "reset zoom");
     const legend = element("div", { class: "legend" });
-    card.append(title, row, scrubber, annotatedLabel, reset, legend);
+    const tuneChart = element("div", { class: "chart tune-chart", "data-testid": "tune-chart", hidden: "" });
+    const tuneLegend = element("div", { class: "legend" });
+    card.append(title, row, scrubber, annotatedLabel, reset, legend, tuneChart, tuneLegend);
     main.append(card);
-    const entry = { run, card, image, caption, chart, scrubber, annotated, legend, detected, plot: null, index: 0, timer: null };
+    const entry = {
+      run, card, image, caption, chart, scrubber, annotated, legend, detected, tuneChart, tuneLegend,
+      plot: null, index: 0, timer: null,
+    };
     scrubber.addEventListener("input", () => showFrame(entry, Number(scrubber.value)));
     on(annotated, "change", async () => {
       if (annotated.value === "") delete lab.annotated[run.index];
@@ -595,6 +600,144 @@ on($("save"), "click", async () => {
   $("saved").textContent = answer.path;
 });
 
+// -- the weighted ensemble: Tune (cookstate tune's own function on the server), its weights, both curves --
+const ENSEMBLE = "#f4f4f4"; // apart from the palette and from the calibrated yellow (the best pair's here)
+
+function tuneRequest() {
+  const request = momentRequest();
+  if (request.missing && $("at").value === "") return { missing: "type the annotated time on the reference first" };
+  return {
+    region: $("region").value, at: Number($("at").value), reference: referenceIndex(),
+    annotated: request.annotated || {}, window: windowValue(),
+    seed: Number($("tune-seed").value || 0), generations: Number($("tune-generations").value || 1),
+  };
+}
+
+function weightBar(side, member) {
+  const bar = element("div", {
+    class: `bar ${side}`, "data-testid": "weight-bar", "data-side": side, "data-prompt": member.prompt,
+    "data-weight": String(member[`w_${side}`]), title: `${side}: ${member[side]} (${member[`w_${side}`].toFixed(4)})`,
+  });
+  bar.style.width = `${(100 * member[`w_${side}`]).toFixed(2)}%`;
+  const cell = element("td", { class: "bar-cell" });
+  cell.append(bar);
+  return cell;
+}
+
+function showTuned(answer) {
+  lab.tuned = answer;
+  const box = $("tuned");
+  box.textContent = "";
+  const stopped = answer.interrupted ? " (stopped: the best weights so far)" : "";
+  box.append(element("p", {}, `tune ${answer.number}: J = ${answer.loss === null ? "NA" : answer.loss.toFixed(4)}` +
+    `${stopped}; threshold ${answer.threshold.toFixed(6)}; best single pair (steepest worst LA slope): ` +
+    pairText(answer.best) + ` (threshold ${answer.pair_threshold.toFixed(6)})`));
+  if (!lab.state.semantic) {
+    box.append(element("p", { class: "beside-warning" },
+      "random weights: these weights and curves prove the machinery, not recognition"));
+  }
+  const table = element("table", { id: "weights" });
+  const head = element("tr");
+  head.append(element("th", {}, "pair"), element("th", {}, "positive weight"), element("th", {}, "negative weight"));
+  table.append(head);
+  for (const member of answer.weights) {
+    const tr = element("tr", { title: `${member.prompt}\npositive: ${member.positive}\nnegative: ${member.negative}` });
+    tr.append(element("td", {}, member.shown), weightBar("positive", member), weightBar("negative", member));
+    table.append(tr);
+  }
+  box.append(table);
+  if (answer.warnings.length) box.append(element("div", { class: "beside-warning" }, answer.warnings.join("\n")));
+  box.dataset.best = answer.best;
+  box.hidden = false;
+  $("tune-save-row").hidden = false;
+  drawTuneCharts();
+  box.dataset.number = String(answer.number); // last: a script waiting for it finds the charts drawn
+}
+
+function drawTuneCharts() {
+  const answer = lab.tuned;
+  for (const plot of lab.tuneCharts || []) plot.destroy();
+  lab.tuneCharts = [];
+  if (!answer) return;
+  for (const entry of lab.cards) {
+    const mine = answer.runs.find((r) => r.run === entry.run.index);
+    if (!mine) continue;
+    const ensemble = { p_pos: floats(mine.ensemble.p_pos), sma: floats(mine.ensemble.sma) };
+    const pair = { p_pos: floats(mine.pair.p_pos), sma: floats(mine.pair.sma) };
+    entry.tuneLegend.textContent = "";
+    const shown = [["ensemble", ensemble, ENSEMBLE, `${answer.region || $("region").value} · the weighted ensemble` +
+      ` · detected ${fmt(mine.ensemble_detected)} s`],
+    ["pair", pair, CALIBRATED, `the best single pair: ${pairText(answer.best)} · detected ${fmt(mine.pair_detected)} s`]];
+    for (const [kind, values, colour, text] of shown) {
+      const item = element("span", { "data-testid": "tune-curve", "data-kind": kind, "data-run": entry.run.name, class: "curve" }, text);
+      item.style.borderColor = colour;
+      item.values = { t: entry.run.t, ...values };
+      entry.tuneLegend.append(item);
+    }
+    const columns = [entry.run.t, ensemble.p_pos, ensemble.sma, pair.p_pos, pair.sma];
+    entry.tuneChart.hidden = false;
+    const marks = (u) => {
+      const ctx = u.ctx;
+      const { left, top, width, height } = u.bbox;
+      ctx.save();
+      ctx.lineWidth = 2;
+      const line = (x0, y0, x1, y1, colour, dash) => {
+        ctx.strokeStyle = colour;
+        ctx.setLineDash(dash);
+        ctx.beginPath();
+        ctx.moveTo(x0, y0);
+        ctx.lineTo(x1, y1);
+        ctx.stroke();
+      };
+      for (const [threshold, detected, colour] of [[answer.threshold, mine.ensemble_detected, ENSEMBLE],
+        [answer.pair_threshold, mine.pair_detected, CALIBRATED]]) {
+        const y = u.valToPos(threshold, "y", true);
+        line(left, y, left + width, y, colour, [8, 5]);
+        if (detected !== null) {
+          const x = u.valToPos(detected, "x", true);
+          line(x, top, x, top + height, colour, []);
+        }
+      }
+      ctx.restore();
+    };
+    lab.tuneCharts.push(new uPlot({
+      width: Math.max(320, entry.tuneChart.clientWidth || 640), height: 180,
+      series: [{ label: "t (s)" },
+        { label: "ensemble degree", stroke: ENSEMBLE + "80", width: 1 }, { label: "ensemble SMA", stroke: ENSEMBLE, width: 3 },
+        { label: "pair P(pos)", stroke: CALIBRATED + "80", width: 1 }, { label: "pair SMA", stroke: CALIBRATED, width: 3 }],
+      scales: { x: { time: false }, y: { auto: false, range: fittedRange(columns) } },
+      axes: [{ stroke: "#ccc", grid: { stroke: "#333" } }, { stroke: "#ccc", grid: { stroke: "#333" } }],
+      legend: { show: false },
+      hooks: { draw: [marks] },
+    }, columns, entry.tuneChart));
+  }
+}
+
+on($("tune"), "click", async () => {
+  const request = tuneRequest();
+  if (request.missing) {
+    showError($("tune-error"), request.missing);
+    return;
+  }
+  $("tune").disabled = true;
+  $("tune-stop").disabled = false;
+  $("tune-saved").textContent = "";
+  try {
+    showTuned(await api("api/tune", request, $("tune-error")));
+  } finally {
+    $("tune").disabled = false;
+    $("tune-stop").disabled = true;
+  }
+});
+on($("tune-stop"), "click", async () => { await api("api/tune/stop", {}, $("tune-error")); });
+on($("tune-save"), "click", async () => {
+  $("tune-saved").textContent = "";
+  const answer = await api("api/tune/save", {
+    number: lab.tuned.number, name: $("tune-save-name").value, overwrite: $("tune-overwrite").checked,
+  }, $("tune-save-error"));
+  $("tune-saved").textContent = answer.path;
+});
+
 // -- start --------------------------------------------------------------------------------------------
 async function start() {
   const state = await api("api/state");
@@ -602,6 +745,7 @@ async function start() {
   lab.state = state;
   $("model").textContent = `model ${state.model} · saves under ${state.out_dir}`;
   $("window").value = state.window;
+  $("tune-generations").value = state.tune_generations;
   if (!state.semantic) {
     $("random-weights").textContent = `RANDOM WEIGHTS: ${state.warning.replace(/^random weights: /, "")}`;
     $("random-weights").hidden = false;
