@@ -19,6 +19,8 @@ from labpage import REGIONS, LabServer, add_pair, click_reference_at, rescored
 from cookstate.runtime.stored.seriescsv import read_series
 from cookstate.runtime.towers.prompts import PromptPair
 
+pytest_plugins = ("labpage",)  # the page's fixtures: the model, its runs, the server, the browser
+
 
 # -- the page -------------------------------------------------------------------------------------------
 def test_a_new_sentence_draws_rescores_curves_on_every_recording(page, lab_runs, tmp_path):
@@ -281,7 +283,6 @@ def test_lab_without_its_extra_names_the_extra(lab_runs, lab_model, tmp_path):
     block = """
 import sys
 
-pytest_plugins = ("labpage",)  # the page's fixtures: the model, its runs, the server, the browser
 class _Missing:  # as an environment without the extra: `import uvicorn` finds no module
     def find_spec(self, name, path=None, target=None):
         if name.split('.')[0] in ('starlette', 'uvicorn'):
