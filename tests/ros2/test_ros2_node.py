@@ -314,3 +314,43 @@ def test_the_debug_image_is_drawn_for_a_subscriber_with_the_input_frames_header(
     assert [m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in debug.messages] == stamps
     last = debug.messages[-1]
     assert last.encoding == "bgr8" and last.width >= 640 and last.height > last.width * FRAME.shape[0] / FRAME.shape[1]
+
+
+def test_an_ensemble_recogniser_fires_at_the_sample_detect_finds_and_is_a_parameter(
+    ros2, tiny_folder, pot_bag, tmp_path
+):
+    """Issue 38 in the ROS 2 node: a weighted ensemble (tune's file format) given as --recognizer fires at the
+    sample offline `detect` finds on the same bag's frames, and its weighted pairs are the parameter
+    recognizers.NAME.ensemble (JSON text: a ROS 2 parameter holds no map). Random weights: machinery only."""
+    model = Model(tiny_folder)
+    members = []
+    for name, (w_positive, w_negative) in {"vaporization:b": (0.7, 0.4), "melting:b": (0.3, 0.6)}.items():
+        pair = model.prompt_sentences(name)
+        members.append({"prompt": name, "positive": pair.positive, "negative": pair.negative,
+                        "w_positive": w_positive, "w_negative": w_negative})  # fmt: skip
+    scored = cli("run", tiny_folder, pot_bag, "--region", "pot=10,10,300,220", "--prompt", "vaporization:b", "--int8",
+                 "--out", tmp_path / "s")  # fmt: skip
+    assert scored.returncode == 0, scored.stderr
+    start = tmp_path / "start.json"
+    start.write_text(json.dumps({"threshold": 0.5, "region": "pot", "box": [10, 10, 300, 220], "ensemble": members,
+                                 "model": None, "prompt": "", "window": 10, "discrete": False}))  # fmt: skip
+    recognizer = tmp_path / "boil.json"
+    calibrated = cli("calibrate", tmp_path / "s", "--recognizer", start, "--at", "1.5", "--out", recognizer)
+    assert calibrated.returncode == 0, calibrated.stderr
+    offline = cli("detect", recognizer, pot_bag, "--int8", "--json")
+    expected = json.loads(offline.stdout)
+    assert expected["detected"], offline.stderr
+
+    node = Node2(ros2, tiny_folder, "--recognizer", recognizer, "--int8", "--transport", "compressed",
+                 ros_args=["-r", "image:=/camera/image_raw"])  # fmt: skip
+    event = Inbox(ros2, String, "/cookstate/event")
+    publisher = ros2.create_publisher(CompressedImage, "/camera/image_raw/compressed", RELIABLE)
+    connected(publisher)
+    play(publisher, bag_messages(pot_bag))
+    event.wait(1)
+    answer = node.call(GetParameters, "get_parameters", GetParameters.Request(names=["recognizers.boil.ensemble"]))
+    code, output, _ = node.stop()
+    assert code == 0, output
+    assert [json.loads(m.data)["t"] for m in event.messages] == pytest.approx([expected["t"]], abs=1e-6), output
+    saved = json.loads(recognizer.read_text())["ensemble"]
+    assert json.loads(answer.values[0].string_value) == saved
