@@ -77,8 +77,8 @@ def test_runtime_sources_import_only_the_allowed_libraries():
     allowed = {"numpy", "onnxruntime", "cv2", "PIL", "tomli", "regex", "ftfy", "tqdm", "cmaes"}
     allowed |= set(sys.stdlib_module_names)
     cli_extras = ("cookstate.export.", "cookstate.plot", "cookstate.lab.", "cookstate.cli")
-    # the `ros` extra and ROS 1 itself, and the `cluster` extra (Ray), each in the one module that adapts it,
-    # imported lazily
+    # the `ros` extra and ROS 1 itself, ROS 2 (the `ros2` extra), and the `cluster` extra (Ray), each in the one
+    # module that adapts it, imported lazily
     ros_extras = {
         "frames/bags.py": {"rosbags"},
         "robot/ros1.py": {
@@ -90,6 +90,7 @@ def test_runtime_sources_import_only_the_allowed_libraries():
             "diagnostic_updater",
             "diagnostic_msgs",
         },
+        "robot/ros2.py": {"rclpy", "sensor_msgs", "std_msgs", "std_srvs", "diagnostic_msgs", "rcl_interfaces"},
         "stored/raycluster.py": {"ray"},
     }
     runtime, cli = _modules_of(cookstate.runtime), _modules_of(cookstate.cli)
