@@ -363,23 +363,24 @@ def evaluate(
             recognizer.ignore_first = plan.ignore_first
             recognizer.full_window = plan.full_window
             series = table.get(recognizer.region, recognizer.prompt)
-            detected = recognizer.detect(series.t, series.p_pos)
-            rows.append(
-                {
-                    "condition": f"{recognizer.prompt}@{recognizer.region}",
-                    "region": recognizer.region,
-                    "prompt": recognizer.prompt,
-                    "video": video.name,
-                    "annotated": video.annotated,
-                    "detected": detected,
-                    "diff": detection_diff(detected, video.annotated),
-                    "threshold": recognizer.threshold,
-                    "semantic": text.semantic,
-                    "slope": next(
-                        r["slope"]
-                        for r in ranking
-                        if r["region"] == recognizer.region and r["prompt"] == recognizer.prompt
-                    ),
-                }
+            slope = next(
+                r["slope"] for r in ranking if (r["region"], r["prompt"]) == (recognizer.region, recognizer.prompt)
             )
+            rows.append(result_row(recognizer, video, recognizer.detect(series.t, series.p_pos), text.semantic, slope))
     return rows
+
+
+def result_row(recognizer: Recognizer, video: "Video", detected: float | None, semantic, slope: float) -> dict:
+    """One row of the paper's result table: a condition (a recogniser) on one unknown recording."""
+    return {
+        "condition": f"{recognizer.prompt}@{recognizer.region}",
+        "region": recognizer.region,
+        "prompt": recognizer.prompt,
+        "video": video.name,
+        "annotated": video.annotated,
+        "detected": detected,
+        "diff": detection_diff(detected, video.annotated),
+        "threshold": recognizer.threshold,
+        "semantic": semantic,
+        "slope": slope,
+    }

@@ -17,7 +17,7 @@ from ..method.recognizer import Recognizer
 from ..method.timeseries import Series, SeriesTable, la_slope, sma
 from ..towers.scoring import TextSide
 from .embeddingfile import Embeddings
-from .experiment import EvaluationPlan, calibrate_table, detection_diff
+from .experiment import EvaluationPlan, calibrate_table, result_row
 from .rescore import run_scores, text_side_of
 from .seriescsv import SERIES, read_series
 
@@ -126,19 +126,5 @@ def evaluate_recognizers(
         for number, video in enumerate(plan.unknown, start=1):
             unknown = with_recognizer_series(read_series(out_dir / f"unknown-{number}"), recognizer, text)
             series = unknown.get(recognizer.region, recognizer.prompt)
-            detected = recognizer.detect(series.t, series.p_pos)
-            rows.append(
-                {
-                    "condition": f"{recognizer.prompt}@{recognizer.region}",
-                    "region": recognizer.region,
-                    "prompt": recognizer.prompt,
-                    "video": video.name,
-                    "annotated": video.annotated,
-                    "detected": detected,
-                    "diff": detection_diff(detected, video.annotated),
-                    "threshold": recognizer.threshold,
-                    "semantic": text.semantic,
-                    "slope": slope,
-                }
-            )
+            rows.append(result_row(recognizer, video, recognizer.detect(series.t, series.p_pos), text.semantic, slope))
     return rows
