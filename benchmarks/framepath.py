@@ -105,7 +105,6 @@ class RuntimePath:
         model's private session; only for profiling, the benchmark itself calls the public API)."""
         model, watcher = self.model, self.watcher
         names = [r.name for r in watcher.regions]
-        index = watcher._index
         stages = {"decode": [], "preprocess": [], "encode": [], "score_sma": []}
         clock = time.perf_counter
         for _ in range(frames):
@@ -117,8 +116,8 @@ class RuntimePath:
             (embeddings,) = model._session.run(None, {model._input_name: batch})
             t3 = clock()
             scores = model.score_embeddings(embeddings, watcher.prompts, names)
-            for recognizer, (r, p) in zip(watcher.recognizers, index):
-                recognizer.update(frame.t, float(scores.p_pos[r, p]))
+            for recognizer, p_pos in zip(watcher.recognizers, watcher.recognizer_inputs(scores)):
+                recognizer.update(frame.t, p_pos)
             t4 = clock()
             for key, (a, b) in zip(stages, ((t0, t1), (t1, t2), (t2, t3), (t3, t4))):
                 stages[key].append((b - a) * 1e3)

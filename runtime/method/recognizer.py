@@ -389,21 +389,28 @@ class Watcher:
                 for r, (row, values) in enumerate(zip(self._means, scores.p_pos))
             ]
         )
-        events, self.last_values, self.last_inputs = [], [], []
-        for recognizer, (r, columns), positive in zip(self.recognizers, self._index, self._positives):
-            if recognizer.ensemble is None:
-                p_pos = float(scores.p_pos[r, columns[0]])
-            else:  # one weighted sum over the cosines scored above
-                (p_pos,) = recognizer.ensemble.degrees(
-                    scores.cos_pos[r, columns], scores.cos_neg[r, columns], self.model.logit_scale
-                )
+        events, self.last_values, self.last_inputs = [], [], self.recognizer_inputs(scores)
+        for recognizer, p_pos, positive in zip(self.recognizers, self.last_inputs, self._positives):
             value, event = recognizer.update(t, p_pos)
-            self.last_inputs.append(p_pos)
             self.last_values.append(value)
             if event is not None:
                 event.positive = positive
                 events.append(event)
         return events
+
+    def recognizer_inputs(self, scores: FrameScores) -> list[float]:
+        """What each recogniser reads of a frame's scores: its pair's P(positive), or its ensemble's degree of
+        change, one weighted sum over the cosines already scored."""
+        inputs = []
+        for recognizer, (r, columns) in zip(self.recognizers, self._index):
+            if recognizer.ensemble is None:
+                inputs.append(float(scores.p_pos[r, columns[0]]))
+            else:
+                (degree,) = recognizer.ensemble.degrees(
+                    scores.cos_pos[r, columns], scores.cos_neg[r, columns], self.model.logit_scale
+                )
+                inputs.append(degree)
+        return inputs
 
     @property
     def done(self) -> bool:
