@@ -90,11 +90,14 @@ def _median_wall(command: list[str], rounds: int = 3) -> float:
     return statistics.median(times)
 
 
+# The child's own peak RSS is VmHWM (framepath._vm_hwm_mb): Linux carries the parent's high-water mark into a
+# child's ru_maxrss, so ru_maxrss here read this benchmark process's ~2 GB (torch) once another benchmark had run.
 MAX_RSS = """
-import resource, sys
+import sys
 from cookstate.cli import main
 code = main(sys.argv[1:])
-print(f"maxrss_kb={resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}", file=sys.stderr)
+hwm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM:"))
+print(f"maxrss_kb={hwm}", file=sys.stderr)
 sys.exit(code)
 """
 
