@@ -64,7 +64,6 @@ FIELD_TYPES = {
     "ensemble": "PARAMETER_STRING",  # its weighted pairs as JSON text, as a recogniser file holds them
 }
 assert set(FIELD_TYPES) == set(PARAM_KEYS), "every recogniser field has its parameter type"
-EXECUTOR_THREADS = 3  # frames in, control (services and parameters), the diagnostics timer: none waits for another
 
 
 def import_ros2() -> SimpleNamespace:
@@ -79,9 +78,8 @@ def import_ros2() -> SimpleNamespace:
             ParameterType,
             SetParametersResult,
         )
-        from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
         from rclpy.exceptions import ParameterException
-        from rclpy.executors import MultiThreadedExecutor
+        from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
         from rclpy.signals import SignalHandlerOptions
         from sensor_msgs.msg import CompressedImage, Image
@@ -103,8 +101,7 @@ def import_ros2() -> SimpleNamespace:
         ParameterDescriptor=ParameterDescriptor,
         ParameterType=ParameterType,
         SetParametersResult=SetParametersResult,
-        MutuallyExclusiveCallbackGroup=MutuallyExclusiveCallbackGroup,
-        MultiThreadedExecutor=MultiThreadedExecutor,
+        SingleThreadedExecutor=SingleThreadedExecutor,
         ParameterException=ParameterException,
         HistoryPolicy=HistoryPolicy,
         QoSProfile=QoSProfile,
@@ -247,10 +244,12 @@ class CookstateNode2:
             ("stats", self.core.stats),
         ):
             node.create_service(ros.Trigger, f"~/{name}", self._trigger(action))
-        frames, timers = ros.MutuallyExclusiveCallbackGroup(), ros.MutuallyExclusiveCallbackGroup()
-        node.create_subscription(message_class, self.image_topic, self._on_image, camera, callback_group=frames)
-        node.create_timer(DIAGNOSTIC_PERIOD_S, self._diagnose, callback_group=timers)  # the node's clock: sim time too
-        self.executor = ros.MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
+        node.create_subscription(message_class, self.image_topic, self._on_image, camera)
+        node.create_timer(DIAGNOSTIC_PERIOD_S, self._diagnose)  # the node's clock: sim time too
+        # One thread runs every callback (the frames are scored on a thread of their own): rclpy's multi-threaded
+        # executor polled its futures while a callback of a busy group (a 1080p JPEG's decode) was ready, at ~90 %
+        # of a core, and the node then scored 10-37 of 300 ticks at 1080p. The callbacks here are short.
+        self.executor = ros.SingleThreadedExecutor()
         self.executor.add_node(node)
 
     def _log(self, level: str, message: str) -> None:

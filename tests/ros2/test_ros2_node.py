@@ -147,16 +147,32 @@ def _level(messages, name):
     return None if status is None else status.level
 
 
+def _jpeg(stamp_ns: int) -> CompressedImage:
+    """A 640x480 JPEG frame: cheap to publish, a few ms to decode, so 1000 of them a second outrun any node."""
+    import cv2
+
+    image = np.random.default_rng(5).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    message = CompressedImage(format="jpeg", data=cv2.imencode(".jpg", image)[1].tobytes())
+    message.header.stamp.sec, message.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    return message
+
+
 def test_diagnostics_are_ok_at_pace_and_warn_when_the_pace_is_too_fast(ros2, tiny_folder):
     diagnostics = Inbox(ros2, DiagnosticArray, "/diagnostics")
-    for name, rate, period_ns, expected in (("paced", 10, 100_000_000, b"\x00"), ("hurried", 1000, 1_000_000, b"\x01")):
+    jpeg = _jpeg(EPOCH_NS)
+    cases = (("paced", 10, 100_000_000, b"\x00", "raw"), ("hurried", 1000, 1_000_000, b"\x01", "compressed"))
+    for name, rate, period_ns, expected, transport in cases:
         node = Node2(ros2, tiny_folder, "--prompt", "melting:b", "--region", "pot=0,0,64,48", "--rate", rate,
-                     name=name, ros_args=["-r", f"image:=/{name}/image"])  # fmt: skip
-        publisher = ros2.create_publisher(Image, f"/{name}/image", RELIABLE)
+                     "--transport", transport, name=name, ros_args=["-r", f"image:=/{name}/image"])  # fmt: skip
+        compressed = transport == "compressed"
+        topic = f"/{name}/image" + ("/compressed" if compressed else "")
+        publisher = ros2.create_publisher(CompressedImage if compressed else Image, topic, RELIABLE)
         connected(publisher)
         began, k, stamp = time.monotonic(), 0, EPOCH_NS
         while time.monotonic() - began < 20:
-            publisher.publish(raw(FRAME, stamp))
+            if compressed:
+                jpeg.header.stamp.sec, jpeg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+            publisher.publish(jpeg if compressed else raw(FRAME, stamp))
             k, stamp = k + 1, stamp + period_ns
             time.sleep(max(0.0, began + k * period_ns / 1e9 - time.monotonic()))
             status = _diagnostic(diagnostics.messages, name)
