@@ -271,10 +271,13 @@ class RayPool:
         try:
             return self.ray.get(self.board.take.remote(), timeout=CLUSTER_TIMEOUT_S)
         except RayError as exc:  # the driver's node is unreachable: the cluster is gone for us
-            raise ClusterLost(
-                f"lost the Ray cluster at {self.address} ({type(exc).__name__}); the recordings that "
-                "finished before are stored: run the same command again to encode the rest"
-            ) from None
+            raise self._lost(exc) from None
+
+    def _lost(self, exc: BaseException) -> ClusterLost:
+        return ClusterLost(
+            f"lost the Ray cluster at {self.address} ({type(exc).__name__}); the recordings that "
+            "finished before are stored: run the same command again to encode the rest"
+        )
 
     def _check(self, actor) -> None:
         facts = self.ray.get(actor.ready.remote())
@@ -349,6 +352,8 @@ class RayPool:
                     results[recording.name] = result
                     on_event("finished", result)
                     idle.append(actor)
+        except ConnectionError as exc:  # Ray's client on a cluster killed mid-call: a broken pipe or socket
+            raise self._lost(exc) from None
         finally:
             self.close()
 
@@ -361,5 +366,8 @@ class RayPool:
                 pass
         self.actors.clear()
         started = time.monotonic()
-        self.ray.shutdown()
+        try:
+            self.ray.shutdown()
+        except OSError:  # a cluster that is gone can break the pipe to it: nothing is left to leave
+            pass
         self.shutdown_s = time.monotonic() - started
