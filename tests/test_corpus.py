@@ -204,12 +204,14 @@ def test_a_worker_killed_mid_recording_is_retried_to_the_undisturbed_bytes(
     parallel = {"workers": {"workers": 2}, "ray": {"ray": cluster}}[backend]
     summary = encode_corpus(pairs(tmp_path / "killed"), _settings(tiny_folder), on_event=kill_once, **parallel)
     assert killed, "no worker was killed: the recording ended before a progress report"
-    assert [(r["name"], r["status"], r["attempts"]) for r in summary.recordings] == [
-        ("long0", "complete", 1),
-        ("long1", "complete", 2),
-        ("long2", "complete", 1),
-        ("long3", "complete", 1),
-    ]
+    ended = [(r["name"], r["status"], r["attempts"]) for r in summary.recordings]
+    if backend == "workers":  # a worker's reports come at once: the kill lands in long1
+        assert ended == [("long0", "complete", 1), ("long1", "complete", 2), ("long2", "complete", 1),
+                         ("long3", "complete", 1)]  # fmt: skip
+    else:  # Ray's progress board is read every POLL_S: the actor may have moved on to its next recording by then
+        assert [name for name, _, _ in ended] == ["long0", "long1", "long2", "long3"]
+        assert all(status == "complete" for _, status, _ in ended), ended
+        assert sorted(attempts for _, _, attempts in ended) == [1, 1, 1, 2], ended  # the one it held, retried
     assert _corpus(tmp_path / "killed") == _corpus(tmp_path / "sequential")
     assert not Path(f"/proc/{killed[0]}").exists()
     assert _no_ray_workers_left() == []
