@@ -67,10 +67,11 @@ def _check_output(args) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    given = list(sys.argv[1:] if argv is None else argv)
     try:
         # SIGTERM (systemd, roslaunch) and SIGHUP end a command as Ctrl-C does, from argument parsing on
         with interrupt_on_termination():
-            argv, ros_arguments = split_ros_arguments(list(sys.argv[1:] if argv is None else argv))
+            argv, ros_arguments = split_ros_arguments(given)
             args = build_parser().parse_args(argv)
             args.ros_arguments = ros_arguments
             _check_output(args)
@@ -83,7 +84,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cookstate: error: {exc}", file=sys.stderr)
         return exc.exit_code  # 2; 3 for a live source that did not open within --timeout
     except KeyboardInterrupt:
-        return 130
+        # a signal is how a launch system ends a node, at any moment: even before its services answer, or its
+        # arguments are parsed (CI once saw 130 from a SIGTERM sent as ~/start answered); any other command: 130
+        return 0 if given[:1] in (["ros"], ["ros2"]) else 130
     except OSError as exc:  # a full disk or a vanished folder mid-run: run.json has recorded it where it could
         where = f" ({exc.filename})" if exc.filename else ""
         print(f"cookstate: error: {exc.strerror or exc}{where}", file=sys.stderr)

@@ -12,11 +12,13 @@ import textwrap
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from bagmaker import video_frames, write_bag
 from conftest import cli, make_video
+from procsignals import wait_until_it_catches
 
 from benchmarks.roscore import private_roscore
 from cookstate.runtime.method.recognizer import Recognizer
@@ -480,6 +482,19 @@ def test_failures_spread_over_frames_that_did_not_fail_do_not_end_the_node(ros, 
     code, output = node.stop()
     assert alive and code == 0 and "Traceback" not in output, output
     assert stats["unreadable"] == 40 and stats["dropped"] == {"a region lies outside the frame": 40}, stats
+
+
+def test_a_sigterm_at_the_commands_first_moment_ends_the_node_with_exit_0(ros, tiny_folder):
+    # a signal is how roslaunch ends a node, whenever it comes: before rospy's handlers too (exit 0, never 130)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "cookstate.cli", "ros", str(tiny_folder), "--prompt", "melting:b", "__name:=early"],
+        env=ros, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    Node.started.append(SimpleNamespace(process=process))
+    wait_until_it_catches(process, signal.SIGTERM)
+    process.send_signal(signal.SIGTERM)
+    output = process.communicate(timeout=30)[0]
+    assert process.returncode == 0 and "Traceback" not in output, (process.returncode, output)
 
 
 def test_rosbag_play_fires_at_the_sample_detect_finds_offline_and_start_rearms(ros, tiny_folder, pot_video, tmp_path):

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from bagmaker import EPOCH_NS, write_bag
 from diagnostic_msgs.msg import DiagnosticArray
+from procsignals import wait_until_it_catches
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters, SetParameters, SetParametersAtomically
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -241,6 +242,21 @@ def test_a_signal_ends_the_node_with_exit_0_within_3_s(ros2, tiny_folder, sig):
     assert environment[b"ROS_DOMAIN_ID"] == os.environ["ROS_DOMAIN_ID"].encode()
     assert code == 0 and took <= 3.0, (code, took, output)
     assert "Traceback" not in output, output
+
+
+def test_a_sigterm_while_the_node_is_still_being_built_is_a_clean_end(ros2, tiny_folder):
+    # CI once sent SIGTERM after ~/start answered but before the constructor had returned: exit 130, not 0.
+    # Here the signal goes as soon as the command catches SIGTERM, before its arguments are parsed
+    node = Node2(ros2, tiny_folder, "--prompt", "melting:b", "--region", "pot=0,0,64,48", name="early", wait=False)
+    wait_until_it_catches(node.process, signal.SIGTERM)
+    code, output, took = node.stop(signal.SIGTERM)
+    assert code == 0 and took <= 3.0, (code, took, output)
+    assert "Traceback" not in output, output
+
+
+def _catches(pid: int, sig: signal.Signals) -> bool:
+    caught = next(line for line in Path(f"/proc/{pid}/status").read_text().splitlines() if line.startswith("SigCgt:"))
+    return bool(int(caught.split()[1], 16) >> (sig - 1) & 1)
 
 
 def test_30_undecodable_frames_in_a_row_end_the_node_with_exit_1(ros2, tiny_folder):
