@@ -532,6 +532,23 @@ def test_behind_the_pace_with_a_core_kept_busy_auto_moves_to_the_count_that_scor
     )
 
 
+def test_the_samples_a_trials_build_slowed_down_are_not_held_against_the_count_in_use():
+    """Seen on this repository's proxy of the AVX2-only CPU (fp32, 4 crops, 2 threads: 100 ms a sample, as int8 takes
+    there): the 1-thread trial's session took ~1 s to build beside the stream, and the samples meanwhile (240 ms)
+    were compared with 1 thread's (165 ms): auto went 2 -> 1 and scored 6 samples/s where 2 threads kept all 10.
+    Samples and encodes count from the sample after the session is built."""
+    stream = Stream(2, {1: 0.080, 2: 0.050})
+    stream.builds = False
+    stream.tick(0.105, count=3)  # a little late: a trial of 1 thread is due, its session is building
+    assert stream.judge.trial is not None and stream.judge.trial.threads == 1
+    stream.speeds = {1: 0.080, 2: 0.120}  # the build takes the CPU the 2 threads' encodes need
+    stream.tick({2: 0.240, 1: 0.240}, count=10)
+    stream.built, stream.speeds = 1, {1: 0.080, 2: 0.050}  # built
+    stream.tick({2: 0.105, 1: 0.165}, count=2 + 2 * threadjudge.TRIAL_ENCODES + 2)
+    assert stream.judge.threads == 2 and stream.judge.switches == [], stream.judge.switches
+    assert stream.judge.trial is None and "kept 2 threads" in stream.judge.reason, stream.judge.reason
+
+
 def test_behind_the_pace_fewer_threads_that_keep_it_are_taken():
     stream = Stream(2, {1: 0.040, 2: 0.035})
     stream.tick({2: 0.110, 1: 0.075}, count=3 + 2 * threadjudge.TRIAL_ENCODES + 2)  # 1 thread keeps the 80 ms budget

@@ -82,7 +82,8 @@ def threads_word(n: int) -> str:
 
 
 def _no_faster(trial: "Trial", n: int, tried_ms: float, in_use_ms: float) -> str:
-    return f"{trial.why}, but {n} {threads_word(n)} were no faster ({tried_ms:.0f} vs {in_use_ms:.0f} ms per sample)"
+    were = "was" if n == 1 else "were"
+    return f"{trial.why}, but {n} {threads_word(n)} {were} no faster ({tried_ms:.0f} vs {in_use_ms:.0f} ms per sample)"
 
 
 def paced_words(pace: Pace) -> str:
@@ -132,6 +133,11 @@ class Trial:
     in_use: list[float] = field(default_factory=list)
     samples: list[float] = field(default_factory=list)
     samples_at: dict[int, list[float]] = field(default_factory=dict)  # in turns: each sample's seconds by its count
+    # The trial's session is built (and warmed up): the samples and encodes from the next sample on are compared.
+    # Those while it was built shared the CPU with the build (~1 s of fp32 ViT-B-32 beside a 2-thread encode):
+    # counted, they made the count in use look slower than it is (a 100 ms sample read 240 ms), and auto went
+    # 2 -> 1 thread where 1 thread scored 6 samples/s and 2 threads all 10.
+    compared: bool = False
 
 
 @dataclass(frozen=True)
@@ -217,7 +223,7 @@ class PacedJudge:
             trial.timed.append(seconds_per_crop)
         elif threads == self.threads:
             self._encodes.append(seconds_per_crop)
-            if trial is not None:
+            if trial is not None and trial.compared:
                 trial.in_use.append(seconds_per_crop)
 
     def sampled(self, seconds: float, now: float, ready: bool) -> Step:
@@ -268,9 +274,12 @@ class PacedJudge:
     def _trying(self, seconds: float, now: float, ready: bool) -> Step:
         trial = self.trial
         assert trial is not None
-        trial.samples.append(seconds)
-        if trial.in_turns:
-            trial.samples_at.setdefault(self._sample_encoder, []).append(seconds)
+        if trial.compared:
+            trial.samples.append(seconds)
+            if trial.in_turns:
+                trial.samples_at.setdefault(self._sample_encoder, []).append(seconds)
+        elif ready:  # built during this sample, which shared the CPU with the build: compared from the next one
+            trial.compared = True
         if len(trial.timed) >= TRIAL_ENCODES:
             return self._decide(now)
         if now - trial.began > TRIAL_PATIENCE_S:
