@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import random
 import signal
 import socket
@@ -159,11 +160,11 @@ class GarbledCamera(MjpegServer):
 
 
 @pytest.mark.parametrize("busy_s", [0.0, 0.25])
-def test_a_live_mjpeg_stream_decodes_only_the_frames_it_hands_over_from_their_jpeg_bytes(frames, monkeypatch, busy_s):
-    """FFmpeg hands over the JPEG packets undecoded; only a frame the consumer waits for and the tick rule keeps
-    is decoded, by cv2.imdecode, so a sample equals the JPEG the camera sent decoded as a still (or a bag's
-    CompressedImage) is. A consumer busier than a tick (0.25 s at 5 Hz) costs no extra decodes, and still
-    gets a frame grabbed after it asked, not one decoded while it was busy."""
+def test_a_live_mjpeg_stream_decodes_only_the_frames_on_its_ticks_from_their_jpeg_bytes(frames, monkeypatch, busy_s):
+    """FFmpeg hands over the JPEG packets undecoded; only a frame the tick rule keeps is decoded, by cv2.imdecode,
+    so a sample equals the JPEG the camera sent decoded as a still (or a bag's CompressedImage) is. A consumer at
+    pace decodes nothing it is not handed; one busier than a tick (0.25 s at 5 Hz) gets the frame of the tick it
+    overran, decoded while it was busy, so at most one decode per tick and a frame at most a tick old."""
     import cv2
     import numpy as np
 
@@ -185,11 +186,32 @@ def test_a_live_mjpeg_stream_decodes_only_the_frames_it_hands_over_from_their_jp
     for sample in samples:
         sent = np.frombuffer(camera._jpeg(read_frame_number(sample.image)), np.uint8)
         np.testing.assert_array_equal(sample.image, imdecode(sent, cv2.IMREAD_COLOR))
-    assert len(decodes) == len(samples)  # nothing decoded that was not handed over
     assert grabbed >= 4 * (len(samples) - 1)  # 30 fps at 5 Hz or slower: most frames only grabbed
-    # a frame sent about when the consumer asked (a tick is 0.2 s; decoded while it was busy, 0.25 s old)
     delays.sort()
-    assert delays[len(delays) // 2] < 0.05 and delays[-2] < 0.15, delays
+    if busy_s == 0:
+        assert len(decodes) == len(samples)  # nothing decoded that was not handed over
+        assert delays[len(delays) // 2] < 0.05 and delays[-2] < 0.15, delays  # sent about when it asked
+    else:  # the ticks it overran were decoded while it was busy: one decode per tick at most
+        ticks = math.floor(samples[-1].t * 5 + 1e-6) + 2  # up to the last sample's, and one due while it closed
+        assert len(samples) < len(decodes) <= ticks, (len(decodes), ticks)
+        assert delays[len(delays) // 2] < 0.2 + 0.05 and delays[-2] < 0.2 + 0.15, delays
+
+
+def test_a_consumer_that_overruns_its_tick_a_little_loses_no_tick_to_waiting(frames):
+    """An encode a few ms over the tick (0.105 s at 10 Hz): the frame of the tick it overran was decoded while it
+    was busy, so it gets it at once (~9.5 samples/s). Waiting for the next frame instead costs ~33 ms a sample at
+    30 fps (7.5 samples/s): what cost the AVX2-only robot CPU a quarter of its rate on a live camera."""
+    with MjpegServer(frames, fps=30) as camera:
+        with VideoSource(camera.url, rate_hz=10, live=True) as source:
+            numbers, ts = [], []
+            for sample in source.frames(until=time.monotonic() + 4):
+                numbers.append(read_frame_number(sample.image))
+                ts.append(sample.t)
+                time.sleep(0.105)
+    per_s = (len(ts) - 1) / (ts[-1] - ts[0])
+    assert per_s >= 8.8, (per_s, numbers)  # 1 / 0.105 s = 9.5; waiting: <= 1 / 0.133 s = 7.5
+    steps = [later - earlier for earlier, later in zip(numbers, numbers[1:])]
+    assert steps.count(3) >= 0.6 * len(steps), steps  # mostly each tick's own frame (every 3rd at 30 fps)
 
 
 @pytest.mark.parametrize("rate, step", [(15, 2), (10, 3)])

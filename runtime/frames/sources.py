@@ -57,9 +57,13 @@ class _NewestFrame:
     """Reads a live source in its own thread and hands the consumer the newest frame, stamped when grabbed.
 
     Every frame is grabbed, so OpenCV's and the network's buffers never hold old frames (latency does not
-    build up), but a frame is decoded (`retrieve`) only while the consumer waits for one and the tick rule
-    says it is due: the others cost a demux (MJPEG) or a decode without the colour conversion (other
-    codecs), and the frame the consumer gets is at most one camera frame older than the moment it asked.
+    build up), but a frame is decoded (`retrieve`) only when the tick rule says it is due: the others cost a
+    demux (MJPEG) or a decode without the colour conversion (other codecs). A due frame that comes while the
+    consumer is still busy with the last one is decoded here and held (a newer due frame replaces it), so a
+    consumer that overran its tick gets that tick's frame at once: it used to wait for the next frame and
+    decode it itself (~20 ms at 30 fps), so an encode of 95 ms kept ~8 of 10 ticks where the same encode from
+    a file keeps pace. The frame handed over is at most one tick older than the moment the consumer asked,
+    and one frame is decoded per tick at most, whatever the consumer's speed.
     The source is opened in the thread too (`open`), so a consumer waiting for the open (`wait_opened`) stops
     at its deadline or at a signal even while OpenCV blocks in the open of a camera or server that accepts
     and never answers, as it can while OpenCV blocks in a read of a stalled stream (OpenCV's own stream
@@ -109,8 +113,8 @@ class _NewestFrame:
                 number += 1
                 self.last_grab = grabbed
                 self._arrived(grabbed)
-                if not self._waiting:
-                    continue
+                if self._origin is None and not self._waiting:
+                    continue  # t = 0 is the first frame handed over: nothing is held before the consumer asks
                 t = 0.0 if self._origin is None else grabbed - self._origin
                 image = self._sampler.sample(t, str(number), self._retrieve)
                 if image is None:
@@ -119,7 +123,7 @@ class _NewestFrame:
                     self._origin = grabbed
                     self.first_sample_wall = time.time() - (time.monotonic() - grabbed)
                 with self._changed:
-                    self._newest = (number, t, image)
+                    self._newest = (number, t, image)  # a frame held from an earlier tick, unconsumed, is dropped
                     self._waiting = False
                     self._changed.notify_all()
         except CookstateError as exc:  # handed to the consumer, which raises it as the run's error
@@ -145,10 +149,14 @@ class _NewestFrame:
 
     def newer_than(self, seen: int, until: float | None, on_silence: Callable[[float], None]):
         """The newest frame after frame number `seen`, or None when the source ended or `until` (a
-        time.monotonic() deadline) passed first."""
+        time.monotonic() deadline) passed first: a frame held for a consumer that overran its tick does not
+        carry it past its deadline."""
         warned = False
         with self._changed:
             while True:
+                if until is not None and time.monotonic() >= until:
+                    self._waiting = False
+                    return None
                 if self._newest is not None and self._newest[0] > seen:
                     self._waiting = False
                     return self._newest
@@ -156,9 +164,6 @@ class _NewestFrame:
                     return None
                 self._waiting = True
                 now = time.monotonic()
-                if until is not None and now >= until:
-                    self._waiting = False
-                    return None
                 silent = now - self.last_grab
                 if not warned and silent >= SILENCE_WARNING_S:
                     on_silence(silent)
@@ -373,7 +378,7 @@ class VideoSource(FrameSource):
         )
 
     def frames(self, until: float | None = None) -> Iterator[SampledFrame]:
-        """The sampled frames; a live source waiting for a frame stops at `until`; a file does not wait."""
+        """The sampled frames; a live source stops at `until` (ending TIMED_OUT); a file does not wait."""
         if self._grabber is not None:  # live: the grabber kept only frames on the ticks
             for index, t, image in self._live_frames(self._grabber, until):
                 yield SampledFrame(t=round(t, 6), index=index, image=image)
