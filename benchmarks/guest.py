@@ -10,7 +10,9 @@ The benchmark serves the drawn pot itself as a loopback MJPEG camera (benchmarks
 - runtime int8 at 1, 2 threads and auto: what `cookstate run URL --live --int8 --threads N` runs
   (VideoSource live + record_series: two regions, four state changes, series.csv written per sample);
 - the torch + open_clip reference (benchmarks/framepath.ReferencePath, fp32, 2 threads) on the same live
-  source (the same grabber thread and tick rule), so only the frame path differs.
+  source (the same grabber thread and tick rule), so only the frame path differs;
+- opt-in (`--config proxy-...`): runtime fp32 on four regions, a proxy of the AVX2-only CPU's int8 timing
+  (PROXY_CONFIGS) where no such CPU is at hand.
 
 Each configuration runs idle and again while a competing process keeps one core busy (a Python busy loop).
 Per run: samples kept per second (10 is every tick), ticks missed, CPU per sample (the child's user+sys
@@ -45,11 +47,22 @@ CONFIGS = {  # name: (engine, threads)
     "runtime-int8-auto": ("runtime", "auto"),
     "torch-fp32-2t": ("torch", 2),
 }
+# Opt-in (--config), for where no AVX2-only CPU is at hand: fp32 on four regions takes ~100 ms a sample at 2 threads
+# on the AVX-512 VNNI EPYC, the regime int8 on two regions runs in on the AVX2-only EPYC (94 ms from a file), so
+# what a live run does near its tick (late samples, auto's trials) shows here too. A proxy of the timing, not
+# that CPU's figures.
+PROXY_CONFIGS = {
+    "proxy-fp32-4regions-2t": ("proxy", 2),
+    "proxy-fp32-4regions-auto": ("proxy", "auto"),
+}
+ALL_CONFIGS = CONFIGS | PROXY_CONFIGS
 LABELS = {
     "runtime-int8-1t": "runtime int8, 1 thread",
     "runtime-int8-2t": "runtime int8, 2 threads",
     "runtime-int8-auto": "runtime int8, auto (default)",
     "torch-fp32-2t": "torch + open_clip fp32, 2 threads",
+    "proxy-fp32-4regions-2t": "proxy of AVX2 int8: runtime fp32, 4 regions, 2 threads",
+    "proxy-fp32-4regions-auto": "proxy of AVX2 int8: runtime fp32, 4 regions, auto",
 }
 LOADS = ("idle", "one core busy")
 GOALS = {"cpu_ms_per_sample_idle": 35.0, "kept_per_s_loaded": 10.0, "auto_within": 0.10}
@@ -78,14 +91,17 @@ def _child(engine: str, threads: str, url: str, model_dir: str, seconds: float, 
     threads_arg = threads if threads == "auto" else int(threads)
     started = (time.monotonic(), time.process_time())
     extra: dict = {}
-    if engine == "runtime":
+    if engine in ("runtime", "proxy"):
         from cookstate.runtime.stored.recording import record_series
         from cookstate.runtime.towers.framepath import Model
         from cookstate.runtime.towers.preprocess import Region
 
-        model = Model(model_dir, precision="int8", threads=threads_arg)
+        proxy = engine == "proxy"
+        model = Model(model_dir, precision="fp32" if proxy else "int8", threads=threads_arg)
         loaded = (time.monotonic(), time.process_time())
-        regions = [Region(name, *box) for name, box in region_boxes()]
+        regions = [
+            Region(f"{name}{copy or ''}", *box) for copy in range(2 if proxy else 1) for name, box in region_boxes()
+        ]
         with tempfile.TemporaryDirectory(prefix="cookstate-guest-") as scratch:
             with MarkedSource(url, rate_hz=RATE_HZ, live=True) as source:
                 result = record_series(model, source, regions, list(PROMPTS), Path(scratch) / "run", timeout_s=seconds)
@@ -145,7 +161,7 @@ def _busy_ticks() -> tuple[int, int] | None:
 
 def measure(name: str, url: str, model_dir: Path, seconds: float) -> dict:
     """One configuration in a fresh child; adds the share of the machine others used while it ran."""
-    engine, threads = CONFIGS[name]
+    engine, threads = ALL_CONFIGS[name]
     with tempfile.TemporaryDirectory(prefix="cookstate-guest-") as scratch:
         report = Path(scratch) / "report.json"
         command = [sys.executable, "-m", "benchmarks.guest", "--child", engine, str(threads), url, str(model_dir)]
@@ -207,7 +223,7 @@ def guest(
         "rounds": rounds,
         "rate_hz": RATE_HZ,
         "camera": {"fps": CAMERA_FPS, "size": [640, 480], "transport": "MJPEG over loopback HTTP"},
-        "work": "int8 (torch: fp32), 2 regions, 4 state changes, series.csv per sample",
+        "work": "int8 (torch, proxy-*: fp32), 2 regions (proxy-*: 4), 4 state changes, series.csv per sample",
         "competitor": "one Python busy loop (keeps one core busy)",
         "machine": machine_info(),
         "load_average": {"start": [round(v, 2) for v in load_start], "end": [round(v, 2) for v in os.getloadavg()]},
@@ -297,7 +313,7 @@ def markdown(result: dict) -> str:
         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for row in result["rows"]:
-        threads = row.get("threads_chosen", CONFIGS[row["config"]][1])
+        threads = row.get("threads_chosen", ALL_CONFIGS[row["config"]][1])
         if row["config"].endswith("auto"):
             switches = " ".join(f"{s['from']}→{s['to']} at {s['t']} s" for s in row.get("thread_switches", []))
             threads = f"auto → {threads}" + (f" ({switches})" if switches else "")
@@ -327,7 +343,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--ci", action="store_true", help="short form: 5 s per run")
     parser.add_argument("--seconds", type=float, help="seconds per configuration and load (default 30; --ci 5)")
-    parser.add_argument("--config", action="append", choices=list(CONFIGS), help="only these (repeatable)")
+    parser.add_argument(
+        "--config", action="append", choices=list(ALL_CONFIGS), help="only these (repeatable); proxy-*: opt-in"
+    )
     parser.add_argument("--load", action="append", choices=list(LOADS), help="only these loads (repeatable)")
     parser.add_argument("--model", type=Path, help="a model folder (default: the benchmarks' cached ViT-B-32)")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"result JSON (default {DEFAULT_OUT})")
