@@ -249,6 +249,37 @@ def test_the_charts_fit_their_values_and_the_calibrated_prompt_stands_out(page, 
     assert diff == ("NA" if row["diff"] is None else f"{row['diff']:+.2f}")  # signed, the CLI's precision
 
 
+SCALES = "[0, 1].map(i => window.cookstateLab.charts[i]).map(c => [c.scales.x.min, c.scales.x.max, c.scales.y.min, c.scales.y.max])"
+
+
+def test_a_zoom_survives_the_charts_being_built_again_until_its_reset(page):
+    """A designer zooms into a recording, then hides a prompt or picks another region: the charts are built again,
+    and the zoom used to go with them. It stays until that chart's "reset zoom", which fits that chart alone."""
+    add_pair(page)
+    other = add_pair(page, "Bubbles rise in the pot", "Still water in the pot")
+    fitted = page.evaluate(SCALES)
+    over = page.locator('[data-testid=recording][data-index="0"] .u-over')
+    box = over.bounding_box()
+    left, top = box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.2
+    page.mouse.move(left, top)
+    page.mouse.down()
+    page.mouse.move(left + box["width"] * 0.3, top + box["height"] * 0.5, steps=8)
+    page.mouse.up()
+    zoomed = page.evaluate(SCALES)
+    assert zoomed[1] == fitted[1]  # only the chart dragged on
+    x_min, x_max, y_min, y_max = zoomed[0]
+    assert fitted[0][0] < x_min < x_max < fitted[0][1] and y_max - y_min < fitted[0][3] - fitted[0][2], (fitted, zoomed)
+    page.locator(f'[data-testid=hide][data-prompt="{other}"]').click()  # the charts are built again
+    page.wait_for_function(f"!document.querySelector('[data-testid=chip][data-prompt=\"{other}\"]')")
+    page.get_by_test_id("region").select_option("contents")  # and again
+    page.wait_for_function("window.cookstateLab.drawnFor.endsWith('|contents')")
+    kept = page.evaluate(SCALES)
+    assert kept[0] == zoomed[0], (zoomed, kept)
+    page.locator('[data-testid=recording][data-index="0"] [data-testid=reset-zoom]').click()
+    reset = page.evaluate(SCALES)
+    assert reset[0][:2] == fitted[0][:2] and reset[0][3] - reset[0][2] > y_max - y_min, (fitted, reset)
+
+
 def test_a_sentence_cut_at_the_context_is_said_beside_it(page):
     long = "a pot of water " + " ".join(f"bubble{k}" for k in range(90))  # past 77 tokens
     label = add_pair(page, long, "Calm water in a pot")

@@ -173,7 +173,7 @@ function buildRecordings() {
     main.append(card);
     const entry = {
       run, card, image, caption, chart, scrubber, annotated, legend, detected, tuneChart, tuneLegend,
-      plot: null, index: 0, timer: null,
+      plot: null, index: 0, timer: null, zoom: null,
     };
     scrubber.addEventListener("input", () => showFrame(entry, Number(scrubber.value)));
     on(annotated, "change", async () => {
@@ -181,7 +181,10 @@ function buildRecordings() {
       else lab.annotated[run.index] = annotated.value;
       await updateMoment();
     });
-    reset.addEventListener("click", () => drawCharts());
+    reset.addEventListener("click", () => {
+      entry.zoom = null; // this chart fits its values again; the others keep their zoom
+      drawCharts();
+    });
     if (run.recording_problem) caption.textContent = run.recording_problem;
     else showFrame(entry, 0);
     return entry;
@@ -358,14 +361,24 @@ function drawCharts() {
     }
     const width = Math.max(320, entry.chart.clientWidth || 640);
     const range = fittedRange(columns);
+    let built = false; // a scale set from here on is the designer's zoom (a drag, or the zoom put back below)
     const plot = new uPlot({
       width, height: 220, series,
       scales: { x: { time: false }, y: { auto: false, range } },
       axes: [{ stroke: "#ccc", grid: { stroke: "#333" } }, { stroke: "#ccc", grid: { stroke: "#333" } }],
       legend: { show: false },
       cursor: { drag: { x: true, y: true, uni: 20 } }, // drag to zoom; "reset zoom" fits again
-      hooks: { draw: [drawMarks(entry)] },
+      hooks: {
+        draw: [drawMarks(entry)],
+        setScale: [(u, key) => {
+          if (built) entry.zoom = { ...entry.zoom, [key]: [u.scales[key].min, u.scales[key].max] };
+        }],
+      },
     }, columns, entry.chart);
+    built = true;
+    // the charts are built again whenever the curves change (a prompt hidden, another region): a zoom stays
+    // until its chart's "reset zoom"
+    for (const [key, [min, max]] of Object.entries(entry.zoom || {})) plot.setScale(key, { min, max });
     entry.chart.dataset.yMin = String(range[0]);
     entry.chart.dataset.yMax = String(range[1]);
     plot.over.addEventListener("click", () => {
