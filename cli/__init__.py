@@ -9,6 +9,7 @@ May import: every layer of `cookstate.runtime`, and, lazily inside the commands 
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 
 # Only light modules here and in the command modules' tops: main() installs the SIGTERM/SIGHUP handlers, so the
@@ -48,8 +49,18 @@ COMMANDS = (
 )
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, taking `-1e-85` and `-.5` for numbers as it takes `-1` and `-1.5`: Python 3.11's parser reads a
+    negative number in exponent form as an option (`--at -1e-85`: "expected one argument"), where 3.13's does not.
+    No option of cookstate's begins with a digit, so nothing that is an option is taken for a number."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="cookstate", description=DESCRIPTION)
+    parser = _Parser(prog="cookstate", description=DESCRIPTION)
     sub = parser.add_subparsers(dest="command", required=True)
     for add_command in COMMANDS:
         add_command(sub)

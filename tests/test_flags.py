@@ -83,3 +83,24 @@ def test_select_refuses_what_does_nothing_for_its_inputs(stored):
         ).returncode
         == 0
     )
+
+
+@settings(max_examples=40, deadline=None)
+@given(at=st.floats(allow_nan=False, allow_infinity=False))
+def test_a_number_written_any_way_python_writes_it_is_a_number_not_a_flag(at):
+    """`calibrate --at -1e-85` was read as a flag by Python 3.11's argparse ("expected one argument"), so the
+    method's own check of the time, which names it, never ran. Any float as Python writes it parses as itself."""
+    from cookstate.cli import build_parser
+
+    for written in (repr(at), f"{at:e}", f"{at:E}"):
+        args = build_parser().parse_args(["calibrate", "series.csv", "--at", written, "--region", "a", "--out", "r"])
+        assert args.at == float(written)
+
+
+def test_a_negative_annotated_time_gets_the_methods_error_naming_it(stored):
+    for at in ("-1e-85", "-0.5"):
+        result = cli_in_process(
+            "calibrate", stored["run"], "--at", at, "--region", "pot", "--out", stored["run"].parent / "neg.json"
+        )
+        assert result.returncode == 2 and "expected one argument" not in result.stderr, result.stderr
+        assert "--at" in result.stderr or "annotated" in result.stderr, result.stderr
