@@ -21,6 +21,7 @@ import ray  # noqa: F401,E402 (the cluster extra: the Ray tests run, never skip)
 from bagmaker import video_frames, write_bag
 from conftest import cli, make_video, run_torch_free
 
+from cookstate.runtime.stored import raycluster
 from cookstate.runtime.stored.corpus import encode_corpus, pairs_in, recordings_in, worker_threads
 from cookstate.runtime.stored.embeddingfile import Embeddings
 from cookstate.runtime.stored.encodejob import EncodeSettings
@@ -484,6 +485,45 @@ def _cluster_processes(port: int) -> list[int]:
         elif binary == "raylet" and any(a.startswith("--gcs-address=") and a.endswith(f":{port}") for a in argv):
             found.append(int(entry))
     return found
+
+
+HEAD_CHECK = """
+import sys
+from cookstate.runtime.stored.encodejob import EncodeSettings
+from cookstate.runtime.stored.raycluster import ClusterLost, RayPool
+pool = RayPool(sys.argv[1], EncodeSettings(sys.argv[2], "fp32", 1, (), ("melting:b",)))
+pool._check_head()
+print("answered", flush=True)
+sys.stdin.readline()  # the head is killed meanwhile
+try:
+    pool._check_head()
+    print("answered again", flush=True)
+except ClusterLost as lost:
+    print(f"lost: {lost}", flush=True)
+"""
+
+
+def test_a_cluster_whose_head_is_killed_is_lost_even_while_an_actor_still_answers(tiny_folder, tmp_path):
+    """CI saw 4 recordings 'fail' (exit 1) on a killed cluster: the progress board, an actor, outlived its head
+    for a while and answered, so the encodes' errors were taken for the workers' own. Whether the head answers is
+    asked of the head (its GCS), and is ClusterLost (exit 2) where it does not."""
+    address, _ = _ray_start(tmp_path)
+    port = int(address.rsplit(":", 1)[1])
+    driver = subprocess.Popen([sys.executable, "-c", HEAD_CHECK, address, str(tiny_folder)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert driver.stdout.readline().strip() == "answered", driver.stderr.read()
+        for pid in _cluster_processes(port):
+            os.kill(pid, signal.SIGKILL)
+        started = time.monotonic()
+        driver.stdin.write("\n")
+        driver.stdin.flush()
+        said = driver.stdout.readline().strip()
+        assert said.startswith(f"lost: lost the Ray cluster at {address}"), (said, driver.stderr.read())
+        assert time.monotonic() - started < raycluster.CLUSTER_TIMEOUT_S + 10
+    finally:
+        driver.kill()
+        driver.communicate(timeout=60)
 
 
 def test_losing_the_cluster_mid_run_keeps_what_finished_and_lists_the_rest(tiny_folder, long_bags, cluster, tmp_path):

@@ -197,6 +197,13 @@ class _ProgressBoard:
         events, self.events = self.events, []
         return events
 
+    def head_answers(self) -> bool:
+        """Asks the cluster's head (its GCS) for the nodes: an actor's process can outlive the head's raylet and
+        GCS for a while, and answer its own calls, so only a call to the head says that the cluster is there."""
+        import ray
+
+        return bool(ray.nodes())
+
 
 def write_stored_run(folder: Path, files: dict[str, bytes], model_dir: str) -> None:
     """A stored run returned by an actor, in place of what `folder` held, whole or not at all; under the
@@ -273,6 +280,15 @@ class RayPool:
         except RayError as exc:  # the driver's node is unreachable: the cluster is gone for us
             raise self._lost(exc) from None
 
+    def _check_head(self) -> None:
+        """ClusterLost where the cluster's head does not answer within CLUSTER_TIMEOUT_S."""
+        from ray.exceptions import RayError
+
+        try:
+            self.ray.get(self.board.head_answers.remote(), timeout=CLUSTER_TIMEOUT_S)
+        except RayError as exc:
+            raise self._lost(exc) from None
+
     def _lost(self, exc: BaseException) -> ClusterLost:
         return ClusterLost(
             f"lost the Ray cluster at {self.address} ({type(exc).__name__}); the recordings that "
@@ -330,6 +346,7 @@ class RayPool:
                         time.sleep(1.0)
                         for kind, facts in self._progress():
                             on_event(kind, facts)
+                        self._check_head()  # CI saw the board answer on a killed cluster: 4 recordings "failed"
                         self.actors.remove(actor)
                         why = f"its Ray worker died ({type(exc).__name__})"
                         if attempts[recording.name] <= retries:
