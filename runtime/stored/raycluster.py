@@ -273,19 +273,19 @@ class RayPool:
 
     def _progress(self) -> list[tuple[str, dict]]:
         """The progress posted since the last call; ClusterLost where the board does not answer."""
-        from ray.exceptions import RayError
-
-        try:
-            return self.ray.get(self.board.take.remote(), timeout=CLUSTER_TIMEOUT_S)
-        except RayError as exc:  # the driver's node is unreachable: the cluster is gone for us
-            raise self._lost(exc) from None
+        return self._ask_board(self.board.take)
 
     def _check_head(self) -> None:
         """ClusterLost where the cluster's head does not answer within CLUSTER_TIMEOUT_S."""
+        self._ask_board(self.board.head_answers)
+
+    def _ask_board(self, method):
+        """A call of the board's, answered within CLUSTER_TIMEOUT_S, or ClusterLost: the board lives on the driver's
+        own node, so where it (or the head it asks) does not answer, the cluster is gone for us."""
         from ray.exceptions import RayError
 
         try:
-            self.ray.get(self.board.head_answers.remote(), timeout=CLUSTER_TIMEOUT_S)
+            return self.ray.get(method.remote(), timeout=CLUSTER_TIMEOUT_S)
         except RayError as exc:
             raise self._lost(exc) from None
 
