@@ -22,7 +22,7 @@ from cookstate.runtime.base.signals import interrupt_on_termination
 from .batch_commands import add_encode, add_evaluate
 from .extra_commands import add_demo, add_lab, add_plot
 from .model_commands import add_embed, add_export, add_score
-from .node_commands import add_ros, add_ros2, split_ros_arguments
+from .node_commands import NODE_COMMANDS, add_ros, add_ros2, split_ros_arguments
 from .prompt_commands import add_rescore, add_select
 from .record_commands import add_calibrate, add_detect, add_run
 from .tune import add_tune
@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         # a signal is how a launch system ends a node, at any moment: even before its services answer, or its
         # arguments are parsed (CI once saw 130 from a SIGTERM sent as ~/start answered); any other command: 130
-        return 0 if given[:1] in (["ros"], ["ros2"]) else 130
+        return 0 if given[:1] and given[0] in NODE_COMMANDS else 130
     except OSError as exc:  # a full disk or a vanished folder mid-run: run.json has recorded it where it could
         where = f" ({exc.filename})" if exc.filename else ""
         print(f"cookstate: error: {exc.strerror or exc}{where}", file=sys.stderr)

@@ -11,6 +11,8 @@ from pathlib import Path
 from .common import RATE, RATE_OF_RECOGNIZERS, add_model_args, given_prompts, load_model, parse_regions, window_arg
 
 ROS_ARGS = "--ros-args"
+# The node commands: a signal is how a launch system ends them, at any moment, so an interrupt is exit 0 (main)
+NODE_COMMANDS = ("ros", "ros2")
 
 
 def node_args(p) -> None:
@@ -93,10 +95,7 @@ def cmd_ros2(args) -> int:
         ros_args=args.ros_arguments,
         recognizer_files=[Path(r).stem for r in args.recognizer or []],
     )
-    try:
-        node.spin()  # closes the node however it ends
-    except KeyboardInterrupt:  # SIGINT, and SIGTERM (interrupt_on_termination): a clean end, as rospy's is
-        pass
+    node.spin()  # closes the node however it ends; SIGINT and SIGTERM end it with exit 0 (NODE_COMMANDS)
     return 0
 
 
