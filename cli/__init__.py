@@ -95,10 +95,32 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cookstate: error: {exc}", file=sys.stderr)
         return exc.exit_code  # 2; 3 for a live source that did not open within --timeout
     except KeyboardInterrupt:
-        # a signal is how a launch system ends a node, at any moment: even before its services answer, or its
-        # arguments are parsed (CI once saw 130 from a SIGTERM sent as ~/start answered); any other command: 130
-        return 0 if given[:1] and given[0] in NODE_COMMANDS else 130
+        return _interrupted(given)
     except OSError as exc:  # a full disk or a vanished folder mid-run: run.json has recorded it where it could
         where = f" ({exc.filename})" if exc.filename else ""
         print(f"cookstate: error: {exc.strerror or exc}{where}", file=sys.stderr)
         return 1
+    except Exception as exc:
+        # a signal during an import can come out wrapped: raised inside numpy's class bodies, Python reports the
+        # KeyboardInterrupt as the cause of "RuntimeError: Error calling __set_name__" (seen in CI)
+        if not _caused_by_interrupt(exc):
+            raise
+        return _interrupted(given)
+
+
+def _caused_by_interrupt(exc: BaseException | None) -> bool:
+    """Whether an interrupt is the direct cause of `exc`, at any depth (an error merely raised while handling one
+    is not: that one is reported)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__
+    return False
+
+
+def _interrupted(given: list[str]) -> int:
+    """A signal is how a launch system ends a node, at any moment: even before its services answer, or its arguments
+    are parsed (CI once saw 130 from a SIGTERM sent as ~/start answered), so a node exits 0; any other command 130."""
+    return 0 if given[:1] and given[0] in NODE_COMMANDS else 130

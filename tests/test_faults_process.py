@@ -527,3 +527,26 @@ def test_no_space_at_all_is_refused_before_the_model_loads(tiny_folder, videos, 
     result = cli("run", tiny_folder, videos["short"], *REGIONS, *PROMPTS, "--out", small_disk / "run")
     assert result.returncode == 2 and "no space left" in result.stderr and str(small_disk) in result.stderr
     assert not (small_disk / "run").exists()
+
+
+def test_an_interrupt_that_an_import_wrapped_is_still_an_interrupt(monkeypatch):
+    """CI: a SIGTERM while numpy's class bodies ran came out as "RuntimeError: Error calling __set_name__", its
+    cause the KeyboardInterrupt, and the command died with a traceback (exit 1) instead of exiting 130 quietly."""
+    import cookstate.cli as cli_module
+
+    def wrapped():
+        raise RuntimeError("Error calling __set_name__") from KeyboardInterrupt("SIGTERM")
+
+    monkeypatch.setattr(cli_module, "build_parser", wrapped)
+    assert cli_module.main(["run", "x"]) == 130
+    assert cli_module.main(["ros2", "x"]) == 0
+
+    def unrelated():
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise RuntimeError("a fault of its own, raised while handling an interrupt") from None
+
+    monkeypatch.setattr(cli_module, "build_parser", unrelated)
+    with pytest.raises(RuntimeError, match="a fault of its own"):
+        cli_module.main(["run", "x"])
