@@ -42,8 +42,13 @@ def machine_info() -> dict:
         usable = os.cpu_count()
     from cookstate.runtime.towers.cpu import this_cpu
 
+    from .cpuidmask import MASK_ENV, MASK_NOTE
+
+    masked = os.environ.get(MASK_ENV)  # /proc/cpuinfo still names the features the mask hides from the kernels
     return {
-        "cpu": this_cpu().describe(),  # the model, cores and vector features: beside every figure
+        # the model, cores and vector features: beside every figure
+        "cpu": this_cpu().describe() + (f" -- {MASK_NOTE}" if masked else ""),
+        "cpuid_mask": masked,
         "cpu_model": this_cpu().model,
         "cores": os.cpu_count(),
         "cores_usable": usable,
