@@ -4,6 +4,7 @@ kernel (whose 16-bit pair sums saturate), while a real fault still ends the proc
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -13,7 +14,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from benchmarks.cpuidmask import MaskUnavailable, build_library, can_fault_cpuid, masked_environment
+from benchmarks.cpuidmask import MASK_ENV, MaskUnavailable, build_library, can_fault_cpuid, masked_environment
 
 MASKABLE = can_fault_cpuid()
 
@@ -23,7 +24,14 @@ NUMPY_FEATURES = (
 )
 
 
-def run_python(code: str, env: dict | None, *flags: str) -> subprocess.CompletedProcess:
+def unmasked_env() -> dict:
+    """This environment without the mask, should the tests themselves run under it."""
+    env = {key: value for key, value in os.environ.items() if key != MASK_ENV}
+    env["LD_PRELOAD"] = " ".join(lib for lib in env.get("LD_PRELOAD", "").split() if "avx2only" not in lib)
+    return env
+
+
+def run_python(code: str, env: dict, *flags: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, *flags, "-c", code], env=env, capture_output=True, text=True, timeout=120)
 
 
@@ -32,6 +40,8 @@ def masked_env(tmp_path, monkeypatch) -> dict | None:
     """The environment of a masked command; None where this kernel cannot fault CPUID, after asserting that the
     mask refuses there with a message that says why (so each test below holds one of the two on every machine)."""
     monkeypatch.setenv("COOKSTATE_BENCH_CACHE", str(tmp_path / "bench"))
+    for key, value in unmasked_env().items():
+        monkeypatch.setenv(key, value)
     if not MASKABLE:
         with pytest.raises(MaskUnavailable, match="no 'cpuid_fault' in /proc/cpuinfo"):
             masked_environment()
@@ -57,7 +67,7 @@ def test_where_cpuid_cannot_fault_the_mask_says_so(tmp_path):
 def test_a_masked_process_sees_avx2_and_no_avx512_or_vnni(masked_env):
     if masked_env is None:  # the refusal was asserted
         return
-    plain = json.loads(run_python(NUMPY_FEATURES, None).stdout)
+    plain = json.loads(run_python(NUMPY_FEATURES, unmasked_env()).stdout)
     masked_run = run_python(NUMPY_FEATURES, masked_env)
     assert masked_run.returncode == 0, masked_run.stderr
     masked = json.loads(masked_run.stdout)
@@ -96,7 +106,9 @@ def test_under_the_mask_onnxruntime_takes_the_avx2_int8_kernel_that_saturates(ma
     )
     assert masked.returncode == 0, masked.stderr
     assert int(masked.stdout) == 32 * 32767  # each of the 32 pair sums clipped to int16
-    plain = subprocess.run([sys.executable, "-c", PRODUCT, str(graph)], capture_output=True, text=True, timeout=120)
+    plain = subprocess.run(
+        [sys.executable, "-c", PRODUCT, str(graph)], env=unmasked_env(), capture_output=True, text=True, timeout=120
+    )
     vnni = any(flag in Path("/proc/cpuinfo").read_text() for flag in (" avx512_vnni", " avx_vnni", " amx_int8"))
     assert int(plain.stdout) == (exact if vnni else 32 * 32767)
 
