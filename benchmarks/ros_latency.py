@@ -1,7 +1,7 @@
 """A ROS node against real middleware: delay from a frame to its state message, over time; CPU per sample.
 
     python -m benchmarks.ros_latency            # full: 60 s of 640x480 JPEG, then 5 min of 1920x1080 JPEG, 30 Hz
-    python -m benchmarks.ros_latency --ci       # short: 20 s and 30 s
+    python -m benchmarks.ros_latency --ci       # short: 15 s and 10 s
     .venv-ros2/bin/python -m benchmarks.ros_latency --ros2 --ci    # the ROS 2 node, in the venv of ROS 2's wheels
 
 The ROS 1 node runs against a private roscore. The ROS 2 node (`--ros2`) runs with discovery on localhost and a
@@ -41,6 +41,10 @@ from .roscore import private_roscore
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "ros_latency.json"
 GOAL_MEDIAN_MS = 100.0
+# --ci: seconds of the 640x480 phase (its median delay is the gate: over ~30 state messages, 2 a second) and of the
+# 1080p one (informational there: that the node keeps up with 1080p frames; the minute-by-minute backlog needs the
+# full form). 20 s and 30 s before: 25 s of CI time a node, fixed on every CPU.
+CI_SECONDS = (15.0, 10.0)
 
 
 def _jpegs(width: int, height: int, count: int = 30) -> list[bytes]:
@@ -312,14 +316,14 @@ def markdown(result: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.ros_latency", description=__doc__.split("\n")[0])
-    parser.add_argument("--ci", action="store_true", help="short form: 20 s and 30 s")
+    parser.add_argument("--ci", action="store_true", help="short form: 15 s and 10 s")
     parser.add_argument(
         "--ros2", action="store_true", help="the ROS 2 node (cookstate ros2), in the venv of ROS 2's wheels"
     )
     parser.add_argument("--out", type=Path, help="default benchmarks/results/ros_latency.json (ros2_latency.json)")
     args = parser.parse_args(argv)
     args.out = args.out or (DEFAULT_OUT.with_name("ros2_latency.json") if args.ros2 else DEFAULT_OUT)
-    result = run(20.0, 30.0, args.ros2) if args.ci else run(60.0, 300.0, args.ros2)
+    result = run(*CI_SECONDS, args.ros2) if args.ci else run(60.0, 300.0, args.ros2)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(markdown(result))
