@@ -64,6 +64,15 @@ def test_where_cpuid_cannot_fault_the_mask_says_so(tmp_path):
         assert build_library(tmp_path) == build_library(tmp_path)  # built once per source text
 
 
+def test_a_cache_path_that_ld_preload_cannot_carry_is_refused_by_name(tmp_path):
+    for odd in ("with space", "with:colon"):
+        with pytest.raises(MaskUnavailable) as refused:
+            build_library(tmp_path / odd)
+        message = str(refused.value)
+        assert (odd in message and "COOKSTATE_BENCH_CACHE" in message) if MASKABLE else "cpuid_fault" in message
+        assert not (tmp_path / odd).exists()  # nothing built where it could not be used
+
+
 def test_a_masked_process_sees_avx2_and_no_avx512_or_vnni(masked_env):
     if masked_env is None:  # the refusal was asserted
         return

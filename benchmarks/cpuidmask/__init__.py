@@ -47,6 +47,8 @@ def can_fault_cpuid(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
 
 def build_library(cache: Path) -> Path:
     """avx2only.c compiled once per source text, into `cache`."""
+    from benchmarks.assets import CACHE_ENV
+
     if not can_fault_cpuid():
         raise MaskUnavailable(
             "this CPU or kernel has no CPUID faulting (no 'cpuid_fault' in /proc/cpuinfo's flags), "
@@ -56,7 +58,13 @@ def build_library(cache: Path) -> Path:
     if not compiler:
         raise MaskUnavailable("no C compiler (cc or gcc, or $CC) to build benchmarks/cpuidmask/avx2only.c")
     digest = hashlib.sha256(SOURCE.read_bytes()).hexdigest()[:16]
-    library = cache / f"avx2only-{digest}.so"
+    library = cache.absolute() / f"avx2only-{digest}.so"
+    if any(separator in str(library) for separator in (" ", "\t", "\n", ":")):
+        # the dynamic loader splits LD_PRELOAD at spaces and colons, and would preload pieces of the path
+        raise MaskUnavailable(
+            f"the library's path {str(library)!r} holds a space or a colon, which LD_PRELOAD cannot carry: "
+            f"set {CACHE_ENV} to a folder without them"
+        )
     if not library.exists():
         cache.mkdir(parents=True, exist_ok=True)
         partial = library.with_suffix(f".{os.getpid()}.partial")
