@@ -200,22 +200,73 @@ def test_a_worker_killed_mid_recording_is_retried_to_the_undisturbed_bytes(
             os.kill(pids[facts["name"]], signal.SIGKILL)
         if kind == "started":
             pids[facts["name"]] = facts["pid"]
+        if kind == "retry":
+            retries.append((facts["name"], facts["error"]))
 
     pids: dict[str, int] = {}
+    retries: list[tuple[str, str]] = []
     parallel = {"workers": {"workers": 2}, "ray": {"ray": cluster}}[backend]
     summary = encode_corpus(pairs(tmp_path / "killed"), _settings(tiny_folder), on_event=kill_once, **parallel)
     assert killed, "no worker was killed: the recording ended before a progress report"
     ended = [(r["name"], r["status"], r["attempts"]) for r in summary.recordings]
-    if backend == "workers":  # a worker's reports come at once: the kill lands in long1
-        assert ended == [("long0", "complete", 1), ("long1", "complete", 2), ("long2", "complete", 1),
-                         ("long3", "complete", 1)]  # fmt: skip
-    else:  # Ray's progress board is read every POLL_S: the actor may have moved on to its next recording by then
-        assert [name for name, _, _ in ended] == ["long0", "long1", "long2", "long3"]
-        assert all(status == "complete" for _, status, _ in ended), ended
-        assert sorted(attempts for _, _, attempts in ended) == [1, 1, 1, 2], ended  # the one it held, retried
+    assert [name for name, _, _ in ended] == ["long0", "long1", "long2", "long3"]
+    assert all(status == "complete" for _, status, _ in ended), ended
+    # The kill is sent on a report of long1, but it lands a moment later (and for Ray the report itself is late:
+    # its board is read every POLL_S), by when the process may have finished long1 and been sent long3. The one
+    # it held then is retried, and no other.
+    assert len(retries) == 1, retries
+    assert [name for name, _, attempts in ended if attempts == 2] == [retries[0][0]], (ended, retries)
+    if backend == "workers":
+        assert f"worker process {killed[0]} died (exit -9)" in retries[0][1]
     assert _corpus(tmp_path / "killed") == _corpus(tmp_path / "sequential")
     assert not Path(f"/proc/{killed[0]}").exists()
     assert _no_ray_workers_left() == []
+
+
+def _wait_until_dead(pid: int, timeout: float = 10.0) -> None:
+    """Until `pid` and all its threads have exited (a zombie, its parent not having reaped it yet), so its pipe's
+    end is closed: the leader turns zombie while its other threads (onnxruntime's) may still hold the files."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            zombie = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in "ZX"
+            if zombie and os.listdir(f"/proc/{pid}/task") == [str(pid)]:
+                return
+        except (FileNotFoundError, ProcessLookupError):
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"process {pid} did not die within {timeout} s")
+
+
+def test_a_worker_that_dies_between_two_recordings_costs_none_of_them_an_attempt(tiny_folder, bags, tmp_path):
+    """A worker killed (the OOM killer, say) right after it reported a recording finished, before the driver
+    sends it the next: the next goes to a new worker, and no recording is counted as lost or tried twice."""
+    source = tmp_path / "three"
+    source.mkdir()
+    for name in ("run0.bag", "run1.bag", "run2.bag"):
+        shutil.copy(bags / name, source / name)
+    pairs = lambda out: pairs_in(out, recordings_in([source]))  # noqa: E731
+    encode_corpus(pairs(tmp_path / "sequential"), _settings(tiny_folder), workers=1)
+    pids: dict[str, int] = {}
+    events: list[tuple[str, str]] = []
+    killed: list[int] = []
+
+    def kill_after_its_first(kind, facts):
+        events.append((kind, facts["name"]))
+        if kind == "started":
+            pids[facts["name"]] = facts["pid"]
+        if kind == "finished" and not killed:
+            killed.append(pids[facts["name"]])
+            os.kill(killed[0], signal.SIGKILL)
+            _wait_until_dead(killed[0])  # before the driver's loop goes on to give it the next recording
+
+    # two worker processes (one would encode in this one): the first to finish is killed before it gets run2
+    summary = encode_corpus(pairs(tmp_path / "out"), _settings(tiny_folder), on_event=kill_after_its_first, workers=2)
+    ended = [(r["name"], r["status"], r["attempts"]) for r in summary.recordings]
+    assert ended == [("run0", "complete", 1), ("run1", "complete", 1), ("run2", "complete", 1)], (ended, events)
+    assert not [event for event in events if event[0] == "retry"], events
+    assert pids["run2"] != killed[0] and os.getpid() not in pids.values()  # run2 ran on a worker alive
+    assert _corpus(tmp_path / "out") == _corpus(tmp_path / "sequential")
 
 
 def test_a_corrupt_bag_is_listed_with_its_error_and_the_others_finish(tiny_folder, bags, cluster, tmp_path):

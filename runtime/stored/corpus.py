@@ -198,9 +198,12 @@ class LocalPool:
             while len(results) < len(jobs):
                 for worker in self._pool:
                     if worker.ready and worker.job is None and queue:
+                        try:
+                            worker.connection.send(queue[0])
+                        except OSError:  # it died after its last recording: its sentinel ends it, the job waits
+                            continue
                         worker.job = queue.pop(0)
                         attempts[worker.job[0].name] = attempts.get(worker.job[0].name, 0) + 1
-                        worker.connection.send(worker.job)
                 waiting: dict[Any, _Worker] = {w.connection: w for w in self._pool} | {
                     w.process.sentinel: w for w in self._pool
                 }
