@@ -30,6 +30,7 @@ from cookstate.runtime.towers.manifest import read_manifest
 from cookstate.runtime.towers.preprocess import Region
 from cookstate.runtime.towers.prompts import PromptPair
 
+
 class _Delete:
     """The key is removed, not given a value. Named in test ids, which must not hold a memory address: pytest's
     --lf and -k, and pytest-xdist's workers, need the same ids in every process."""
