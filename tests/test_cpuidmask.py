@@ -15,6 +15,7 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from benchmarks.cpuidmask import MASK_ENV, MaskUnavailable, build_library, can_fault_cpuid, masked_environment
+from cookstate.runtime.towers.cpu import this_cpu
 
 MASKABLE = can_fault_cpuid()
 
@@ -118,8 +119,7 @@ def test_under_the_mask_onnxruntime_takes_the_avx2_int8_kernel_that_saturates(ma
     plain = subprocess.run(
         [sys.executable, "-c", PRODUCT, str(graph)], env=unmasked_env(), capture_output=True, text=True, timeout=120
     )
-    vnni = any(flag in Path("/proc/cpuinfo").read_text() for flag in (" avx512_vnni", " avx_vnni", " amx_int8"))
-    assert int(plain.stdout) == (exact if vnni else 32 * 32767)
+    assert int(plain.stdout) == (exact if this_cpu().has_int8_dot_product else 32 * 32767)
 
 
 def test_a_real_fault_under_the_mask_still_reaches_faulthandler_and_ends_the_process(masked_env):

@@ -35,14 +35,13 @@ class MaskUnavailable(RuntimeError):
 
 def can_fault_cpuid(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
     """Whether the kernel offers CPUID faulting here (x86 Linux; the flag `cpuid_fault`)."""
+    from cookstate.runtime.towers.cpu import read_cpuinfo
+
     try:
         text = cpuinfo.read_text(encoding="utf-8", errors="replace")
     except OSError:
         return False
-    for line in text.split("\n"):
-        if line.startswith("flags"):
-            return "cpuid_fault" in line.split(":", 1)[1].split()
-    return False
+    return "cpuid_fault" in read_cpuinfo(text, cores=1).flags
 
 
 def build_library(cache: Path) -> Path:
@@ -83,11 +82,12 @@ def build_library(cache: Path) -> Path:
 def masked_environment(environ: dict[str, str] | None = None) -> dict[str, str]:
     """`environ` (default: this process's) for a command under the mask, with caches of its own."""
     from benchmarks.assets import CACHE_ENV, cache_dir
+    from cookstate.runtime.base.usercache import ENV_DIR as USER_CACHE_ENV
 
     env = dict(os.environ if environ is None else environ)
     bench_cache = cache_dir() / f"cpuid-{MASK_NAME}"
     env["LD_PRELOAD"] = " ".join([str(build_library(bench_cache)), *env.get("LD_PRELOAD", "").split()])
     env[CACHE_ENV] = str(bench_cache)
-    env["COOKSTATE_CACHE_DIR"] = str(bench_cache / "user-cache")
+    env[USER_CACHE_ENV] = str(bench_cache / "user-cache")
     env[MASK_ENV] = MASK_NAME
     return env
