@@ -223,16 +223,24 @@ def test_a_worker_killed_mid_recording_is_retried_to_the_undisturbed_bytes(
     assert _no_ray_workers_left() == []
 
 
+def _state(pid: int) -> str | None:
+    """A process's state letter in /proc (R, S, Z for a zombie...); None where it is gone."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return None
+
+
 def _wait_until_dead(pid: int, timeout: float = 10.0) -> None:
     """Until `pid` and all its threads have exited (a zombie, its parent not having reaped it yet), so its pipe's
     end is closed: the leader turns zombie while its other threads (onnxruntime's) may still hold the files."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
+        state = _state(pid)
         try:
-            zombie = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in "ZX"
-            if zombie and os.listdir(f"/proc/{pid}/task") == [str(pid)]:
+            if state is None or (state in "ZX" and os.listdir(f"/proc/{pid}/task") == [str(pid)]):
                 return
-        except (FileNotFoundError, ProcessLookupError):
+        except FileNotFoundError:  # reaped meanwhile
             return
         time.sleep(0.01)
     raise AssertionError(f"process {pid} did not die within {timeout} s")
@@ -311,12 +319,11 @@ def _running(pids: list[int]) -> list[str]:
     """Those of `pids` still running (a zombie, ended but not yet reaped, is not), with their command lines."""
     left = []
     for pid in pids:
-        try:
-            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-            if state != "Z":
+        if _state(pid) not in (None, "Z"):
+            try:
                 left.append(f"{pid}: {Path(f'/proc/{pid}/cmdline').read_bytes()[:80]!r}")
-        except (OSError, IndexError):
-            continue
+            except OSError:  # gone meanwhile
+                continue
     return left
 
 
