@@ -611,6 +611,26 @@ def test_losing_the_cluster_mid_run_keeps_what_finished_and_lists_the_rest(tiny_
     assert again.stderr.count(": reused: ") == len(finished)
 
 
+@pytest.mark.parametrize(
+    "failure",
+    [OSError("Connection reset by peer"), ConnectionResetError(104, "Connection reset by peer"), BrokenPipeError(32, "x"),
+     ray.exceptions.GetTimeoutError("Get timed out"), ray.exceptions.RpcError("unavailable")],
+    ids=["bare-IOError", "reset", "broken-pipe", "timeout", "rpc"],
+)  # fmt: skip
+def test_each_way_ray_says_a_lost_cluster_is_cluster_lost_and_names_the_address(failure):
+    """CI saw `encode --ray` on a killed cluster end with exit 1 and "error: Connection reset by peer": Ray's core
+    worker says a failed IO status as a bare OSError (no errno; not a ConnectionError), which the pool let out.
+    Every way Ray says it is ClusterLost (exit 2, "run the same command again"); an error of ours is not."""
+    with pytest.raises(
+        raycluster.ClusterLost, match=r"lost the Ray cluster at 10\.0\.0\.9:6379 .*run the same command"
+    ):
+        with raycluster.lost_cluster_on_failure("10.0.0.9:6379"):
+            raise failure
+    with pytest.raises(KeyError):
+        with raycluster.lost_cluster_on_failure("10.0.0.9:6379"):
+            raise KeyError("ours")
+
+
 def _int8_is_fp32_graph(folder: Path) -> None:
     """The manifest of an export whose int8 entry is the fp32 graph by design (FastViT/MobileCLIP towers)."""
     from cookstate.runtime.towers.manifest import read_manifest, write_manifest

@@ -30,6 +30,7 @@ import re
 import shutil
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
@@ -53,6 +54,24 @@ CLUSTER_TIMEOUT_S = 15.0
 
 class ClusterLost(CookstateError):
     """The driver lost its Ray cluster mid-run: what finished is stored, the rest is listed as failed."""
+
+
+@contextmanager
+def lost_cluster_on_failure(address: str):
+    """Ray calls to the cluster at `address`, whose failures on a cluster that is gone come out as ClusterLost.
+    Ray says a lost cluster in three ways: its own errors (RayError: a timeout, an RpcError), a broken pipe or
+    socket (ConnectionError), and, from its core worker's IO status, a bare OSError("Connection reset by peer")
+    with no errno (CI saw that one end `encode --ray` with exit 1 instead of 2). Only Ray calls go in here: an
+    OSError of this machine's disk while a run is stored is that, not a lost cluster."""
+    from ray.exceptions import RayError
+
+    try:
+        yield
+    except (RayError, OSError) as exc:
+        raise ClusterLost(
+            f"lost the Ray cluster at {address} ({type(exc).__name__}); the recordings that "
+            "finished before are stored: run the same command again to encode the rest"
+        ) from None
 
 
 def import_ray():
@@ -253,14 +272,16 @@ class RayPool:
                 ray.init(address=address, runtime_env=env, log_to_driver=False, logging_level=logging.WARNING)
         except (ConnectionError, RuntimeError, ValueError) as exc:
             raise CookstateError(f"cannot connect to the Ray cluster at {address}: {exc}") from None
-        self.slots = slots or max(1, int(ray.cluster_resources().get("CPU", 1)) // threads)
         self.address = address
-        self.files_ref = ray.put(model_files(self.settings))
-        # on the driver's own node: where it is lost, so is the driver's link to the cluster
+        files = model_files(self.settings)
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-        here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
-        self.board = ray.remote(num_cpus=0, scheduling_strategy=here)(_ProgressBoard).remote()
+        with lost_cluster_on_failure(address):  # connected, and lost before the first recording
+            self.slots = slots or max(1, int(ray.cluster_resources().get("CPU", 1)) // threads)
+            self.files_ref = ray.put(files)
+            # on the driver's own node: where it is lost, so is the driver's link to the cluster
+            here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=False)
+            self.board = ray.remote(num_cpus=0, scheduling_strategy=here)(_ProgressBoard).remote()
         self.actor_class = ray.remote(num_cpus=threads, max_restarts=0, max_task_retries=0)(_RecordingEncoder)
         self.actors: list = []
         self.shutdown_s = 0.0
@@ -282,18 +303,8 @@ class RayPool:
     def _ask_board(self, method):
         """A call of the board's, answered within CLUSTER_TIMEOUT_S, or ClusterLost: the board lives on the driver's
         own node, so where it (or the head it asks) does not answer, the cluster is gone for us."""
-        from ray.exceptions import RayError
-
-        try:
+        with lost_cluster_on_failure(self.address):
             return self.ray.get(method.remote(), timeout=CLUSTER_TIMEOUT_S)
-        except RayError as exc:
-            raise self._lost(exc) from None
-
-    def _lost(self, exc: BaseException) -> ClusterLost:
-        return ClusterLost(
-            f"lost the Ray cluster at {self.address} ({type(exc).__name__}); the recordings that "
-            "finished before are stored: run the same command again to encode the rest"
-        )
 
     def _check(self, actor) -> None:
         facts = self.ray.get(actor.ready.remote())
@@ -317,62 +328,70 @@ class RayPool:
         from ray.exceptions import RayActorError, RayError, RayTaskError
 
         queue = list(jobs)
-        running: dict = {}  # object ref -> (actor, job)
+        running: dict = {}  # object ref -> (actor, job, when it was sent)
         idle: list = []
         try:
-            for _ in range(min(self.slots, len(queue))):
-                actor = self._start()
-                try:
-                    self._check(actor)
-                except (RayTaskError, RayActorError) as exc:  # the actor's process died while it loaded
-                    raise CookstateError(f"a Ray worker died while it loaded the model: {_last_line(exc)}") from None
-                idle.append(actor)
-            while len(results) < len(jobs):
-                while idle and queue:
-                    actor, job = idle.pop(), queue.pop(0)
-                    attempts[job[0].name] = attempts.get(job[0].name, 0) + 1
-                    running[actor.encode.remote(job[0])] = (actor, job, time.monotonic())
-                done, _ = ray.wait(list(running), num_returns=1, timeout=POLL_S)
-                for kind, facts in self._progress():
-                    if facts["name"] not in results:
-                        on_event(kind, facts)
-                for ref in done:
-                    actor, (recording, folder), submitted = running.pop(ref)
+            with lost_cluster_on_failure(self.address):
+                for _ in range(min(self.slots, len(queue))):
+                    actor = self._start()
                     try:
-                        result, files = ray.get(ref)
-                    except RayError as exc:  # the actor's process or node is gone, or the result with it
-                        # first: is the cluster still there? (a lost raylet takes its workers, the board
-                        # among them, within moments; a new actor on a lost cluster would wait forever)
-                        time.sleep(1.0)
-                        for kind, facts in self._progress():
+                        self._check(actor)
+                    except (RayTaskError, RayActorError) as exc:  # the actor's process died while it loaded
+                        why = _last_line(exc)
+                        raise CookstateError(f"a Ray worker died while it loaded the model: {why}") from None
+                    idle.append(actor)
+            while len(results) < len(jobs):
+                returned = []  # (actor, job, sent, result, files): stored below, outside the Ray calls
+                with lost_cluster_on_failure(self.address):
+                    while idle and queue:
+                        actor, job = idle.pop(), queue.pop(0)
+                        attempts[job[0].name] = attempts.get(job[0].name, 0) + 1
+                        running[actor.encode.remote(job[0])] = (actor, job, time.monotonic())
+                    done, _ = ray.wait(list(running), num_returns=1, timeout=POLL_S)
+                    for kind, facts in self._progress():
+                        if facts["name"] not in results:
                             on_event(kind, facts)
-                        self._check_head()  # CI saw the board answer on a killed cluster: 4 recordings "failed"
-                        self.actors.remove(actor)
-                        why = f"its Ray worker died ({type(exc).__name__})"
-                        if attempts[recording.name] <= retries:
-                            on_event("retry", {"name": recording.name, "error": why})
-                            queue.insert(0, (recording, folder))
-                        else:
-                            results[recording.name] = lost_result(recording, folder, why, attempts[recording.name])
-                            on_event("finished", results[recording.name])
-                        if queue:
-                            idle.append(self._start())
-                        continue
+                    for ref in done:
+                        actor, job, sent = running.pop(ref)
+                        try:
+                            returned.append((actor, job, sent, *ray.get(ref)))
+                        except RayError as exc:  # the actor's process or node is gone, or the result with it
+                            self._replace(actor, job, exc, queue, idle, on_event, retries, results, attempts)
+                for actor, (recording, folder), sent, result, files in returned:
                     if files:
                         try:
                             write_stored_run(folder, files, self.settings.model_dir)
                         except CookstateError as exc:  # another process writes the folder: this result is not stored
                             result.update(status="error", error=f"{recording.path}: not stored: {exc}")
                     # what Ray adds to the encode: the call, the files' way back, writing them here
-                    result["overhead_s"] = round(time.monotonic() - submitted - result["seconds"], 3)
+                    result["overhead_s"] = round(time.monotonic() - sent - result["seconds"], 3)
                     result["attempts"] = attempts[recording.name]
                     results[recording.name] = result
                     on_event("finished", result)
                     idle.append(actor)
-        except ConnectionError as exc:  # Ray's client on a cluster killed mid-call: a broken pipe or socket
-            raise self._lost(exc) from None
         finally:
             self.close()
+
+    def _replace(self, actor, job, exc, queue, idle, on_event, retries, results, attempts) -> None:
+        """A new actor for one whose process died with `job` in hand, which goes back to the queue's front
+        while it has retries left, else is a lost result."""
+        recording, folder = job
+        # first: is the cluster still there? (a lost raylet takes its workers, the board among them, within
+        # moments; a new actor on a lost cluster would wait forever)
+        time.sleep(1.0)
+        for kind, facts in self._progress():
+            on_event(kind, facts)
+        self._check_head()  # CI saw the board answer on a killed cluster: 4 recordings "failed"
+        self.actors.remove(actor)
+        why = f"its Ray worker died ({type(exc).__name__})"
+        if attempts[recording.name] <= retries:
+            on_event("retry", {"name": recording.name, "error": why})
+            queue.insert(0, job)
+        else:
+            results[recording.name] = lost_result(recording, folder, why, attempts[recording.name])
+            on_event("finished", results[recording.name])
+        if queue:
+            idle.append(self._start())
 
     def close(self) -> None:
         """Kills every actor (a recording in hand stops where it is) and leaves the cluster."""
