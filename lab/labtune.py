@@ -93,13 +93,16 @@ class LabTuner:
         try:
             self.stop_event.clear()
             log: list[str] = []
-            with lab._lock:  # the text side and the curves' cache are the lab's: no other request meanwhile
+            with lab._lock:  # the runs' stored embeddings, read as the lab's other requests read them
                 references, region = load_references(
                     folders, dict(zip(folders, (times[i] for i in order))), lab.text, pairs, request.region
                 )
-                tuned = tune(references, lab.text, pairs, region, request.seed, request.generations, window,
-                             log.append, self.stop_event)  # fmt: skip
-                best = pairs[best_pair(references, pairs)]
+            # CMA-ES on the references loaded above, outside the lab's lock: the page's other
+            # requests (curves, moments, frames) are answered meanwhile. The text side locks its own embedding.
+            tuned = tune(references, lab.text, pairs, region, request.seed, request.generations, window,
+                         log.append, self.stop_event)  # fmt: skip
+            best = pairs[best_pair(references, pairs)]
+            with lab._lock:
                 self._count += 1
                 self.last = Tuning(self._count, tuned, pairs, best)
                 return self._answer(self.last, reference, request, window, log)

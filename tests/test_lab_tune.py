@@ -88,6 +88,47 @@ def test_stop_keeps_the_best_weights_so_far(planted, tmp_path):  # noqa: F811
     assert recognizer.ensemble is not None and len(recognizer.ensemble.members) == 6
 
 
+def test_the_labs_other_requests_are_answered_while_cma_es_runs(planted, tmp_path):  # noqa: F811
+    """A tune held the lab's lock through CMA-ES, so every other request of the page (a new pair's curves, a
+    moment) waited for the whole tune. Here the tuner is held between two generations
+    (where it reads its stop event) while the lab adds a pair, draws its curves and calibrates a moment."""
+    from cookstate.lab.labstate import Lab
+    from cookstate.lab.labtune import TuneRequest
+
+    runs = planted["runs"]
+    lab = Lab([runs[OTHER], runs[REFERENCE]], tmp_path / "out", prompts_files=[planted["candidates"]])
+    in_cma_es, answered = threading.Event(), threading.Event()
+
+    class HeldBetweenGenerations(threading.Event):
+        def is_set(self) -> bool:
+            in_cma_es.set()
+            answered.wait(60)
+            return super().is_set()
+
+    lab.tuner.stop_event = HeldBetweenGenerations()
+    request = TuneRequest("entire", ANNOTATED[REFERENCE], 1, {0: ANNOTATED[OTHER]}, 0, 30, 10)
+    tuned: list = []
+    tuning = threading.Thread(target=lambda: tuned.append(lab.tuner.tune(request)))
+    tuning.start()
+    assert in_cma_es.wait(60), "the tune never reached CMA-ES"
+    page: list = []
+
+    def other_requests() -> None:
+        label = lab.add_pair("Golden onions", "Raw onions")
+        page.append(lab.curves(label))
+        page.append(lab.moment(label, "entire", ANNOTATED[REFERENCE], 1, {}, 10))
+
+    asking = threading.Thread(target=other_requests, daemon=True)  # where it waits for the tune, it never ends
+    asking.start()
+    asking.join(30)
+    done = not asking.is_alive()
+    answered.set()
+    tuning.join(60)
+    assert done, "the lab's other requests waited for the tune"
+    assert len(page[0]) == 2 and page[1].recognizer.threshold is not None  # both runs' curves; a moment
+    assert not tuning.is_alive() and tuned and tuned[0]["interrupted"] is False
+
+
 def test_tune_clicked_draws_the_weights_and_both_curves_on_every_recording(page, lab_runs, tmp_path):
     runs, _ = lab_runs
     click_reference_at(page, 0.5)
