@@ -147,6 +147,37 @@ def test_vitb32_int8_matches_fp32_on_real_photographs_checked_at_run_time(vitb32
         assert float(int8.encode(frame, region)[0] @ fp32.encode(frame, region)[0]) >= MIN_INT8_COSINE, photo.name
 
 
+@pytest.fixture(scope="module")
+def tiny_models(tiny_folder) -> dict:
+    """The tiny model at each precision and thread count, loaded once for the module."""
+    models = {(p, n): Model(tiny_folder, precision=p, threads=n) for p in ("int8", "fp32") for n in (1, 2)}
+    assert all(m.encoder_record()["precision"] == p for (p, _), m in models.items())  # int8 really runs int8
+    return models
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), brightness=st.floats(0.0, 4.0), threads=st.sampled_from([1, 2]))
+def test_a_region_beside_any_other_is_fp32s_same_bits_and_int8_within_its_gate(
+    tiny_models, photos, seed, brightness, threads
+):
+    """Regions are encoded in one batched run. fp32 gives each the same bits alone or beside any crop. Dynamic
+    int8 takes one activation scale a run, so a region's int8 embedding moves a little with what the other
+    region shows, but never out of the gate its check holds it to (encoding each crop alone would cost 15 %
+    more CPU with VNNI: docs/exactness.md)."""
+    frame = cv2.imread(str(photos[0]))
+    pot, steam = Region("pot", 20, 30, 200, 180), Region("steam", 250, 250, 240, 200)
+    other = frame.copy()
+    patch = np.random.default_rng(seed).integers(0, 256, (200, 240, 3)).astype(np.float32) * brightness
+    other[250:450, 250:490] = np.clip(patch, 0, 255).astype(np.uint8)  # the other region: noise, dark to glaring
+    fp32 = tiny_models[("fp32", threads)]
+    alone = fp32.encode(frame, [pot])[0].copy()
+    assert np.array_equal(fp32.encode(other, [pot, steam])[0], alone)
+    assert np.array_equal(fp32.encode(other, [steam, pot])[1], alone)  # either place
+    int8 = tiny_models[("int8", threads)]
+    for beside in (int8.encode(other, [pot, steam])[0], int8.encode(other, [steam, pot])[1]):
+        assert float(beside @ alone) >= MIN_INT8_COSINE
+
+
 def test_an_inaccurate_int8_encoder_warns_once_runs_fp32_and_run_json_says_so(
     tiny_folder, copy_folder, tmp_path, fresh_cache
 ):
