@@ -20,6 +20,8 @@ import pytest
 import ray  # noqa: F401,E402 (the cluster extra: the Ray tests run, never skip)
 from bagmaker import video_frames, write_bag
 from conftest import cli, make_video, run_torch_free
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from cookstate.runtime.stored import raycluster
 from cookstate.runtime.stored.corpus import encode_corpus, pairs_in, recordings_in, worker_threads
@@ -212,10 +214,12 @@ def test_a_worker_killed_mid_recording_is_retried_to_the_undisturbed_bytes(
     assert [name for name, _, _ in ended] == ["long0", "long1", "long2", "long3"]
     assert all(status == "complete" for _, status, _ in ended), ended
     # The kill is sent on a report of long1, but it lands a moment later (and for Ray the report itself is late:
-    # its board is read every POLL_S), by when the process may have finished long1 and been sent long3. The one
-    # it held then is retried, and no other.
+    # its board is read every POLL_S), by when the process may have finished long1 and been sent the next. The
+    # one it held then is retried, and no other: at the cost of an attempt where it had begun it, else at none.
     assert len(retries) == 1, retries
-    assert [name for name, _, attempts in ended if attempts == 2] == [retries[0][0]], (ended, retries)
+    name, why = retries[0]
+    began = "before it began it (no attempt counted)" not in why
+    assert [n for n, _, attempts in ended if attempts == 2] == ([name] if began else []), (ended, retries)
     if backend == "workers":
         assert f"worker process {killed[0]} died (exit -9)" in retries[0][1]
     assert _corpus(tmp_path / "killed") == _corpus(tmp_path / "sequential")
@@ -246,9 +250,14 @@ def _wait_until_dead(pid: int, timeout: float = 10.0) -> None:
     raise AssertionError(f"process {pid} did not die within {timeout} s")
 
 
-def test_a_worker_that_dies_between_two_recordings_costs_none_of_them_an_attempt(tiny_folder, bags, tmp_path):
+@pytest.mark.parametrize("backend", ["workers", "ray"])
+def test_a_worker_that_dies_between_two_recordings_costs_none_of_them_an_attempt(
+    tiny_folder, bags, tmp_path, backend, request
+):
     """A worker killed (the OOM killer, say) right after it reported a recording finished, before the driver
-    sends it the next: the next goes to a new worker, and no recording is counted as lost or tried twice."""
+    sends it the next: the next goes to a new worker, and no recording is counted as lost or tried twice. (A Ray
+    actor cannot be asked whether it lives before a call: the call fails, and the recording it never started is
+    sent again at no attempt's cost.)"""
     source = tmp_path / "three"
     source.mkdir()
     for name in ("run0.bag", "run1.bag", "run2.bag"):
@@ -256,11 +265,11 @@ def test_a_worker_that_dies_between_two_recordings_costs_none_of_them_an_attempt
     pairs = lambda out: pairs_in(out, recordings_in([source]))  # noqa: E731
     encode_corpus(pairs(tmp_path / "sequential"), _settings(tiny_folder), workers=1)
     pids: dict[str, int] = {}
-    events: list[tuple[str, str]] = []
+    events: list[tuple[str, str, str | None]] = []
     killed: list[int] = []
 
     def kill_after_its_first(kind, facts):
-        events.append((kind, facts["name"]))
+        events.append((kind, facts["name"], facts.get("error")))
         if kind == "started":
             pids[facts["name"]] = facts["pid"]
         if kind == "finished" and not killed:
@@ -268,13 +277,43 @@ def test_a_worker_that_dies_between_two_recordings_costs_none_of_them_an_attempt
             os.kill(killed[0], signal.SIGKILL)
             _wait_until_dead(killed[0])  # before the driver's loop goes on to give it the next recording
 
-    # two worker processes (one would encode in this one): the first to finish is killed before it gets run2
-    summary = encode_corpus(pairs(tmp_path / "out"), _settings(tiny_folder), on_event=kill_after_its_first, workers=2)
+    # two worker processes or actors (one worker would encode in this one): the first to finish is killed before
+    # it gets run2
+    parallel = {"ray": request.getfixturevalue("cluster")} if backend == "ray" else {"workers": 2}
+    summary = encode_corpus(pairs(tmp_path / "out"), _settings(tiny_folder), on_event=kill_after_its_first, **parallel)
     ended = [(r["name"], r["status"], r["attempts"]) for r in summary.recordings]
     assert ended == [("run0", "complete", 1), ("run1", "complete", 1), ("run2", "complete", 1)], (ended, events)
-    assert not [event for event in events if event[0] == "retry"], events
+    # the local pool's send fails, and the job waits for a live worker; Ray's call fails, and it is sent again
+    assert all("before it began it (no attempt counted)" in why for kind, _, why in events if kind == "retry"), events
     assert pids["run2"] != killed[0] and os.getpid() not in pids.values()  # run2 ran on a worker alive
     assert _corpus(tmp_path / "out") == _corpus(tmp_path / "sequential")
+    assert _no_ray_workers_left() == []
+
+
+@settings(max_examples=60, deadline=None)
+@given(began=st.lists(st.booleans(), min_size=1, max_size=8), retries=st.integers(0, 3))
+def test_deaths_cost_attempts_but_one_before_a_start_and_every_recording_ends(began, retries, tmp_path_factory):
+    """Both pools count attempts through encodejob.Attempts. Whatever the pattern of deaths (a worker dying before
+    or after it began the recording), only one death before a start is free: the recording is sent at most
+    retries + 2 times and then ends lost, having cost retries + 1 attempts."""
+    from cookstate.runtime.stored.encodejob import Attempts, Recording
+
+    folder = tmp_path_factory.mktemp("deaths")
+    job = (Recording("r", folder / "r.bag"), folder / "r")
+    counts: dict[str, int] = {}
+    tries, queue, results, events = Attempts(counts), [job], {}, []
+    sends = 0
+    while queue and sends < 20:
+        queue.pop(0)
+        tries.sent("r")
+        sends += 1
+        if began[(sends - 1) % len(began)]:
+            tries.heard("started", {"name": "r", "pid": 1})
+        tries.worker_died(job, "its worker died", retries, queue, results, lambda k, f: events.append((k, f)))
+    assert results["r"]["status"] == "error" and results["r"]["attempts"] == counts["r"] == retries + 1
+    free = [f for k, f in events if k == "retry" and "no attempt counted" in f["error"]]
+    assert len(free) <= 1 and sends == retries + 1 + len(free)
+    assert f"on each of {retries + 1} attempts" in results["r"]["error"]
 
 
 def test_a_corrupt_bag_is_listed_with_its_error_and_the_others_finish(tiny_folder, bags, cluster, tmp_path):

@@ -43,13 +43,13 @@ from ..frames.sources import BAG_SUFFIXES, VIDEO_SUFFIXES, is_recording
 from ..towers.ortsession import AUTO, usable_cores
 from .embeddingfile import judge_folder
 from .encodejob import (
+    Attempts,
     EncodeSettings,
     Pool,
     Recording,
     encode_recording,
     expected_samples,
     load_model,
-    lost_result,
     mark_unfinished,
     share_cores,
 )
@@ -192,6 +192,7 @@ class LocalPool:
         """Encodes every job into `results` {name: result} (filled as they finish, so a fault or Ctrl-C keeps
         the finished ones), counting each recording's `attempts`; on_event hears started/samples/finished/retry."""
         queue = list(jobs)
+        tries = Attempts(attempts)
         try:
             for _ in range(min(self.workers, len(queue))):
                 self._start()
@@ -203,7 +204,7 @@ class LocalPool:
                         except OSError:  # it died after its last recording: its sentinel ends it, the job waits
                             continue
                         worker.job = queue.pop(0)
-                        attempts[worker.job[0].name] = attempts.get(worker.job[0].name, 0) + 1
+                        tries.sent(worker.job[0].name)
                 waiting: dict[Any, _Worker] = {w.connection: w for w in self._pool} | {
                     w.process.sentinel: w for w in self._pool
                 }
@@ -226,21 +227,15 @@ class LocalPool:
                             worker.job = None
                             on_event("finished", facts)
                         else:
+                            tries.heard(kind, facts)
                             on_event(kind, facts)
                     elif worker in self._pool:  # the process ended
                         worker.process.join()
                         self._pool.remove(worker)
                         worker.connection.close()
                         if worker.job is not None:
-                            recording, folder = worker.job
                             why = f"worker process {worker.process.pid} died (exit {worker.process.exitcode})"
-                            if attempts[recording.name] <= retries:
-                                on_event("retry", {"name": recording.name, "error": why})
-                                queue.insert(0, worker.job)
-                            else:
-                                failed = lost_result(recording, folder, why, attempts[recording.name])
-                                results[recording.name] = failed
-                                on_event("finished", failed)
+                            tries.worker_died(worker.job, why, retries, queue, results, on_event)
                         if queue and len(self._pool) < self.workers:
                             self._start()
         finally:

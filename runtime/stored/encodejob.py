@@ -153,6 +153,52 @@ def share_cores(threads: int | str) -> None:
     cv2.setNumThreads(threads if isinstance(threads, int) else min(2, usable_cores()))
 
 
+class Attempts:
+    """Each recording's attempts (`counts`, by name), for both pools: one more each time it is sent to a worker.
+    A worker that dies before it starts the recording it was sent (killed between two recordings, by the OOM
+    killer say, which a Ray actor cannot be asked about before a call) costs that recording no attempt, once:
+    a recording whose workers die at its every start still runs out of attempts."""
+
+    def __init__(self, counts: dict[str, int]):
+        self.counts = counts
+        self._began: set[str] = set()  # sent, and its "started" came back since
+        self._spared: set[str] = set()
+
+    def sent(self, name: str) -> None:
+        self.counts[name] = self.counts.get(name, 0) + 1
+        self._began.discard(name)
+
+    def heard(self, kind: str, facts: dict) -> None:
+        """A progress event from a worker."""
+        if kind == "started":
+            self._began.add(facts["name"])
+
+    def worker_died(
+        self,
+        job: tuple[Recording, Path],
+        why: str,
+        retries: int,
+        queue: list,
+        results: dict,
+        on_event: Callable[[str, dict], None],
+    ) -> None:
+        """The worker holding `job` died (`why`): the job goes back to the queue's front while it has attempts
+        left (said as a "retry"), else its result is lost_result's."""
+        recording, folder = job
+        name = recording.name
+        if name not in self._began and name not in self._spared:
+            self._spared.add(name)
+            self.counts[name] -= 1
+            on_event("retry", {"name": name, "error": f"{why} before it began it (no attempt counted)"})
+            queue.insert(0, job)
+        elif self.counts[name] <= retries:
+            on_event("retry", {"name": name, "error": why})
+            queue.insert(0, job)
+        else:
+            results[name] = lost_result(recording, folder, why, self.counts[name])
+            on_event("finished", results[name])
+
+
 def lost_result(recording: Recording, folder: Path, why: str, attempts: int) -> dict:
     """The result of a recording whose worker was lost every time; its run.json, if the worker wrote one,
     says so instead of "running"."""

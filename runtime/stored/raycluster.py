@@ -40,7 +40,7 @@ from ..base.folderlock import hold_folder
 from ..towers.imageencoder import check_files
 from ..towers.prompts import PromptPair
 from .embeddingfile import EMBEDDINGS
-from .encodejob import EncodeSettings, Recording, encode_recording, load_model, lost_result, share_cores
+from .encodejob import Attempts, EncodeSettings, Recording, encode_recording, load_model, share_cores
 from .runrecord import RUN_META
 from .seriescsv import SERIES
 
@@ -330,6 +330,7 @@ class RayPool:
         queue = list(jobs)
         running: dict = {}  # object ref -> (actor, job, when it was sent)
         idle: list = []
+        tries = Attempts(attempts)
         try:
             with lost_cluster_on_failure(self.address):
                 for _ in range(min(self.slots, len(queue))):
@@ -345,10 +346,11 @@ class RayPool:
                 with lost_cluster_on_failure(self.address):
                     while idle and queue:
                         actor, job = idle.pop(), queue.pop(0)
-                        attempts[job[0].name] = attempts.get(job[0].name, 0) + 1
+                        tries.sent(job[0].name)
                         running[actor.encode.remote(job[0])] = (actor, job, time.monotonic())
                     done, _ = ray.wait(list(running), num_returns=1, timeout=POLL_S)
                     for kind, facts in self._progress():
+                        tries.heard(kind, facts)
                         if facts["name"] not in results:
                             on_event(kind, facts)
                     for ref in done:
@@ -356,7 +358,7 @@ class RayPool:
                         try:
                             returned.append((actor, job, sent, *ray.get(ref)))
                         except RayError as exc:  # the actor's process or node is gone, or the result with it
-                            self._replace(actor, job, exc, queue, idle, on_event, retries, results, attempts)
+                            self._replace(actor, job, exc, queue, idle, on_event, retries, results, tries)
                 for actor, (recording, folder), sent, result, files in returned:
                     if files:
                         try:
@@ -372,24 +374,18 @@ class RayPool:
         finally:
             self.close()
 
-    def _replace(self, actor, job, exc, queue, idle, on_event, retries, results, attempts) -> None:
+    def _replace(self, actor, job, exc, queue, idle, on_event, retries, results, tries: Attempts) -> None:
         """A new actor for one whose process died with `job` in hand, which goes back to the queue's front
-        while it has retries left, else is a lost result."""
-        recording, folder = job
+        while it has attempts left (Attempts.worker_died), else is a lost result."""
         # first: is the cluster still there? (a lost raylet takes its workers, the board among them, within
         # moments; a new actor on a lost cluster would wait forever)
         time.sleep(1.0)
-        for kind, facts in self._progress():
+        for kind, facts in self._progress():  # its "started", where it began the recording
+            tries.heard(kind, facts)
             on_event(kind, facts)
         self._check_head()  # CI saw the board answer on a killed cluster: 4 recordings "failed"
         self.actors.remove(actor)
-        why = f"its Ray worker died ({type(exc).__name__})"
-        if attempts[recording.name] <= retries:
-            on_event("retry", {"name": recording.name, "error": why})
-            queue.insert(0, job)
-        else:
-            results[recording.name] = lost_result(recording, folder, why, attempts[recording.name])
-            on_event("finished", results[recording.name])
+        tries.worker_died(job, f"its Ray worker died ({type(exc).__name__})", retries, queue, results, on_event)
         if queue:
             idle.append(self._start())
 
