@@ -650,6 +650,20 @@ def test_losing_the_cluster_mid_run_keeps_what_finished_and_lists_the_rest(tiny_
     assert again.stderr.count(": reused: ") == len(finished)
 
 
+def test_an_oserror_of_ours_during_a_ray_run_is_not_called_a_lost_cluster(tiny_folder, bags, cluster, tmp_path):
+    """Only Ray's calls say a lost cluster: an OSError of this process (a full disk, a closed stderr, here from the
+    progress callback) during a Ray run is itself, not "lost the Ray cluster ... run the same command again"."""
+
+    def full_disk(kind, facts):
+        if kind == "started":
+            raise OSError(28, "No space left on device")
+
+    with pytest.raises(OSError, match="No space left on device"):
+        encode_corpus(pairs_in(tmp_path / "c", recordings_in([bags])), _settings(tiny_folder), ray=cluster,
+                      on_event=full_disk)  # fmt: skip
+    assert _no_ray_workers_left() == []
+
+
 @pytest.mark.parametrize(
     "failure",
     [OSError("Connection reset by peer"), ConnectionResetError(104, "Connection reset by peer"), BrokenPipeError(32, "x"),

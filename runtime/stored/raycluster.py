@@ -342,23 +342,35 @@ class RayPool:
                         raise CookstateError(f"a Ray worker died while it loaded the model: {why}") from None
                     idle.append(actor)
             while len(results) < len(jobs):
-                returned = []  # (actor, job, sent, result, files): stored below, outside the Ray calls
+                # Ray's calls in here, and only they: an OSError of the disk or of stderr is not a lost cluster
                 with lost_cluster_on_failure(self.address):
                     while idle and queue:
                         actor, job = idle.pop(), queue.pop(0)
                         tries.sent(job[0].name)
                         running[actor.encode.remote(job[0])] = (actor, job, time.monotonic())
                     done, _ = ray.wait(list(running), num_returns=1, timeout=POLL_S)
-                    for kind, facts in self._progress():
-                        tries.heard(kind, facts)
-                        if facts["name"] not in results:
-                            on_event(kind, facts)
+                    events = self._progress()
+                    returned, died = [], []  # (actor, job, sent, result, files); (actor, job, error)
                     for ref in done:
                         actor, job, sent = running.pop(ref)
                         try:
                             returned.append((actor, job, sent, *ray.get(ref)))
                         except RayError as exc:  # the actor's process or node is gone, or the result with it
-                            self._replace(actor, job, exc, queue, idle, on_event, retries, results, tries)
+                            died.append((actor, job, exc))
+                    if died:
+                        # is the cluster still there? (a lost raylet takes its workers, the board among them,
+                        # within moments; a new actor on a lost cluster would wait forever)
+                        time.sleep(1.0)
+                        events += self._progress()  # a dead actor's "started", where it began its recording
+                        self._check_head()  # CI saw the board answer on a killed cluster: 4 recordings "failed"
+                for kind, facts in events:
+                    tries.heard(kind, facts)
+                    if facts["name"] not in results:
+                        on_event(kind, facts)
+                for actor, job, error in died:
+                    self.actors.remove(actor)
+                    why = f"its Ray worker died ({type(error).__name__})"
+                    tries.worker_died(job, why, retries, queue, results, on_event)
                 for actor, (recording, folder), sent, result, files in returned:
                     if files:
                         try:
@@ -371,23 +383,11 @@ class RayPool:
                     results[recording.name] = result
                     on_event("finished", result)
                     idle.append(actor)
+                with lost_cluster_on_failure(self.address):  # a new actor for each dead one, while work is left
+                    for _ in range(len(died) if queue else 0):
+                        idle.append(self._start())
         finally:
             self.close()
-
-    def _replace(self, actor, job, exc, queue, idle, on_event, retries, results, tries: Attempts) -> None:
-        """A new actor for one whose process died with `job` in hand, which goes back to the queue's front
-        while it has attempts left (Attempts.worker_died), else is a lost result."""
-        # first: is the cluster still there? (a lost raylet takes its workers, the board among them, within
-        # moments; a new actor on a lost cluster would wait forever)
-        time.sleep(1.0)
-        for kind, facts in self._progress():  # its "started", where it began the recording
-            tries.heard(kind, facts)
-            on_event(kind, facts)
-        self._check_head()  # CI saw the board answer on a killed cluster: 4 recordings "failed"
-        self.actors.remove(actor)
-        tries.worker_died(job, f"its Ray worker died ({type(exc).__name__})", retries, queue, results, on_event)
-        if queue:
-            idle.append(self._start())
 
     def close(self) -> None:
         """Kills every actor (a recording in hand stops where it is) and leaves the cluster."""
