@@ -221,7 +221,7 @@ def test_a_worker_killed_mid_recording_is_retried_to_the_undisturbed_bytes(
     began = "before it began it (no attempt counted)" not in why
     assert [n for n, _, attempts in ended if attempts == 2] == ([name] if began else []), (ended, retries)
     if backend == "workers":
-        assert f"worker process {killed[0]} died (exit -9)" in retries[0][1]
+        assert f"worker process {killed[0]} died (exit -9)" in why
     assert _corpus(tmp_path / "killed") == _corpus(tmp_path / "sequential")
     assert not Path(f"/proc/{killed[0]}").exists()
     assert _no_ray_workers_left() == []

@@ -186,12 +186,12 @@ class Attempts:
         left (said as a "retry"), else its result is lost_result's."""
         recording, folder = job
         name = recording.name
-        if name not in self._began and name not in self._spared:
+        spared = name not in self._began and name not in self._spared
+        if spared:
             self._spared.add(name)
             self.counts[name] -= 1
-            on_event("retry", {"name": name, "error": f"{why} before it began it (no attempt counted)"})
-            queue.insert(0, job)
-        elif self.counts[name] <= retries:
+            why += " before it began it (no attempt counted)"
+        if spared or self.counts[name] <= retries:
             on_event("retry", {"name": name, "error": why})
             queue.insert(0, job)
         else:
