@@ -151,3 +151,38 @@ def test_ctrl_c_keeps_the_best_weights_so_far(planted, tmp_path):
     assert "keeping the best weights so far" in stderr and "Traceback" not in stderr
     recognizer = Recognizer.load(out)  # a whole, valid file
     assert recognizer.ensemble is not None and len(recognizer.ensemble.members) == 6
+
+
+def test_a_ctrl_c_between_the_held_apart_tunes_keeps_the_tuned_weights(planted):
+    """A Ctrl-C after the tune on every reference, outside a CMA-ES (CI saw one land in calibration, right after a
+    CMA-ES that converged), ended `tune` with exit 130 and no file: the tuned weights were lost. Here a real SIGINT,
+    through the CLI's own handler, arrives as the first held-apart tune begins: the tuned weights are kept, the
+    same as an uninterrupted tune's, and the held-apart checks are left out."""
+    import os
+
+    from cookstate.runtime.base.signals import interrupt_on_termination
+    from cookstate.runtime.stored.embeddingfile import Embeddings
+    from cookstate.runtime.stored.rescore import candidates_from_files, text_side_of
+    from cookstate.runtime.stored.tuning import load_references, tune
+
+    runs = [str(run) for run in planted["runs"].values()]
+    at = {str(run): ANNOTATED[name] for name, run in planted["runs"].items()}
+    text = text_side_of([Embeddings.load(run) for run in runs])
+    pairs = candidates_from_files([planted["candidates"]])
+    references, region = load_references(runs, at, text, pairs, "entire")
+    said: list[str] = []
+
+    def ctrl_c_at_the_second_cma_es(line: str) -> None:
+        said.append(line)
+        if sum("CMA-ES over" in s for s in said) == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with interrupt_on_termination():
+        stopped = tune(references, text, pairs, region, 0, 30, 10, ctrl_c_at_the_second_cma_es)
+    whole = tune(references, text, pairs, region, 0, 30, 10, lambda line: None)
+    assert stopped.interrupted and not whole.interrupted
+    assert "interrupted while recordings were held apart: keeping the best weights so far" in said[-1], said
+    assert stopped.recognizer.ensemble == whole.recognizer.ensemble and stopped.loss == whole.loss
+    assert stopped.recognizer.threshold == whole.recognizer.threshold
+    assert not any("held_apart_diff" in row for row in stopped.rows)
+    assert all("held_apart_diff" in row for row in whole.rows)

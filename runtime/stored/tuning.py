@@ -30,6 +30,7 @@ import numpy as np
 
 from ..base.errors import CookstateError
 from ..base.limits import DEFAULT_TUNE_GENERATIONS
+from ..base.signals import uninterrupted
 from ..method.ensemble import Ensemble, WeightedPair
 from ..method.recognizer import Recognizer
 from ..method.timeseries import DEFAULT_WINDOW, la_slope
@@ -234,31 +235,38 @@ def tune(
     if len(pairs) < 2:
         raise CookstateError("tune weighs two or more candidate pairs; --prompts names fewer")
     w_pos, w_neg, loss, interrupted = optimise(references, len(pairs), seed, generations, log, stop)
-    ensemble = ensemble_of(pairs, w_pos, w_neg)
     box = references[0].run.meta.get("regions", {}).get(region)
-    probe = Recognizer(threshold=0.0, region=region, ensemble=ensemble, box=box, window=window)
-    recognizer, warnings = calibrate_recognizer(references[0].run, text, probe, references[0].annotated, window)
-    per_ref = [ref.losses(w_pos[None, :], w_neg[None, :]) for ref in references]
-    rows = [
-        {"recording": ref.name, "annotated": ref.annotated, "objective": float(j[0]), "midpoint": float(m[0])}
-        for ref, (j, m) in zip(references, per_ref)
-    ]
-    if len(references) > 1 and not interrupted:
-        for number, held in enumerate(references):
-            others = [ref for ref in references if ref is not held]
-            hp, hn, _, stopped = optimise(others, len(pairs), seed, generations, log, stop)
-            if stopped:
-                interrupted = True
-                break
-            mine = Recognizer(threshold=0.0, region=region, ensemble=ensemble_of(pairs, hp, hn), box=box)
-            k = best_pair(others, pairs)
-            single = Recognizer(threshold=0.0, region=region, box=box, positive=pairs[k].positive,
-                                negative=pairs[k].negative, prompt=pairs[k].name)  # fmt: skip
-            rows[number] |= {
-                "held_apart_diff": _detect_held(held, others, text, mine, window),
-                "best_pair": pairs[k].name,
-                "best_pair_diff": _detect_held(held, others, text, single, window),
-            }
+    try:
+        # The tuned weights, calibrated whole: a Ctrl-C here (CI saw one land in calibration, right after a
+        # CMA-ES that converged) is held until the recogniser exists, then ends the held-apart checks below.
+        with uninterrupted():
+            probe = Recognizer(threshold=0.0, region=region, ensemble=ensemble_of(pairs, w_pos, w_neg), box=box,
+                               window=window)  # fmt: skip
+            recognizer, warnings = calibrate_recognizer(references[0].run, text, probe, references[0].annotated, window)
+            per_ref = [ref.losses(w_pos[None, :], w_neg[None, :]) for ref in references]
+            rows = [
+                {"recording": ref.name, "annotated": ref.annotated, "objective": float(j[0]), "midpoint": float(m[0])}
+                for ref, (j, m) in zip(references, per_ref)
+            ]
+        if len(references) > 1 and not interrupted:
+            for number, held in enumerate(references):
+                others = [ref for ref in references if ref is not held]
+                hp, hn, _, stopped = optimise(others, len(pairs), seed, generations, log, stop)
+                if stopped:
+                    interrupted = True
+                    break
+                mine = Recognizer(threshold=0.0, region=region, ensemble=ensemble_of(pairs, hp, hn), box=box)
+                k = best_pair(others, pairs)
+                single = Recognizer(threshold=0.0, region=region, box=box, positive=pairs[k].positive,
+                                    negative=pairs[k].negative, prompt=pairs[k].name)  # fmt: skip
+                rows[number] |= {
+                    "held_apart_diff": _detect_held(held, others, text, mine, window),
+                    "best_pair": pairs[k].name,
+                    "best_pair_diff": _detect_held(held, others, text, single, window),
+                }
+    except KeyboardInterrupt:  # between the held-apart tunes (each CMA-ES keeps its own Ctrl-C)
+        log(f"cookstate: interrupted while recordings were held apart: keeping the best weights so far (J={loss:.4f})")
+        interrupted = True
     return Tuned(recognizer, loss, interrupted, rows, warnings)
 
 
